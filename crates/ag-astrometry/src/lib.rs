@@ -64,7 +64,7 @@ pub use error::AstrometryError;
 pub use frame::{FrameAstrometry, Pointing};
 pub use observer::{EarthOrientation, ObservingConditions, Site, Weather};
 pub use optics::{FocalPlaneXY, Optics, PlateGeometry, PlateTransform, PlateXY};
-pub use profile::{InstrumentProfile, LifuProfile, MosFibreDefault, MosProfile, OpticsProfile};
+pub use profile::{InstrumentProfile, LifuProfile, MosFibreDefault, MosProfile, OpticsProfile, WEAVE_PROFILE_TOML};
 pub use sky::{Apparent, EphemerisCache, Observed, SkyFrame, SlowTerms};
 pub use star::{CatalogueStar, PreparedStar};
 pub use tangent::{Standard, TangentPlane};

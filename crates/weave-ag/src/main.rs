@@ -1,0 +1,90 @@
+//! `weave-ag`: the command-line entry point. Parses flags, validates them, and hands over to the
+//! library crates; nothing else lives here. See `README.md` for what each command does.
+
+mod cmd_astrometry;
+mod cmd_diffrefr;
+mod output;
+mod plot;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Acquisition and guiding for fibre-fed survey spectrographs (reference design: WEAVE at the WHT).
+#[derive(Debug, Parser)]
+#[command(name = "weave-ag", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Apparent and observed places for catalogue stars (CSV in, CSV out).
+    ///
+    /// One output row per input row: case_id, ra_app_deg, dec_app_deg, az_deg, zd_deg, ha_deg,
+    /// ra_obs_deg, dec_obs_deg. A malformed row stops the run with an error naming its line and
+    /// column, and no output file is left behind.
+    Astrometry {
+        /// Input CSV (columns: case_id, utc_iso, dut1_s, xp_arcsec, yp_arcsec, lon_deg, lat_deg,
+        /// height_m, temp_c, pressure_hpa, rh, wavelength_um, ra_icrs_deg, dec_icrs_deg,
+        /// pmra_masyr, pmdec_masyr, parallax_mas, rv_kms, epoch_jyear).
+        #[arg(long)]
+        input: PathBuf,
+        /// Output CSV.
+        #[arg(long)]
+        output: PathBuf,
+    },
+    /// Differential refraction across the 2 deg field (the paper's Appendix A figure): CSV + PNG.
+    Diffrefr {
+        /// Output directory (created if needed): diffrefr.csv and diffrefr.png.
+        #[arg(long)]
+        output: PathBuf,
+        /// Effective wavelength (um).
+        #[arg(long, default_value_t = 0.55)]
+        wavelength: f64,
+        /// Field radius (deg).
+        #[arg(long, default_value_t = 1.0)]
+        radius: f64,
+    },
+    /// Print the embedded instrument profile (TOML), or check a profile file.
+    Profile {
+        /// A profile to validate instead of printing the embedded one.
+        #[arg(long)]
+        check: Option<PathBuf>,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Astrometry { input, output } => cmd_astrometry::run(&input, &output),
+        Command::Diffrefr { output, wavelength, radius } => cmd_diffrefr::run(&output, wavelength, radius),
+        Command::Profile { check } => run_profile(check),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("weave-ag: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_profile(check: Option<PathBuf>) -> anyhow::Result<()> {
+    use anyhow::Context;
+    match check {
+        None => {
+            print!("{}", ag_astrometry::WEAVE_PROFILE_TOML);
+            Ok(())
+        }
+        Some(path) => {
+            let text = std::fs::read_to_string(&path).with_context(|| format!("reading profile {}", path.display()))?;
+            let p = ag_astrometry::InstrumentProfile::from_toml_str(&text)
+                .with_context(|| format!("profile {}", path.display()))?;
+            println!("profile {} ({}) is valid", path.display(), p.name);
+            Ok(())
+        }
+    }
+}
