@@ -126,12 +126,7 @@ pub struct LifuProfile {
 impl LifuProfile {
     /// Plate geometry of the LIFU unit.
     pub fn plate_geometry(&self, optics: &OpticsProfile) -> PlateGeometry {
-        PlateGeometry {
-            optics: optics.optics(),
-            r0_rad: self.r0_deg * RAD_PER_DEG,
-            x0_mm: self.axis_plate.x_mm,
-            y0_mm: self.axis_plate.y_mm,
-        }
+        plate_geometry(optics, self.r0_deg, self.axis_plate)
     }
 }
 
@@ -174,12 +169,7 @@ pub struct MosProfile {
 impl MosProfile {
     /// Plate geometry of a MOS field plate.
     pub fn plate_geometry(&self, optics: &OpticsProfile) -> PlateGeometry {
-        PlateGeometry {
-            optics: optics.optics(),
-            r0_rad: self.r0_deg * RAD_PER_DEG,
-            x0_mm: self.axis_plate.x_mm,
-            y0_mm: self.axis_plate.y_mm,
-        }
+        plate_geometry(optics, self.r0_deg, self.axis_plate)
     }
 
     /// CCD pixels per mm of plate.
@@ -225,6 +215,10 @@ pub struct InstrumentProfile {
     pub lifu: LifuProfile,
     /// MOS plates.
     pub mos: MosProfile,
+}
+
+fn plate_geometry(optics: &OpticsProfile, r0_deg: f64, axis: PlateXY) -> PlateGeometry {
+    PlateGeometry { optics: optics.optics(), r0_rad: r0_deg * RAD_PER_DEG, x0_mm: axis.x_mm, y0_mm: axis.y_mm }
 }
 
 fn profile_err(msg: impl Into<String>) -> AstrometryError {
