@@ -3,6 +3,7 @@
 
 mod cmd_astrometry;
 mod cmd_diffrefr;
+mod cmd_match;
 mod output;
 mod plot;
 
@@ -48,6 +49,34 @@ enum Command {
         #[arg(long, default_value_t = 1.0)]
         radius: f64,
     },
+    /// Identify measured stars among reference stars and solve the rigid transform (JSON out).
+    ///
+    /// Both CSVs have the columns id, x, y and optionally mag, in one linear unit (mm or arcsec).
+    /// The transform maps reference onto measured: measured = R(rotation) reference + (tx, ty),
+    /// rotation counter-clockwise about the origin. Defaults assume arcsec.
+    Match {
+        /// Measured stars (CSV: id, x, y[, mag]).
+        #[arg(long)]
+        measured: PathBuf,
+        /// Reference stars (CSV: id, x, y[, mag]).
+        #[arg(long)]
+        reference: PathBuf,
+        /// auto (prior voting, then hashes, then a wider prior), hash (blind) or vote (prior).
+        #[arg(long, default_value = "auto")]
+        method: String,
+        /// Match radius.
+        #[arg(long, default_value_t = 1.0)]
+        tolerance: f64,
+        /// Largest displacement of the field (the pointing prior).
+        #[arg(long, default_value_t = 30.0)]
+        max_shift: f64,
+        /// Largest rotation (deg).
+        #[arg(long, default_value_t = 1.0)]
+        max_rotation: f64,
+        /// Output JSON (default: standard output).
+        #[arg(long)]
+        output: Option<PathBuf>,
+    },
     /// Print the embedded instrument profile (TOML), or check a profile file.
     Profile {
         /// A profile to validate instead of printing the embedded one.
@@ -61,6 +90,17 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Astrometry { input, output } => cmd_astrometry::run(&input, &output),
         Command::Diffrefr { output, wavelength, radius } => cmd_diffrefr::run(&output, wavelength, radius),
+        Command::Match { measured, reference, method, tolerance, max_shift, max_rotation, output } => {
+            cmd_match::run(&cmd_match::MatchOptions {
+                measured: &measured,
+                reference: &reference,
+                method: &method,
+                tolerance,
+                max_shift,
+                max_rotation_deg: max_rotation,
+                output: output.as_deref(),
+            })
+        }
         Command::Profile { check } => run_profile(check),
     };
     match result {
