@@ -1,0 +1,809 @@
+//! Star detection and measurement on a full frame (LIFU), and per-fibre measurement (MOS).
+//!
+//! Full frame: background mesh -> background-subtracted image (masked and automatically found
+//! bright columns replaced by the background) -> PSF-matched Gaussian filter (separable) ->
+//! local maxima above `threshold_sigma` times the filtered noise -> per candidate an iterative
+//! Gaussian-windowed centroid, aperture flux, SNR, radial-profile Gaussian and Moffat FWHM,
+//! and flags. Flags are data: a flagged source is reported, and the caller decides.
+
+use crate::background::{mesh_background_into, Level};
+use crate::psf::{fit_gaussian, fit_moffat};
+use crate::stats::sigma_clipped_stats;
+
+/// Flag bits of a [`Source`] (0 = clean).
+pub mod flags {
+    /// A pixel within the core reaches the saturation level.
+    pub const SATURATED: u32 = 1;
+    /// Another source lies within the minimum separation.
+    pub const CLOSE_NEIGHBOUR: u32 = 2;
+    /// A masked (bad) pixel or a bright column lies within the core.
+    pub const BAD_PIXEL: u32 = 4;
+    /// Within the edge margin of the frame (or of the valid region).
+    pub const EDGE: u32 = 8;
+    /// Sharper than a PSF allows: a hot pixel or a cosmic ray.
+    pub const SHARP: u32 = 16;
+    /// The PSF fit failed or the centroid did not converge.
+    pub const FIT_FAILED: u32 = 32;
+}
+
+/// Detection settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectConfig {
+    /// Expected PSF FWHM (px), for the matched filter and the centroid window.
+    pub fwhm_px: f64,
+    /// Detection threshold in units of the filtered background noise.
+    pub threshold_sigma: f64,
+    /// Saturation level in raw ADU.
+    pub saturation: f32,
+    /// Sources closer than this are flagged as close neighbours (px).
+    pub min_separation_px: f64,
+    /// Sources closer than this to the edge of the valid region are flagged (px).
+    pub edge_px: f64,
+    /// Largest ratio of the peak pixel to the mean of its four neighbours for a star.
+    pub max_sharpness: f64,
+    /// Background mesh box (px).
+    pub box_size: usize,
+    /// Camera gain (e-/ADU) for the photon noise in the SNR.
+    pub gain: f64,
+    /// Valid region [x0, x1) x [y0, y1) (e.g. excluding overscan); `None` = whole frame.
+    pub region: Option<[usize; 4]>,
+    /// At most this many sources (the brightest by filtered peak).
+    pub max_sources: usize,
+}
+
+impl Default for DetectConfig {
+    fn default() -> Self {
+        DetectConfig {
+            fwhm_px: 3.5,
+            threshold_sigma: 5.0,
+            saturation: 65535.0,
+            min_separation_px: 5.0,
+            edge_px: 4.0,
+            max_sharpness: 2.6,
+            box_size: 64,
+            gain: 1.0,
+            region: None,
+            max_sources: 2000,
+        }
+    }
+}
+
+/// A measured source.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Source {
+    /// Centroid x (px, 0-based pixel centres).
+    pub x: f64,
+    /// Centroid y (px).
+    pub y: f64,
+    /// 1-sigma centroid uncertainty in x (px).
+    pub x_err: f64,
+    /// 1-sigma centroid uncertainty in y (px).
+    pub y_err: f64,
+    /// Background-subtracted flux in an aperture of radius 2 FWHM (ADU).
+    pub flux: f64,
+    /// Peak pixel, background subtracted (ADU).
+    pub peak: f64,
+    /// FWHM from the Moffat fit (px); the Gaussian fit's if the Moffat fit failed.
+    pub fwhm: f64,
+    /// FWHM from the Gaussian fit (px).
+    pub fwhm_gauss: f64,
+    /// Moffat beta.
+    pub moffat_beta: f64,
+    /// Signal-to-noise ratio of the flux.
+    pub snr: f64,
+    /// Flag bits ([`flags`]).
+    pub flags: u32,
+}
+
+impl Source {
+    /// Instrumental magnitude, -2.5 log10(flux) (NaN for non-positive flux).
+    pub fn instrumental_mag(&self) -> f64 {
+        if self.flux > 0.0 {
+            -2.5 * self.flux.log10()
+        } else {
+            f64::NAN
+        }
+    }
+}
+
+/// Why a frame yields no sources (not an error: the frame was read, but holds nothing usable).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EmptyReason {
+    /// No finite pixel at all.
+    NoFinitePixels,
+    /// Every pixel has the same value (no noise: a dead or blank readout).
+    Flat,
+    /// Every valid pixel is saturated.
+    Saturated,
+}
+
+impl EmptyReason {
+    /// In words.
+    pub fn describe(&self) -> &'static str {
+        match self {
+            EmptyReason::NoFinitePixels => "the frame has no finite pixels",
+            EmptyReason::Flat => "all pixels are equal (no signal, no noise)",
+            EmptyReason::Saturated => "all pixels are saturated",
+        }
+    }
+}
+
+/// The outcome of detection on a frame.
+#[derive(Debug, Clone)]
+pub struct Detection {
+    /// Sources, brightest first.
+    pub sources: Vec<Source>,
+    /// Background noise (ADU).
+    pub background_sigma: f64,
+    /// Columns found bright and excluded automatically.
+    pub bright_columns: Vec<usize>,
+    /// Set when the frame holds nothing usable.
+    pub empty: Option<EmptyReason>,
+}
+
+/// Gaussian kernel taps for a FWHM, normalised to unit sum, radius ceil(2 sigma) (truncating
+/// the matched filter there costs under 2 % of its signal-to-noise ratio).
+fn kernel(fwhm: f64) -> Vec<f32> {
+    let s = (fwhm / 2.354_820_045).max(0.5);
+    let r = (2.0 * s).ceil() as i64;
+    let k: Vec<f64> = (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * s * s)).exp()).collect();
+    let sum: f64 = k.iter().sum();
+    k.iter().map(|v| (v / sum) as f32).collect()
+}
+
+/// Separable convolution with zero padding.
+fn convolve(src: &[f32], nx: usize, ny: usize, k: &[f32]) -> Vec<f32> {
+    let (mut tmp, mut out) = (Vec::new(), Vec::new());
+    convolve_into(src, nx, ny, k, &mut tmp, &mut out);
+    out
+}
+
+/// Separable convolution into reusable buffers (`tmp` for the row pass, `out` for the result).
+fn convolve_into(src: &[f32], nx: usize, ny: usize, k: &[f32], tmp: &mut Vec<f32>, out: &mut Vec<f32>) {
+    let r = k.len() / 2;
+    tmp.clear();
+    tmp.resize(nx * ny, 0.0);
+    for y in 0..ny {
+        let row = &src[y * nx..(y + 1) * nx];
+        let out = &mut tmp[y * nx..(y + 1) * nx];
+        for (j, &w) in k.iter().enumerate() {
+            // out[x] += w * row[x + j - r]
+            let (lo, hi) = (r.saturating_sub(j), (nx + r).saturating_sub(j).min(nx));
+            if lo >= hi {
+                continue;
+            }
+            let shift = j as isize - r as isize;
+            let o = &mut out[lo..hi];
+            let s = &row[(lo as isize + shift) as usize..(hi as isize + shift) as usize];
+            for (a, b) in o.iter_mut().zip(s) {
+                *a += w * b;
+            }
+        }
+    }
+    out.clear();
+    out.resize(nx * ny, 0.0);
+    for y in 0..ny {
+        let dst = &mut out[y * nx..(y + 1) * nx];
+        for (j, &w) in k.iter().enumerate() {
+            let yy = y as isize + j as isize - r as isize;
+            if yy < 0 || yy >= ny as isize {
+                continue;
+            }
+            let s = &tmp[yy as usize * nx..(yy as usize + 1) * nx];
+            for (a, b) in dst.iter_mut().zip(s) {
+                *a += w * b;
+            }
+        }
+    }
+}
+
+/// Systematic floor of the centroid uncertainty (px), measured on the synthetic frames: the
+/// normalised residuals of bright stars need it to have unit rms.
+const CENTROID_FLOOR_PX: f64 = 0.01;
+
+/// Iterative Gaussian-windowed centroid (as SExtractor/SEP `winpos`): weights
+/// `exp(-r^2 / (2 sw^2))` with `sw = FWHM / 2.355`, within 4 sw, until the shift is below 1e-4 px.
+/// Returns (x, y, x_err, y_err, converged).
+#[allow(clippy::too_many_arguments)]
+fn window_centroid(
+    sub: &[f32],
+    nx: usize,
+    ny: usize,
+    x0: f64,
+    y0: f64,
+    fwhm: f64,
+    sigma_bg: f64,
+    gain: f64,
+) -> (f64, f64, f64, f64, bool) {
+    let sw = fwhm / 2.354_820_045;
+    let rmax = 4.0 * sw;
+    let inv2 = 1.0 / (2.0 * sw * sw);
+    let (mut x, mut y) = (x0, y0);
+    // The window is separable: exp(-(dx^2 + dy^2) / 2 sw^2) = ex[dx] ey[dy], so each iteration
+    // needs two short rows of exponentials instead of one per pixel.
+    let mut ex: Vec<f64> = Vec::with_capacity(2 * rmax as usize + 3);
+    let mut ey: Vec<f64> = Vec::with_capacity(2 * rmax as usize + 3);
+    let bounds =
+        |c: f64, n: usize| (((c - rmax).floor().max(0.0)) as usize, ((c + rmax).ceil().max(0.0) as usize).min(n - 1));
+    let fill = |e: &mut Vec<f64>, a: usize, b: usize, c: f64| {
+        e.clear();
+        e.extend((a..=b).map(|p| (-(p as f64 - c).powi(2) * inv2).exp()));
+    };
+    let mut converged = false;
+    for _ in 0..16 {
+        let ((xa, xb), (ya, yb)) = (bounds(x, nx), bounds(y, ny));
+        fill(&mut ex, xa, xb, x);
+        fill(&mut ey, ya, yb, y);
+        let (mut sw_, mut sx, mut sy) = (0.0, 0.0, 0.0);
+        for (j, py) in (ya..=yb).enumerate() {
+            let dy = py as f64 - y;
+            let row = &sub[py * nx..(py + 1) * nx];
+            for (i, px) in (xa..=xb).enumerate() {
+                let dx = px as f64 - x;
+                if dx * dx + dy * dy > rmax * rmax {
+                    continue;
+                }
+                let w = ex[i] * ey[j] * row[px] as f64;
+                sw_ += w;
+                sx += w * dx;
+                sy += w * dy;
+            }
+        }
+        if sw_ <= 0.0 {
+            return (x, y, f64::NAN, f64::NAN, false);
+        }
+        // SExtractor's windowed update: factor 2 (the window is the PSF's own width).
+        let (ddx, ddy) = (2.0 * sx / sw_, 2.0 * sy / sw_);
+        x += ddx;
+        y += ddy;
+        if (x - x0).abs() > 3.0 * fwhm || (y - y0).abs() > 3.0 * fwhm || !x.is_finite() || !y.is_finite() {
+            return (x0, y0, f64::NAN, f64::NAN, false);
+        }
+        if ddx.abs() < 1e-4 && ddy.abs() < 1e-4 {
+            converged = true;
+            break;
+        }
+    }
+    // Uncertainty: propagate pixel variance (background + photon) through the windowed moments.
+    let ((xa, xb), (ya, yb)) = (bounds(x, nx), bounds(y, ny));
+    fill(&mut ex, xa, xb, x);
+    fill(&mut ey, ya, yb, y);
+    let (mut swi, mut vx, mut vy) = (0.0, 0.0, 0.0);
+    for (j, py) in (ya..=yb).enumerate() {
+        let dy = py as f64 - y;
+        for (i, px) in (xa..=xb).enumerate() {
+            let dx = px as f64 - x;
+            if dx * dx + dy * dy > rmax * rmax {
+                continue;
+            }
+            let w = ex[i] * ey[j];
+            let v = sub[py * nx + px] as f64;
+            let var = sigma_bg * sigma_bg + v.max(0.0) / gain;
+            swi += w * v;
+            vx += w * w * dx * dx * var;
+            vy += w * w * dy * dy * var;
+        }
+    }
+    let k = 2.0 / swi.max(1e-300);
+    // Photon and background noise through the windowed moments (SExtractor's ERRX2_WIN), plus
+    // a floor for what that formula leaves out (pixel phase, PSF asymmetry).
+    let floor2 = CENTROID_FLOOR_PX * CENTROID_FLOOR_PX;
+    (x, y, (k * k * vx + floor2).sqrt(), (k * k * vy + floor2).sqrt(), converged)
+}
+
+/// Measure one source at integer peak (px, py) in the background-subtracted image.
+#[allow(clippy::too_many_arguments)]
+fn measure(
+    sub: &[f32],
+    raw: &[f32],
+    bad: &dyn Fn(usize) -> bool,
+    nx: usize,
+    ny: usize,
+    px: usize,
+    py: usize,
+    sigma: f64,
+    cfg: &DetectConfig,
+) -> Source {
+    let fwhm = cfg.fwhm_px;
+    let mut fl = 0;
+    let (x, y, xe, ye, ok) = window_centroid(sub, nx, ny, px as f64, py as f64, fwhm, sigma, cfg.gain);
+    if !ok {
+        fl |= flags::FIT_FAILED;
+    }
+    // Aperture flux, peak, saturation, bad pixels, radial profile.
+    let rap = 2.0 * fwhm;
+    let (xa, xb) = (((x - rap).floor().max(0.0)) as usize, ((x + rap).ceil().max(0.0) as usize).min(nx - 1));
+    let (ya, yb) = (((y - rap).floor().max(0.0)) as usize, ((y + rap).ceil().max(0.0) as usize).min(ny - 1));
+    let (mut flux, mut npix, mut peak) = (0.0f64, 0usize, f64::NEG_INFINITY);
+    let mut prof: Vec<(f64, f64)> = Vec::with_capacity(((2.0 * rap + 2.0).powi(2)) as usize);
+    for yy in ya..=yb {
+        for xx in xa..=xb {
+            let r2 = (xx as f64 - x).powi(2) + (yy as f64 - y).powi(2);
+            if r2 > rap * rap {
+                continue;
+            }
+            let i = yy * nx + xx;
+            let v = sub[i] as f64;
+            if r2 <= fwhm * fwhm {
+                if raw[i] >= cfg.saturation {
+                    fl |= flags::SATURATED;
+                }
+                if bad(i) {
+                    fl |= flags::BAD_PIXEL;
+                }
+            }
+            flux += v;
+            npix += 1;
+            peak = peak.max(v);
+            // The core (1.5 FWHM) fixes the width; the far wings add cost, not information.
+            if r2 <= 2.25 * fwhm * fwhm && raw[i] < cfg.saturation && !bad(i) {
+                prof.push((r2, v));
+            }
+        }
+    }
+    // Sharpness: peak pixel over the mean of its four neighbours.
+    let c = sub[py * nx + px] as f64;
+    let nb = [(px.wrapping_sub(1), py), (px + 1, py), (px, py.wrapping_sub(1)), (px, py + 1)];
+    let (mut s, mut n) = (0.0, 0);
+    for (a, b) in nb {
+        if a < nx && b < ny {
+            s += sub[b * nx + a] as f64;
+            n += 1;
+        }
+    }
+    let mean_nb = s / n.max(1) as f64;
+    if c > 0.0 && (mean_nb <= 0.0 || c / mean_nb > cfg.max_sharpness) {
+        fl |= flags::SHARP;
+    }
+    let (x0, x1, y0, y1) = match cfg.region {
+        Some([a, b, c, d]) => (a as f64, b as f64 - 1.0, c as f64, d as f64 - 1.0),
+        None => (0.0, nx as f64 - 1.0, 0.0, ny as f64 - 1.0),
+    };
+    if x - x0 < cfg.edge_px || x1 - x < cfg.edge_px || y - y0 < cfg.edge_px || y1 - y < cfg.edge_px {
+        fl |= flags::EDGE;
+    }
+    let gauss = fit_gaussian(&prof, peak.max(1e-3), fwhm);
+    let moffat = fit_moffat(&prof, peak.max(1e-3), fwhm);
+    if gauss.is_none() && moffat.is_none() {
+        fl |= flags::FIT_FAILED;
+    }
+    // The fits see the PSF integrated over square pixels, which adds the variance of a unit box
+    // (1/12 px^2 per axis) to the profile; remove it (exact for a Gaussian, within 0.5 % for a
+    // Moffat of this width).
+    let depixel = |f: f64| (f * f - 2.354_820_045f64.powi(2) / 12.0).max(0.0).sqrt();
+    let fwhm_gauss = gauss.map(|g| depixel(g.fwhm)).unwrap_or(f64::NAN);
+    let (fwhm_m, beta) = moffat.map(|m| (depixel(m.fwhm), m.beta)).unwrap_or((f64::NAN, f64::NAN));
+    let noise = (flux.max(0.0) / cfg.gain + npix as f64 * sigma * sigma).sqrt();
+    Source {
+        x,
+        y,
+        x_err: xe,
+        y_err: ye,
+        flux,
+        peak,
+        fwhm: if fwhm_m.is_finite() { fwhm_m } else { fwhm_gauss },
+        fwhm_gauss,
+        moffat_beta: beta,
+        snr: if noise > 0.0 { flux / noise } else { f64::NAN },
+        flags: fl,
+    }
+}
+
+/// Detect and measure stars on a full frame. `mask`: known bad pixels (true = bad).
+/// (Allocates fresh buffers; an AG taking frame after frame keeps a [`Detector`].)
+pub fn detect(raw: &[f32], nx: usize, ny: usize, mask: Option<&[bool]>, cfg: &DetectConfig) -> Detection {
+    Detector::new(cfg.clone()).detect(raw, nx, ny, mask)
+}
+
+/// A detector with its working buffers, reused from frame to frame (a 1072 x 977 frame needs
+/// about 20 MB of them; allocating them afresh costs more than filtering the frame).
+#[derive(Debug, Clone, Default)]
+pub struct Detector {
+    /// Settings.
+    pub config: DetectConfig,
+    level: Vec<f32>,
+    sub: Vec<f32>,
+    filt_in: Vec<f32>,
+    tmp: Vec<f32>,
+    filtered: Vec<f32>,
+}
+
+impl Detector {
+    /// A detector with these settings.
+    pub fn new(config: DetectConfig) -> Self {
+        Detector { config, ..Default::default() }
+    }
+
+    /// Detect and measure stars on a full frame. `mask`: known bad pixels (true = bad).
+    pub fn detect(&mut self, raw: &[f32], nx: usize, ny: usize, mask: Option<&[bool]>) -> Detection {
+        let Detector { config, level, sub, filt_in, tmp, filtered } = self;
+        detect_with(raw, nx, ny, mask, config, level, sub, filt_in, tmp, filtered)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn detect_with(
+    raw: &[f32],
+    nx: usize,
+    ny: usize,
+    mask: Option<&[bool]>,
+    cfg: &DetectConfig,
+    level: &mut Vec<f32>,
+    sub: &mut Vec<f32>,
+    filt_in: &mut Vec<f32>,
+    tmp: &mut Vec<f32>,
+    filtered: &mut Vec<f32>,
+) -> Detection {
+    let empty = |r| Detection { sources: vec![], background_sigma: f64::NAN, bright_columns: vec![], empty: Some(r) };
+    let [rx0, rx1, ry0, ry1] = cfg.region.unwrap_or([0, nx, 0, ny]);
+    let (rx0, rx1, ry0, ry1) = (rx0.min(nx), rx1.min(nx), ry0.min(ny), ry1.min(ny));
+    if rx0 >= rx1 || ry0 >= ry1 || raw.len() != nx * ny {
+        return empty(EmptyReason::NoFinitePixels);
+    }
+    // Frame-level sanity: finite, not flat, not all saturated (within the valid region). Every
+    // eighth row first; only a frame that looks bad there is scanned whole.
+    let scan = |step: usize| {
+        let (mut n_fin, mut n_sat, mut lo, mut hi) = (0usize, 0usize, f32::INFINITY, f32::NEG_INFINITY);
+        for y in (ry0..ry1).step_by(step) {
+            for &v in &raw[y * nx + rx0..y * nx + rx1] {
+                let f = v.is_finite();
+                n_fin += f as usize;
+                lo = lo.min(if f { v } else { f32::INFINITY });
+                hi = hi.max(if f { v } else { f32::NEG_INFINITY });
+                n_sat += (f && v >= cfg.saturation) as usize;
+            }
+        }
+        (n_fin, n_sat, lo, hi)
+    };
+    let mut stats = scan(8);
+    if stats.0 == 0 || stats.1 == stats.0 || stats.2 == stats.3 {
+        stats = scan(1);
+    }
+    let (n_fin, n_sat, lo, hi) = stats;
+    if n_fin == 0 {
+        return empty(EmptyReason::NoFinitePixels);
+    }
+    if n_sat == n_fin {
+        return empty(EmptyReason::Saturated);
+    }
+    if hi == lo {
+        return empty(EmptyReason::Flat);
+    }
+    let user_mask = mask.filter(|m| m.len() == nx * ny);
+    // Background from the unmasked pixels of the valid region (a bad-pixel map for the mesh
+    // only when there is something to exclude).
+    let needs_mask =
+        user_mask.is_some() || rx0 > 0 || ry0 > 0 || rx1 < nx || ry1 < ny || raw.iter().any(|v| !v.is_finite());
+    let mesh_mask: Option<Vec<bool>> = needs_mask.then(|| {
+        let mut m = user_mask.map(|m| m.to_vec()).unwrap_or_else(|| vec![false; nx * ny]);
+        for (i, b) in m.iter_mut().enumerate() {
+            let (x, y) = (i % nx, i / nx);
+            if x < rx0 || x >= rx1 || y < ry0 || y >= ry1 || !raw[i].is_finite() {
+                *b = true;
+            }
+        }
+        m
+    });
+    let Some((bg_sigma, _, _, _)) = mesh_background_into(raw, nx, ny, cfg.box_size, mesh_mask.as_deref(), level) else {
+        return empty(EmptyReason::NoFinitePixels);
+    };
+    let sigma = bg_sigma as f64;
+    if !(sigma > 0.0) {
+        return empty(EmptyReason::Flat);
+    }
+    // One pass: background-subtracted image, the filter input (zero where bad), and per-column
+    // clipped sums (every second row) for the bright-column test.
+    let clip = 3.0 * bg_sigma;
+    // Every pixel of `sub` is written below, and every pixel of `filt_in` inside the region;
+    // only the outside needs zeroing.
+    sub.resize(nx * ny, 0.0);
+    filt_in.resize(nx * ny, 0.0);
+    for y in 0..ny {
+        let row = &mut filt_in[y * nx..(y + 1) * nx];
+        if y < ry0 || y >= ry1 {
+            row.fill(0.0);
+        } else {
+            row[..rx0].fill(0.0);
+            row[rx1..].fill(0.0);
+        }
+    }
+    let mut col_sum = vec![0.0f32; nx];
+    let mut col_n = vec![0.0f32; nx];
+    let mut col_hi = vec![0.0f32; nx];
+    for y in 0..ny {
+        let o = y * nx;
+        let (r, l) = (&raw[o..o + nx], &level[o..o + nx]);
+        let srow = &mut sub[o..o + nx];
+        // Branch-free so that it vectorises: NaN - level is NaN, replaced by zero.
+        for ((s, &a), &b) in srow.iter_mut().zip(r).zip(l) {
+            let v = a - b;
+            *s = if v.is_finite() { v } else { 0.0 };
+        }
+        if y < ry0 || y >= ry1 {
+            continue;
+        }
+        let frow = &mut filt_in[o + rx0..o + rx1];
+        frow.copy_from_slice(&sub[o + rx0..o + rx1]);
+        if let Some(m) = user_mask {
+            for (f, &bad) in frow.iter_mut().zip(&m[o + rx0..o + rx1]) {
+                if bad {
+                    *f = 0.0;
+                }
+            }
+        }
+        if y % 2 == 0 {
+            for (((cs, cn), ch), &v) in
+                col_sum[rx0..rx1].iter_mut().zip(&mut col_n[rx0..rx1]).zip(&mut col_hi[rx0..rx1]).zip(frow.iter())
+            {
+                let inside = v.abs() < clip && v != 0.0;
+                *cs += if inside { v } else { 0.0 };
+                *cn += if inside { 1.0 } else { 0.0 };
+                *ch += if v >= clip { 1.0 } else { 0.0 };
+            }
+        }
+    }
+    let sums: Vec<(f32, u32)> = col_sum.iter().zip(&col_n).map(|(s, n)| (*s, *n as u32)).collect();
+    let rows_sampled = (ry1 - ry0).div_ceil(2) as f32;
+    // Bright columns: a column whose clipped mean rises above zero by more than 5 standard
+    // errors and 0.3 sigma is a detector defect, not sky.
+    let mut bright_columns = Vec::new();
+    for (x, &(sm, n)) in sums.iter().enumerate().take(rx1).skip(rx0) {
+        // A column more than half of whose pixels are above 3 sigma is bright whatever its mean.
+        let very_bright = col_hi[x] > 0.5 * rows_sampled;
+        if n < 10 && !very_bright {
+            continue;
+        }
+        // The standard error of a mean clipped at 3 sigma is about 0.99 sigma / sqrt(n).
+        let se = sigma / (n.max(1) as f64).sqrt();
+        if very_bright || sm as f64 / n as f64 > (5.0 * se).max(0.3 * sigma) {
+            bright_columns.push(x);
+            for y in 0..ny {
+                filt_in[y * nx + x] = 0.0;
+            }
+        }
+    }
+    let bad = BadPixels { nx, ny, region: [rx0, rx1, ry0, ry1], mask: user_mask, raw, columns: &bright_columns };
+    let k = kernel(cfg.fwhm_px);
+    convolve_into(filt_in, nx, ny, &k, tmp, filtered);
+    let sub: &[f32] = sub;
+    let filtered: &[f32] = filtered;
+    // Noise of the filtered image: sigma * sqrt(sum of the 2-D kernel squared).
+    let k2: f64 = k.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().powi(2);
+    let fsig = sigma * k2.sqrt();
+    let thr = (cfg.threshold_sigma * fsig) as f32;
+    let mut peaks: Vec<(f32, usize, usize)> = Vec::new();
+    for y in ry0.max(1)..ry1.min(ny - 1) {
+        let row = &filtered[y * nx..(y + 1) * nx];
+        let (xa, xb) = (rx0.max(1), rx1.min(nx - 1));
+        let up = &filtered[(y - 1) * nx..y * nx];
+        let dn = &filtered[(y + 1) * nx..(y + 2) * nx];
+        let mut x = xa;
+        while x < xb {
+            // Skip runs of 16 pixels below the threshold with one vector comparison.
+            if x + 16 <= xb && row[x..x + 16].iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)) <= thr {
+                x += 16;
+                continue;
+            }
+            let v = row[x];
+            // Strictly greater than the earlier neighbours, at least the later ones.
+            if v > thr
+                && v > up[x - 1]
+                && v > up[x]
+                && v > up[x + 1]
+                && v > row[x - 1]
+                && v >= row[x + 1]
+                && v >= dn[x - 1]
+                && v >= dn[x]
+                && v >= dn[x + 1]
+            {
+                peaks.push((v, x, y));
+            }
+            x += 1;
+        }
+    }
+    peaks.sort_by(|a, b| b.0.total_cmp(&a.0));
+    // Deblending by prominence: a peak near a brighter one is kept only if the filtered image
+    // dips between them by at least the detection threshold; otherwise it is a noise bump on
+    // the brighter star's wings (or its saturated plateau), not a star.
+    let reach = 8.0 * cfg.fwhm_px;
+    let at = |x: f64, y: f64| -> f32 {
+        let (x0, y0) = (x.floor().max(0.0) as usize, y.floor().max(0.0) as usize);
+        let (x1, y1) = ((x0 + 1).min(nx - 1), (y0 + 1).min(ny - 1));
+        let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+        let a = filtered[y0 * nx + x0] * (1.0 - fx) + filtered[y0 * nx + x1] * fx;
+        let b = filtered[y1 * nx + x0] * (1.0 - fx) + filtered[y1 * nx + x1] * fx;
+        a * (1.0 - fy) + b * fy
+    };
+    let mut kept: Vec<(f32, usize, usize)> = Vec::with_capacity(peaks.len());
+    for &(v, x, y) in &peaks {
+        let blended = kept.iter().any(|&(_, bx, by)| {
+            let (dx, dy) = (bx as f64 - x as f64, by as f64 - y as f64);
+            let d = dx.hypot(dy);
+            if d > reach {
+                return false;
+            }
+            let steps = (2.0 * d).ceil().max(1.0) as usize;
+            let mut lowest = v;
+            for k in 1..steps {
+                let t = k as f64 / steps as f64;
+                lowest = lowest.min(at(x as f64 + t * dx, y as f64 + t * dy));
+            }
+            v - lowest < thr
+        });
+        if !blended {
+            kept.push((v, x, y));
+            if kept.len() == cfg.max_sources {
+                break;
+            }
+        }
+    }
+    let peaks = kept;
+    let mut sources: Vec<Source> =
+        peaks.iter().map(|&(_, x, y)| measure(sub, raw, &|i| bad.is_bad(i), nx, ny, x, y, sigma, cfg)).collect();
+    // Close neighbours.
+    let n = sources.len();
+    let d2 = cfg.min_separation_px * cfg.min_separation_px;
+    for i in 0..n {
+        for j in i + 1..n {
+            let (a, b) = (sources[i], sources[j]);
+            if (a.x - b.x).powi(2) + (a.y - b.y).powi(2) < d2 {
+                sources[i].flags |= flags::CLOSE_NEIGHBOUR;
+                sources[j].flags |= flags::CLOSE_NEIGHBOUR;
+            }
+        }
+    }
+    Detection { sources, background_sigma: sigma, bright_columns, empty: None }
+}
+
+/// Which pixels are bad, without a per-pixel map: outside the valid region, masked, non-finite,
+/// or on a bright column.
+struct BadPixels<'a> {
+    nx: usize,
+    ny: usize,
+    region: [usize; 4],
+    mask: Option<&'a [bool]>,
+    raw: &'a [f32],
+    columns: &'a [usize],
+}
+
+impl BadPixels<'_> {
+    fn is_bad(&self, i: usize) -> bool {
+        let (x, y) = (i % self.nx, i / self.nx);
+        let [x0, x1, y0, y1] = self.region;
+        y >= self.ny
+            || x < x0
+            || x >= x1
+            || y < y0
+            || y >= y1
+            || !self.raw[i].is_finite()
+            || self.mask.is_some_and(|m| m[i])
+            || self.columns.contains(&x)
+    }
+}
+
+/// One guide fibre on the MOS CCD: centre (px) and core radius (px).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FibreRegion {
+    /// Centre x.
+    pub x: f64,
+    /// Centre y.
+    pub y: f64,
+    /// Core radius.
+    pub radius: f64,
+}
+
+/// A fibre's measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FibreMeasurement {
+    /// The star, if one stands above the threshold.
+    pub source: Option<Source>,
+    /// Sky level in the fibre (ADU, bias subtracted) and its noise.
+    pub sky: Level,
+}
+
+/// MOS: bias from the pixels outside all fibres, then per fibre: crop, sky (sigma-clipped median
+/// with the brightest region masked), and the star (window centroid, flux, FWHM, SNR) if its
+/// filtered peak exceeds `threshold_sigma`. Returns the bias and one measurement per fibre.
+pub fn measure_fibres(
+    raw: &[f32],
+    nx: usize,
+    ny: usize,
+    fibres: &[FibreRegion],
+    cfg: &DetectConfig,
+) -> Option<(Level, Vec<FibreMeasurement>)> {
+    let inside = |x: usize, y: usize| {
+        fibres.iter().any(|f| (x as f64 - f.x).powi(2) + (y as f64 - f.y).powi(2) <= (f.radius + 2.0).powi(2))
+    };
+    // Subsample the outside for speed: every 4th pixel in x and y is plenty for a level and a sigma.
+    let mut outside = Vec::with_capacity(nx * ny / 16);
+    for y in (0..ny).step_by(4) {
+        for x in (0..nx).step_by(4) {
+            if !inside(x, y) {
+                outside.push(raw[y * nx + x]);
+            }
+        }
+    }
+    let (bias, bias_sigma) = sigma_clipped_stats(&mut outside, 3.0)?;
+    let bias = Level { level: bias, sigma: bias_sigma };
+    let mut out = Vec::with_capacity(fibres.len());
+    for f in fibres {
+        let r = f.radius;
+        let (x0, x1) =
+            (((f.x - r).floor().max(0.0)) as usize, ((f.x + r).ceil().max(0.0) as usize).min(nx.saturating_sub(1)));
+        let (y0, y1) =
+            (((f.y - r).floor().max(0.0)) as usize, ((f.y + r).ceil().max(0.0) as usize).min(ny.saturating_sub(1)));
+        let (w, h) = (x1 + 1 - x0.min(x1 + 1), y1 + 1 - y0.min(y1 + 1));
+        if w < 3 || h < 3 {
+            out.push(FibreMeasurement { source: None, sky: Level { level: f32::NAN, sigma: f32::NAN } });
+            continue;
+        }
+        // Crop, bias subtracted, pixels outside the core set to zero and marked bad.
+        let mut crop = vec![0.0f32; w * h];
+        let mut craw = vec![0.0f32; w * h];
+        let mut bad = vec![true; w * h];
+        for yy in 0..h {
+            for xx in 0..w {
+                let (gx, gy) = (x0 + xx, y0 + yy);
+                let v = raw[gy * nx + gx];
+                craw[yy * w + xx] = v;
+                if (gx as f64 - f.x).powi(2) + (gy as f64 - f.y).powi(2) <= r * r && v.is_finite() {
+                    crop[yy * w + xx] = v - bias.level;
+                    bad[yy * w + xx] = false;
+                }
+            }
+        }
+        // Sky: mask a disc of 1.5 FWHM around the brightest smoothed pixel, clip the rest.
+        let k = kernel(cfg.fwhm_px);
+        let sm = convolve(&crop, w, h, &k);
+        let (mut bi, mut bv) = (0usize, f32::NEG_INFINITY);
+        for (i, v) in sm.iter().enumerate() {
+            if !bad[i] && *v > bv {
+                bv = *v;
+                bi = i;
+            }
+        }
+        let (bx, by) = ((bi % w) as f64, (bi / w) as f64);
+        let mask_r = 1.5 * cfg.fwhm_px;
+        let mut skyv: Vec<f32> = (0..w * h)
+            .filter(|&i| !bad[i] && ((i % w) as f64 - bx).powi(2) + ((i / w) as f64 - by).powi(2) > mask_r * mask_r)
+            .map(|i| crop[i])
+            .collect();
+        let sky = match sigma_clipped_stats(&mut skyv, 3.0) {
+            Some((l, s)) => Level { level: l, sigma: s },
+            None => Level { level: 0.0, sigma: bias.sigma },
+        };
+        for (i, v) in crop.iter_mut().enumerate() {
+            if !bad[i] {
+                *v -= sky.level;
+            }
+        }
+        let noise = (sky.sigma as f64).max(bias.sigma as f64).max(1e-6);
+        let k2: f64 = k.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().powi(2);
+        let fpeak = (bv - sky.level) as f64;
+        let source = if fpeak > cfg.threshold_sigma * noise * k2.sqrt() {
+            let mut s = measure(
+                &crop,
+                &craw,
+                &|i| bad[i],
+                w,
+                h,
+                bi % w,
+                bi / w,
+                noise,
+                &DetectConfig { region: None, edge_px: 0.0, ..cfg.clone() },
+            );
+            // Near the fibre edge: part of the star is outside the core.
+            if ((s.x + x0 as f64 - f.x).powi(2) + (s.y + y0 as f64 - f.y).powi(2)).sqrt() > r - cfg.fwhm_px {
+                s.flags |= flags::EDGE;
+            }
+            s.flags &= !flags::BAD_PIXEL;
+            s.x += x0 as f64;
+            s.y += y0 as f64;
+            Some(s)
+        } else {
+            None
+        };
+        out.push(FibreMeasurement { source, sky });
+    }
+    Some((bias, out))
+}

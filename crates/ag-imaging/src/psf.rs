@@ -1,0 +1,161 @@
+//! PSF widths: Gaussian and Moffat fits to a star's radial profile (Levenberg-Marquardt on at
+//! most three parameters), giving the FWHM that seeing and focus need.
+
+/// Result of a profile fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProfileFit {
+    /// Amplitude.
+    pub amplitude: f64,
+    /// FWHM (px).
+    pub fwhm: f64,
+    /// Moffat beta (NaN for the Gaussian).
+    pub beta: f64,
+    /// Rms of the residuals relative to the amplitude.
+    pub rel_rms: f64,
+}
+
+/// Levenberg-Marquardt for a model with up to 3 parameters over points (r2, value).
+fn levmar<const N: usize>(
+    pts: &[(f64, f64)],
+    mut p: [f64; N],
+    model: impl Fn(f64, &[f64; N]) -> (f64, [f64; N]),
+    ok: impl Fn(&[f64; N]) -> bool,
+) -> Option<([f64; N], f64)> {
+    let cost = |p: &[f64; N]| pts.iter().map(|&(r2, v)| (v - model(r2, p).0).powi(2)).sum::<f64>();
+    let mut c = cost(&p);
+    let mut lambda = 1e-3;
+    for _ in 0..30 {
+        let mut jtj = [[0.0; N]; N];
+        let mut jtr = [0.0; N];
+        for &(r2, v) in pts {
+            let (m, g) = model(r2, &p);
+            let res = v - m;
+            for a in 0..N {
+                jtr[a] += g[a] * res;
+                for b in 0..N {
+                    jtj[a][b] += g[a] * g[b];
+                }
+            }
+        }
+        let mut improved = false;
+        for _ in 0..10 {
+            let mut m = jtj;
+            for (a, row) in m.iter_mut().enumerate() {
+                row[a] *= 1.0 + lambda;
+            }
+            let Some(step) = solve(&m, &jtr) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let mut q = p;
+            for a in 0..N {
+                q[a] += step[a];
+            }
+            if ok(&q) {
+                let cq = cost(&q);
+                if cq < c {
+                    let rel = (c - cq) / c.max(1e-300);
+                    p = q;
+                    c = cq;
+                    lambda = (lambda * 0.3).max(1e-9);
+                    improved = true;
+                    if rel < 1e-10 {
+                        return Some((p, c));
+                    }
+                    break;
+                }
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    Some((p, c))
+}
+
+/// Gaussian elimination with partial pivoting for N <= 3.
+fn solve<const N: usize>(m: &[[f64; N]; N], b: &[f64; N]) -> Option<[f64; N]> {
+    let mut a = *m;
+    let mut x = *b;
+    for col in 0..N {
+        let piv = (col..N).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[piv][col].abs() < 1e-300 {
+            return None;
+        }
+        a.swap(col, piv);
+        x.swap(col, piv);
+        for row in col + 1..N {
+            let f = a[row][col] / a[col][col];
+            for k in col..N {
+                a[row][k] -= f * a[col][k];
+            }
+            x[row] -= f * x[col];
+        }
+    }
+    for col in (0..N).rev() {
+        let mut s = x[col];
+        for k in col + 1..N {
+            s -= a[col][k] * x[k];
+        }
+        x[col] = s / a[col][col];
+    }
+    Some(x)
+}
+
+/// Circular Gaussian fit to (r^2, value) points: `ln v = ln A - r^2 / (2 sigma^2)` by linear
+/// least squares weighted by v^2 (the inverse variance of ln v for constant noise), over the
+/// points above 5 % of the peak. Closed form; `fwhm_guess` is unused but kept for symmetry.
+pub fn fit_gaussian(pts: &[(f64, f64)], peak: f64, _fwhm_guess: f64) -> Option<ProfileFit> {
+    if pts.len() < 4 || !(peak > 0.0) {
+        return None;
+    }
+    let floor = 0.05 * peak;
+    let (mut sw, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for &(r2, v) in pts {
+        if v > floor {
+            let (w, l) = (v * v, v.ln());
+            sw += w;
+            sx += w * r2;
+            sy += w * l;
+            sxx += w * r2 * r2;
+            sxy += w * r2 * l;
+        }
+    }
+    let det = sw * sxx - sx * sx;
+    if !(det > 0.0) {
+        return None;
+    }
+    let slope = (sw * sxy - sx * sy) / det;
+    let intercept = (sy - slope * sx) / sw;
+    if !(slope < 0.0) {
+        return None;
+    }
+    let sigma = (-1.0 / (2.0 * slope)).sqrt();
+    let a = intercept.exp();
+    let model = |r2: f64| a * (-r2 / (2.0 * sigma * sigma)).exp();
+    let rms = (pts.iter().map(|&(r2, v)| (v - model(r2)).powi(2)).sum::<f64>() / pts.len() as f64).sqrt();
+    Some(ProfileFit { amplitude: a, fwhm: 2.354_820_045 * sigma, beta: f64::NAN, rel_rms: rms / a })
+}
+
+/// Circular Moffat fit `A (1 + r^2/alpha^2)^-beta`, beta free in [1.2, 10].
+pub fn fit_moffat(pts: &[(f64, f64)], peak: f64, fwhm_guess: f64) -> Option<ProfileFit> {
+    if pts.len() < 5 || !(peak > 0.0) {
+        return None;
+    }
+    let beta0 = 2.5f64;
+    let alpha0 = fwhm_guess / (2.0 * (2f64.powf(1.0 / beta0) - 1.0).sqrt());
+    // Parameters: amplitude, 1/alpha^2, beta.
+    let model = |r2: f64, p: &[f64; 3]| {
+        let u = 1.0 + r2 * p[1];
+        let lu = u.ln();
+        let f = (-p[2] * lu).exp();
+        (p[0] * f, [f, -p[0] * p[2] * f * r2 / u, -p[0] * f * lu])
+    };
+    let (p, c) = levmar(pts, [peak, 1.0 / (alpha0 * alpha0), beta0], model, |p| {
+        p[0] > 0.0 && p[1] > 1e-5 && p[1] < 100.0 && p[2] > 1.2 && p[2] < 10.0
+    })?;
+    let alpha = (1.0 / p[1]).sqrt();
+    let fwhm = 2.0 * alpha * (2f64.powf(1.0 / p[2]) - 1.0).sqrt();
+    Some(ProfileFit { amplitude: p[0], fwhm, beta: p[2], rel_rms: (c / pts.len() as f64).sqrt() / p[0] })
+}

@@ -1,0 +1,136 @@
+//! Detection on seeded synthetic frames with known truth: completeness, false positives,
+//! centroid accuracy, FWHM, and frames that hold nothing usable. Issue 3's full figures come
+//! from `cargo run --release -p ag-imaging --example detection_trials` (BENCHMARKS.md).
+
+mod common;
+
+use ag_imaging::{flags, measure_fibres, DetectConfig, Detector, EmptyReason, FibreRegion};
+use common::frames::{associate, make, Kind, NX, NY};
+
+struct Figures {
+    completeness: f64,
+    false_per_frame: f64,
+    rms: f64,
+    fwhm_err: f64,
+}
+
+fn run(kind: Kind, seeds: std::ops::Range<u64>) -> Figures {
+    let mut det = Detector::new(DetectConfig::default());
+    let (mut found, mut total, mut fp, mut res, mut fw) = (0, 0, 0, Vec::new(), Vec::new());
+    let n = seeds.end - seeds.start;
+    for seed in seeds {
+        let f = make(kind, seed);
+        let sources = if kind == Kind::Mos {
+            let r: Vec<FibreRegion> = f.fibres.iter().map(|&(x, y, radius)| FibreRegion { x, y, radius }).collect();
+            measure_fibres(&f.data, NX, NY, &r, &DetectConfig { threshold_sigma: 3.0, ..DetectConfig::default() })
+                .unwrap()
+                .1
+                .iter()
+                .filter_map(|m| m.source)
+                .collect()
+        } else {
+            det.detect(&f.data, NX, NY, (kind == Kind::Lifu).then_some(&f.mask[..])).sources
+        };
+        let a = associate(&f.truth, &sources.iter().map(|s| (s.x, s.y)).collect::<Vec<_>>(), 2.0);
+        let mut matched = vec![false; sources.len()];
+        for (i, t) in f.truth.iter().enumerate() {
+            total += 1;
+            if let Some(j) = a[i] {
+                found += 1;
+                matched[j] = true;
+                let s = sources[j];
+                let isolated = f.truth.iter().enumerate().all(|(k, o)| k == i || (o.x - t.x).hypot(o.y - t.y) > 8.0);
+                if t.peak_snr > 20.0 && s.flags == 0 && isolated {
+                    res.push((s.x - t.x).powi(2) + (s.y - t.y).powi(2));
+                    fw.push(s.fwhm / 3.5 - 1.0);
+                }
+            }
+        }
+        fp += sources
+            .iter()
+            .zip(&matched)
+            .filter(|(s, m)| !**m && s.flags & (flags::SHARP | flags::BAD_PIXEL) == 0)
+            .count();
+    }
+    fw.sort_by(|a, b| a.total_cmp(b));
+    Figures {
+        completeness: found as f64 / total as f64,
+        false_per_frame: fp as f64 / n as f64,
+        rms: (res.iter().sum::<f64>() / (2.0 * res.len() as f64)).sqrt(),
+        fwhm_err: fw[fw.len() / 2],
+    }
+}
+
+#[test]
+fn typical_frames_meet_the_targets() {
+    let f = run(Kind::Typical, 0..6);
+    assert!(f.completeness >= 0.99, "completeness {}", f.completeness);
+    assert!(f.false_per_frame <= 0.5, "false positives {}", f.false_per_frame);
+    // Issue target 0.025 px for SNR > 20 (SEP: 0.027).
+    assert!(f.rms <= 0.025, "centroid rms {}", f.rms);
+    assert!(f.fwhm_err.abs() <= 0.03, "FWHM error {}", f.fwhm_err);
+}
+
+#[test]
+fn lifu_artefacts_make_no_false_sources() {
+    // Bright columns (one masked, one found automatically), bad and hot pixels, flat field.
+    let f = run(Kind::Lifu, 0..4);
+    assert!(f.completeness >= 0.98, "completeness {}", f.completeness);
+    assert!(f.false_per_frame <= 0.5, "unflagged false positives {}", f.false_per_frame);
+}
+
+#[test]
+fn crowded_frames_keep_centroids_within_target() {
+    let f = run(Kind::Crowded, 0..2);
+    assert!(f.completeness >= 0.9, "completeness {}", f.completeness);
+    assert!(f.rms <= 0.06, "centroid rms {}", f.rms);
+}
+
+#[test]
+fn mos_fibres_are_measured() {
+    let f = run(Kind::Mos, 0..6);
+    assert_eq!(f.completeness, 1.0);
+    assert!(f.rms <= 0.025, "{}", f.rms);
+}
+
+#[test]
+fn unusable_frames_say_why() {
+    let mut det = Detector::new(DetectConfig::default());
+    let n = NX * NY;
+    for (data, reason) in [
+        (vec![f32::NAN; n], EmptyReason::NoFinitePixels),
+        (vec![0.0; n], EmptyReason::Flat),
+        (vec![65535.0; n], EmptyReason::Saturated),
+    ] {
+        let d = det.detect(&data, NX, NY, None);
+        assert!(d.sources.is_empty());
+        assert_eq!(d.empty, Some(reason));
+    }
+    // Wrong buffer size is refused, not a panic.
+    let d = det.detect(&[1.0; 10], NX, NY, None);
+    assert!(d.sources.is_empty() && d.empty.is_some());
+}
+
+#[test]
+fn centroid_errors_are_honest() {
+    // The reported 1-sigma uncertainties should describe the actual errors: for isolated, clean
+    // stars the normalised residuals have an rms between 0.7 and 1.4.
+    let mut det = Detector::new(DetectConfig::default());
+    let mut z = Vec::new();
+    for seed in 10..22 {
+        let f = make(Kind::Typical, seed);
+        let s = det.detect(&f.data, NX, NY, None).sources;
+        let a = associate(&f.truth, &s.iter().map(|s| (s.x, s.y)).collect::<Vec<_>>(), 2.0);
+        for (i, t) in f.truth.iter().enumerate() {
+            let isolated = f.truth.iter().enumerate().all(|(k, o)| k == i || (o.x - t.x).hypot(o.y - t.y) > 12.0);
+            if let (Some(j), true) = (a[i], isolated) {
+                if s[j].flags == 0 && s[j].x_err.is_finite() {
+                    z.push((s[j].x - t.x) / s[j].x_err);
+                    z.push((s[j].y - t.y) / s[j].y_err);
+                }
+            }
+        }
+    }
+    let rms = (z.iter().map(|v| v * v).sum::<f64>() / z.len() as f64).sqrt();
+    assert!(rms > 0.7 && rms < 1.4, "normalised residual rms {rms}");
+}
