@@ -381,7 +381,14 @@ fn measure(
         y_err: ye,
         flux,
         peak,
-        fwhm: if fwhm_m.is_finite() { fwhm_m } else { fwhm_gauss },
+        // The Moffat width for real seeing; the Gaussian's when the Moffat's beta runs towards
+        // its bound (a Gaussian is a Moffat of infinite beta, and there the Moffat width is
+        // poorly determined).
+        fwhm: match moffat {
+            Some(m) if m.beta < 6.0 && fwhm_m.is_finite() => fwhm_m,
+            _ if fwhm_gauss.is_finite() => fwhm_gauss,
+            _ => fwhm_m,
+        },
         fwhm_gauss,
         moffat_beta: beta,
         snr: if noise > 0.0 { flux / noise } else { f64::NAN },

@@ -159,3 +159,33 @@ pub fn fit_moffat(pts: &[(f64, f64)], peak: f64, fwhm_guess: f64) -> Option<Prof
     let fwhm = 2.0 * alpha * (2f64.powf(1.0 / p[2]) - 1.0).sqrt();
     Some(ProfileFit { amplitude: p[0], fwhm, beta: p[2], rel_rms: (c / pts.len() as f64).sqrt() / p[0] })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn profile(f: impl Fn(f64) -> f64) -> Vec<(f64, f64)> {
+        let mut pts = Vec::new();
+        for y in -6i32..=6 {
+            for x in -6i32..=6 {
+                let r2 = ((x as f64) - 0.3).powi(2) + ((y as f64) + 0.2).powi(2);
+                if r2 <= 2.25 * 3.5 * 3.5 {
+                    pts.push((r2, f(r2)));
+                }
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn noise_free_profiles_give_their_fwhm() {
+        let s: f64 = 3.5 / 2.354_820_045;
+        let g = profile(|r2| 1000.0 * (-r2 / (2.0 * s * s)).exp());
+        let fit = fit_gaussian(&g, 1000.0, 3.5).unwrap();
+        assert!((fit.fwhm - 3.5).abs() < 1e-9, "{}", fit.fwhm);
+        let alpha = 3.5 / (2.0 * (2f64.powf(1.0 / 2.5) - 1.0).sqrt());
+        let m = profile(|r2| 1000.0 * (1.0 + r2 / (alpha * alpha)).powf(-2.5));
+        let fit = fit_moffat(&m, 1000.0, 3.0).unwrap();
+        assert!((fit.fwhm - 3.5).abs() < 1e-6 && (fit.beta - 2.5).abs() < 1e-5, "{fit:?}");
+    }
+}

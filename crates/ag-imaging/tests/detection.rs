@@ -134,3 +134,38 @@ fn centroid_errors_are_honest() {
     let rms = (z.iter().map(|v| v * v).sum::<f64>() / z.len() as f64).sqrt();
     assert!(rms > 0.7 && rms < 1.4, "normalised residual rms {rms}");
 }
+
+#[test]
+fn gaussian_psf_width_is_measured_too() {
+    // Point-sampled Gaussian stars (FWHM 3.5 px) on a small frame: the better-fitting profile
+    // (the Gaussian) gives the width to 3 % (the pixel correction assumes integration over the
+    // pixel, so point sampling reads about 1.9 % low).
+    let (nx, ny) = (300usize, 200usize);
+    let s = 3.5 / 2.354_820_045;
+    let stars = [(50.3, 60.7, 40000.0), (200.2, 150.1, 20000.0), (120.6, 30.4, 8000.0)];
+    let data: Vec<f32> = (0..nx * ny)
+        .map(|i| {
+            let (x, y) = ((i % nx) as f64, (i / nx) as f64);
+            let e: f64 = 50.0
+                + stars
+                    .iter()
+                    .map(|&(sx, sy, f)| {
+                        f / (2.0 * std::f64::consts::PI * s * s)
+                            * (-((x - sx).powi(2) + (y - sy).powi(2)) / (2.0 * s * s)).exp()
+                    })
+                    .sum::<f64>();
+            (1000.0 + e + 5.0 * (((i * 7919) % 1000) as f64 / 1000.0 - 0.5)) as f32
+        })
+        .collect();
+    let d = Detector::new(DetectConfig::default()).detect(&data, nx, ny, None);
+    assert_eq!(d.sources.len(), 3);
+    for src in &d.sources {
+        assert!(
+            (src.fwhm / 3.5 - 1.0).abs() < 0.03,
+            "fwhm {} (gauss {}, beta {})",
+            src.fwhm,
+            src.fwhm_gauss,
+            src.moffat_beta
+        );
+    }
+}

@@ -2,6 +2,7 @@
 //! library crates; nothing else lives here. See `README.md` for what each command does.
 
 mod cmd_astrometry;
+mod cmd_detect;
 mod cmd_diffrefr;
 mod cmd_match;
 mod output;
@@ -49,6 +50,30 @@ enum Command {
         #[arg(long, default_value_t = 1.0)]
         radius: f64,
     },
+    /// Detect and measure stars on AG frames (FITS), many frames in one call (CSV out).
+    ///
+    /// One row per source: frame, x_px, y_px, x_err_px, y_err_px, flux, peak, fwhm_px, snr,
+    /// flags (0 = clean; 1 saturated, 2 close neighbour, 4 bad pixel or bright column,
+    /// 8 near the edge, 16 too sharp for a star: hot pixel or cosmic ray, 32 fit failed).
+    /// Frames with AGMODE = 'MOS' are measured fibre by fibre at the profile's calibrated fibre
+    /// positions; frames with AGMODE = 'LIFU' exclude the profile's overscan columns.
+    Detect {
+        /// FITS frames.
+        #[arg(required = true)]
+        frames: Vec<PathBuf>,
+        /// Bad-pixel mask (FITS, same size; nonzero = bad).
+        #[arg(long)]
+        mask: Option<PathBuf>,
+        /// Detection threshold (sigma of the filtered background).
+        #[arg(long, default_value_t = 5.0)]
+        threshold: f64,
+        /// Expected PSF FWHM (px) for the matched filter.
+        #[arg(long, default_value_t = 3.5)]
+        fwhm: f64,
+        /// Output CSV.
+        #[arg(long)]
+        output: PathBuf,
+    },
     /// Identify measured stars among reference stars and solve the rigid transform (JSON out).
     ///
     /// Both CSVs have the columns id, x, y and optionally mag, in one linear unit (mm or arcsec).
@@ -90,6 +115,9 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Astrometry { input, output } => cmd_astrometry::run(&input, &output),
         Command::Diffrefr { output, wavelength, radius } => cmd_diffrefr::run(&output, wavelength, radius),
+        Command::Detect { frames, mask, threshold, fwhm, output } => {
+            cmd_detect::run(&frames, mask.as_deref(), threshold, fwhm, &output)
+        }
         Command::Match { measured, reference, method, tolerance, max_shift, max_rotation, output } => {
             cmd_match::run(&cmd_match::MatchOptions {
                 measured: &measured,
