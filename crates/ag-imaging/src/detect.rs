@@ -6,7 +6,7 @@
 //! Gaussian-windowed centroid, aperture flux, SNR, radial-profile Gaussian and Moffat FWHM,
 //! and flags. Flags are data: a flagged source is reported, and the caller decides.
 
-use crate::background::{mesh_background_into, Level};
+use crate::background::{Level, Mesh};
 use crate::psf::{fit_gaussian, fit_moffat};
 use crate::stats::sigma_clipped_stats;
 
@@ -159,6 +159,7 @@ fn convolve(src: &[f32], nx: usize, ny: usize, k: &[f32]) -> Vec<f32> {
 }
 
 /// Separable convolution into reusable buffers (`tmp` for the row pass, `out` for the result).
+#[inline(always)]
 fn convolve_into(src: &[f32], nx: usize, ny: usize, k: &[f32], tmp: &mut Vec<f32>, out: &mut Vec<f32>) {
     let r = k.len() / 2;
     tmp.clear();
@@ -200,6 +201,93 @@ fn convolve_into(src: &[f32], nx: usize, ny: usize, k: &[f32], tmp: &mut Vec<f32
 /// Systematic floor of the centroid uncertainty (px), measured on the synthetic frames: the
 /// normalised residuals of bright stars need it to have unit rms.
 const CENTROID_FLOOR_PX: f64 = 0.01;
+
+/// One row of the horizontal filter pass: `out[x] = sum_j k[j] src[x + j - r]`, zero padding.
+/// The common kernel lengths are compiled with the length known, so the loop over x vectorises.
+#[inline(always)]
+fn hconv(src: &[f32], out: &mut [f32], k: &[f32]) {
+    match k.len() {
+        5 => hconv_n::<5>(src, out, k.try_into().unwrap_or(&[0.0; 5])),
+        7 => hconv_n::<7>(src, out, k.try_into().unwrap_or(&[0.0; 7])),
+        9 => hconv_n::<9>(src, out, k.try_into().unwrap_or(&[0.0; 9])),
+        11 => hconv_n::<11>(src, out, k.try_into().unwrap_or(&[0.0; 11])),
+        _ => {
+            let r = k.len() / 2;
+            let n = src.len();
+            for (x, o) in out.iter_mut().enumerate() {
+                let mut acc = 0.0;
+                for (j, &w) in k.iter().enumerate() {
+                    let p = x as isize + j as isize - r as isize;
+                    if p >= 0 && (p as usize) < n {
+                        acc += w * src[p as usize];
+                    }
+                }
+                *o = acc;
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn hconv_n<const K: usize>(src: &[f32], out: &mut [f32], k: &[f32; K]) {
+    let r = K / 2;
+    let n = src.len();
+    if n < K {
+        out.fill(0.0);
+        for (x, o) in out.iter_mut().enumerate() {
+            for (j, &w) in k.iter().enumerate() {
+                let p = x as isize + j as isize - r as isize;
+                if p >= 0 && (p as usize) < n {
+                    *o += w * src[p as usize];
+                }
+            }
+        }
+        return;
+    }
+    // Interior: every tap in range.
+    for (o, win) in out[r..n - r].iter_mut().zip(src.windows(K)) {
+        let mut acc = 0.0;
+        for j in 0..K {
+            acc += k[j] * win[j];
+        }
+        *o = acc;
+    }
+    // Edges with zero padding.
+    for x in (0..r).chain(n - r..n) {
+        let mut acc = 0.0;
+        for (j, &w) in k.iter().enumerate() {
+            let p = x as isize + j as isize - r as isize;
+            if p >= 0 && (p as usize) < n {
+                acc += w * src[p as usize];
+            }
+        }
+        out[x] = acc;
+    }
+}
+
+/// The vertical pass for one output row from the kernel's rows (`None` = outside the frame).
+#[inline(always)]
+fn vconv(rows: &[Option<&[f32]>], out: &mut [f32], k: &[f32]) {
+    if rows.iter().all(|r| r.is_some()) && rows.len() == 7 {
+        let r: Vec<&[f32]> = rows.iter().map(|r| r.unwrap_or(&[])).collect();
+        let n = out.len();
+        let (r0, r1, r2, r3, r4, r5, r6) =
+            (&r[0][..n], &r[1][..n], &r[2][..n], &r[3][..n], &r[4][..n], &r[5][..n], &r[6][..n]);
+        for x in 0..n {
+            out[x] =
+                k[0] * r0[x] + k[1] * r1[x] + k[2] * r2[x] + k[3] * r3[x] + k[4] * r4[x] + k[5] * r5[x] + k[6] * r6[x];
+        }
+        return;
+    }
+    out.fill(0.0);
+    for (row, &w) in rows.iter().zip(k) {
+        if let Some(row) = row {
+            for (a, b) in out.iter_mut().zip(row.iter()) {
+                *a += w * b;
+            }
+        }
+    }
+}
 
 /// Iterative Gaussian-windowed centroid (as SExtractor/SEP `winpos`): weights
 /// `exp(-r^2 / (2 sw^2))` with `sw = FWHM / 2.355`, within 4 sw, until the shift is below 1e-4 px.
@@ -410,7 +498,6 @@ pub struct Detector {
     pub config: DetectConfig,
     level: Vec<f32>,
     sub: Vec<f32>,
-    filt_in: Vec<f32>,
     tmp: Vec<f32>,
     filtered: Vec<f32>,
 }
@@ -423,12 +510,39 @@ impl Detector {
 
     /// Detect and measure stars on a full frame. `mask`: known bad pixels (true = bad).
     pub fn detect(&mut self, raw: &[f32], nx: usize, ny: usize, mask: Option<&[bool]>) -> Detection {
-        let Detector { config, level, sub, filt_in, tmp, filtered } = self;
-        detect_with(raw, nx, ny, mask, config, level, sub, filt_in, tmp, filtered)
+        let Detector { config, level, sub, tmp, filtered } = self;
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above).
+                return unsafe { detect_avx2(raw, nx, ny, mask, config, level, sub, tmp, filtered) };
+            }
+        }
+        detect_with(raw, nx, ny, mask, config, level, sub, tmp, filtered)
     }
 }
 
+/// The same code compiled for AVX2, chosen at run time where the CPU has it (the pixel loops
+/// vectorise eight wide instead of four); results are identical.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
 #[allow(clippy::too_many_arguments)]
+unsafe fn detect_avx2(
+    raw: &[f32],
+    nx: usize,
+    ny: usize,
+    mask: Option<&[bool]>,
+    cfg: &DetectConfig,
+    level: &mut Vec<f32>,
+    sub: &mut Vec<f32>,
+    tmp: &mut Vec<f32>,
+    filtered: &mut Vec<f32>,
+) -> Detection {
+    detect_with(raw, nx, ny, mask, cfg, level, sub, tmp, filtered)
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn detect_with(
     raw: &[f32],
     nx: usize,
@@ -437,7 +551,6 @@ fn detect_with(
     cfg: &DetectConfig,
     level: &mut Vec<f32>,
     sub: &mut Vec<f32>,
-    filt_in: &mut Vec<f32>,
     tmp: &mut Vec<f32>,
     filtered: &mut Vec<f32>,
 ) -> Detection {
@@ -479,115 +592,145 @@ fn detect_with(
     let user_mask = mask.filter(|m| m.len() == nx * ny);
     // Background from the unmasked pixels of the valid region (a bad-pixel map for the mesh
     // only when there is something to exclude).
-    let needs_mask =
-        user_mask.is_some() || rx0 > 0 || ry0 > 0 || rx1 < nx || ry1 < ny || raw.iter().any(|v| !v.is_finite());
+    // (Non-finite pixels need no mask: the clipped statistics drop them.)
+    let needs_mask = user_mask.is_some() || rx0 > 0 || ry0 > 0 || rx1 < nx || ry1 < ny;
     let mesh_mask: Option<Vec<bool>> = needs_mask.then(|| {
         let mut m = user_mask.map(|m| m.to_vec()).unwrap_or_else(|| vec![false; nx * ny]);
         for (i, b) in m.iter_mut().enumerate() {
             let (x, y) = (i % nx, i / nx);
-            if x < rx0 || x >= rx1 || y < ry0 || y >= ry1 || !raw[i].is_finite() {
+            if x < rx0 || x >= rx1 || y < ry0 || y >= ry1 {
                 *b = true;
             }
         }
         m
     });
-    let Some((bg_sigma, _, _, _)) = mesh_background_into(raw, nx, ny, cfg.box_size, mesh_mask.as_deref(), level) else {
+    let Some(mesh) = Mesh::estimate(raw, nx, ny, cfg.box_size, mesh_mask.as_deref()) else {
         return empty(EmptyReason::NoFinitePixels);
     };
+    let bg_sigma = mesh.sigma;
+    level.resize(nx, 0.0);
     let sigma = bg_sigma as f64;
     if !(sigma > 0.0) {
         return empty(EmptyReason::Flat);
     }
-    // One pass: background-subtracted image, the filter input (zero where bad), and per-column
-    // clipped sums (every second row) for the bright-column test.
     let clip = 3.0 * bg_sigma;
-    // Every pixel of `sub` is written below, and every pixel of `filt_in` inside the region;
-    // only the outside needs zeroing.
-    sub.resize(nx * ny, 0.0);
-    filt_in.resize(nx * ny, 0.0);
-    for y in 0..ny {
-        let row = &mut filt_in[y * nx..(y + 1) * nx];
-        if y < ry0 || y >= ry1 {
-            row.fill(0.0);
-        } else {
-            row[..rx0].fill(0.0);
-            row[rx1..].fill(0.0);
-        }
-    }
+    // Bright columns first, from every fourth row: a column whose clipped mean rises above the
+    // background by more than 5 standard errors and 0.3 sigma, or more than half of whose
+    // pixels are above 3 sigma, is a detector defect, not sky.
     let mut col_sum = vec![0.0f32; nx];
     let mut col_n = vec![0.0f32; nx];
     let mut col_hi = vec![0.0f32; nx];
-    for y in 0..ny {
+    let mut rows_sampled = 0.0f32;
+    for y in (ry0..ry1).step_by(4) {
         let o = y * nx;
-        let (r, l) = (&raw[o..o + nx], &level[o..o + nx]);
-        let srow = &mut sub[o..o + nx];
-        // Branch-free so that it vectorises: NaN - level is NaN, replaced by zero.
-        for ((s, &a), &b) in srow.iter_mut().zip(r).zip(l) {
-            let v = a - b;
-            *s = if v.is_finite() { v } else { 0.0 };
-        }
-        if y < ry0 || y >= ry1 {
-            continue;
-        }
-        let frow = &mut filt_in[o + rx0..o + rx1];
-        frow.copy_from_slice(&sub[o + rx0..o + rx1]);
-        if let Some(m) = user_mask {
-            for (f, &bad) in frow.iter_mut().zip(&m[o + rx0..o + rx1]) {
-                if bad {
-                    *f = 0.0;
-                }
-            }
-        }
-        if y % 2 == 0 {
-            for (((cs, cn), ch), &v) in
-                col_sum[rx0..rx1].iter_mut().zip(&mut col_n[rx0..rx1]).zip(&mut col_hi[rx0..rx1]).zip(frow.iter())
-            {
-                let inside = v.abs() < clip && v != 0.0;
-                *cs += if inside { v } else { 0.0 };
-                *cn += if inside { 1.0 } else { 0.0 };
-                *ch += if v >= clip { 1.0 } else { 0.0 };
+        mesh.level_row(y, level);
+        rows_sampled += 1.0;
+        for x in rx0..rx1 {
+            let v = raw[o + x] - level[x];
+            if v.is_finite() && user_mask.is_none_or(|m| !m[o + x]) {
+                let inside = v.abs() < clip;
+                col_sum[x] += if inside { v } else { 0.0 };
+                col_n[x] += if inside { 1.0 } else { 0.0 };
+                col_hi[x] += if v >= clip { 1.0 } else { 0.0 };
             }
         }
     }
-    let sums: Vec<(f32, u32)> = col_sum.iter().zip(&col_n).map(|(s, n)| (*s, *n as u32)).collect();
-    let rows_sampled = (ry1 - ry0).div_ceil(2) as f32;
-    // Bright columns: a column whose clipped mean rises above zero by more than 5 standard
-    // errors and 0.3 sigma is a detector defect, not sky.
     let mut bright_columns = Vec::new();
-    for (x, &(sm, n)) in sums.iter().enumerate().take(rx1).skip(rx0) {
-        // A column more than half of whose pixels are above 3 sigma is bright whatever its mean.
+    let mut col_bad = vec![false; nx];
+    for x in rx0..rx1 {
+        let n = col_n[x];
         let very_bright = col_hi[x] > 0.5 * rows_sampled;
-        if n < 10 && !very_bright {
+        if n < 10.0 && !very_bright {
             continue;
         }
         // The standard error of a mean clipped at 3 sigma is about 0.99 sigma / sqrt(n).
-        let se = sigma / (n.max(1) as f64).sqrt();
-        if very_bright || sm as f64 / n as f64 > (5.0 * se).max(0.3 * sigma) {
+        let se = sigma / (n.max(1.0) as f64).sqrt();
+        if very_bright || col_sum[x] as f64 / n as f64 > (5.0 * se).max(0.3 * sigma) {
             bright_columns.push(x);
-            for y in 0..ny {
-                filt_in[y * nx + x] = 0.0;
-            }
+            col_bad[x] = true;
         }
     }
     let bad = BadPixels { nx, ny, region: [rx0, rx1, ry0, ry1], mask: user_mask, raw, columns: &bright_columns };
     let k = kernel(cfg.fwhm_px);
-    convolve_into(filt_in, nx, ny, &k, tmp, filtered);
-    let sub: &[f32] = sub;
-    let filtered: &[f32] = filtered;
+    let r = k.len() / 2;
+    let kk = k.len();
     // Noise of the filtered image: sigma * sqrt(sum of the 2-D kernel squared).
     let k2: f64 = k.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().powi(2);
     let fsig = sigma * k2.sqrt();
     let thr = (cfg.threshold_sigma * fsig) as f32;
+    // One streaming pass over the rows, everything but `sub` in small ring buffers that stay in
+    // cache: background-subtracted row (zero where bad), its horizontal filter, the vertical
+    // filter of the row r above, and the peak test of the row above that.
+    sub.resize(nx * ny, 0.0);
+    tmp.clear();
+    tmp.resize(kk * nx, 0.0); // horizontally filtered rows, row q in slot q % kk
+    filtered.clear();
+    filtered.resize(3 * nx, 0.0); // vertically filtered rows, row q in slot q % 3
     let mut peaks: Vec<(f32, usize, usize)> = Vec::new();
-    for y in ry0.max(1)..ry1.min(ny - 1) {
-        let row = &filtered[y * nx..(y + 1) * nx];
-        let (xa, xb) = (rx0.max(1), rx1.min(nx - 1));
-        let up = &filtered[(y - 1) * nx..y * nx];
-        let dn = &filtered[(y + 1) * nx..(y + 2) * nx];
+    let (xa, xb) = (rx0.max(1), rx1.min(nx - 1));
+    for y in 0..ny + r + 1 {
+        if y < ny {
+            let o = y * nx;
+            let srow = &mut sub[o..o + nx];
+            if y < ry0 || y >= ry1 {
+                srow.fill(0.0);
+            } else {
+                mesh.level_row(y, level);
+                // Branch-free so that it vectorises: NaN - level is NaN, replaced by zero.
+                for ((s, &a), &b) in srow.iter_mut().zip(&raw[o..o + nx]).zip(level.iter()) {
+                    let v = a - b;
+                    *s = if v.is_finite() { v } else { 0.0 };
+                }
+                srow[..rx0].fill(0.0);
+                srow[rx1..].fill(0.0);
+                if let Some(m) = user_mask {
+                    for (f, &b) in srow.iter_mut().zip(&m[o..o + nx]) {
+                        if b {
+                            *f = 0.0;
+                        }
+                    }
+                }
+                for &x in &bright_columns {
+                    srow[x] = 0.0;
+                }
+            }
+            // Horizontal pass into the ring.
+            let hrow = &mut tmp[(y % kk) * nx..(y % kk + 1) * nx];
+            hconv(&sub[o..o + nx], hrow, &k);
+        } else {
+            tmp[(y % kk) * nx..(y % kk + 1) * nx].fill(0.0);
+        }
+        // Vertical pass for row yo = y - r (rows above 0 and below ny count as zero).
+        if y < r {
+            continue;
+        }
+        let yo = y - r;
+        if yo < ny {
+            let frow = &mut filtered[(yo % 3) * nx..(yo % 3 + 1) * nx];
+            // The kk ring rows yo - r ..= yo + r (zero outside the frame).
+            let rows: Vec<Option<&[f32]>> = (0..kk)
+                .map(|j| {
+                    let q = yo as isize + j as isize - r as isize;
+                    (q >= 0 && q < ny as isize).then(|| &tmp[(q as usize % kk) * nx..(q as usize % kk + 1) * nx])
+                })
+                .collect();
+            vconv(&rows, frow, &k);
+        }
+        // Peak test for row yp = yo - 1 with its neighbours yo - 2 and yo.
+        if yo < 2 {
+            continue;
+        }
+        let yp = yo - 1;
+        if yp < ry0.max(1) || yp >= ry1.min(ny - 1) {
+            continue;
+        }
+        let row = &filtered[(yp % 3) * nx..(yp % 3 + 1) * nx];
+        let up = &filtered[((yp - 1) % 3) * nx..((yp - 1) % 3 + 1) * nx];
+        let dn = &filtered[((yp + 1) % 3) * nx..((yp + 1) % 3 + 1) * nx];
         let mut x = xa;
         while x < xb {
             // Skip runs of 16 pixels below the threshold with one vector comparison.
-            if x + 16 <= xb && row[x..x + 16].iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)) <= thr {
+            if x + 16 <= xb && !row[x..x + 16].iter().fold(false, |any, &v| any | (v > thr)) {
                 x += 16;
                 continue;
             }
@@ -603,23 +746,36 @@ fn detect_with(
                 && v >= dn[x]
                 && v >= dn[x + 1]
             {
-                peaks.push((v, x, y));
+                peaks.push((v, x, yp));
             }
             x += 1;
         }
     }
+    let sub: &[f32] = sub;
     peaks.sort_by(|a, b| b.0.total_cmp(&a.0));
     // Deblending by prominence: a peak near a brighter one is kept only if the filtered image
     // dips between them by at least the detection threshold; otherwise it is a noise bump on
     // the brighter star's wings (or its saturated plateau), not a star.
     let reach = 8.0 * cfg.fwhm_px;
+    // The filtered value at a pixel, recomputed from `sub` (the full filtered image is never
+    // stored).
     let at = |x: f64, y: f64| -> f32 {
-        let (x0, y0) = (x.floor().max(0.0) as usize, y.floor().max(0.0) as usize);
-        let (x1, y1) = ((x0 + 1).min(nx - 1), (y0 + 1).min(ny - 1));
-        let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
-        let a = filtered[y0 * nx + x0] * (1.0 - fx) + filtered[y0 * nx + x1] * fx;
-        let b = filtered[y1 * nx + x0] * (1.0 - fx) + filtered[y1 * nx + x1] * fx;
-        a * (1.0 - fy) + b * fy
+        let (cx, cy) = (x.round() as isize, y.round() as isize);
+        let mut acc = 0.0f32;
+        for (j, &wy) in k.iter().enumerate() {
+            let q = cy + j as isize - r as isize;
+            if q < 0 || q >= ny as isize {
+                continue;
+            }
+            let row = &sub[q as usize * nx..(q as usize + 1) * nx];
+            for (i, &wx) in k.iter().enumerate() {
+                let p = cx + i as isize - r as isize;
+                if p >= 0 && p < nx as isize {
+                    acc += wy * wx * row[p as usize];
+                }
+            }
+        }
+        acc
     };
     let mut kept: Vec<(f32, usize, usize)> = Vec::with_capacity(peaks.len());
     for &(v, x, y) in &peaks {
@@ -721,10 +877,11 @@ pub fn measure_fibres(
     let inside = |x: usize, y: usize| {
         fibres.iter().any(|f| (x as f64 - f.x).powi(2) + (y as f64 - f.y).powi(2) <= (f.radius + 2.0).powi(2))
     };
-    // Subsample the outside for speed: every 4th pixel in x and y is plenty for a level and a sigma.
-    let mut outside = Vec::with_capacity(nx * ny / 16);
-    for y in (0..ny).step_by(4) {
-        for x in (0..nx).step_by(4) {
+    // Subsample the outside for speed: every 12th pixel in x and y (7000 of a 1072 x 977 CCD)
+    // fixes the level to 0.015 sigma.
+    let mut outside = Vec::with_capacity(nx * ny / 144 + 1);
+    for y in (0..ny).step_by(12) {
+        for x in (0..nx).step_by(12) {
             if !inside(x, y) {
                 outside.push(raw[y * nx + x]);
             }
