@@ -49,6 +49,10 @@ pub struct DetectConfig {
     pub region: Option<[usize; 4]>,
     /// At most this many sources (the brightest by filtered peak).
     pub max_sources: usize,
+    /// Candidates whose aperture SNR falls below this are dropped: a star at the filter
+    /// threshold has an aperture SNR of about 8, a noise peak of about 2 (the second test plays
+    /// the part of SEP's minimum area).
+    pub min_snr: f64,
 }
 
 impl Default for DetectConfig {
@@ -64,6 +68,7 @@ impl Default for DetectConfig {
             gain: 1.0,
             region: None,
             max_sources: 2000,
+            min_snr: 3.5,
         }
     }
 }
@@ -596,10 +601,13 @@ fn detect_with(
     let needs_mask = user_mask.is_some() || rx0 > 0 || ry0 > 0 || rx1 < nx || ry1 < ny;
     let mesh_mask: Option<Vec<bool>> = needs_mask.then(|| {
         let mut m = user_mask.map(|m| m.to_vec()).unwrap_or_else(|| vec![false; nx * ny]);
-        for (i, b) in m.iter_mut().enumerate() {
-            let (x, y) = (i % nx, i / nx);
-            if x < rx0 || x >= rx1 || y < ry0 || y >= ry1 {
-                *b = true;
+        for y in 0..ny {
+            let row = &mut m[y * nx..(y + 1) * nx];
+            if y < ry0 || y >= ry1 {
+                row.fill(true);
+            } else {
+                row[..rx0].fill(true);
+                row[rx1..].fill(true);
             }
         }
         m
@@ -801,8 +809,11 @@ fn detect_with(
         }
     }
     let peaks = kept;
-    let mut sources: Vec<Source> =
-        peaks.iter().map(|&(_, x, y)| measure(sub, raw, &|i| bad.is_bad(i), nx, ny, x, y, sigma, cfg)).collect();
+    let mut sources: Vec<Source> = peaks
+        .iter()
+        .map(|&(_, x, y)| measure(sub, raw, &|i| bad.is_bad(i), nx, ny, x, y, sigma, cfg))
+        .filter(|s| !(s.snr < cfg.min_snr))
+        .collect();
     // Close neighbours.
     let n = sources.len();
     let d2 = cfg.min_separation_px * cfg.min_separation_px;
