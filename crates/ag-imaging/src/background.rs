@@ -105,9 +105,9 @@ impl Mesh {
         let mut lev = vec![f32::NAN; mx * my];
         let mut sig = vec![f32::NAN; mx * my];
         let mut buf = Vec::with_capacity(b * b);
-        // Every third pixel in x and y (441 of a 64 px box): plenty for a clipped median
-        // (standard error 0.06 sigma before the 3x3 mesh filter) at a ninth of the cost.
-        let stride = (b / 21).max(1);
+        // Every fourth pixel in x and y (256 of a 64 px box): enough for a clipped median
+        // (standard error 0.08 sigma, halved by the 3x3 mesh filter) at a sixteenth of the cost.
+        let stride = (b / 16).max(1);
         for j in 0..my {
             for i in 0..mx {
                 buf.clear();

@@ -53,6 +53,9 @@ pub struct DetectConfig {
     /// threshold has an aperture SNR of about 8, a noise peak of about 2 (the second test plays
     /// the part of SEP's minimum area).
     pub min_snr: f64,
+    /// Moffat profiles are fitted (iteratively) only from this aperture SNR up; fainter stars
+    /// get the closed-form Gaussian width.
+    pub moffat_min_snr: f64,
 }
 
 impl Default for DetectConfig {
@@ -69,6 +72,7 @@ impl Default for DetectConfig {
             region: None,
             max_sources: 2000,
             min_snr: 3.5,
+            moffat_min_snr: 20.0,
         }
     }
 }
@@ -88,7 +92,8 @@ pub struct Source {
     pub flux: f64,
     /// Peak pixel, background subtracted (ADU).
     pub peak: f64,
-    /// FWHM from the Moffat fit (px); the Gaussian fit's if the Moffat fit failed.
+    /// FWHM (px): the Moffat fit's, or the Gaussian fit's for faint stars, Gaussian-like
+    /// profiles (beta towards its bound) and failed Moffat fits.
     pub fwhm: f64,
     /// FWHM from the Gaussian fit (px).
     pub fwhm_gauss: f64,
@@ -455,8 +460,11 @@ fn measure(
     if x - x0 < cfg.edge_px || x1 - x < cfg.edge_px || y - y0 < cfg.edge_px || y1 - y < cfg.edge_px {
         fl |= flags::EDGE;
     }
+    let noise = (flux.max(0.0) / cfg.gain + npix as f64 * sigma * sigma).sqrt();
+    let snr = if noise > 0.0 { flux / noise } else { f64::NAN };
     let gauss = fit_gaussian(&prof, peak.max(1e-3), fwhm);
-    let moffat = fit_moffat(&prof, peak.max(1e-3), fwhm);
+    // The iterative Moffat fit only where it can say more than the closed-form Gaussian one.
+    let moffat = if snr >= cfg.moffat_min_snr { fit_moffat(&prof, peak.max(1e-3), fwhm) } else { None };
     if gauss.is_none() && moffat.is_none() {
         fl |= flags::FIT_FAILED;
     }
@@ -466,7 +474,6 @@ fn measure(
     let depixel = |f: f64| (f * f - 2.354_820_045f64.powi(2) / 12.0).max(0.0).sqrt();
     let fwhm_gauss = gauss.map(|g| depixel(g.fwhm)).unwrap_or(f64::NAN);
     let (fwhm_m, beta) = moffat.map(|m| (depixel(m.fwhm), m.beta)).unwrap_or((f64::NAN, f64::NAN));
-    let noise = (flux.max(0.0) / cfg.gain + npix as f64 * sigma * sigma).sqrt();
     Source {
         x,
         y,
@@ -484,7 +491,7 @@ fn measure(
         },
         fwhm_gauss,
         moffat_beta: beta,
-        snr: if noise > 0.0 { flux / noise } else { f64::NAN },
+        snr,
         flags: fl,
     }
 }
