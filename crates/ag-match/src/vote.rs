@@ -10,8 +10,6 @@
 //! hypotheses searched. Works from two stars; a single star matches only when a single
 //! reference star lies in the window (and is then judged by the same false-alarm rule).
 
-use std::collections::HashMap;
-
 use crate::index::Grid;
 use crate::matcher::{Candidate, Context, MatchMethod};
 
@@ -53,38 +51,53 @@ pub(crate) fn candidates(ctx: &Context, max_shift: f64, max_rot: f64, method: Ma
     }
     // Peaks over all rotations: (votes, phi, tx, ty).
     let mut peaks: Vec<(u32, f64, f64, f64)> = Vec::new();
-    let mut bins: HashMap<(i64, i64), (u32, f64, f64), BuildFx> =
-        HashMap::with_capacity_and_hasher(pairs.len(), BuildFx);
+    // Votes land in a dense grid of tolerance-sized cells over the translations of this
+    // rotation step (a few thousand cells), cleared between steps.
+    let mut ts: Vec<(f64, f64)> = Vec::with_capacity(pairs.len());
+    let mut grid: Vec<(u32, f64, f64)> = Vec::new();
+    let mut occupied: Vec<usize> = Vec::new();
     for r in 0..n_rot {
         if ctx.out_of_time() {
             break;
         }
         let phi = if n_rot == 1 { 0.0 } else { -max_rot + 2.0 * max_rot * r as f64 / (n_rot - 1) as f64 };
         let (s, c) = phi.sin_cos();
-        bins.clear();
+        ts.clear();
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
         for &(k, j) in &pairs {
             let (mx, my) = sub[k];
             let (rx, ry) = ctx.ref_xy[j];
-            let (tx, ty) = (mx - (c * rx - s * ry), my - (s * rx + c * ry));
-            let key = ((tx / tol).floor() as i64, (ty / tol).floor() as i64);
-            let e = bins.entry(key).or_insert((0, 0.0, 0.0));
+            let t = (mx - (c * rx - s * ry), my - (s * rx + c * ry));
+            (x0, y0, x1, y1) = (x0.min(t.0), y0.min(t.1), x1.max(t.0), y1.max(t.1));
+            ts.push(t);
+        }
+        let gx = ((x1 - x0) / tol) as usize + 2;
+        let gy = ((y1 - y0) / tol) as usize + 2;
+        grid.clear();
+        grid.resize(gx * gy, (0, 0.0, 0.0));
+        occupied.clear();
+        for &(tx, ty) in &ts {
+            let idx = ((ty - y0) / tol) as usize * gx + ((tx - x0) / tol) as usize;
+            let e = &mut grid[idx];
+            if e.0 == 0 {
+                occupied.push(idx);
+            }
             e.0 += 1;
             e.1 += tx;
             e.2 += ty;
         }
-        // 2x2 block sums anchored at each occupied bin.
-        for (&(ix, iy), _) in bins.iter() {
+        // 2x2 block sums anchored at each occupied cell (the padding keeps +1 and +gx in range).
+        for &idx in &occupied {
             let (mut v, mut sx, mut sy) = (0u32, 0.0, 0.0);
-            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                if let Some(&(c, a, b)) = bins.get(&(ix + dx, iy + dy)) {
-                    v += c;
-                    sx += a;
-                    sy += b;
-                }
+            for d in [0, 1, gx, gx + 1] {
+                let (cnt, a, b) = grid[idx + d];
+                v += cnt;
+                sx += a;
+                sy += b;
             }
             if peaks.len() < MAX_PEAKS || v > peaks[peaks.len() - 1].0 {
                 let cand = (v, phi, sx / v as f64, sy / v as f64);
-                // Skip near-duplicates of a stronger peak (same rotation step, adjacent bins).
+                // Skip near-duplicates of a stronger peak (same rotation step, adjacent cells).
                 if peaks.iter().any(|p| {
                     p.1 == phi && (p.2 - cand.2).abs() < 2.0 * tol && (p.3 - cand.3).abs() < 2.0 * tol && p.0 >= v
                 }) {
@@ -145,34 +158,4 @@ pub(crate) fn candidates(ctx: &Context, max_shift: f64, max_rot: f64, method: Ma
         }
     }
     out
-}
-
-/// A small, fast hasher for integer keys (FxHash's multiply-rotate).
-#[derive(Default, Clone, Copy)]
-pub(crate) struct BuildFx;
-
-impl std::hash::BuildHasher for BuildFx {
-    type Hasher = FxHasher;
-    fn build_hasher(&self) -> FxHasher {
-        FxHasher(0)
-    }
-}
-
-pub(crate) struct FxHasher(u64);
-
-impl std::hash::Hasher for FxHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.write_u64(b as u64);
-        }
-    }
-    fn write_u64(&mut self, v: u64) {
-        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
-    }
-    fn write_i64(&mut self, v: i64) {
-        self.write_u64(v as u64);
-    }
 }
