@@ -155,6 +155,12 @@ impl Mesh {
         })
     }
 
+    /// Median of the box levels.
+    pub fn median_level(&self) -> f32 {
+        let mut v = self.levels.clone();
+        median_in_place(&mut v)
+    }
+
     /// Centre of box k along an axis of n pixels.
     fn centre(&self, k: usize, n: usize) -> f32 {
         let b = self.box_size;

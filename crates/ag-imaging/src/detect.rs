@@ -56,6 +56,8 @@ pub struct DetectConfig {
     /// Moffat profiles are fitted (iteratively) only from this aperture SNR up; fainter stars
     /// get the closed-form Gaussian width.
     pub moffat_min_snr: f64,
+    /// Overscan column ranges [start, end) for the bias level (empty: no bias estimate).
+    pub overscan_columns: Vec<[usize; 2]>,
 }
 
 impl Default for DetectConfig {
@@ -73,6 +75,7 @@ impl Default for DetectConfig {
             max_sources: 2000,
             min_snr: 3.5,
             moffat_min_snr: 20.0,
+            overscan_columns: Vec::new(),
         }
     }
 }
@@ -149,6 +152,11 @@ pub struct Detection {
     pub bright_columns: Vec<usize>,
     /// Set when the frame holds nothing usable.
     pub empty: Option<EmptyReason>,
+    /// Bias level and read noise from the overscan columns ([`DetectConfig::overscan_columns`]),
+    /// if any were given.
+    pub bias: Option<Level>,
+    /// Median sky level above the bias (ADU), when the bias is known.
+    pub sky_level: Option<f64>,
 }
 
 /// Gaussian kernel taps for a FWHM, normalised to unit sum, radius ceil(2 sigma) (truncating
@@ -566,7 +574,14 @@ fn detect_with(
     tmp: &mut Vec<f32>,
     filtered: &mut Vec<f32>,
 ) -> Detection {
-    let empty = |r| Detection { sources: vec![], background_sigma: f64::NAN, bright_columns: vec![], empty: Some(r) };
+    let empty = |r| Detection {
+        sources: vec![],
+        background_sigma: f64::NAN,
+        bright_columns: vec![],
+        empty: Some(r),
+        bias: None,
+        sky_level: None,
+    };
     let [rx0, rx1, ry0, ry1] = cfg.region.unwrap_or([0, nx, 0, ny]);
     let (rx0, rx1, ry0, ry1) = (rx0.min(nx), rx1.min(nx), ry0.min(ny), ry1.min(ny));
     if rx0 >= rx1 || ry0 >= ry1 || raw.len() != nx * ny {
@@ -833,7 +848,20 @@ fn detect_with(
             }
         }
     }
-    Detection { sources, background_sigma: sigma, bright_columns, empty: None }
+    // Bias from the overscan (LIFU): the sigma-clipped median of those columns, every second row.
+    let bias = (!cfg.overscan_columns.is_empty())
+        .then(|| {
+            let mut v = Vec::new();
+            for y in (0..ny).step_by(2) {
+                for r in &cfg.overscan_columns {
+                    v.extend_from_slice(&raw[y * nx + r[0].min(nx)..y * nx + r[1].min(nx)]);
+                }
+            }
+            sigma_clipped_stats(&mut v, 3.0).map(|(level, sigma)| Level { level, sigma })
+        })
+        .flatten();
+    let sky_level = bias.map(|b| mesh.median_level() as f64 - b.level as f64);
+    Detection { sources, background_sigma: sigma, bright_columns, empty: None, bias, sky_level }
 }
 
 /// Which pixels are bad, without a per-pixel map: outside the valid region, masked, non-finite,

@@ -169,3 +169,28 @@ fn gaussian_psf_width_is_measured_too() {
         );
     }
 }
+
+#[test]
+fn bias_comes_from_the_overscan() {
+    // Overscan columns hold bias + read noise only; the imaging area bias + sky.
+    let f = make(Kind::Sparse, 5);
+    let mut data = f.data.clone();
+    let mut state = 1u64;
+    for y in 0..NY {
+        for x in (0..24).chain(NX - 24..NX) {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let u = ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5;
+            data[y * NX + x] = 1000.0 + (u * 5.0 * 12f64.sqrt()) as f32;
+        }
+    }
+    let cfg = DetectConfig {
+        region: Some([24, NX - 24, 0, NY]),
+        overscan_columns: vec![[0, 24], [NX - 24, NX]],
+        ..DetectConfig::default()
+    };
+    let d = Detector::new(cfg).detect(&data, NX, NY, None);
+    let b = d.bias.unwrap();
+    assert!((b.level - 1000.0).abs() < 0.3, "{b:?}");
+    assert!((b.sigma - 5.0).abs() < 0.3, "{b:?}");
+    assert!((d.sky_level.unwrap() - 50.0).abs() < 1.0, "{:?}", d.sky_level);
+}

@@ -72,6 +72,7 @@ pub fn run(frames: &[std::path::PathBuf], mask: Option<&Path>, threshold: f64, f
             } else {
                 let d = &profile.lifu.detector;
                 detector.config.region = None;
+                detector.config.overscan_columns.clear();
                 if mode == "LIFU" && (img.nx, img.ny) == (d.nx, d.ny) {
                     // The imaging columns lie between the overscan ranges.
                     let (mut x0, mut x1) = (0, img.nx);
@@ -83,10 +84,17 @@ pub fn run(frames: &[std::path::PathBuf], mask: Option<&Path>, threshold: f64, f
                         }
                     }
                     detector.config.region = Some([x0, x1, 0, img.ny]);
+                    detector.config.overscan_columns = profile.lifu.overscan_columns.clone();
                 }
                 let det = detector.detect(&img.data, img.nx, img.ny, bad.as_deref());
                 if let Some(reason) = det.empty {
                     eprintln!("weave-ag: warning: {name}: {}; no sources", reason.describe());
+                }
+                if let (Some(b), Some(sky)) = (det.bias, det.sky_level) {
+                    eprintln!(
+                        "weave-ag: {name}: bias {:.1} ADU (read noise {:.2}), sky {:.1} ADU/px",
+                        b.level, b.sigma, sky
+                    );
                 }
                 det.sources
             };
