@@ -362,6 +362,15 @@ pub(crate) fn decide(ctx: &Context, mut cands: Vec<Candidate>) -> MatchResult {
             message: "no candidate transform".into(),
         };
     };
+    let with_best = |status: MatchStatus, message: String| MatchResult {
+        status,
+        method: Some(best.method),
+        fit: Some(best.fit.clone()),
+        pairs: best.pairs.clone(),
+        false_alarm_probability: best.fap,
+        elapsed,
+        message,
+    };
     let significant = best.fap <= ctx.config.max_false_alarm;
     if !significant {
         let message = format!(
@@ -371,15 +380,7 @@ pub(crate) fn decide(ctx: &Context, mut cands: Vec<Candidate>) -> MatchResult {
             best.fap,
             ctx.config.max_false_alarm
         );
-        return MatchResult {
-            status: MatchStatus::NoMatch,
-            method: Some(best.method),
-            fit: Some(best.fit),
-            pairs: best.pairs,
-            false_alarm_probability: best.fap,
-            elapsed,
-            message,
-        };
+        return with_best(MatchStatus::NoMatch, message);
     }
     // A second significant solution that puts the field somewhere else: refuse to guess.
     let here = ctx.centroid_image(&best);
@@ -404,26 +405,10 @@ pub(crate) fn decide(ctx: &Context, mut cands: Vec<Candidate>) -> MatchResult {
             r.pairs.len(),
             r.fap
         );
-        return MatchResult {
-            status: MatchStatus::Ambiguous,
-            method: Some(best.method),
-            fit: Some(best.fit),
-            pairs: best.pairs,
-            false_alarm_probability: best.fap,
-            elapsed,
-            message,
-        };
+        return with_best(MatchStatus::Ambiguous, message);
     }
     let message = format!("{} of {} measured stars confirmed", best.pairs.len(), ctx.measured.len());
-    MatchResult {
-        status: MatchStatus::Matched,
-        method: Some(best.method),
-        fit: Some(best.fit),
-        pairs: best.pairs,
-        false_alarm_probability: best.fap,
-        elapsed,
-        message,
-    }
+    with_best(MatchStatus::Matched, message)
 }
 
 /// The matcher front end.
