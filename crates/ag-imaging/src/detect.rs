@@ -655,14 +655,15 @@ fn detect_with(
         let o = y * nx;
         mesh.level_row(y, level);
         rows_sampled += 1.0;
+        // Branch-free (NaN fails both comparisons; masked pixels are taken out by a NaN).
+        let masked = |x: usize| user_mask.is_some_and(|m| m[o + x]);
         for x in rx0..rx1 {
             let v = raw[o + x] - level[x];
-            if v.is_finite() && user_mask.is_none_or(|m| !m[o + x]) {
-                let inside = v.abs() < clip;
-                col_sum[x] += if inside { v } else { 0.0 };
-                col_n[x] += if inside { 1.0 } else { 0.0 };
-                col_hi[x] += if v >= clip { 1.0 } else { 0.0 };
-            }
+            let v = if user_mask.is_some() && masked(x) { f32::NAN } else { v };
+            let inside = v.abs() < clip;
+            col_sum[x] += if inside { v } else { 0.0 };
+            col_n[x] += if inside { 1.0 } else { 0.0 };
+            col_hi[x] += if v >= clip { 1.0 } else { 0.0 };
         }
     }
     let mut bright_columns = Vec::new();
