@@ -115,3 +115,57 @@ fn bad_input_is_reported_by_name() {
         run(&["detect", blank.to_str().unwrap(), "--mask", mask.to_str().unwrap(), "--output", out.to_str().unwrap()]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("mask is 10 x 10"));
 }
+
+#[test]
+fn mos_frames_are_measured_at_the_profile_fibre_positions() {
+    // Eight fibre images (21 px cores) at the embedded profile's calibration, one star each,
+    // bias only outside the fibres.
+    let profile = ag_astrometry::InstrumentProfile::weave();
+    let (nx, ny) = (profile.mos.nx, profile.mos.ny);
+    let r = profile.mos.fibre_diameter_px() / 2.0;
+    let s = 3.5 / 2.3548;
+    let mut rng = ChaCha20Rng::seed_from_u64(9);
+    let g = Normal::new(0.0, 1.0).unwrap();
+    let stars: Vec<(f64, f64)> = profile
+        .mos
+        .fibres
+        .iter()
+        .map(|f| (f.ccd_x_px + rng.gen_range(-3.0..3.0), f.ccd_y_px + rng.gen_range(-3.0..3.0)))
+        .collect();
+    let data: Vec<f32> = (0..nx * ny)
+        .map(|i| {
+            let (x, y) = ((i % nx) as f64, (i / nx) as f64);
+            let inside = profile.mos.fibres.iter().any(|f| (x - f.ccd_x_px).hypot(y - f.ccd_y_px) <= r);
+            let e = if inside {
+                50.0 + stars
+                    .iter()
+                    .map(|&(sx, sy)| {
+                        20000.0 / (2.0 * std::f64::consts::PI * s * s)
+                            * (-((x - sx).powi(2) + (y - sy).powi(2)) / (2.0 * s * s)).exp()
+                    })
+                    .sum::<f64>()
+            } else {
+                0.0
+            };
+            (1000.0 + e + g.sample(&mut rng) * (e + 25.0).sqrt()) as f32
+        })
+        .collect();
+    let mut header = Header::new();
+    header.set("AGMODE", Value::Str("MOS".into()), "");
+    let dir = tmpdir("detect-mos");
+    let path = dir.join("mos.fits");
+    std::fs::write(&path, write_fits(&Image { nx, ny, data, header }, Storage::Unsigned16, &[])).unwrap();
+    let out = dir.join("stars.csv");
+    let o = run(&["detect", path.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&out).unwrap();
+    let rows: Vec<Vec<f64>> =
+        text.lines().skip(1).map(|l| l.split(',').skip(1).map(|v| v.parse().unwrap()).collect()).collect();
+    assert_eq!(rows.len(), 8, "{text}");
+    for (sx, sy) in stars {
+        assert!(
+            rows.iter().any(|r| (r[0] - sx).abs() < 0.1 && (r[1] - sy).abs() < 0.1),
+            "star at {sx}, {sy} not found in {text}"
+        );
+    }
+}
