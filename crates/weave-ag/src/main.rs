@@ -15,7 +15,7 @@ use clap::{Parser, Subcommand};
 
 /// Acquisition and guiding for fibre-fed survey spectrographs (reference design: WEAVE at the WHT).
 #[derive(Debug, Parser)]
-#[command(name = "weave-ag", version, about, long_about = None)]
+#[command(name = "weave-ag", version, about = "Acquisition and guiding for fibre-fed survey spectrographs (reference design: the WEAVE AG at the WHT)", long_about = None)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
