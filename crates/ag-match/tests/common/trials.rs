@@ -102,8 +102,19 @@ fn try_generate(scenario: Scenario, rng: &mut ChaCha20Rng) -> Option<Trial> {
     }
     // Stars closer than 1.5 arcsec to another are blends on a real detector (and flagged as close
     // neighbours by the detection): they do not appear as separate, clean detections.
-    let all = inside.clone();
-    inside.retain(|&(j, x, y)| !all.iter().any(|&(k, u, v)| k != j && (u - x).hypot(v - y) < 1.5));
+    // (A sweep in x: only stars within 1.5 arcsec in x can be within 1.5 arcsec.)
+    let mut by_x = inside.clone();
+    by_x.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let mut blended = std::collections::HashSet::new();
+    for (i, &(j, x, y)) in by_x.iter().enumerate() {
+        for &(k, u, v) in by_x[i + 1..].iter().take_while(|s| s.1 - x < 1.5) {
+            if (u - x).hypot(v - y) < 1.5 {
+                blended.insert(j);
+                blended.insert(k);
+            }
+        }
+    }
+    inside.retain(|s| !blended.contains(&s.0));
     inside.sort_by(|a, b| reference[a.0].mag.unwrap().total_cmp(&reference[b.0].mag.unwrap()));
     let mut measured = Vec::new();
     let mut truth = Vec::new();
