@@ -194,3 +194,28 @@ fn bias_comes_from_the_overscan() {
     assert!((b.sigma - 5.0).abs() < 0.3, "{b:?}");
     assert!((d.sky_level.unwrap() - 50.0).abs() < 1.0, "{:?}", d.sky_level);
 }
+
+mod never_panics {
+    use ag_imaging::{measure_fibres, DetectConfig, Detector, FibreRegion};
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 300, .. ProptestConfig::default() })]
+
+        /// Any frame size (down to 1 x 1), any pixel values (NaN and infinities included), any
+        /// fibre positions: a result, never a panic.
+        #[test]
+        fn detection_and_fibres_survive_anything(
+            nx in 1usize..40, ny in 1usize..40,
+            vals in proptest::collection::vec(prop_oneof![Just(f32::NAN), Just(f32::INFINITY), Just(65535.0f32), -10.0f32..70000.0], 1..1600),
+            fx in -50.0f64..90.0, fy in -50.0f64..90.0, fr in 0.0f64..30.0,
+        ) {
+            let data: Vec<f32> = (0..nx * ny).map(|i| vals[i % vals.len()]).collect();
+            let d = Detector::new(DetectConfig::default()).detect(&data, nx, ny, None);
+            for s in &d.sources {
+                prop_assert!(s.x.is_finite() && s.y.is_finite());
+            }
+            let _ = measure_fibres(&data, nx, ny, &[FibreRegion { x: fx, y: fy, radius: fr }], &DetectConfig::default());
+        }
+    }
+}

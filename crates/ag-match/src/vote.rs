@@ -15,6 +15,10 @@ use crate::matcher::{Candidate, Context, MatchMethod};
 
 /// Candidate peaks kept per call.
 const MAX_PEAKS: usize = 12;
+/// Upper bound on the rotation hypotheses of one call.
+const MAX_ROTATION_STEPS: usize = 721;
+/// Largest dense voting grid (cells); wider translation ranges are binned by sorting.
+const MAX_GRID_CELLS: usize = 1 << 20;
 
 /// Confirmed candidates for the prior (max_shift, max_rotation).
 pub(crate) fn candidates(ctx: &Context, max_shift: f64, max_rot: f64, method: MatchMethod) -> Vec<Candidate> {
@@ -33,7 +37,9 @@ pub(crate) fn candidates(ctx: &Context, max_shift: f64, max_rot: f64, method: Ma
     // A star moves by at most the shift plus the rotation about the origin.
     let window = max_shift + far * max_rot + tol;
     let step = if spread > tol { tol / spread } else { max_rot.max(1e-9) };
-    let n_rot = if max_rot > 0.0 { 2 * (max_rot / step).ceil() as usize + 1 } else { 1 };
+    // At most 721 rotation steps: a field thousands of tolerances wide is not an AG field, and
+    // the search must stay bounded whatever it is given.
+    let n_rot = if max_rot > 0.0 { (2 * (max_rot / step).ceil() as usize + 1).min(MAX_ROTATION_STEPS) } else { 1 };
     let coarse = Grid::new(&ctx.ref_xy, (window / 2.0).max(tol));
 
     // Candidate pairs once (rotation only moves the vote, not the candidate set).
@@ -56,6 +62,7 @@ pub(crate) fn candidates(ctx: &Context, max_shift: f64, max_rot: f64, method: Ma
     let mut ts: Vec<(f64, f64)> = Vec::with_capacity(pairs.len());
     let mut grid: Vec<(u32, f64, f64)> = Vec::new();
     let mut occupied: Vec<usize> = Vec::new();
+    let mut blocks: Vec<(u32, f64, f64)> = Vec::new();
     for r in 0..n_rot {
         if ctx.out_of_time() {
             break;
@@ -73,28 +80,56 @@ pub(crate) fn candidates(ctx: &Context, max_shift: f64, max_rot: f64, method: Ma
         }
         let gx = ((x1 - x0) / tol) as usize + 2;
         let gy = ((y1 - y0) / tol) as usize + 2;
-        grid.clear();
-        grid.resize(gx * gy, (0, 0.0, 0.0));
-        occupied.clear();
-        for &(tx, ty) in &ts {
-            let idx = ((ty - y0) / tol) as usize * gx + ((tx - x0) / tol) as usize;
-            let e = &mut grid[idx];
-            if e.0 == 0 {
-                occupied.push(idx);
+        // Block sums (votes, sum tx, sum ty) of the 2x2 cells anchored at each occupied cell.
+        blocks.clear();
+        if gx.saturating_mul(gy) <= MAX_GRID_CELLS {
+            grid.clear();
+            grid.resize(gx * gy, (0, 0.0, 0.0));
+            occupied.clear();
+            for &(tx, ty) in &ts {
+                let idx = ((ty - y0) / tol) as usize * gx + ((tx - x0) / tol) as usize;
+                let e = &mut grid[idx];
+                if e.0 == 0 {
+                    occupied.push(idx);
+                }
+                e.0 += 1;
+                e.1 += tx;
+                e.2 += ty;
             }
-            e.0 += 1;
-            e.1 += tx;
-            e.2 += ty;
+            // The padding keeps +1 and +gx in range.
+            for &idx in &occupied {
+                let mut b = (0u32, 0.0, 0.0);
+                for d in [0, 1, gx, gx + 1] {
+                    let (cnt, a, c2) = grid[idx + d];
+                    b = (b.0 + cnt, b.1 + a, b.2 + c2);
+                }
+                blocks.push(b);
+            }
+        } else {
+            // A translation range too wide for a dense grid (an enormous field for the
+            // tolerance): the same cells, found by sorting their keys.
+            let mut keyed: Vec<((i64, i64), f64, f64)> =
+                ts.iter().map(|&(tx, ty)| ((((tx - x0) / tol) as i64, ((ty - y0) / tol) as i64), tx, ty)).collect();
+            keyed.sort_by(|a, b| a.0.cmp(&b.0));
+            let mut cells: Vec<((i64, i64), (u32, f64, f64))> = Vec::new();
+            for (k, tx, ty) in keyed {
+                match cells.last_mut() {
+                    Some((last, c)) if *last == k => *c = (c.0 + 1, c.1 + tx, c.2 + ty),
+                    _ => cells.push((k, (1, tx, ty))),
+                }
+            }
+            let find = |k: (i64, i64)| cells.binary_search_by(|c| c.0.cmp(&k)).ok().map(|i| cells[i].1);
+            for &((ix, iy), _) in &cells {
+                let mut b = (0u32, 0.0, 0.0);
+                for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                    if let Some((cnt, a, c2)) = find((ix + dx, iy + dy)) {
+                        b = (b.0 + cnt, b.1 + a, b.2 + c2);
+                    }
+                }
+                blocks.push(b);
+            }
         }
-        // 2x2 block sums anchored at each occupied cell (the padding keeps +1 and +gx in range).
-        for &idx in &occupied {
-            let (mut v, mut sx, mut sy) = (0u32, 0.0, 0.0);
-            for d in [0, 1, gx, gx + 1] {
-                let (cnt, a, b) = grid[idx + d];
-                v += cnt;
-                sx += a;
-                sy += b;
-            }
+        for &(v, sx, sy) in &blocks {
             if peaks.len() < MAX_PEAKS || v > peaks[peaks.len() - 1].0 {
                 let cand = (v, phi, sx / v as f64, sy / v as f64);
                 // Skip near-duplicates of a stronger peak (same rotation step, adjacent cells).
