@@ -17,6 +17,10 @@ use crate::matcher::{Candidate, Context, MatchMethod};
 const MAX_PEAKS: usize = 12;
 /// Upper bound on the rotation hypotheses of one call.
 const MAX_ROTATION_STEPS: usize = 721;
+/// A translation cell (integer coordinates) and its votes (count, sum tx, sum ty).
+type Cell = (i64, i64);
+type Block = (u32, f64, f64);
+
 /// Largest dense voting grid (cells); wider translation ranges are binned by sorting.
 const MAX_GRID_CELLS: usize = 1 << 20;
 
@@ -110,8 +114,8 @@ pub(crate) fn candidates(ctx: &Context, max_shift: f64, max_rot: f64, method: Ma
             // tolerance): the same cells, found by sorting their keys.
             let mut keyed: Vec<((i64, i64), f64, f64)> =
                 ts.iter().map(|&(tx, ty)| ((((tx - x0) / tol) as i64, ((ty - y0) / tol) as i64), tx, ty)).collect();
-            keyed.sort_by(|a, b| a.0.cmp(&b.0));
-            let mut cells: Vec<((i64, i64), (u32, f64, f64))> = Vec::new();
+            keyed.sort_by_key(|k| k.0);
+            let mut cells: Vec<(Cell, Block)> = Vec::new();
             for (k, tx, ty) in keyed {
                 match cells.last_mut() {
                     Some((last, c)) if *last == k => *c = (c.0 + 1, c.1 + tx, c.2 + ty),
