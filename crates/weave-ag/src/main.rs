@@ -5,6 +5,8 @@ mod cmd_astrometry;
 mod cmd_detect;
 mod cmd_diffrefr;
 mod cmd_match;
+mod cmd_predict;
+mod frame_header;
 mod output;
 mod plot;
 
@@ -102,6 +104,24 @@ enum Command {
         #[arg(long)]
         output: Option<PathBuf>,
     },
+    /// Where the catalogue stars of a frame's field should appear (CSV out).
+    ///
+    /// The context comes from the frame's header (DATE-OBS, EXPTIME, AGMODE, FLDRA, FLDDEC,
+    /// SKYPA, DUT1, XPOLE, YPOLE, AMBTEMP, PRESSURE, HUMIDITY, WAVELEN, AGPROF), taken at
+    /// mid-exposure. One row per catalogue star within 2 deg of the field centre: source_id,
+    /// plate_x_mm, plate_y_mm, x_px, y_px, on_detector (1 or 0). LIFU frames give LIFU AG
+    /// pixels; MOS frames plate coordinates only (pixel columns empty, on_detector 0).
+    Predict {
+        /// The frame (FITS).
+        frame: PathBuf,
+        /// Catalogue (Gaia CSV: source_id, ra, dec, pmra, pmdec, parallax, radial_velocity,
+        /// phot_g_mean_mag, ref_epoch).
+        #[arg(long)]
+        catalog: PathBuf,
+        /// Output CSV.
+        #[arg(long)]
+        output: PathBuf,
+    },
     /// Print the embedded instrument profile (TOML), or check a profile file.
     Profile {
         /// A profile to validate instead of printing the embedded one.
@@ -129,6 +149,7 @@ fn main() -> ExitCode {
                 output: output.as_deref(),
             })
         }
+        Command::Predict { frame, catalog, output } => cmd_predict::run(&frame, &catalog, &output),
         Command::Profile { check } => run_profile(check),
     };
     match result {

@@ -1,0 +1,67 @@
+//! The observing context of an AG frame, from its FITS header: the keywords `predict` (and later
+//! `solve`) read, whoever wrote the frame.
+//!
+//! DATE-OBS (UTC, ISO 8601, start of exposure), EXPTIME (s; the context is taken at mid-exposure),
+//! AGMODE ('LIFU' or 'MOS'), FLDRA, FLDDEC (ICRS, deg), SKYPA (deg), DUT1 (s), XPOLE, YPOLE
+//! (arcsec), AMBTEMP (C), PRESSURE (hPa), HUMIDITY (0-1), WAVELEN (um), AGPROF (profile name).
+
+use ag_astrometry::{EarthOrientation, InstrumentProfile, ObservingConditions, Pointing, UtcTime, Weather};
+use ag_imaging::Header;
+use anyhow::{bail, Context, Result};
+
+/// The AG mode of a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AgMode {
+    /// The LIFU imaging guider.
+    Lifu,
+    /// The MOS/mIFU guide fibres.
+    Mos,
+}
+
+/// Everything the astrometry needs for a frame.
+#[derive(Debug, Clone)]
+pub struct FrameContext {
+    /// Mode.
+    pub mode: AgMode,
+    /// Conditions at mid-exposure.
+    pub conditions: ObservingConditions,
+    /// Field centre and sky PA.
+    pub pointing: Pointing,
+}
+
+/// Read the context from a header, checking AGPROF against the profile.
+pub fn frame_context(h: &Header, profile: &InstrumentProfile, origin: &str) -> Result<FrameContext> {
+    let num = |k: &str| h.require_f64(k).with_context(|| format!("{origin}: header keyword {k}"));
+    let text = |k: &str| {
+        h.require_str(k).map(|s| s.trim().to_string()).with_context(|| format!("{origin}: header keyword {k}"))
+    };
+    let mode = match text("AGMODE")?.to_ascii_uppercase().as_str() {
+        "LIFU" => AgMode::Lifu,
+        "MOS" => AgMode::Mos,
+        other => bail!("{origin}: AGMODE = {other:?}; expected 'LIFU' or 'MOS'"),
+    };
+    let prof = text("AGPROF")?;
+    if !prof.eq_ignore_ascii_case(&profile.name) {
+        bail!("{origin}: AGPROF = {prof:?} but the profile in use is {:?}", profile.name);
+    }
+    let start = UtcTime::parse_iso(&text("DATE-OBS")?).with_context(|| format!("{origin}: header keyword DATE-OBS"))?;
+    let exptime = num("EXPTIME")?;
+    if !(0.0..=86400.0).contains(&exptime) {
+        bail!("{origin}: EXPTIME = {exptime} s is not a plausible exposure time");
+    }
+    let utc = start.plus_seconds(exptime / 2.0).with_context(|| format!("{origin}: mid-exposure time"))?;
+    let conditions = ObservingConditions {
+        utc,
+        site: profile.site(),
+        eop: EarthOrientation::from_arcsec(num("DUT1")?, num("XPOLE")?, num("YPOLE")?),
+        weather: Weather {
+            temperature_c: num("AMBTEMP")?,
+            pressure_hpa: num("PRESSURE")?,
+            relative_humidity: num("HUMIDITY")?,
+            wavelength_um: num("WAVELEN")?,
+        },
+    };
+    conditions.validate().with_context(|| format!("{origin}: observing conditions"))?;
+    let pointing = Pointing { ra_deg: num("FLDRA")?, dec_deg: num("FLDDEC")?, sky_pa_deg: num("SKYPA")? };
+    Ok(FrameContext { mode, conditions, pointing })
+}
