@@ -108,16 +108,16 @@ fn predict_names_missing_or_wrong_keywords() {
     std::fs::write(&catalog, "source_id,ra,dec,pmra,pmdec,parallax,radial_velocity,phot_g_mean_mag,ref_epoch\n")
         .unwrap();
     let out = dir.join("p.csv");
-    let cases: Vec<(Box<dyn Fn(&mut Header)>, &str)> = vec![
-        (Box::new(|h: &mut Header| h.set("FLDRA", Value::Str("soon".into()), "")), "FLDRA"),
-        (Box::new(|h: &mut Header| h.set("AGPROF", Value::Str("SDSS".into()), "")), "AGPROF"),
-        (Box::new(|h: &mut Header| h.set("AGMODE", Value::Str("FPI".into()), "")), "AGMODE"),
-        (Box::new(|h: &mut Header| h.set("HUMIDITY", Value::Float(36.7), "")), "humidity"),
-        (Box::new(|h: &mut Header| h.set("DATE-OBS", Value::Str("yesterday".into()), "")), "DATE-OBS"),
+    let cases = [
+        ("FLDRA", Value::Str("soon".into()), "FLDRA"),
+        ("AGPROF", Value::Str("SDSS".into()), "AGPROF"),
+        ("AGMODE", Value::Str("FPI".into()), "AGMODE"),
+        ("HUMIDITY", Value::Float(36.7), "humidity"),
+        ("DATE-OBS", Value::Str("yesterday".into()), "DATE-OBS"),
     ];
-    for (edit, needle) in cases {
+    for (key, value, needle) in cases {
         let mut h = header("LIFU");
-        edit(&mut h);
+        h.set(key, value, "");
         let frame = dir.join("f.fits");
         std::fs::write(
             &frame,
