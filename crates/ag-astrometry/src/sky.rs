@@ -36,6 +36,16 @@ pub struct Observed {
 }
 
 impl Observed {
+    /// From a horizon-frame vector (x South, y East, z zenith; need not be unit).
+    pub fn from_horizon(v: [f64; 3]) -> Self {
+        Observed { ae: crate::linalg::normalize(&v) }
+    }
+
+    /// The horizon-frame unit vector (x South, y East, z zenith).
+    pub fn horizon(&self) -> [f64; 3] {
+        self.ae
+    }
+
     /// Azimuth, N = 0, E = 90 degrees (radians, 0..2pi).
     pub fn azimuth_rad(&self) -> f64 {
         let [x, y, _] = self.ae;
@@ -319,6 +329,46 @@ impl SkyFrame {
         let ra_cio = crate::linalg::anp(self.eral + hm);
         let ra_eqx = crate::linalg::anp(ra_cio - self.eo);
         (crate::linalg::anpm(-hm), dec, ra_cio, ra_eqx)
+    }
+
+    /// The unrefracted (topocentric, diurnally aberrated) horizon vector of an apparent place,
+    /// in the `iauAtioq` horizon frame (x South, y East, z zenith).
+    pub fn topocentric_horizon(&self, a: &Apparent) -> [f64; 3] {
+        self.topocentric(a)
+    }
+
+    /// Magnitude of the diurnal aberration (units of c); it displaces every direction towards the
+    /// East point of the horizon frame (+y).
+    pub fn diurnal_aberration(&self) -> f64 {
+        self.diurab
+    }
+
+    /// The horizon-frame vector refracted as the chain refracts it.
+    pub fn refract_horizon(&self, t: &[f64; 3]) -> [f64; 3] {
+        self.refract(t)
+    }
+
+    /// The celestial pole of the observed RA/Dec frame, in the horizon frame (x South, y East,
+    /// z zenith).
+    pub fn pole_horizon(&self) -> [f64; 3] {
+        self.pole_ae()
+    }
+
+    /// The geometric horizon-frame direction of an apparent place (Earth rotation and polar
+    /// motion only: no diurnal aberration, no refraction).
+    pub fn horizon_of_apparent(&self, a: &Apparent) -> [f64; 3] {
+        let hd = mxv(&self.cirs_to_hd, &a.cirs);
+        let (sphi, cphi) = (self.sphi, self.cphi);
+        [sphi * hd[0] - cphi * hd[2], hd[1], cphi * hd[0] + sphi * hd[2]]
+    }
+
+    /// The Earth's rotation axis (the CIP) in the horizon frame: the observed pole displaced by
+    /// polar motion. The sky turns about this axis.
+    pub fn rotation_axis_horizon(&self) -> [f64; 3] {
+        // CIRS z through Earth rotation (which leaves it) and polar motion, then to Az/El.
+        let hd = [self.cirs_to_hd[0][2], self.cirs_to_hd[1][2], self.cirs_to_hd[2][2]];
+        let (sphi, cphi) = (self.sphi, self.cphi);
+        [sphi * hd[0] - cphi * hd[2], hd[1], cphi * hd[0] + sphi * hd[2]]
     }
 
     /// The celestial pole of the observed RA/Dec frame, in the horizon frame.
