@@ -1,22 +1,11 @@
 //! `weave-ag astrometry` end to end: random rows through the binary, compared with ERFA C
 //! (erfars) to 1 mas on the sky; malformed rows stop the run and leave no output.
 
-use std::path::PathBuf;
-use std::process::Command;
+mod common;
+use common::*;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha20Rng;
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_weave-ag"))
-}
-
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("weave-ag-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 const HEADER: &str = "case_id,utc_iso,dut1_s,xp_arcsec,yp_arcsec,lon_deg,lat_deg,height_m,temp_c,pressure_hpa,rh,wavelength_um,ra_icrs_deg,dec_icrs_deg,pmra_masyr,pmdec_masyr,parallax_mas,rv_kms,epoch_jyear";
 

@@ -1,20 +1,13 @@
 //! `weave-ag detect` end to end: frames written as FITS, the CSV columns, several frames in one
 //! call, and bad input (corrupt FITS, blank frame, mismatched mask).
 
-use std::path::PathBuf;
-use std::process::Command;
+mod common;
+use common::*;
 
 use ag_imaging::{write_fits, Header, Image, Storage, Value};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha20Rng;
 use rand_distr::{Distribution, Normal};
-
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("weave-ag-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// A 300 x 200 frame with Gaussian stars (FWHM 3.5 px) on bias 1000 + sky 50, read noise 5.
 fn frame(stars: &[(f64, f64, f64)], seed: u64) -> Image {
@@ -40,10 +33,6 @@ fn frame(stars: &[(f64, f64, f64)], seed: u64) -> Image {
     let mut header = Header::new();
     header.set("EXPTIME", Value::Float(5.0), "s");
     Image { nx, ny, data, header }
-}
-
-fn run(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_weave-ag")).args(args).output().unwrap()
 }
 
 #[test]

@@ -1,18 +1,13 @@
 //! `weave-ag match` end to end: a synthetic field in arcsec and the same field in mm; the JSON
 //! keys of the interface contract; malformed input.
 
+mod common;
+use common::*;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha20Rng;
-
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("weave-ag-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// 250 reference stars over 360 x 340 arcsec; 24 of those on a 245 x 224 detector, rotated by
 /// 0.4 deg about the origin and shifted by (12, -7), with 0.1 arcsec noise, plus 4 spurious.
@@ -44,10 +39,6 @@ fn write_field(dir: &Path, scale: f64) -> (PathBuf, PathBuf, Vec<(String, String
     std::fs::write(&m, measured).unwrap();
     std::fs::write(&r, reference).unwrap();
     (m, r, truth)
-}
-
-fn run(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_weave-ag")).args(args).output().unwrap()
 }
 
 #[test]

@@ -1,18 +1,11 @@
 //! `weave-ag predict`: the frame header gives the context (at mid-exposure), the catalogue the
 //! stars; a star placed where the AG detector centre looks lands on the centre pixel.
 
-use std::path::PathBuf;
-use std::process::Command;
+mod common;
+use common::*;
 
 use ag_astrometry::*;
 use ag_imaging::{write_fits, Header, Image, Storage, Value};
-
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("weave-ag-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 fn header(mode: &str) -> Header {
     let mut h = Header::new();
@@ -35,10 +28,6 @@ fn header(mode: &str) -> Header {
         h.set(k, Value::Float(v), "");
     }
     h
-}
-
-fn run(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_weave-ag")).args(args).output().unwrap()
 }
 
 #[test]
