@@ -1,0 +1,126 @@
+//! The AG's devices as traits (issue 5). The guider talks to devices only through these, never
+//! to a simulator type, so the same code runs against real or simulated hardware.
+//!
+//! So far: [`Clock`], with [`SystemClock`] (real time) and [`SimulatedClock`] (simulated time
+//! that advances as fast as the work allows, or at a chosen multiple of real time).
+#![deny(missing_docs)]
+
+use std::sync::Mutex;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use ag_astrometry::{AstrometryError, UtcTime};
+
+/// A source of time. `sleep` waits in the clock's own time.
+pub trait Clock: Send + Sync {
+    /// The current UTC.
+    fn now(&self) -> UtcTime;
+    /// Wait `seconds` of this clock's time.
+    fn sleep(&self, seconds: f64);
+}
+
+/// The computer's clock (POSIX time, which has no leap seconds: the quasi-JD day is the UTC
+/// day, as SOFA's convention wants; inside a leap second it repeats).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SystemClock;
+
+impl Clock for SystemClock {
+    fn now(&self) -> UtcTime {
+        let t = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or(Duration::ZERO).as_secs_f64();
+        let days = (t / 86400.0).floor();
+        UtcTime::from_jd(2440587.5 + days, (t - days * 86400.0) / 86400.0)
+    }
+
+    fn sleep(&self, seconds: f64) {
+        if seconds > 0.0 && seconds.is_finite() {
+            std::thread::sleep(Duration::from_secs_f64(seconds));
+        }
+    }
+}
+
+/// Simulated time: starts at any instant, past or future. With `speed = None` a `sleep`
+/// advances the time at once (as fast as the work allows); with `Some(k)` it also waits
+/// 1/k of the time for real (k = 1: real time).
+#[derive(Debug)]
+pub struct SimulatedClock {
+    start: UtcTime,
+    speed: Option<f64>,
+    state: Mutex<(f64, Instant)>,
+}
+
+impl SimulatedClock {
+    /// A clock starting at `start`.
+    pub fn new(start: UtcTime, speed: Option<f64>) -> Result<Self, AstrometryError> {
+        if let Some(k) = speed {
+            if !(k.is_finite() && k > 0.0) {
+                return Err(AstrometryError::OutOfRange {
+                    name: "clock speed",
+                    value: k,
+                    expected: "a positive multiple of real time",
+                });
+            }
+        }
+        start.tt()?;
+        Ok(SimulatedClock { start, speed, state: Mutex::new((0.0, Instant::now())) })
+    }
+
+    /// Simulated seconds since the start.
+    pub fn elapsed_s(&self) -> f64 {
+        let s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        match self.speed {
+            None => s.0,
+            Some(k) => s.0 + s.1.elapsed().as_secs_f64() * k,
+        }
+    }
+
+    /// Jump forward (never backward) by `seconds` without waiting.
+    pub fn advance(&self, seconds: f64) {
+        if seconds > 0.0 && seconds.is_finite() {
+            let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+            s.0 += seconds;
+        }
+    }
+}
+
+impl Clock for SimulatedClock {
+    fn now(&self) -> UtcTime {
+        // plus_seconds fails only outside SOFA's calendar, which `new` has ruled out for the start.
+        self.start.plus_seconds(self.elapsed_s()).unwrap_or(self.start)
+    }
+
+    fn sleep(&self, seconds: f64) {
+        if !(seconds > 0.0 && seconds.is_finite()) {
+            return;
+        }
+        match self.speed {
+            None => self.advance(seconds),
+            Some(k) => std::thread::sleep(Duration::from_secs_f64(seconds / k)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn simulated_time_runs_as_fast_as_asked() {
+        let c = SimulatedClock::new(UtcTime::parse_iso("2031-02-03T04:05:06Z").unwrap(), None).unwrap();
+        let t0 = Instant::now();
+        c.sleep(3600.0);
+        assert!(t0.elapsed() < Duration::from_millis(50), "no real waiting");
+        assert_eq!(c.now().to_iso(), "2031-02-03T05:05:06.000Z");
+        // Scaled: 1000 times real time, 2 simulated seconds take 2 ms.
+        let c = SimulatedClock::new(UtcTime::parse_iso("2020-01-01T00:00:00Z").unwrap(), Some(1000.0)).unwrap();
+        c.sleep(2.0);
+        assert!(c.elapsed_s() >= 2.0);
+        assert!(SimulatedClock::new(UtcTime::parse_iso("2020-01-01T00:00:00Z").unwrap(), Some(0.0)).is_err());
+    }
+
+    #[test]
+    fn system_clock_is_utc_now() {
+        let now = SystemClock.now();
+        let jd = now.jd().0 + now.jd().1;
+        // Between 2020 and 2100.
+        assert!(jd > 2458849.5 && jd < 2488069.5, "{jd}");
+    }
+}
