@@ -2,13 +2,14 @@
 //! to a simulator type, so the same code runs against real or simulated hardware.
 //!
 //! So far: [`Clock`], with [`SystemClock`] (real time) and [`SimulatedClock`] (simulated time
-//! that advances as fast as the work allows, or at a chosen multiple of real time).
+//! that advances as fast as the work allows, or at a chosen multiple of real time); and [`Tcs`],
+//! the telescope control system as the AG sees it.
 #![deny(missing_docs)]
 
 use std::sync::Mutex;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use ag_astrometry::{AstrometryError, UtcTime};
+use ag_astrometry::{AstrometryError, EarthOrientation, Pointing, UtcTime, Weather};
 
 /// A source of time. `sleep` waits in the clock's own time.
 pub trait Clock: Send + Sync {
@@ -123,4 +124,78 @@ mod tests {
         // Between 2020 and 2100.
         assert!(jd > 2458849.5 && jd < 2488069.5, "{jd}");
     }
+}
+
+/// A device failure or a refused command, naming the device and the reason.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceError {
+    /// Which device.
+    pub device: &'static str,
+    /// Why.
+    pub reason: String,
+}
+
+impl std::fmt::Display for DeviceError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.device, self.reason)
+    }
+}
+
+impl std::error::Error for DeviceError {}
+
+/// What the TCS reports about where it points.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TcsState {
+    /// The instant of the report.
+    pub utc: UtcTime,
+    /// The demanded field (FLDRA, FLDDEC, sky PA).
+    pub field: Pointing,
+    /// Sum of the tangent-plane offsets applied since the slew (arcsec, East and North).
+    pub offset_arcsec: (f64, f64),
+    /// Sum of the rotator offsets applied since the slew (deg).
+    pub rotator_offset_deg: f64,
+    /// Observed zenith distance and azimuth (N = 0, E = 90) of the field centre (deg).
+    pub zd_deg: f64,
+    /// See `zd_deg`.
+    pub az_deg: f64,
+    /// Parallactic angle of the field centre (deg).
+    pub parallactic_deg: f64,
+    /// Rotator mechanical angle (deg): sky PA minus parallactic angle, plus offsets.
+    pub rotator_deg: f64,
+    /// Whether the guide loop is closed.
+    pub guiding: bool,
+}
+
+/// A guide correction: the measured error of the pointing, which the TCS removes through its
+/// control loop (at the WHT: integrated with a gain of 0.3).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GuideCorrection {
+    /// Error towards East in the tangent plane (arcsec): positive moves the telescope East.
+    pub dx_arcsec: f64,
+    /// Error towards North (arcsec).
+    pub dy_arcsec: f64,
+    /// Rotation error (deg, counter-clockwise on the sky).
+    pub drot_deg: f64,
+}
+
+/// The telescope control system, as the AG sees it. Real and simulated TCSs implement it alike.
+pub trait Tcs: Send {
+    /// The TCS's time.
+    fn time(&self) -> UtcTime;
+    /// Where it points now.
+    fn state(&self) -> Result<TcsState, DeviceError>;
+    /// Current weather (temperature, pressure, humidity; the wavelength is the AG's).
+    fn weather(&self) -> Weather;
+    /// Earth orientation parameters in use.
+    fn earth_orientation(&self) -> EarthOrientation;
+    /// Slew to a field (clears offsets).
+    fn slew(&mut self, field: Pointing) -> Result<(), DeviceError>;
+    /// Offset the pointing in the tangent plane (arcsec, East and North).
+    fn offset(&mut self, dx_arcsec: f64, dy_arcsec: f64) -> Result<(), DeviceError>;
+    /// Offset the rotator (deg).
+    fn rotator_offset(&mut self, ddeg: f64) -> Result<(), DeviceError>;
+    /// Close or open the guide loop.
+    fn set_guiding(&mut self, on: bool) -> Result<(), DeviceError>;
+    /// Send a guide correction (refused unless guiding).
+    fn guide(&mut self, correction: GuideCorrection) -> Result<(), DeviceError>;
 }
