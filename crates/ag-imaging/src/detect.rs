@@ -216,6 +216,9 @@ fn convolve_into(src: &[f32], nx: usize, ny: usize, k: &[f32], tmp: &mut Vec<f32
     }
 }
 
+/// The noise of rounding to whole ADU: 1/sqrt(12).
+const QUANTISATION_SIGMA_ADU: f32 = 0.288_675_13;
+
 /// Systematic floor of the centroid uncertainty (px), measured on the synthetic frames: the
 /// normalised residuals of bright stars need it to have unit rms.
 const CENTROID_FLOOR_PX: f64 = 0.01;
@@ -637,7 +640,9 @@ fn detect_with(
     let Some(mesh) = Mesh::estimate(raw, nx, ny, cfg.box_size, mesh_mask.as_deref()) else {
         return empty(EmptyReason::NoFinitePixels);
     };
-    let bg_sigma = mesh.sigma;
+    // Digitised data carry at least the quantisation noise of 1/sqrt(12) ADU: the floor that
+    // keeps a noise-free (simulated) frame detectable.
+    let bg_sigma = mesh.sigma.max(QUANTISATION_SIGMA_ADU);
     level.resize(nx, 0.0);
     let sigma = bg_sigma as f64;
     if !(sigma > 0.0) {

@@ -5,5 +5,6 @@
 //! or guiding crates, so that it stays an independent oracle for them.
 #![deny(missing_docs)]
 
+pub mod camera;
 pub mod tcs;
 pub mod tracking;
