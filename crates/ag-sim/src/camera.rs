@@ -11,7 +11,7 @@
 use ag_astrometry::{AstrometryError, FrameAstrometry, InstrumentProfile, ObservingConditions, Pointing, PreparedStar};
 use ag_catalog::GaiaStar;
 use rand::SeedableRng;
-use rand_chacha::ChaCha20Rng;
+use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 /// Camera and sky settings. Values not given by the paper are ILLUSTRATIVE.
@@ -95,6 +95,7 @@ pub fn render_lifu(
     let fwhm_px = exposure.seeing_arcsec / profile.lifu.pixel_scale_arcsec;
     let beta = camera.moffat_beta;
     let alpha = fwhm_px / (2.0 * (2f64.powf(1.0 / beta) - 1.0).sqrt());
+    let table = MoffatTable::new(alpha, beta);
     let mut electrons = vec![0.0f64; nx * ny];
     let mut truth = Vec::new();
     for s in stars {
@@ -105,18 +106,19 @@ pub fn render_lifu(
             continue;
         }
         let flux = 10f64.powf(-0.4 * (s.g_mag - camera.zero_point_g)) * exposure.exposure_s * camera.transparency;
-        add_moffat(&mut electrons, nx, ny, p.x, p.y, flux, alpha, beta);
+        add_moffat(&mut electrons, nx, ny, p.x, p.y, flux, alpha, beta, &table);
         truth.push(RenderedStar { source_id: s.source_id, x_px: p.x, y_px: p.y, flux_e: flux, g_mag: s.g_mag });
     }
     let sky = camera.sky_e_per_px_s * exposure.exposure_s;
-    let overscan = |x: usize| profile.lifu.overscan_columns.iter().any(|r| x >= r[0] && x < r[1]);
-    let mut rng = ChaCha20Rng::seed_from_u64(exposure.seed.unwrap_or(0));
+    let overscan_col: Vec<bool> =
+        (0..nx).map(|x| profile.lifu.overscan_columns.iter().any(|r| x >= r[0] && x < r[1])).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(exposure.seed.unwrap_or(0));
     let normal = Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!("unit normal"));
     let data = electrons
         .iter()
         .enumerate()
         .map(|(i, &e)| {
-            let e = if overscan(i % nx) { 0.0 } else { e + sky };
+            let e = if overscan_col[i % nx] { 0.0 } else { e + sky };
             let mut adu = camera.bias_adu + e / camera.gain;
             if exposure.seed.is_some() {
                 let var = e.max(0.0) / (camera.gain * camera.gain) + camera.read_noise_adu * camera.read_noise_adu;
@@ -128,13 +130,65 @@ pub fn render_lifu(
     Ok((data, truth))
 }
 
-/// Add a Moffat star of `flux` at (x, y), pixel-integrated (5 x 5 sub-samples within 3 px).
+/// The Moffat profile `(1 + r^2/alpha^2)^-beta` tabulated in r^2 (linear interpolation; 8192
+/// steps out to the radius where it falls to 1e-6 of the peak: relative error below 1e-7).
+struct MoffatTable {
+    step: f64,
+    values: Vec<f64>,
+}
+
+impl MoffatTable {
+    fn new(alpha: f64, beta: f64) -> Self {
+        let r2_max = alpha * alpha * (1e6f64.powf(1.0 / beta) - 1.0);
+        let n = 8192;
+        let step = r2_max / (n - 1) as f64;
+        let values = (0..n).map(|i| (1.0 + i as f64 * step / (alpha * alpha)).powf(-beta)).collect();
+        MoffatTable { step, values }
+    }
+
+    #[inline]
+    fn at(&self, r2: f64) -> f64 {
+        let u = r2 / self.step;
+        let i = u as usize;
+        if i + 1 >= self.values.len() {
+            return 0.0;
+        }
+        let f = u - i as f64;
+        self.values[i] * (1.0 - f) + self.values[i + 1] * f
+    }
+
+    /// Radius (px) beyond which the profile times `norm` stays below `floor`.
+    fn radius(&self, norm: f64, floor: f64) -> f64 {
+        let mut i = self.values.len() - 1;
+        while i > 0 && norm * self.values[i] < floor {
+            i /= 2;
+        }
+        // Refine upwards to the first index below the floor.
+        while i + 1 < self.values.len() && norm * self.values[i + 1] >= floor {
+            i += 1;
+        }
+        ((i + 1) as f64 * self.step).sqrt()
+    }
+}
+
+/// Add a Moffat star of `flux` at (x, y), pixel-integrated (5 x 5 sub-samples within 3 px),
+/// out to where it falls below 0.1 e- per pixel (1 % of the sky noise of a typical frame) or to
+/// 40 px.
 #[allow(clippy::too_many_arguments)]
-fn add_moffat(img: &mut [f64], nx: usize, ny: usize, x: f64, y: f64, flux: f64, alpha: f64, beta: f64) {
+fn add_moffat(
+    img: &mut [f64],
+    nx: usize,
+    ny: usize,
+    x: f64,
+    y: f64,
+    flux: f64,
+    alpha: f64,
+    beta: f64,
+    table: &MoffatTable,
+) {
     let a2 = alpha * alpha;
     let norm = flux * (beta - 1.0) / (std::f64::consts::PI * a2);
-    // Out to where the profile falls below 1e-5 of its peak (or 60 px).
-    let r = (alpha * (1e5f64.powf(1.0 / beta) - 1.0).sqrt()).min(60.0).ceil() as i64;
+    let r = table.radius(norm, 0.1).min(40.0).ceil() as i64;
     let (cx, cy) = (x.round() as i64, y.round() as i64);
     for py in (cy - r).max(0)..=(cy + r).min(ny as i64 - 1) {
         for px in (cx - r).max(0)..=(cx + r).min(nx as i64 - 1) {
@@ -144,7 +198,7 @@ fn add_moffat(img: &mut [f64], nx: usize, ny: usize, x: f64, y: f64, flux: f64, 
                 for sx in 0..ns {
                     let dx = px as f64 - 0.5 + (sx as f64 + 0.5) / ns as f64 - x;
                     let dy = py as f64 - 0.5 + (sy as f64 + 0.5) / ns as f64 - y;
-                    s += (1.0 + (dx * dx + dy * dy) / a2).powf(-beta);
+                    s += table.at(dx * dx + dy * dy);
                 }
             }
             img[py as usize * nx + px as usize] += norm * s / (ns * ns) as f64;
