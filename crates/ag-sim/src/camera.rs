@@ -114,19 +114,19 @@ pub fn render_lifu(
         (0..nx).map(|x| profile.lifu.overscan_columns.iter().any(|r| x >= r[0] && x < r[1])).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(exposure.seed.unwrap_or(0));
     let normal = Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!("unit normal"));
-    let data = electrons
-        .iter()
-        .enumerate()
-        .map(|(i, &e)| {
-            let e = if overscan_col[i % nx] { 0.0 } else { e + sky };
+    let rn2 = camera.read_noise_adu * camera.read_noise_adu;
+    let mut data = vec![0.0f32; nx * ny];
+    for (row_e, row_d) in electrons.chunks_exact(nx).zip(data.chunks_exact_mut(nx)) {
+        for ((&e, d), &os) in row_e.iter().zip(row_d.iter_mut()).zip(&overscan_col) {
+            let e = if os { 0.0 } else { e + sky };
             let mut adu = camera.bias_adu + e / camera.gain;
             if exposure.seed.is_some() {
-                let var = e.max(0.0) / (camera.gain * camera.gain) + camera.read_noise_adu * camera.read_noise_adu;
+                let var = e.max(0.0) / (camera.gain * camera.gain) + rn2;
                 adu += normal.sample(&mut rng) * var.sqrt();
             }
-            adu.clamp(0.0, camera.saturation_adu) as f32
-        })
-        .collect();
+            *d = adu.clamp(0.0, camera.saturation_adu) as f32;
+        }
+    }
     Ok((data, truth))
 }
 
