@@ -1,7 +1,8 @@
 //! Bias and sky.
 //!
-//! - Bias: the sigma-clipped median of the pixels outside the regions of interest (the overscan
-//!   columns for LIFU, everything outside the fibres for MOS), with its standard deviation.
+//! - Bias ([`Level`]): the sigma-clipped median of the pixels outside the regions of interest
+//!   (the overscan columns for LIFU, everything outside the fibres for MOS) and its standard
+//!   deviation, taken by the detector (`detect`).
 //! - LIFU sky: a coarse mesh (boxes of `box_size` pixels), the sigma-clipped median and
 //!   standard deviation in each box, a 3x3 median filter over the mesh (so one bright star or a
 //!   bad column does not raise its box), and bilinear interpolation between box centres; smooth
@@ -18,64 +19,6 @@ pub struct Level {
     pub level: f32,
     /// Standard deviation about it.
     pub sigma: f32,
-}
-
-/// Bias from the pixels for which `select(x, y)` is true.
-pub fn bias_from(data: &[f32], nx: usize, select: impl Fn(usize, usize) -> bool) -> Option<Level> {
-    let mut v = Vec::new();
-    for (i, &p) in data.iter().enumerate() {
-        if select(i % nx, i / nx) {
-            v.push(p);
-        }
-    }
-    sigma_clipped_stats(&mut v, 3.0).map(|(level, sigma)| Level { level, sigma })
-}
-
-/// A background map: level per pixel (interpolated from a mesh) and the noise.
-#[derive(Debug, Clone)]
-pub struct Background {
-    /// Background level per pixel.
-    pub level: Vec<f32>,
-    /// Global background noise (median of the mesh sigmas).
-    pub sigma: f32,
-    /// Noise per mesh box, row-major (`mesh_nx` boxes per row).
-    pub sigma_mesh: Vec<f32>,
-    /// Boxes per mesh row.
-    pub mesh_nx: usize,
-    /// Box size (px).
-    pub box_size: usize,
-}
-
-/// Estimate the background of an image with a mesh of `box_size` boxes. Pixels where `mask` is
-/// true are ignored. `None` if the image has no finite unmasked pixels.
-pub fn mesh_background(
-    data: &[f32],
-    nx: usize,
-    ny: usize,
-    box_size: usize,
-    mask: Option<&[bool]>,
-) -> Option<Background> {
-    let mut level = Vec::new();
-    let (sigma, sigma_mesh, mesh_nx, box_size) = mesh_background_into(data, nx, ny, box_size, mask, &mut level)?;
-    Some(Background { level, sigma, sigma_mesh, mesh_nx, box_size })
-}
-
-/// As [`mesh_background`], writing the level map into `level` (reused between frames) and
-/// returning (sigma, sigma per box, boxes per row, box size).
-pub fn mesh_background_into(
-    data: &[f32],
-    nx: usize,
-    ny: usize,
-    box_size: usize,
-    mask: Option<&[bool]>,
-    level: &mut Vec<f32>,
-) -> Option<(f32, Vec<f32>, usize, usize)> {
-    let mesh = Mesh::estimate(data, nx, ny, box_size, mask)?;
-    level.resize(nx * ny, 0.0);
-    for y in 0..ny {
-        mesh.level_row(y, &mut level[y * nx..(y + 1) * nx]);
-    }
-    Some((mesh.sigma, mesh.sigma_mesh.clone(), mesh.mx, mesh.box_size))
 }
 
 /// The coarse background mesh: a level and a sigma per box (3x3 median filtered), and the
@@ -153,6 +96,16 @@ impl Mesh {
             sigma_mesh: median3(&sig, mx, my),
             sigma: gsig,
         })
+    }
+
+    /// The full-resolution background map (row-major), for display and diagnostics; the
+    /// detector itself only ever needs a row at a time.
+    pub fn level_map(&self) -> Vec<f32> {
+        let mut level = vec![0.0f32; self.nx * self.ny];
+        for (y, row) in level.chunks_exact_mut(self.nx).enumerate() {
+            self.level_row(y, row);
+        }
+        level
     }
 
     /// Median of the box levels.

@@ -169,51 +169,25 @@ fn kernel(fwhm: f64) -> Vec<f32> {
     k.iter().map(|v| (v / sum) as f32).collect()
 }
 
-/// Separable convolution with zero padding.
+/// Separable convolution with zero padding (small images: the MOS fibre crops), with the same
+/// row kernels as the detector's streaming pass.
 fn convolve(src: &[f32], nx: usize, ny: usize, k: &[f32]) -> Vec<f32> {
-    let (mut tmp, mut out) = (Vec::new(), Vec::new());
-    convolve_into(src, nx, ny, k, &mut tmp, &mut out);
-    out
-}
-
-/// Separable convolution into reusable buffers (`tmp` for the row pass, `out` for the result).
-#[inline(always)]
-fn convolve_into(src: &[f32], nx: usize, ny: usize, k: &[f32], tmp: &mut Vec<f32>, out: &mut Vec<f32>) {
     let r = k.len() / 2;
-    tmp.clear();
-    tmp.resize(nx * ny, 0.0);
-    for y in 0..ny {
-        let row = &src[y * nx..(y + 1) * nx];
-        let out = &mut tmp[y * nx..(y + 1) * nx];
-        for (j, &w) in k.iter().enumerate() {
-            // out[x] += w * row[x + j - r]
-            let (lo, hi) = (r.saturating_sub(j), (nx + r).saturating_sub(j).min(nx));
-            if lo >= hi {
-                continue;
-            }
-            let shift = j as isize - r as isize;
-            let o = &mut out[lo..hi];
-            let s = &row[(lo as isize + shift) as usize..(hi as isize + shift) as usize];
-            for (a, b) in o.iter_mut().zip(s) {
-                *a += w * b;
-            }
-        }
+    let mut h = vec![0.0f32; nx * ny];
+    for (s, d) in src.chunks_exact(nx).zip(h.chunks_exact_mut(nx)) {
+        hconv(s, d, k);
     }
-    out.clear();
-    out.resize(nx * ny, 0.0);
-    for y in 0..ny {
-        let dst = &mut out[y * nx..(y + 1) * nx];
-        for (j, &w) in k.iter().enumerate() {
-            let yy = y as isize + j as isize - r as isize;
-            if yy < 0 || yy >= ny as isize {
-                continue;
-            }
-            let s = &tmp[yy as usize * nx..(yy as usize + 1) * nx];
-            for (a, b) in dst.iter_mut().zip(s) {
-                *a += w * b;
-            }
-        }
+    let mut out = vec![0.0f32; nx * ny];
+    for (y, d) in out.chunks_exact_mut(nx).enumerate() {
+        let rows: Vec<Option<&[f32]>> = (0..k.len())
+            .map(|j| {
+                let q = y as isize + j as isize - r as isize;
+                (q >= 0 && q < ny as isize).then(|| &h[q as usize * nx..(q as usize + 1) * nx])
+            })
+            .collect();
+        vconv(&rows, d, k);
     }
+    out
 }
 
 /// The noise of rounding to whole ADU: 1/sqrt(12).
