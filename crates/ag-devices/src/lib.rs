@@ -1,9 +1,10 @@
 //! The AG's devices as traits (issue 5). The guider talks to devices only through these, never
 //! to a simulator type, so the same code runs against real or simulated hardware.
 //!
-//! So far: [`Clock`], with [`SystemClock`] (real time) and [`SimulatedClock`] (simulated time
-//! that advances as fast as the work allows, or at a chosen multiple of real time); and [`Tcs`],
-//! the telescope control system as the AG sees it.
+//! - [`Clock`], with [`SystemClock`] (real time) and [`SimulatedClock`] (simulated time that
+//!   advances as fast as the work allows, or at a chosen multiple of real time);
+//! - [`Tcs`], the telescope control system as the AG sees it;
+//! - [`Camera`], the AG camera (LIFU or MOS), returning frames with their FITS header.
 #![deny(missing_docs)]
 
 use std::sync::Mutex;
@@ -164,6 +165,8 @@ pub struct TcsState {
     pub rotator_deg: f64,
     /// Whether the guide loop is closed.
     pub guiding: bool,
+    /// Telescope focus (mm).
+    pub focus_mm: f64,
 }
 
 /// A guide correction: the measured error of the pointing, which the TCS removes through its
@@ -198,4 +201,112 @@ pub trait Tcs: Send {
     fn set_guiding(&mut self, on: bool) -> Result<(), DeviceError>;
     /// Send a guide correction (refused unless guiding).
     fn guide(&mut self, correction: GuideCorrection) -> Result<(), DeviceError>;
+    /// Move the telescope focus to `mm` (absolute, the TCS's focus scale).
+    fn set_focus(&mut self, mm: f64) -> Result<(), DeviceError>;
+    /// Move the pointing at a constant rate in the tangent plane (arcsec/s East and North) on top
+    /// of sidereal tracking: non-sidereal targets, and streaks for the fibre calibration. Zero
+    /// rates stop it; the distance moved so far is kept as an offset.
+    fn set_offset_rate(&mut self, dx_arcsec_per_s: f64, dy_arcsec_per_s: f64) -> Result<(), DeviceError>;
+    /// The keywords the TCS contributes to the AG frame headers (FLDRA, FLDDEC, SKYPA, ROTANGLE,
+    /// DUT1, XPOLE, YPOLE, AMBTEMP, PRESSURE, HUMIDITY, WAVELEN, ZD, AZ, PARANG, TELFOCUS).
+    fn header_cards(&self) -> Result<Vec<(String, CardValue, String)>, DeviceError> {
+        let s = self.state()?;
+        let w = self.weather();
+        let e = self.earth_orientation();
+        let n = |k: &str, v: f64, c: &str| (k.to_string(), CardValue::Real(v), c.to_string());
+        Ok(vec![
+            n("FLDRA", s.field.ra_deg, "field centre RA (ICRS, deg)"),
+            n("FLDDEC", s.field.dec_deg, "field centre Dec (ICRS, deg)"),
+            n("SKYPA", s.field.sky_pa_deg, "sky position angle (deg)"),
+            n("ROTANGLE", s.rotator_deg, "rotator mechanical angle (deg)"),
+            n("DUT1", e.dut1_s, "UT1-UTC (s)"),
+            n("XPOLE", e.xp_rad * ag_astrometry::ARCSEC_PER_RAD, "polar motion x (arcsec)"),
+            n("YPOLE", e.yp_rad * ag_astrometry::ARCSEC_PER_RAD, "polar motion y (arcsec)"),
+            n("AMBTEMP", w.temperature_c, "ambient temperature (C)"),
+            n("PRESSURE", w.pressure_hpa, "air pressure (hPa)"),
+            n("HUMIDITY", w.relative_humidity, "relative humidity (0-1)"),
+            n("WAVELEN", w.wavelength_um, "effective wavelength (um)"),
+            n("ZD", s.zd_deg, "zenith distance of the field centre (deg)"),
+            n("AZ", s.az_deg, "azimuth N=0 E=90 (deg)"),
+            n("PARANG", s.parallactic_deg, "parallactic angle (deg)"),
+            n("TELFOCUS", s.focus_mm, "telescope focus (mm)"),
+        ])
+    }
+}
+
+/// A header value as a device reports it (mirrors the FITS value types without tying the device
+/// traits to a FITS library).
+#[derive(Debug, Clone, PartialEq)]
+pub enum CardValue {
+    /// A real number.
+    Real(f64),
+    /// An integer.
+    Int(i64),
+    /// A string.
+    Text(String),
+    /// A logical.
+    Bool(bool),
+}
+
+/// A region of the detector to read out (0-based, x along the rows).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    /// First column.
+    pub x0: usize,
+    /// First row.
+    pub y0: usize,
+    /// Columns.
+    pub nx: usize,
+    /// Rows.
+    pub ny: usize,
+}
+
+/// What to expose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExposeRequest {
+    /// Exposure time (s).
+    pub exposure_s: f64,
+    /// A window, or the full frame.
+    pub window: Option<Window>,
+}
+
+/// A frame as the camera returns it: pixels (ADU, row-major, `data[y * nx + x]`) and the header
+/// cards it carries (the camera's own, DATE-OBS, EXPTIME, AGMODE, ..., plus the TCS's).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Columns.
+    pub nx: usize,
+    /// Rows.
+    pub ny: usize,
+    /// Pixels (ADU).
+    pub data: Vec<f32>,
+    /// Header cards (key, value, comment), in order.
+    pub header: Vec<(String, CardValue, String)>,
+}
+
+impl Frame {
+    /// A header value by key.
+    pub fn card(&self, key: &str) -> Option<&CardValue> {
+        self.header.iter().find(|c| c.0 == key).map(|c| &c.1)
+    }
+}
+
+/// Which of the two MOS field plates the AG looks at (WEAVE has two plates, A and B; the
+/// guide slide selects the one in the focal plane).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Plate {
+    /// Plate A.
+    A,
+    /// Plate B.
+    B,
+}
+
+/// The AG camera, as the AG sees it.
+pub trait Camera: Send {
+    /// Expose (blocking, in the clock's time) and read out.
+    fn expose(&mut self, request: &ExposeRequest) -> Result<Frame, DeviceError>;
+    /// Switch the calibration lamp (MOS fibre flats).
+    fn set_lamp(&mut self, on: bool) -> Result<(), DeviceError>;
+    /// Select the MOS plate (guide slide). LIFU cameras refuse.
+    fn select_plate(&mut self, plate: Plate) -> Result<(), DeviceError>;
 }

@@ -33,7 +33,7 @@ fn bench(c: &mut Criterion) {
             }
         })
         .collect();
-    let exposure = Exposure { conditions, actual, exposure_s: 10.0, seeing_arcsec: 0.8, seed: Some(1) };
+    let exposure = Exposure::still(conditions, actual, 10.0, 0.8, Some(1));
     let camera = CameraConfig::default();
     c.bench_function("render_lifu 200 stars with noise", |b| {
         b.iter(|| render_lifu(&profile, &camera, black_box(&exposure), &stars).unwrap().0.len())

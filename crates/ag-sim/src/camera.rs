@@ -1,21 +1,37 @@
-//! The simulated AG camera (begun): LIFU frames rendered through the project's own astrometric
+//! The simulated AG camera: LIFU and MOS frames rendered through the project's own astrometric
 //! chain at the telescope's ACTUAL pointing, so that pointing errors, drifts and dithers appear
 //! on the detector as they would on the sky.
 //!
 //! A star of Gaia magnitude G gives `10^(-0.4 (G - zero_point)) x exposure x transparency`
-//! electrons, spread by a circular Moffat PSF (beta 2.5 by default) of the seeing FWHM and
-//! integrated over each pixel (5 x 5 sub-samples within 3 px of the centre); then sky, photon
-//! and read noise (seeded), bias and saturation. The overscan columns of the profile hold bias
-//! and read noise only. Deterministic for a seed.
+//! electrons, spread by a circular Moffat PSF (beta 2.5 by default) and integrated over each
+//! pixel (5 x 5 sub-samples within 3 px of the centre). The PSF's FWHM is the seeing, widened in
+//! quadrature by any extra blur the exposure carries (windshake within the exposure, defocus).
+//! A star that moves during the exposure (offsets at a rate, drift) is drawn as a streak of
+//! sub-exposures at most 0.25 px apart. Then sky, photon and read noise (seeded), bias, gain and
+//! saturation.
+//!
+//! LIFU: the overscan columns hold bias and read noise only; the detector has fixed bright
+//! columns, hot pixels and a flat-field structure (vignetting and pixel response), the same in
+//! every frame of a camera (they belong to the CCD, not the exposure).
+//!
+//! MOS: each deployed guide fibre carries the light falling on its 270 um core at the plate to its
+//! calibrated place and orientation on the CCD. Inside a fibre image: stars, sky, the fixed
+//! pattern of the bundle's cores and the fibre's throughput; outside: bias and read noise. A
+//! parked fibre is dark; in lamp mode every deployed fibre is lit uniformly.
+//!
+//! Deterministic for a seed. Values not given by the paper are ILLUSTRATIVE.
 
-use ag_astrometry::{AstrometryError, FrameAstrometry, InstrumentProfile, ObservingConditions, Pointing, PreparedStar};
+use ag_astrometry::{
+    AstrometryError, FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, PlateXY, Pointing, PreparedStar,
+};
 use ag_catalog::GaiaStar;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
+use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
 
 /// Camera and sky settings. Values not given by the paper are ILLUSTRATIVE.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct CameraConfig {
     /// Bias level (ADU).
     pub bias_adu: f64,
@@ -25,7 +41,8 @@ pub struct CameraConfig {
     pub gain: f64,
     /// Saturation (ADU).
     pub saturation_adu: f64,
-    /// Sky (e- per pixel per second). ILLUSTRATIVE: dark sky.
+    /// Sky (e- per pixel per second). ILLUSTRATIVE: dark sky, about G = 21.5 per arcsec^2.
+    /// A bright moon is about 10 times more.
     pub sky_e_per_px_s: f64,
     /// G magnitude giving 1 e- per second. ILLUSTRATIVE.
     pub zero_point_g: f64,
@@ -33,6 +50,23 @@ pub struct CameraConfig {
     pub moffat_beta: f64,
     /// Fraction of light that reaches the detector (thin cloud < 1).
     pub transparency: f64,
+    /// Focal ratio of the beam (defocus blur = defocus / focal ratio). The WHT prime focus with
+    /// the WEAVE corrector is about f/2.8.
+    pub focal_ratio: f64,
+    /// LIFU: bright columns (column, extra e- per pixel per second).
+    pub bright_columns: Vec<(usize, f64)>,
+    /// LIFU: fraction of hot pixels.
+    pub hot_pixel_fraction: f64,
+    /// LIFU: rms pixel-to-pixel response non-uniformity.
+    pub prnu: f64,
+    /// LIFU: fractional loss of response at the detector corners (vignetting).
+    pub vignetting: f64,
+    /// MOS: lamp illumination inside a fibre (e- per pixel per second).
+    pub lamp_e_per_px_s: f64,
+    /// MOS: rms of the bundle's fixed core pattern inside a fibre image.
+    pub core_pattern_rms: f64,
+    /// Seed of the fixed detector and bundle structure.
+    pub detector_seed: u64,
 }
 
 impl Default for CameraConfig {
@@ -46,6 +80,28 @@ impl Default for CameraConfig {
             zero_point_g: 25.0,
             moffat_beta: 2.5,
             transparency: 1.0,
+            focal_ratio: 2.8,
+            bright_columns: vec![(301, 4.0), (777, 2.0)],
+            hot_pixel_fraction: 1e-4,
+            prnu: 0.01,
+            vignetting: 0.05,
+            lamp_e_per_px_s: 2000.0,
+            core_pattern_rms: 0.05,
+            detector_seed: 0x5EED,
+        }
+    }
+}
+
+impl CameraConfig {
+    /// A camera without detector artefacts (flat response, no bright columns or hot pixels).
+    pub fn ideal() -> Self {
+        CameraConfig {
+            bright_columns: Vec::new(),
+            hot_pixel_fraction: 0.0,
+            prnu: 0.0,
+            vignetting: 0.0,
+            core_pattern_rms: 0.0,
+            ..CameraConfig::default()
         }
     }
 }
@@ -55,14 +111,52 @@ impl Default for CameraConfig {
 pub struct Exposure {
     /// Mid-exposure conditions.
     pub conditions: ObservingConditions,
-    /// Where the telescope really points.
+    /// Where the telescope really points at mid-exposure (image motion included).
     pub actual: Pointing,
+    /// How far the pointing moved from the start to the end of the exposure (arcsec, East and
+    /// North in the tangent plane): a streak.
+    pub motion_arcsec: (f64, f64),
     /// Exposure time (s).
     pub exposure_s: f64,
     /// Seeing FWHM (arcsec).
     pub seeing_arcsec: f64,
+    /// Extra Gaussian blur (rms arcsec per axis, e.g. windshake within the exposure).
+    pub blur_rms_arcsec: f64,
+    /// Telescope focus minus best focus (mm).
+    pub defocus_mm: f64,
     /// Noise seed; `None` renders without noise.
     pub seed: Option<u64>,
+}
+
+impl Exposure {
+    /// A still, focused exposure.
+    pub fn still(
+        conditions: ObservingConditions,
+        actual: Pointing,
+        exposure_s: f64,
+        seeing_arcsec: f64,
+        seed: Option<u64>,
+    ) -> Self {
+        Exposure {
+            conditions,
+            actual,
+            motion_arcsec: (0.0, 0.0),
+            exposure_s,
+            seeing_arcsec,
+            blur_rms_arcsec: 0.0,
+            defocus_mm: 0.0,
+            seed,
+        }
+    }
+
+    /// The PSF FWHM on the sky (arcsec) at a defocus of `defocus_mm`: seeing, blur and the
+    /// geometric defocus disc (diameter defocus / focal ratio, second moment d/4) in quadrature.
+    pub fn fwhm_arcsec(&self, profile: &InstrumentProfile, focal_ratio: f64, defocus_mm: f64) -> f64 {
+        let scale_mm_per_arcsec = profile.optics.focal_plane_scale_um_per_arcsec * 1e-3;
+        let disc_sigma = (defocus_mm.abs() / focal_ratio) / scale_mm_per_arcsec / 4.0;
+        let s = 2.0 * (2.0 * std::f64::consts::LN_2).sqrt();
+        (self.seeing_arcsec.powi(2) + (s * self.blur_rms_arcsec).powi(2) + (s * disc_sigma).powi(2)).sqrt()
+    }
 }
 
 /// A star as rendered (the truth file's row).
@@ -70,14 +164,67 @@ pub struct Exposure {
 pub struct RenderedStar {
     /// Gaia source identifier.
     pub source_id: i64,
-    /// Position on the detector (px).
+    /// Position on the detector at mid-exposure (px).
     pub x_px: f64,
     /// See `x_px`.
     pub y_px: f64,
-    /// Electrons received.
+    /// Electrons received (before fibre losses).
     pub flux_e: f64,
     /// G magnitude.
     pub g_mag: f64,
+    /// MOS: the fibre it falls in (0 for LIFU).
+    pub fibre_id: u32,
+}
+
+/// `actual` moved by (dx, dy) arcsec in its tangent plane.
+pub fn offset_pointing(actual: &Pointing, dx_arcsec: f64, dy_arcsec: f64) -> Pointing {
+    let (xi, eta) = (dx_arcsec / ag_astrometry::ARCSEC_PER_RAD, dy_arcsec / ag_astrometry::ARCSEC_PER_RAD);
+    let (a0, d0) = (actual.ra_deg.to_radians(), actual.dec_deg.to_radians());
+    let den = d0.cos() - eta * d0.sin();
+    let ra = a0 + xi.atan2(den);
+    let dec = (d0.sin() + eta * d0.cos()).atan2((xi * xi + den * den).sqrt());
+    Pointing { ra_deg: ra.to_degrees().rem_euclid(360.0), dec_deg: dec.to_degrees(), sky_pa_deg: actual.sky_pa_deg }
+}
+
+/// Plate positions of `stars` at the start and end of the exposure (None off the sky).
+fn plate_tracks(
+    exposure: &Exposure,
+    geometry: &ag_astrometry::PlateGeometry,
+    stars: &[GaiaStar],
+) -> Result<Vec<Option<(PlateXY, PlateXY)>>, AstrometryError> {
+    let (mx, my) = exposure.motion_arcsec;
+    let a =
+        FrameAstrometry::new(&exposure.conditions, &offset_pointing(&exposure.actual, -mx / 2.0, -my / 2.0), geometry)?;
+    let moving = mx != 0.0 || my != 0.0;
+    let b = if moving {
+        Some(FrameAstrometry::new(
+            &exposure.conditions,
+            &offset_pointing(&exposure.actual, mx / 2.0, my / 2.0),
+            geometry,
+        )?)
+    } else {
+        None
+    };
+    let tt = a.sky().tt();
+    stars
+        .iter()
+        .map(|s| {
+            if !s.g_mag.is_finite() {
+                return Ok(None);
+            }
+            let p = PreparedStar::propagate(&s.star, tt)?;
+            let start = a.plate(&p);
+            let end = match &b {
+                Some(b) => b.plate(&p),
+                None => start,
+            };
+            Ok(start.zip(end))
+        })
+        .collect()
+}
+
+fn flux_e(camera: &CameraConfig, exposure: &Exposure, g: f64) -> f64 {
+    10f64.powf(-0.4 * (g - camera.zero_point_g)) * exposure.exposure_s * camera.transparency
 }
 
 /// Render a LIFU AG frame (ADU, row-major, profile size) and the truth list of stars that fall
@@ -90,60 +237,279 @@ pub fn render_lifu(
 ) -> Result<(Vec<f32>, Vec<RenderedStar>), AstrometryError> {
     let det = &profile.lifu.detector;
     let (nx, ny) = (det.nx, det.ny);
-    let fa =
-        FrameAstrometry::new(&exposure.conditions, &exposure.actual, &profile.lifu.plate_geometry(&profile.optics))?;
-    let fwhm_px = exposure.seeing_arcsec / profile.lifu.pixel_scale_arcsec;
-    let beta = camera.moffat_beta;
-    let alpha = fwhm_px / (2.0 * (2f64.powf(1.0 / beta) - 1.0).sqrt());
-    let table = MoffatTable::new(alpha, beta);
-    let mut electrons = vec![0.0f64; nx * ny];
+    let tracks = plate_tracks(exposure, &profile.lifu.plate_geometry(&profile.optics), stars)?;
+    let fwhm_px =
+        exposure.fwhm_arcsec(profile, camera.focal_ratio, exposure.defocus_mm) / profile.lifu.pixel_scale_arcsec;
+    let psf = Moffat::new(fwhm_px, camera.moffat_beta);
+    let mut electrons = vec![0.0f32; nx * ny];
     let mut truth = Vec::new();
-    for s in stars {
-        let prepared = PreparedStar::propagate(&s.star, fa.sky().tt())?;
-        let Some(plate) = fa.plate(&prepared) else { continue };
-        let p = det.pixel(plate);
-        if p.x < -20.0 || p.y < -20.0 || p.x > nx as f64 + 20.0 || p.y > ny as f64 + 20.0 || !s.g_mag.is_finite() {
+    for (s, track) in stars.iter().zip(&tracks) {
+        let Some((p0, p1)) = track else { continue };
+        let (a, b) = (det.pixel(*p0), det.pixel(*p1));
+        let mid = PixelXY { x: (a.x + b.x) / 2.0, y: (a.y + b.y) / 2.0 };
+        if mid.x < -20.0 || mid.y < -20.0 || mid.x > nx as f64 + 20.0 || mid.y > ny as f64 + 20.0 {
             continue;
         }
-        let flux = 10f64.powf(-0.4 * (s.g_mag - camera.zero_point_g)) * exposure.exposure_s * camera.transparency;
-        add_moffat(&mut electrons, nx, ny, p.x, p.y, flux, alpha, beta, &table);
-        truth.push(RenderedStar { source_id: s.source_id, x_px: p.x, y_px: p.y, flux_e: flux, g_mag: s.g_mag });
+        let flux = flux_e(camera, exposure, s.g_mag);
+        psf.add_streak(&mut electrons, nx, ny, a, b, flux, None);
+        truth.push(RenderedStar {
+            source_id: s.source_id,
+            x_px: mid.x,
+            y_px: mid.y,
+            flux_e: flux,
+            g_mag: s.g_mag,
+            fibre_id: 0,
+        });
     }
     let sky = camera.sky_e_per_px_s * exposure.exposure_s;
-    let overscan_col: Vec<bool> =
+    let overscan: Vec<bool> =
         (0..nx).map(|x| profile.lifu.overscan_columns.iter().any(|r| x >= r[0] && x < r[1])).collect();
-    let mut rng = ChaCha8Rng::seed_from_u64(exposure.seed.unwrap_or(0));
-    let normal = Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!("unit normal"));
-    let rn2 = camera.read_noise_adu * camera.read_noise_adu;
-    let mut data = vec![0.0f32; nx * ny];
-    for (row_e, row_d) in electrons.chunks_exact(nx).zip(data.chunks_exact_mut(nx)) {
-        for ((&e, d), &os) in row_e.iter().zip(row_d.iter_mut()).zip(&overscan_col) {
-            let e = if os { 0.0 } else { e + sky };
-            let mut adu = camera.bias_adu + e / camera.gain;
-            if exposure.seed.is_some() {
-                let var = e.max(0.0) / (camera.gain * camera.gain) + rn2;
-                adu += normal.sample(&mut rng) * var.sqrt();
-            }
-            *d = adu.clamp(0.0, camera.saturation_adu) as f32;
+    let mut bright = vec![0.0f32; nx];
+    for &(c, rate) in &camera.bright_columns {
+        if c < nx {
+            bright[c] = (rate * exposure.exposure_s) as f32;
         }
     }
+    let flat = lifu_flat(camera, nx, ny);
+    let hot_rate = 200.0 * exposure.exposure_s;
+    let data = finish(camera, exposure, &electrons, nx, ny, |x, y, e| {
+        if overscan[x] {
+            return 0.0;
+        }
+        let mut e = (e + sky as f32) * flat.response(x, y) + bright[x];
+        if flat.is_hot(x, y) {
+            e += hot_rate as f32;
+        }
+        e
+    });
     Ok((data, truth))
 }
 
-/// The Moffat profile `(1 + r^2/alpha^2)^-beta` tabulated in r^2 (linear interpolation; 8192
-/// steps out to the radius where it falls to 1e-6 of the peak: relative error below 1e-7).
-struct MoffatTable {
+/// The fixed response of a LIFU CCD: vignetting and hot pixels from the detector seed, and a
+/// pixel response non-uniformity drawn by a hash of (seed, x, y), so no table is stored.
+struct LifuFlat {
+    nx: f64,
+    ny: f64,
+    seed: u64,
+    prnu: f32,
+    vignetting: f32,
+    hot_threshold: u64,
+}
+
+fn lifu_flat(camera: &CameraConfig, nx: usize, ny: usize) -> LifuFlat {
+    LifuFlat {
+        nx: nx as f64,
+        ny: ny as f64,
+        seed: camera.detector_seed,
+        prnu: camera.prnu as f32,
+        vignetting: camera.vignetting as f32,
+        hot_threshold: (camera.hot_pixel_fraction.clamp(0.0, 1.0) * u64::MAX as f64) as u64,
+    }
+}
+
+/// SplitMix64: a fast, well-mixed hash for fixed patterns.
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// A hash-derived number of mean 0 and unit variance (sum of four uniforms, rescaled).
+fn hash_unit(h: u64) -> f32 {
+    let s: u32 = (0..4).map(|k| ((h >> (16 * k)) & 0xFFFF) as u32).sum();
+    // Mean 4 x 32767.5, variance 4 x (65536^2 - 1) / 12.
+    (s as f32 - 131_070.0) / 37_837.23
+}
+
+impl LifuFlat {
+    #[inline]
+    fn response(&self, x: usize, y: usize) -> f32 {
+        let u = (x as f64 / self.nx - 0.5) * 2.0;
+        let v = (y as f64 / self.ny - 0.5) * 2.0;
+        let vig = 1.0 - self.vignetting * ((u * u + v * v) / 2.0) as f32;
+        if self.prnu == 0.0 {
+            return vig;
+        }
+        vig * (1.0 + self.prnu * hash_unit(mix(self.seed ^ ((y as u64) << 32 | x as u64))))
+    }
+
+    #[inline]
+    fn is_hot(&self, x: usize, y: usize) -> bool {
+        self.hot_threshold > 0 && mix(!self.seed ^ ((y as u64) << 32 | x as u64)) < self.hot_threshold
+    }
+}
+
+/// Electrons to ADU row by row (rows in parallel, each with its own generator seeded from the
+/// frame seed and the row, so the frame does not depend on the number of threads).
+fn finish(
+    camera: &CameraConfig,
+    exposure: &Exposure,
+    electrons: &[f32],
+    nx: usize,
+    ny: usize,
+    signal: impl Fn(usize, usize, f32) -> f32 + Sync,
+) -> Vec<f32> {
+    let rn2 = (camera.read_noise_adu * camera.read_noise_adu) as f32;
+    let (bias, inv_gain, sat) = (camera.bias_adu as f32, (1.0 / camera.gain) as f32, camera.saturation_adu as f32);
+    let mut data = vec![0.0f32; nx * ny];
+    data.par_chunks_mut(nx).zip(electrons.par_chunks(nx)).enumerate().for_each(|(y, (row, row_e))| {
+        let mut rng = exposure.seed.map(|s| ChaCha8Rng::seed_from_u64(mix(s ^ mix(y as u64))));
+        for (x, (d, &e)) in row.iter_mut().zip(row_e).enumerate() {
+            let e = signal(x, y, e);
+            let mut adu = bias + e * inv_gain;
+            if let Some(rng) = rng.as_mut() {
+                let var = e.max(0.0) * inv_gain * inv_gain + rn2;
+                let z: f32 = StandardNormal.sample(rng);
+                adu += z * var.sqrt();
+            }
+            *d = adu.clamp(0.0, sat);
+        }
+    });
+    debug_assert_eq!(data.len(), ny * nx);
+    data
+}
+
+/// One guide fibre as deployed for an observation: where its plate end sits and where its image
+/// falls on the MOS AG CCD (the simulator's truth; the AG has its own calibration).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FibreSetup {
+    /// Fibre number.
+    pub id: u32,
+    /// Plate position of the fibre centre (mm).
+    pub plate: PlateXY,
+    /// Rotation of the fibre end on the plate (deg).
+    pub plate_rotation_deg: f64,
+    /// Centre of the fibre image on the CCD (px).
+    pub ccd: PixelXY,
+    /// Orientation of the fibre image (deg).
+    pub orientation_deg: f64,
+    /// Relative throughput.
+    pub throughput: f64,
+    /// A parked fibre carries no light.
+    pub parked: bool,
+    /// Focus offset of this fibre's plate position (mm; focal-plane tilt or curvature).
+    pub focus_offset_mm: f64,
+}
+
+/// Render a MOS AG frame: each fibre's image on the CCD. With `lamp` the fibres are lit
+/// uniformly and the sky and stars are absent (the telescope's mirror covers are closed).
+pub fn render_mos(
+    profile: &InstrumentProfile,
+    camera: &CameraConfig,
+    exposure: &Exposure,
+    fibres: &[FibreSetup],
+    stars: &[GaiaStar],
+    lamp: bool,
+) -> Result<(Vec<f32>, Vec<RenderedStar>), AstrometryError> {
+    let mos = &profile.mos;
+    let (nx, ny) = (mos.nx, mos.ny);
+    let radius_px = mos.fibre_diameter_px() / 2.0;
+    let radius_mm = radius_px / mos.px_per_mm();
+    let px_per_arcsec = profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * mos.px_per_mm();
+    let mut electrons = vec![0.0f32; nx * ny];
+    let mut mask = vec![0.0f32; nx * ny];
+    let mut truth = Vec::new();
+    let tracks = if lamp { Vec::new() } else { plate_tracks(exposure, &mos.plate_geometry(&profile.optics), stars)? };
+    for f in fibres.iter().filter(|f| !f.parked) {
+        let map = mos.fibre_mapping(f.plate, f.plate_rotation_deg, f.ccd, f.orientation_deg);
+        // The fibre image's mask: core pattern times throughput; zero outside the core.
+        let r = radius_px.ceil() as i64 + 1;
+        let (cx, cy) = (f.ccd.x.round() as i64, f.ccd.y.round() as i64);
+        let fibre_seed = mix(camera.detector_seed ^ f.id as u64);
+        for py in (cy - r).max(0)..=(cy + r).min(ny as i64 - 1) {
+            for px in (cx - r).max(0)..=(cx + r).min(nx as i64 - 1) {
+                let cover = disc_coverage(px as f64 - f.ccd.x, py as f64 - f.ccd.y, radius_px);
+                if cover > 0.0 {
+                    let pattern = 1.0
+                        + camera.core_pattern_rms as f32 * hash_unit(mix(fibre_seed ^ ((py as u64) << 32 | px as u64)));
+                    mask[py as usize * nx + px as usize] = cover * pattern * f.throughput as f32;
+                }
+            }
+        }
+        if lamp {
+            continue;
+        }
+        let fwhm_px =
+            exposure.fwhm_arcsec(profile, camera.focal_ratio, exposure.defocus_mm + f.focus_offset_mm) * px_per_arcsec;
+        let psf = Moffat::new(fwhm_px, camera.moffat_beta);
+        let reach_mm = radius_mm + 5.0 * fwhm_px / mos.px_per_mm();
+        for (s, track) in stars.iter().zip(&tracks) {
+            let Some((p0, p1)) = track else { continue };
+            let near = |p: &PlateXY| (p.x_mm - f.plate.x_mm).hypot(p.y_mm - f.plate.y_mm) < reach_mm;
+            if !near(p0) && !near(p1) {
+                continue;
+            }
+            let (a, b) = (map.pixel(*p0), map.pixel(*p1));
+            let flux = flux_e(camera, exposure, s.g_mag);
+            // Light only where the fibre is (the window keeps the work to the fibre's square).
+            let window = ((cx - r).max(0), (cy - r).max(0), (cx + r).min(nx as i64 - 1), (cy + r).min(ny as i64 - 1));
+            psf.add_streak(&mut electrons, nx, ny, a, b, flux, Some(window));
+            let mid = PixelXY { x: (a.x + b.x) / 2.0, y: (a.y + b.y) / 2.0 };
+            if (mid.x - f.ccd.x).hypot(mid.y - f.ccd.y) < radius_px + 2.0 * fwhm_px {
+                truth.push(RenderedStar {
+                    source_id: s.source_id,
+                    x_px: mid.x,
+                    y_px: mid.y,
+                    flux_e: flux,
+                    g_mag: s.g_mag,
+                    fibre_id: f.id,
+                });
+            }
+        }
+    }
+    let sky = if lamp { camera.lamp_e_per_px_s } else { camera.sky_e_per_px_s } * exposure.exposure_s;
+    let data = finish(camera, exposure, &electrons, nx, ny, |x, y, e| {
+        let m = mask[y * nx + x];
+        if m == 0.0 {
+            0.0
+        } else {
+            (e + sky as f32) * m
+        }
+    });
+    Ok((data, truth))
+}
+
+/// Fraction of the pixel centred at (dx, dy) from a disc centre that lies inside the disc
+/// (4 x 4 sub-samples at the edge).
+fn disc_coverage(dx: f64, dy: f64, r: f64) -> f32 {
+    let d = dx.hypot(dy);
+    if d <= r - 0.75 {
+        return 1.0;
+    }
+    if d >= r + 0.75 {
+        return 0.0;
+    }
+    let mut n = 0;
+    for sy in 0..4 {
+        for sx in 0..4 {
+            let (u, v) = (dx - 0.5 + (sx as f64 + 0.5) / 4.0, dy - 0.5 + (sy as f64 + 0.5) / 4.0);
+            if u * u + v * v <= r * r {
+                n += 1;
+            }
+        }
+    }
+    n as f32 / 16.0
+}
+
+/// A circular Moffat PSF `(1 + r^2/alpha^2)^-beta`, tabulated in r^2 (linear interpolation;
+/// 8192 steps out to the radius where it falls to 1e-6 of the peak: relative error below 1e-7).
+struct Moffat {
+    alpha2: f64,
+    beta: f64,
     step: f64,
     values: Vec<f64>,
 }
 
-impl MoffatTable {
-    fn new(alpha: f64, beta: f64) -> Self {
-        let r2_max = alpha * alpha * (1e6f64.powf(1.0 / beta) - 1.0);
+impl Moffat {
+    fn new(fwhm_px: f64, beta: f64) -> Self {
+        let alpha = fwhm_px / (2.0 * (2f64.powf(1.0 / beta) - 1.0).sqrt());
+        let alpha2 = alpha * alpha;
+        let r2_max = alpha2 * (1e6f64.powf(1.0 / beta) - 1.0);
         let n = 8192;
         let step = r2_max / (n - 1) as f64;
-        let values = (0..n).map(|i| (1.0 + i as f64 * step / (alpha * alpha)).powf(-beta)).collect();
-        MoffatTable { step, values }
+        let values = (0..n).map(|i| (1.0 + i as f64 * step / alpha2).powf(-beta)).collect();
+        Moffat { alpha2, beta, step, values }
     }
 
     #[inline]
@@ -163,45 +529,83 @@ impl MoffatTable {
         while i > 0 && norm * self.values[i] < floor {
             i /= 2;
         }
-        // Refine upwards to the first index below the floor.
         while i + 1 < self.values.len() && norm * self.values[i + 1] >= floor {
             i += 1;
         }
         ((i + 1) as f64 * self.step).sqrt()
     }
-}
 
-/// Add a Moffat star of `flux` at (x, y), pixel-integrated (5 x 5 sub-samples within 3 px),
-/// out to where it falls below 0.1 e- per pixel (1 % of the sky noise of a typical frame) or to
-/// 40 px.
-#[allow(clippy::too_many_arguments)]
-fn add_moffat(
-    img: &mut [f64],
-    nx: usize,
-    ny: usize,
-    x: f64,
-    y: f64,
-    flux: f64,
-    alpha: f64,
-    beta: f64,
-    table: &MoffatTable,
-) {
-    let a2 = alpha * alpha;
-    let norm = flux * (beta - 1.0) / (std::f64::consts::PI * a2);
-    let r = table.radius(norm, 0.1).min(40.0).ceil() as i64;
-    let (cx, cy) = (x.round() as i64, y.round() as i64);
-    for py in (cy - r).max(0)..=(cy + r).min(ny as i64 - 1) {
-        for px in (cx - r).max(0)..=(cx + r).min(nx as i64 - 1) {
-            let ns = if (px - cx).abs() <= 3 && (py - cy).abs() <= 3 { 5 } else { 1 };
-            let mut s = 0.0;
-            for sy in 0..ns {
-                for sx in 0..ns {
-                    let dx = px as f64 - 0.5 + (sx as f64 + 0.5) / ns as f64 - x;
-                    let dy = py as f64 - 0.5 + (sy as f64 + 0.5) / ns as f64 - y;
-                    s += table.at(dx * dx + dy * dy);
-                }
-            }
-            img[py as usize * nx + px as usize] += norm * s / (ns * ns) as f64;
+    /// Add `flux` moving uniformly from `a` to `b` during the exposure: sub-exposures at most
+    /// 0.25 px apart (one if it does not move). `window` = (x0, y0, x1, y1) inclusive limits.
+    #[allow(clippy::too_many_arguments)]
+    fn add_streak(
+        &self,
+        img: &mut [f32],
+        nx: usize,
+        ny: usize,
+        a: PixelXY,
+        b: PixelXY,
+        flux: f64,
+        window: Option<(i64, i64, i64, i64)>,
+    ) {
+        let len = (b.x - a.x).hypot(b.y - a.y);
+        let n = ((len / 0.25).ceil() as usize).clamp(1, 4000);
+        let w = window.unwrap_or((0, 0, nx as i64 - 1, ny as i64 - 1));
+        for k in 0..n {
+            let t = if n == 1 { 0.5 } else { k as f64 / (n - 1) as f64 };
+            let x = a.x + (b.x - a.x) * t;
+            let y = a.y + (b.y - a.y) * t;
+            self.add(img, nx, x, y, flux / n as f64, w, n == 1);
         }
     }
+
+    /// Add one star: pixel-integrated (5 x 5 sub-samples within 3 px) if `fine`, out to where it
+    /// falls below 0.1 e- per pixel (1 % of the sky noise of a typical frame) or to 40 px.
+    #[allow(clippy::too_many_arguments)]
+    fn add(&self, img: &mut [f32], nx: usize, x: f64, y: f64, flux: f64, w: (i64, i64, i64, i64), fine: bool) {
+        let norm = flux * (self.beta - 1.0) / (std::f64::consts::PI * self.alpha2);
+        let r = self.radius(norm, 0.1).min(40.0).ceil() as i64;
+        let (cx, cy) = (x.round() as i64, y.round() as i64);
+        for py in (cy - r).max(w.1)..=(cy + r).min(w.3) {
+            for px in (cx - r).max(w.0)..=(cx + r).min(w.2) {
+                let ns = if fine && (px - cx).abs() <= 3 && (py - cy).abs() <= 3 { 5 } else { 1 };
+                let mut s = 0.0;
+                for sy in 0..ns {
+                    for sx in 0..ns {
+                        let dx = px as f64 - 0.5 + (sx as f64 + 0.5) / ns as f64 - x;
+                        let dy = py as f64 - 0.5 + (sy as f64 + 0.5) / ns as f64 - y;
+                        s += self.at(dx * dx + dy * dy);
+                    }
+                }
+                img[py as usize * nx + px as usize] += (norm * s / (ns * ns) as f64) as f32;
+            }
+        }
+    }
+}
+
+/// Seeing: fixed, or drawn for each frame uniformly from a range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Seeing {
+    /// The same FWHM (arcsec) every frame.
+    Fixed(f64),
+    /// Uniform in [min, max] arcsec, a new value per frame.
+    Range(f64, f64),
+}
+
+impl Seeing {
+    /// The seeing of one frame.
+    pub fn draw(&self, rng: &mut impl Rng) -> f64 {
+        match *self {
+            Seeing::Fixed(s) => s,
+            Seeing::Range(a, b) if b > a => rng.gen_range(a..b),
+            Seeing::Range(a, _) => a,
+        }
+    }
+}
+
+/// Rms atmospheric image motion per axis (arcsec) averaged over an exposure: 0.1 arcsec for a
+/// 1 s exposure in 0.7 arcsec seeing, scaling as seeing^(5/6) (Kolmogorov tilt, fixed aperture)
+/// and as exposure^(-1/2) beyond the 0.1 s coherence of the tilt. ILLUSTRATIVE amplitude.
+pub fn image_motion_rms_arcsec(seeing_arcsec: f64, exposure_s: f64) -> f64 {
+    0.1 * (seeing_arcsec / 0.7).powf(5.0 / 6.0) / exposure_s.max(0.1).sqrt()
 }

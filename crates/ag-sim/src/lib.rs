@@ -1,10 +1,13 @@
-//! The simulation environment (issue 5): so far the simulated TCS ([`tcs::SimTcs`]) and its
-//! tracking ([`tracking::Tracker`]).
+//! The simulation environment (issue 5): the simulated TCS ([`tcs::SimTcs`], with RK4
+//! [`tracking`]), the simulated AG camera ([`camera`] renders frames, [`device::SimCamera`] is
+//! the device), and the synthetic sky ([`sky::SyntheticSky`]).
 //!
-//! The simulator uses the astrometry (and later the catalogue) but never the imaging, matching
+//! The simulator uses the astrometry and the catalogue types but never the imaging, matching
 //! or guiding crates, so that it stays an independent oracle for them.
 #![deny(missing_docs)]
 
 pub mod camera;
+pub mod device;
+pub mod sky;
 pub mod tcs;
 pub mod tracking;

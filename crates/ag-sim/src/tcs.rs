@@ -1,17 +1,27 @@
-//! The simulated TCS: pointing errors and drifts, offsets, a guide loop with a fixed gain, and
-//! RK4 tracking for the zenith distance, azimuth and parallactic angle it reports.
+//! The simulated TCS: pointing errors and drifts, flexure, windshake, rotator-encoder glitches,
+//! offsets (instantaneous and at a rate), focus, a guide loop (gain 0.3, or a PID controller)
+//! and RK4 tracking for the zenith distance, azimuth and parallactic angle it reports.
 //!
 //! Pointing model. The optical axis sits at a tangent-plane displacement from the demanded
 //! field centre (FLDRA, FLDDEC):
-//! `displacement(t) = initial error + drift x (t - slew) + commanded offsets + guide response`,
-//! and the field rotates by the rotator error, drift and offsets likewise. A guide correction is
-//! the AG's measurement of that error; the TCS integrates it with gain `g` (0.3 at the WHT), so
-//! the guide response moves by `-g x correction`. The camera simulator renders at
-//! [`SimTcs::actual_pointing`]; the AG only ever sees the [`Tcs`] trait.
+//!
+//! `displacement(t) = initial error + drift x (t - slew) + flexure(zd) + windshake(t)
+//!                    + commanded offsets + rate offsets + guide response`,
+//!
+//! and the field rotates by the rotator error, drift, glitches, offsets and guide response
+//! likewise. A guide correction is the AG's measurement of that error; the TCS removes it through
+//! its controller: with the default (WHT) integral controller of gain `g = 0.3` the response
+//! moves by `-g x correction`. The camera simulator renders at [`SimTcs::actual_pointing_at`];
+//! the AG only ever sees the [`Tcs`] trait.
+//!
+//! Clones of a `SimTcs` share one telescope: give one to the AG (as a `Tcs`) and one to the
+//! camera simulator.
 //!
 //! The displacement is applied in the ICRS tangent plane of the field; the AG measures in the
 //! observed one. The two differ by a rotation of at most a few tenths of a degree (precession
 //! since J2000), which acquisition absorbs in its iterations.
+//!
+//! Models whose numbers the paper does not give are ILLUSTRATIVE and documented at their field.
 
 use std::sync::{Arc, Mutex};
 
@@ -19,28 +29,72 @@ use ag_astrometry::{
     EarthOrientation, ObservingConditions, Pointing, PreparedStar, Site, UtcTime, Weather, ARCSEC_PER_RAD,
 };
 use ag_devices::{Clock, DeviceError, GuideCorrection, Tcs, TcsState};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use crate::tracking::Tracker;
 
-/// Simulated TCS settings (all errors configurable; defaults are a well-behaved telescope).
+/// The controller that turns guide corrections into telescope motion (velocity form: each
+/// correction `c_n` changes the response by `-(kp (c_n - c_{n-1}) + ki c_n + kd (c_n - 2 c_{n-1} +
+/// c_{n-2}))`). `kp = kd = 0, ki = 0.3` is the WHT's fixed-gain integrator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Controller {
+    /// Proportional gain.
+    pub kp: f64,
+    /// Integral gain (the WHT's "gain").
+    pub ki: f64,
+    /// Derivative gain.
+    pub kd: f64,
+}
+
+impl Controller {
+    /// The WHT's loop: corrections integrated with a fixed gain.
+    pub fn integral(gain: f64) -> Self {
+        Controller { kp: 0.0, ki: gain, kd: 0.0 }
+    }
+}
+
+/// Simulated TCS settings (all errors configurable; the defaults are a perfect telescope, so
+/// that every error a test sees is one it asked for).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimTcsConfig {
     /// Observatory.
     pub site: Site,
     /// Weather (its wavelength is the AG's effective wavelength).
     pub weather: Weather,
+    /// Wind speed (m/s), drives the windshake.
+    pub wind_speed_m_s: f64,
     /// Earth orientation.
     pub eop: EarthOrientation,
-    /// Gain of the guide loop (WHT: 0.3).
-    pub gain: f64,
+    /// Guide controller (WHT: integral, gain 0.3).
+    pub controller: Controller,
     /// Pointing error after a slew (arcsec, East and North).
     pub pointing_error_arcsec: (f64, f64),
     /// Rotator error after a slew (deg).
     pub rotator_error_deg: f64,
-    /// Tracking drift (arcsec per hour, East and North).
+    /// Tracking drift (arcsec per hour, East and North). The paper's Fig. 11 shows cumulative
+    /// corrections of a few tens of arcsec over a 1-h OB.
     pub drift_arcsec_per_hour: (f64, f64),
     /// Rotator drift (deg per hour).
     pub rotator_drift_deg_per_hour: f64,
+    /// Flexure: the axis sags towards the horizon by this many arcsec times sin(zd).
+    /// ILLUSTRATIVE scale (a few arcsec for a 4-m prime focus).
+    pub flexure_arcsec: f64,
+    /// Windshake rms per axis (arcsec) at 10 m/s; it scales with the square of the wind speed
+    /// (wind pressure). ILLUSTRATIVE: 0.05 arcsec at 10 m/s.
+    pub windshake_arcsec_at_10m_s: f64,
+    /// Mean rate of rotator-encoder glitches (per hour); each jumps the true rotator angle by
+    /// `glitch_deg` (random sign). ILLUSTRATIVE: rare; the paper reports them as a maintenance
+    /// issue found through unusually large rotation corrections.
+    pub glitch_rate_per_hour: f64,
+    /// Size of an encoder glitch (deg).
+    pub glitch_deg: f64,
+    /// Best telescope focus at the slew (mm on the TCS focus scale).
+    pub best_focus_mm: f64,
+    /// Drift of the best focus (um per hour; temperature changes).
+    pub focus_drift_um_per_hour: f64,
+    /// Seed for windshake phases and glitch times.
+    pub seed: u64,
 }
 
 impl Default for SimTcsConfig {
@@ -48,13 +102,73 @@ impl Default for SimTcsConfig {
         SimTcsConfig {
             site: Site::wht(),
             weather: Weather::wht_mean(0.65),
+            wind_speed_m_s: 0.0,
             eop: EarthOrientation::default(),
-            gain: 0.3,
+            controller: Controller::integral(0.3),
             pointing_error_arcsec: (0.0, 0.0),
             rotator_error_deg: 0.0,
             drift_arcsec_per_hour: (0.0, 0.0),
             rotator_drift_deg_per_hour: 0.0,
+            flexure_arcsec: 0.0,
+            windshake_arcsec_at_10m_s: 0.05,
+            glitch_rate_per_hour: 0.0,
+            glitch_deg: 1.5,
+            best_focus_mm: 0.0,
+            focus_drift_um_per_hour: 0.0,
+            seed: 0,
         }
+    }
+}
+
+/// Windshake as a sum of sinusoids (0.1-3 Hz, random phases): deterministic in time, with an
+/// exact mean and variance over any exposure.
+#[derive(Debug, Clone)]
+struct Windshake {
+    /// (amplitude arcsec, angular frequency rad/s, phase) for x, then y.
+    terms: [Vec<(f64, f64, f64)>; 2],
+}
+
+impl Windshake {
+    const TERMS: usize = 8;
+
+    fn new(rms_arcsec: f64, rng: &mut ChaCha8Rng) -> Self {
+        // Each term contributes a^2/2 to the variance.
+        let a = rms_arcsec * (2.0 / Self::TERMS as f64).sqrt();
+        let mut axis = || {
+            (0..Self::TERMS)
+                .map(|_| {
+                    let f: f64 = 10f64.powf(rng.gen_range(-1.0..0.5));
+                    (a, std::f64::consts::TAU * f, rng.gen_range(0.0..std::f64::consts::TAU))
+                })
+                .collect::<Vec<_>>()
+        };
+        Windshake { terms: [axis(), axis()] }
+    }
+
+    fn at(&self, t: f64) -> (f64, f64) {
+        let s = |terms: &[(f64, f64, f64)]| terms.iter().map(|(a, w, p)| a * (w * t + p).sin()).sum::<f64>();
+        (s(&self.terms[0]), s(&self.terms[1]))
+    }
+
+    /// Mean over [t0, t1] and the variance about that mean (per axis, summed over x and y).
+    fn over(&self, t0: f64, t1: f64) -> ((f64, f64), f64) {
+        if t1 - t0 < 1e-6 {
+            return (self.at(t0), 0.0);
+        }
+        let mut var = 0.0;
+        let mut mean = [0.0; 2];
+        for (k, terms) in self.terms.iter().enumerate() {
+            let mut m = 0.0;
+            let mut total = 0.0;
+            for (a, w, p) in terms {
+                m += a * ((w * t0 + p).cos() - (w * t1 + p).cos()) / (w * (t1 - t0));
+                total += a * a / 2.0;
+            }
+            mean[k] = m;
+            // Cross terms between different frequencies average out over the exposure.
+            var += (total - m * m).max(0.0);
+        }
+        ((mean[0], mean[1]), var / 2.0)
     }
 }
 
@@ -64,17 +178,49 @@ struct Slewed {
     at: UtcTime,
     offset: (f64, f64),
     rotator_offset: f64,
+    /// Offset rate (arcsec/s) and when it started (s since the slew).
+    rate: (f64, f64, f64),
     guide: (f64, f64, f64),
+    /// The last two corrections (for the PID's P and D terms).
+    history: [(f64, f64, f64); 2],
     tracker: Tracker,
     tracked_s: f64,
+    zd_rad: f64,
+    pa_rad: f64,
+    windshake: Windshake,
+    /// (time since slew s, jump deg).
+    glitches: Vec<(f64, f64)>,
 }
 
-/// The simulated TCS.
-pub struct SimTcs {
+#[derive(Debug)]
+struct Inner {
     config: SimTcsConfig,
-    clock: Arc<dyn Clock>,
-    slewed: Mutex<Option<Slewed>>,
+    slewed: Option<Slewed>,
     guiding: bool,
+    focus_mm: f64,
+    slews: u64,
+}
+
+/// The simulated TCS. Clones share one telescope.
+#[derive(Clone)]
+pub struct SimTcs {
+    clock: Arc<dyn Clock>,
+    inner: Arc<Mutex<Inner>>,
+}
+
+/// What the telescope really did during an interval (for the camera simulator).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IntervalTruth {
+    /// The mean actual pointing.
+    pub pointing: Pointing,
+    /// Motion of the pointing from the start to the end of the interval (arcsec East, North):
+    /// offsets at a rate, drifts; the camera draws it as a streak.
+    pub motion_arcsec: (f64, f64),
+    /// Rms image motion within the interval from windshake (arcsec per axis); the camera adds it
+    /// to the PSF width.
+    pub smear_rms_arcsec: f64,
+    /// Telescope focus minus the best focus (mm).
+    pub defocus_mm: f64,
 }
 
 fn err(reason: impl Into<String>) -> DeviceError {
@@ -89,45 +235,136 @@ fn finite(name: &str, v: f64) -> Result<(), DeviceError> {
     }
 }
 
+fn seconds_between(a: &UtcTime, b: &UtcTime) -> Option<f64> {
+    Some(a.tt().ok()?.years_since(&b.tt().ok()?) * 365.25 * 86400.0)
+}
+
+/// Gnomonic de-projection of (xi, eta) arcsec about `field`, sky PA turned by `drot` deg.
+fn deproject(field: &Pointing, dx: f64, dy: f64, drot: f64) -> Pointing {
+    let (xi, eta) = (dx / ARCSEC_PER_RAD, dy / ARCSEC_PER_RAD);
+    let (a0, d0) = (field.ra_deg.to_radians(), field.dec_deg.to_radians());
+    let den = d0.cos() - eta * d0.sin();
+    let ra = a0 + xi.atan2(den);
+    let dec = (d0.sin() + eta * d0.cos()).atan2((xi * xi + den * den).sqrt());
+    Pointing {
+        ra_deg: ra.to_degrees().rem_euclid(360.0),
+        dec_deg: dec.to_degrees(),
+        sky_pa_deg: field.sky_pa_deg + drot,
+    }
+}
+
+impl Inner {
+    fn lock(m: &Mutex<Inner>) -> std::sync::MutexGuard<'_, Inner> {
+        m.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Displacement (arcsec) and rotation (deg) at `t` seconds after the slew, windshake excluded.
+    fn error_at(&self, s: &Slewed, t: f64) -> (f64, f64, f64) {
+        let c = &self.config;
+        let hours = t / 3600.0;
+        let sag = c.flexure_arcsec * s.zd_rad.sin();
+        // Towards the horizon: opposite to the zenith, which lies at position angle = parallactic angle.
+        let (fx, fy) = (-sag * s.pa_rad.sin(), -sag * s.pa_rad.cos());
+        let dt_rate = (t - s.rate.2).max(0.0);
+        let glitch: f64 = s.glitches.iter().filter(|g| g.0 <= t).map(|g| g.1).sum();
+        (
+            c.pointing_error_arcsec.0
+                + c.drift_arcsec_per_hour.0 * hours
+                + fx
+                + s.offset.0
+                + s.rate.0 * dt_rate
+                + s.guide.0,
+            c.pointing_error_arcsec.1
+                + c.drift_arcsec_per_hour.1 * hours
+                + fy
+                + s.offset.1
+                + s.rate.1 * dt_rate
+                + s.guide.1,
+            c.rotator_error_deg + c.rotator_drift_deg_per_hour * hours + glitch + s.rotator_offset + s.guide.2,
+        )
+    }
+
+    fn best_focus_at(&self, t: f64) -> f64 {
+        self.config.best_focus_mm + self.config.focus_drift_um_per_hour * 1e-3 * t / 3600.0
+    }
+}
+
 impl SimTcs {
     /// A TCS on `clock`, not yet pointed anywhere.
     pub fn new(config: SimTcsConfig, clock: Arc<dyn Clock>) -> Self {
-        SimTcs { config, clock, slewed: Mutex::new(None), guiding: false }
+        let focus_mm = config.best_focus_mm;
+        SimTcs {
+            clock,
+            inner: Arc::new(Mutex::new(Inner { config, slewed: None, guiding: false, focus_mm, slews: 0 })),
+        }
     }
 
-    fn conditions(&self, utc: UtcTime) -> ObservingConditions {
-        ObservingConditions { utc, site: self.config.site, eop: self.config.eop, weather: self.config.weather }
+    /// The configuration in use.
+    pub fn config(&self) -> SimTcsConfig {
+        Inner::lock(&self.inner).config
+    }
+
+    /// Change the weather or wind (they evolve during a night; the simulator is told).
+    pub fn set_weather(&self, weather: Weather, wind_speed_m_s: f64) {
+        let mut g = Inner::lock(&self.inner);
+        g.config.weather = weather;
+        g.config.wind_speed_m_s = wind_speed_m_s;
+    }
+
+    /// The clock the TCS keeps time by.
+    pub fn clock(&self) -> Arc<dyn Clock> {
+        self.clock.clone()
     }
 
     /// The true displacement of the optical axis from the field centre (arcsec East, North) and
-    /// the true rotation error (deg), now. `None` before the first slew.
+    /// the true rotation error (deg), now, windshake included. `None` before the first slew.
     pub fn pointing_error(&self) -> Option<(f64, f64, f64)> {
-        let s = self.slewed.lock().unwrap_or_else(|p| p.into_inner());
-        let s = s.as_ref()?;
-        let hours = self.clock.now().tt().ok()?.years_since(&s.at.tt().ok()?) * 365.25 * 24.0;
-        let c = &self.config;
-        Some((
-            c.pointing_error_arcsec.0 + c.drift_arcsec_per_hour.0 * hours + s.offset.0 + s.guide.0,
-            c.pointing_error_arcsec.1 + c.drift_arcsec_per_hour.1 * hours + s.offset.1 + s.guide.1,
-            c.rotator_error_deg + c.rotator_drift_deg_per_hour * hours + s.rotator_offset + s.guide.2,
-        ))
+        self.pointing_error_at(&self.clock.now())
     }
 
-    /// Where the telescope really points (ICRS centre and sky PA), for the camera simulator.
+    /// As [`Self::pointing_error`], at `utc` (with the offsets and corrections in force now).
+    pub fn pointing_error_at(&self, utc: &UtcTime) -> Option<(f64, f64, f64)> {
+        let g = Inner::lock(&self.inner);
+        let s = g.slewed.as_ref()?;
+        let t = seconds_between(utc, &s.at)?;
+        let (dx, dy, dr) = g.error_at(s, t);
+        let (wx, wy) = s.windshake.at(t);
+        Some((dx + wx, dy + wy, dr))
+    }
+
+    /// Where the telescope really points now (ICRS centre and sky PA), for the camera simulator.
     pub fn actual_pointing(&self) -> Option<Pointing> {
-        let (dx, dy, drot) = self.pointing_error()?;
-        let field = self.slewed.lock().unwrap_or_else(|p| p.into_inner()).as_ref()?.field;
-        // Gnomonic de-projection of (xi, eta) = (dx, dy) about the field centre.
-        let (xi, eta) = (dx / ARCSEC_PER_RAD, dy / ARCSEC_PER_RAD);
-        let (a0, d0) = (field.ra_deg.to_radians(), field.dec_deg.to_radians());
-        let den = d0.cos() - eta * d0.sin();
-        let ra = a0 + xi.atan2(den);
-        let dec = (d0.sin() + eta * d0.cos()).atan2((xi * xi + den * den).sqrt());
-        Some(Pointing {
-            ra_deg: ra.to_degrees().rem_euclid(360.0),
-            dec_deg: dec.to_degrees(),
-            sky_pa_deg: field.sky_pa_deg + drot,
+        self.actual_pointing_at(&self.clock.now())
+    }
+
+    /// Where the telescope really points at `utc`.
+    pub fn actual_pointing_at(&self, utc: &UtcTime) -> Option<Pointing> {
+        let (dx, dy, drot) = self.pointing_error_at(utc)?;
+        let field = Inner::lock(&self.inner).slewed.as_ref()?.field;
+        Some(deproject(&field, dx, dy, drot))
+    }
+
+    /// What the telescope did between `t0` and `t1` (for an exposure).
+    pub fn truth_over(&self, t0: &UtcTime, t1: &UtcTime) -> Option<IntervalTruth> {
+        let g = Inner::lock(&self.inner);
+        let s = g.slewed.as_ref()?;
+        let (a, b) = (seconds_between(t0, &s.at)?, seconds_between(t1, &s.at)?);
+        let (e0, e1) = (g.error_at(s, a), g.error_at(s, b));
+        let ((wx, wy), var) = s.windshake.over(a, b);
+        let mid = ((e0.0 + e1.0) / 2.0 + wx, (e0.1 + e1.1) / 2.0 + wy, (e0.2 + e1.2) / 2.0);
+        Some(IntervalTruth {
+            pointing: deproject(&s.field, mid.0, mid.1, mid.2),
+            motion_arcsec: (e1.0 - e0.0, e1.1 - e0.1),
+            smear_rms_arcsec: var.sqrt(),
+            defocus_mm: g.focus_mm - g.best_focus_at((a + b) / 2.0),
         })
+    }
+
+    /// The true best focus now (mm).
+    pub fn best_focus(&self) -> Option<f64> {
+        let g = Inner::lock(&self.inner);
+        let s = g.slewed.as_ref()?;
+        Some(g.best_focus_at(seconds_between(&self.clock.now(), &s.at)?))
     }
 }
 
@@ -138,61 +375,95 @@ impl Tcs for SimTcs {
 
     fn state(&self) -> Result<TcsState, DeviceError> {
         let now = self.clock.now();
-        let mut guard = self.slewed.lock().unwrap_or_else(|p| p.into_inner());
-        let s = guard.as_mut().ok_or_else(|| err("not pointed anywhere yet: slew first"))?;
+        let mut guard = Inner::lock(&self.inner);
+        let guiding = guard.guiding;
+        let focus_mm = guard.focus_mm;
+        let s = guard.slewed.as_mut().ok_or_else(|| err("not pointed anywhere yet: slew first"))?;
         // Track from the last reported instant to now (RK4, 10 s steps).
-        let since =
-            now.tt().and_then(|t| Ok(t.years_since(&s.at.tt()?) * 365.25 * 86400.0)).map_err(|e| err(e.to_string()))?;
+        let since = seconds_between(&now, &s.at).ok_or_else(|| err("time outside the supported calendar"))?;
         if since > s.tracked_s {
             s.tracker.advance(since - s.tracked_s, 10.0);
             s.tracked_s = since;
         }
         let (zd, az, pa) = s.tracker.zd_az_pa();
+        s.zd_rad = zd;
+        s.pa_rad = pa;
         // What the TCS believes: its errors are what the AG is there to measure.
         Ok(TcsState {
             utc: now,
             field: s.field,
-            offset_arcsec: s.offset,
+            offset_arcsec: (s.offset.0 + s.rate.0 * (since - s.rate.2), s.offset.1 + s.rate.1 * (since - s.rate.2)),
             rotator_offset_deg: s.rotator_offset,
             zd_deg: zd.to_degrees(),
             az_deg: az.to_degrees(),
             parallactic_deg: pa.to_degrees(),
             rotator_deg: s.field.sky_pa_deg + s.rotator_offset - pa.to_degrees(),
-            guiding: self.guiding,
+            guiding,
+            focus_mm,
         })
     }
 
     fn weather(&self) -> Weather {
-        self.config.weather
+        Inner::lock(&self.inner).config.weather
     }
 
     fn earth_orientation(&self) -> EarthOrientation {
-        self.config.eop
+        Inner::lock(&self.inner).config.eop
     }
 
     fn slew(&mut self, field: Pointing) -> Result<(), DeviceError> {
+        finite("slew RA (deg)", field.ra_deg)?;
+        finite("slew Dec (deg)", field.dec_deg)?;
+        finite("slew sky PA (deg)", field.sky_pa_deg)?;
+        if !(-90.0..=90.0).contains(&field.dec_deg) {
+            return Err(err(format!("slew Dec {} deg is not in -90..90", field.dec_deg)));
+        }
         let now = self.clock.now();
+        let mut g = Inner::lock(&self.inner);
+        let c = g.config;
+        let conditions = ObservingConditions { utc: now, site: c.site, eop: c.eop, weather: c.weather };
         let target = PreparedStar::fixed(
             field.ra_deg.to_radians(),
             field.dec_deg.to_radians(),
             now.tt().map_err(|e| err(e.to_string()))?,
         );
-        let tracker = Tracker::new(&self.conditions(now), &target)
+        let tracker = Tracker::new(&conditions, &target)
             .map_err(|e| err(format!("cannot point at RA {} Dec {}: {e}", field.ra_deg, field.dec_deg)))?;
-        let (zd, _, _) = tracker.zd_az_pa();
+        let (zd, _, pa) = tracker.zd_az_pa();
         if zd.to_degrees() > 80.0 {
             return Err(err(format!("field at zenith distance {:.1} deg is beyond the 80 deg limit", zd.to_degrees())));
         }
-        *self.slewed.lock().unwrap_or_else(|p| p.into_inner()) = Some(Slewed {
+        // Each slew draws its own windshake and glitches, reproducibly from the seed.
+        g.slews += 1;
+        let mut rng = ChaCha8Rng::seed_from_u64(c.seed ^ g.slews.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let windshake = Windshake::new(c.windshake_arcsec_at_10m_s * (c.wind_speed_m_s / 10.0).powi(2), &mut rng);
+        let mut glitches = Vec::new();
+        if c.glitch_rate_per_hour > 0.0 {
+            let mut t = 0.0;
+            // Poisson process over the next 12 hours.
+            while t < 12.0 * 3600.0 {
+                let u: f64 = rng.gen_range(f64::EPSILON..1.0);
+                t += -u.ln() * 3600.0 / c.glitch_rate_per_hour;
+                let sign = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+                glitches.push((t, sign * c.glitch_deg));
+            }
+        }
+        g.slewed = Some(Slewed {
             field,
             at: now,
             offset: (0.0, 0.0),
             rotator_offset: 0.0,
+            rate: (0.0, 0.0, 0.0),
             guide: (0.0, 0.0, 0.0),
+            history: [(0.0, 0.0, 0.0); 2],
             tracker,
             tracked_s: 0.0,
+            zd_rad: zd,
+            pa_rad: pa,
+            windshake,
+            glitches,
         });
-        self.guiding = false;
+        g.guiding = false;
         Ok(())
     }
 
@@ -202,8 +473,8 @@ impl Tcs for SimTcs {
         if dx_arcsec.hypot(dy_arcsec) > 3600.0 {
             return Err(err(format!("offset of {:.0} arcsec exceeds the 1 deg limit", dx_arcsec.hypot(dy_arcsec))));
         }
-        let mut s = self.slewed.lock().unwrap_or_else(|p| p.into_inner());
-        let s = s.as_mut().ok_or_else(|| err("offset before any slew"))?;
+        let mut g = Inner::lock(&self.inner);
+        let s = g.slewed.as_mut().ok_or_else(|| err("offset before any slew"))?;
         s.offset = (s.offset.0 + dx_arcsec, s.offset.1 + dy_arcsec);
         Ok(())
     }
@@ -213,31 +484,70 @@ impl Tcs for SimTcs {
         if ddeg.abs() > 10.0 {
             return Err(err(format!("rotator offset of {ddeg} deg exceeds the 10 deg limit")));
         }
-        let mut s = self.slewed.lock().unwrap_or_else(|p| p.into_inner());
-        let s = s.as_mut().ok_or_else(|| err("rotator offset before any slew"))?;
+        let mut g = Inner::lock(&self.inner);
+        let s = g.slewed.as_mut().ok_or_else(|| err("rotator offset before any slew"))?;
         s.rotator_offset += ddeg;
         Ok(())
     }
 
     fn set_guiding(&mut self, on: bool) -> Result<(), DeviceError> {
-        if on && self.slewed.lock().unwrap_or_else(|p| p.into_inner()).is_none() {
+        let mut g = Inner::lock(&self.inner);
+        if on && g.slewed.is_none() {
             return Err(err("cannot guide before any slew"));
         }
-        self.guiding = on;
+        if let Some(s) = g.slewed.as_mut() {
+            s.history = [(0.0, 0.0, 0.0); 2];
+        }
+        g.guiding = on;
         Ok(())
     }
 
     fn guide(&mut self, c: GuideCorrection) -> Result<(), DeviceError> {
-        if !self.guiding {
-            return Err(err("guide correction while the guide loop is open"));
-        }
         finite("guide dx (arcsec)", c.dx_arcsec)?;
         finite("guide dy (arcsec)", c.dy_arcsec)?;
         finite("guide drot (deg)", c.drot_deg)?;
-        let g = self.config.gain;
-        let mut s = self.slewed.lock().unwrap_or_else(|p| p.into_inner());
-        let s = s.as_mut().ok_or_else(|| err("guide correction before any slew"))?;
-        s.guide = (s.guide.0 - g * c.dx_arcsec, s.guide.1 - g * c.dy_arcsec, s.guide.2 - g * c.drot_deg);
+        let mut g = Inner::lock(&self.inner);
+        if !g.guiding {
+            return Err(err("guide correction while the guide loop is open"));
+        }
+        let k = g.config.controller;
+        let s = g.slewed.as_mut().ok_or_else(|| err("guide correction before any slew"))?;
+        let cn = (c.dx_arcsec, c.dy_arcsec, c.drot_deg);
+        let [c1, c2] = s.history;
+        let step = |n: f64, m1: f64, m2: f64| -(k.kp * (n - m1) + k.ki * n + k.kd * (n - 2.0 * m1 + m2));
+        s.guide = (
+            s.guide.0 + step(cn.0, c1.0, c2.0),
+            s.guide.1 + step(cn.1, c1.1, c2.1),
+            s.guide.2 + step(cn.2, c1.2, c2.2),
+        );
+        s.history = [cn, c1];
+        Ok(())
+    }
+
+    fn set_focus(&mut self, mm: f64) -> Result<(), DeviceError> {
+        finite("focus (mm)", mm)?;
+        let mut g = Inner::lock(&self.inner);
+        if (mm - g.config.best_focus_mm).abs() > 5.0 {
+            return Err(err(format!("focus {mm} mm is outside the +-5 mm travel about {} mm", g.config.best_focus_mm)));
+        }
+        g.focus_mm = mm;
+        Ok(())
+    }
+
+    fn set_offset_rate(&mut self, rx: f64, ry: f64) -> Result<(), DeviceError> {
+        finite("offset rate x (arcsec/s)", rx)?;
+        finite("offset rate y (arcsec/s)", ry)?;
+        if rx.hypot(ry) > 60.0 {
+            return Err(err(format!("offset rate of {:.1} arcsec/s exceeds the 60 arcsec/s limit", rx.hypot(ry))));
+        }
+        let now = self.clock.now();
+        let mut g = Inner::lock(&self.inner);
+        let s = g.slewed.as_mut().ok_or_else(|| err("offset rate before any slew"))?;
+        let t = seconds_between(&now, &s.at).ok_or_else(|| err("time outside the supported calendar"))?;
+        // Keep what the old rate has moved, start the new one now.
+        let dt = (t - s.rate.2).max(0.0);
+        s.offset = (s.offset.0 + s.rate.0 * dt, s.offset.1 + s.rate.1 * dt);
+        s.rate = (rx, ry, t);
         Ok(())
     }
 }

@@ -34,8 +34,8 @@ fn noise_free_stars_land_where_the_chain_says() {
         });
         expected.push((*x, *y));
     }
-    let exposure = Exposure { conditions, actual, exposure_s: 10.0, seeing_arcsec: 0.8, seed: None };
-    let (data, truth) = render_lifu(&profile, &CameraConfig::default(), &exposure, &stars).unwrap();
+    let exposure = Exposure::still(conditions, actual, 10.0, 0.8, None);
+    let (data, truth) = render_lifu(&profile, &CameraConfig::ideal(), &exposure, &stars).unwrap();
     assert_eq!(truth.len(), 7);
     // Overscan columns hold the bias only.
     assert_eq!(data[0], 1000.0);
@@ -71,7 +71,7 @@ fn noise_is_seeded_and_saturation_clips() {
     let fa = FrameAstrometry::new(&conditions, &actual, &profile.lifu.plate_geometry(&profile.optics)).unwrap();
     let (ra, dec) = fa.icrs_of_plate(&profile.lifu.detector.plate(PixelXY { x: 500.0, y: 500.0 }));
     let bright = [GaiaStar { source_id: 1, star: CatalogueStar::fixed(ra.to_degrees(), dec.to_degrees()), g_mag: 8.0 }];
-    let e = |seed| Exposure { conditions, actual, exposure_s: 10.0, seed, seeing_arcsec: 0.8 };
+    let e = |seed| Exposure::still(conditions, actual, 10.0, 0.8, seed);
     let (a, _) = render_lifu(&profile, &CameraConfig::default(), &e(Some(7)), &bright).unwrap();
     let (b, _) = render_lifu(&profile, &CameraConfig::default(), &e(Some(7)), &bright).unwrap();
     let (c, _) = render_lifu(&profile, &CameraConfig::default(), &e(Some(8)), &bright).unwrap();

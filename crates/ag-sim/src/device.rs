@@ -1,0 +1,331 @@
+//! The simulated AG camera as a device: it implements [`Camera`], asks the simulated TCS what
+//! the telescope really did during each exposure, and renders the truth sky there.
+//!
+//! Each frame: the exposure runs on the TCS's clock (start, sleep, end); the TCS reports the mean
+//! actual pointing, the motion (streaks), the windshake smear and the defocus over the interval;
+//! the camera adds atmospheric image motion (a new random tilt per frame) and draws the seeing;
+//! it renders and writes the header: its own keywords (DATE-OBS, EXPTIME, AGMODE, SEEING, AGPROF,
+//! GAIN, RDNOISE, and for LIFU a TAN WCS from the demanded pointing) and the TCS's.
+
+use std::sync::Arc;
+
+use ag_astrometry::{FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, Pointing};
+use ag_catalog::GaiaStar;
+use ag_devices::{Camera, CardValue, Clock, DeviceError, ExposeRequest, Frame, Plate, Tcs};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use crate::camera::{
+    image_motion_rms_arcsec, offset_pointing, render_lifu, render_mos, CameraConfig, Exposure, FibreSetup,
+    RenderedStar, Seeing,
+};
+use crate::tcs::SimTcs;
+
+/// Which AG camera.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CameraMode {
+    /// The LIFU imaging guider.
+    Lifu,
+    /// The MOS guide-fibre camera with the deployed fibres.
+    Mos(Vec<FibreSetup>),
+}
+
+/// The simulated AG camera.
+pub struct SimCamera {
+    tcs: SimTcs,
+    clock: Arc<dyn Clock>,
+    profile: InstrumentProfile,
+    config: CameraConfig,
+    mode: CameraMode,
+    sky: Vec<GaiaStar>,
+    seeing: Seeing,
+    seed: u64,
+    frames: u64,
+    lamp: bool,
+    plate: Plate,
+    image_motion: bool,
+    /// Stars near the detector or fibres for the pointing they were chosen at.
+    near: Option<(Pointing, Vec<GaiaStar>)>,
+    last_truth: Vec<RenderedStar>,
+}
+
+fn err(reason: impl Into<String>) -> DeviceError {
+    DeviceError { device: "simulated camera", reason: reason.into() }
+}
+
+impl SimCamera {
+    /// A camera looking through `tcs` at the truth sky `sky`.
+    pub fn new(
+        tcs: SimTcs,
+        profile: InstrumentProfile,
+        config: CameraConfig,
+        mode: CameraMode,
+        sky: Vec<GaiaStar>,
+        seeing: Seeing,
+        seed: u64,
+    ) -> Self {
+        let clock = tcs.clock();
+        SimCamera {
+            tcs,
+            clock,
+            profile,
+            config,
+            mode,
+            sky,
+            seeing,
+            seed,
+            frames: 0,
+            lamp: false,
+            plate: Plate::A,
+            image_motion: true,
+            near: None,
+            last_truth: Vec::new(),
+        }
+    }
+
+    /// Turn atmospheric image motion off (for tests that need still frames).
+    pub fn set_image_motion(&mut self, on: bool) {
+        self.image_motion = on;
+    }
+
+    /// Change the fibre set-up (a new MOS field).
+    pub fn set_fibres(&mut self, fibres: Vec<FibreSetup>) {
+        self.mode = CameraMode::Mos(fibres);
+        self.near = None;
+    }
+
+    /// Change the sky conditions (transparency, sky brightness) and seeing.
+    pub fn set_sky(&mut self, transparency: f64, sky_e_per_px_s: f64, seeing: Seeing) {
+        self.config.transparency = transparency;
+        self.config.sky_e_per_px_s = sky_e_per_px_s;
+        self.seeing = seeing;
+    }
+
+    /// The stars rendered in the last frame (simulator truth, for tests and analysis).
+    pub fn last_truth(&self) -> &[RenderedStar] {
+        &self.last_truth
+    }
+
+    /// The camera's settings.
+    pub fn config(&self) -> &CameraConfig {
+        &self.config
+    }
+
+    /// Sky directions (deg) of the regions that receive light, and a radius (deg) around each.
+    fn regions(&self, conditions: &ObservingConditions, at: &Pointing) -> Result<Vec<(f64, f64, f64)>, DeviceError> {
+        let p = &self.profile;
+        match &self.mode {
+            CameraMode::Lifu => {
+                let fa = FrameAstrometry::new(conditions, at, &p.lifu.plate_geometry(&p.optics))
+                    .map_err(|e| err(e.to_string()))?;
+                let d = &p.lifu.detector;
+                let c = d.plate(PixelXY { x: (d.nx as f64 - 1.0) / 2.0, y: (d.ny as f64 - 1.0) / 2.0 });
+                let (ra, dec) = fa.icrs_of_plate(&c);
+                let half_diag = (d.nx as f64).hypot(d.ny as f64) / 2.0 * p.lifu.pixel_scale_arcsec;
+                Ok(vec![(ra.to_degrees(), dec.to_degrees(), (half_diag + 180.0) / 3600.0)])
+            }
+            CameraMode::Mos(fibres) => {
+                let fa = FrameAstrometry::new(conditions, at, &p.mos.plate_geometry(&p.optics))
+                    .map_err(|e| err(e.to_string()))?;
+                Ok(fibres
+                    .iter()
+                    .filter(|f| !f.parked)
+                    .map(|f| {
+                        let (ra, dec) = fa.icrs_of_plate(&f.plate);
+                        (ra.to_degrees(), dec.to_degrees(), 180.0 / 3600.0)
+                    })
+                    .collect())
+            }
+        }
+    }
+
+    fn stars_near(&mut self, conditions: &ObservingConditions, at: &Pointing) -> Result<&[GaiaStar], DeviceError> {
+        let fresh = match &self.near {
+            Some((p, _)) => {
+                ag_catalog::separation_deg(p.ra_deg, p.dec_deg, at.ra_deg, at.dec_deg) > 60.0 / 3600.0
+                    || (p.sky_pa_deg - at.sky_pa_deg).abs() > 0.5
+            }
+            None => true,
+        };
+        if fresh {
+            let regions = self.regions(conditions, at)?;
+            let near = self
+                .sky
+                .iter()
+                .filter(|s| {
+                    let (ra, dec) = (s.star.ra_deg, s.star.dec_deg);
+                    regions.iter().any(|r| ag_catalog::separation_deg(ra, dec, r.0, r.1) < r.2)
+                })
+                .copied()
+                .collect();
+            self.near = Some((*at, near));
+        }
+        Ok(self.near.as_ref().map(|n| n.1.as_slice()).unwrap_or(&[]))
+    }
+
+    fn header(
+        &self,
+        start_iso: &str,
+        exposure_s: f64,
+        seeing: f64,
+        tcs_cards: Vec<(String, CardValue, String)>,
+        demanded: Option<(ObservingConditions, Pointing)>,
+    ) -> Vec<(String, CardValue, String)> {
+        let t = |k: &str, v: &str, c: &str| (k.to_string(), CardValue::Text(v.to_string()), c.to_string());
+        let n = |k: &str, v: f64, c: &str| (k.to_string(), CardValue::Real(v), c.to_string());
+        let mode = match self.mode {
+            CameraMode::Lifu => "LIFU",
+            CameraMode::Mos(_) => "MOS",
+        };
+        let mut h = vec![
+            t("DATE-OBS", start_iso, "UTC at the start of the exposure"),
+            n("EXPTIME", exposure_s, "exposure time (s)"),
+            t("AGMODE", mode, "AG mode"),
+            t("AGPROF", &self.profile.name, "instrument profile"),
+            n("SEEING", seeing, "simulated seeing FWHM (arcsec)"),
+            n("GAIN", self.config.gain, "e- per ADU"),
+            n("RDNOISE", self.config.read_noise_adu, "read noise (ADU)"),
+            t("LAMP", if self.lamp { "ON" } else { "OFF" }, "calibration lamp"),
+            t("AGPLATE", if self.plate == Plate::A { "A" } else { "B" }, "MOS plate in the focal plane"),
+            t("ORIGIN", "weave-ag simulator", "simulated frame"),
+        ];
+        h.extend(tcs_cards);
+        if let (CameraMode::Lifu, Some((cond, at))) = (&self.mode, demanded) {
+            if let Some(wcs) = lifu_wcs(&self.profile, &cond, &at) {
+                h.extend(wcs);
+            }
+        }
+        h
+    }
+}
+
+/// A TAN WCS for the LIFU detector from the expected astrometry at the demanded pointing: the
+/// sky position of the centre pixel and a CD matrix from +-20 px differences (distortion and
+/// refraction make the true mapping slightly non-linear; ds9 needs no better).
+fn lifu_wcs(
+    profile: &InstrumentProfile,
+    conditions: &ObservingConditions,
+    at: &Pointing,
+) -> Option<Vec<(String, CardValue, String)>> {
+    let fa = FrameAstrometry::new(conditions, at, &profile.lifu.plate_geometry(&profile.optics)).ok()?;
+    let d = &profile.lifu.detector;
+    let c = PixelXY { x: (d.nx as f64 - 1.0) / 2.0, y: (d.ny as f64 - 1.0) / 2.0 };
+    let sky = |x: f64, y: f64| fa.icrs_of_plate(&d.plate(PixelXY { x, y }));
+    let (a0, d0) = sky(c.x, c.y);
+    let project = |(a, dd): (f64, f64)| {
+        let cosc = d0.sin() * dd.sin() + d0.cos() * dd.cos() * (a - a0).cos();
+        let xi = dd.cos() * (a - a0).sin() / cosc;
+        let eta = (d0.cos() * dd.sin() - d0.sin() * dd.cos() * (a - a0).cos()) / cosc;
+        (xi.to_degrees(), eta.to_degrees())
+    };
+    let h = 20.0;
+    let (xp, xm) = (project(sky(c.x + h, c.y)), project(sky(c.x - h, c.y)));
+    let (yp, ym) = (project(sky(c.x, c.y + h)), project(sky(c.x, c.y - h)));
+    let cd = [
+        [(xp.0 - xm.0) / (2.0 * h), (yp.0 - ym.0) / (2.0 * h)],
+        [(xp.1 - xm.1) / (2.0 * h), (yp.1 - ym.1) / (2.0 * h)],
+    ];
+    let t = |k: &str, v: &str, c: &str| (k.to_string(), CardValue::Text(v.to_string()), c.to_string());
+    let n = |k: &str, v: f64, c: &str| (k.to_string(), CardValue::Real(v), c.to_string());
+    Some(vec![
+        ("WCSAXES".to_string(), CardValue::Int(2), String::new()),
+        t("CTYPE1", "RA---TAN", "gnomonic, from the expected astrometry"),
+        t("CTYPE2", "DEC--TAN", ""),
+        t("RADESYS", "ICRS", ""),
+        n("CRPIX1", c.x + 1.0, "1-based reference pixel"),
+        n("CRPIX2", c.y + 1.0, ""),
+        n("CRVAL1", a0.to_degrees().rem_euclid(360.0), "RA of the reference pixel (deg)"),
+        n("CRVAL2", d0.to_degrees(), "Dec of the reference pixel (deg)"),
+        n("CD1_1", cd[0][0], ""),
+        n("CD1_2", cd[0][1], ""),
+        n("CD2_1", cd[1][0], ""),
+        n("CD2_2", cd[1][1], ""),
+    ])
+}
+
+impl Camera for SimCamera {
+    fn expose(&mut self, request: &ExposeRequest) -> Result<Frame, DeviceError> {
+        let t_exp = request.exposure_s;
+        if !(t_exp.is_finite() && (0.0..=3600.0).contains(&t_exp)) {
+            return Err(err(format!("exposure time {t_exp} s is not in 0..3600 s")));
+        }
+        let cfg = self.tcs.config();
+        let state = self.tcs.state()?;
+        let tcs_cards = self.tcs.header_cards()?;
+        let start = self.clock.now();
+        self.clock.sleep(t_exp);
+        let end = self.clock.now();
+        let mid = start.plus_seconds(t_exp / 2.0).map_err(|e| err(e.to_string()))?;
+        let truth = self.tcs.truth_over(&start, &end).ok_or_else(|| err("the telescope has not slewed"))?;
+        self.frames += 1;
+        let frame_seed = self.seed ^ self.frames.wrapping_mul(0xD1B5_4A32_D192_ED03);
+        let mut rng = ChaCha8Rng::seed_from_u64(frame_seed);
+        let seeing = self.seeing.draw(&mut rng);
+        let mut actual = truth.pointing;
+        if self.image_motion && !self.lamp {
+            let s = image_motion_rms_arcsec(seeing, t_exp);
+            let g = Normal::new(0.0, s).map_err(|e| err(e.to_string()))?;
+            actual = offset_pointing(&actual, g.sample(&mut rng), g.sample(&mut rng));
+        }
+        let conditions = ObservingConditions { utc: mid, site: cfg.site, eop: cfg.eop, weather: self.tcs.weather() };
+        let exposure = Exposure {
+            conditions,
+            actual,
+            motion_arcsec: truth.motion_arcsec,
+            exposure_s: t_exp,
+            seeing_arcsec: seeing,
+            blur_rms_arcsec: truth.smear_rms_arcsec,
+            defocus_mm: truth.defocus_mm,
+            seed: Some(frame_seed),
+        };
+        let stars = if self.lamp { Vec::new() } else { self.stars_near(&conditions, &actual)?.to_vec() };
+        let (data, rendered) = match &self.mode {
+            CameraMode::Lifu => render_lifu(&self.profile, &self.config, &exposure, &stars),
+            CameraMode::Mos(fibres) => render_mos(&self.profile, &self.config, &exposure, fibres, &stars, self.lamp),
+        }
+        .map_err(|e| err(e.to_string()))?;
+        self.last_truth = rendered;
+        let (nx, ny) = match self.mode {
+            CameraMode::Lifu => (self.profile.lifu.detector.nx, self.profile.lifu.detector.ny),
+            CameraMode::Mos(_) => (self.profile.mos.nx, self.profile.mos.ny),
+        };
+        let header = self.header(&start.to_iso(), t_exp, seeing, tcs_cards, Some((conditions, state.field)));
+        let frame = Frame { nx, ny, data, header };
+        match request.window {
+            None => Ok(frame),
+            Some(w) => {
+                if w.nx == 0 || w.ny == 0 || w.x0 + w.nx > nx || w.y0 + w.ny > ny {
+                    return Err(err(format!(
+                        "window {}x{} at ({}, {}) does not fit the {nx}x{ny} detector",
+                        w.nx, w.ny, w.x0, w.y0
+                    )));
+                }
+                let mut data = Vec::with_capacity(w.nx * w.ny);
+                for y in w.y0..w.y0 + w.ny {
+                    data.extend_from_slice(&frame.data[y * nx + w.x0..y * nx + w.x0 + w.nx]);
+                }
+                let mut header = frame.header;
+                header.push(("WINX0".into(), CardValue::Int(w.x0 as i64), "window origin x (0-based)".into()));
+                header.push(("WINY0".into(), CardValue::Int(w.y0 as i64), "window origin y (0-based)".into()));
+                Ok(Frame { nx: w.nx, ny: w.ny, data, header })
+            }
+        }
+    }
+
+    fn set_lamp(&mut self, on: bool) -> Result<(), DeviceError> {
+        if on && self.mode == CameraMode::Lifu {
+            return Err(err("the LIFU AG camera has no calibration lamp"));
+        }
+        self.lamp = on;
+        Ok(())
+    }
+
+    fn select_plate(&mut self, plate: Plate) -> Result<(), DeviceError> {
+        if self.mode == CameraMode::Lifu {
+            return Err(err("plate selection applies to the MOS AG only"));
+        }
+        self.plate = plate;
+        Ok(())
+    }
+}

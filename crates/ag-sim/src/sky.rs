@@ -1,0 +1,379 @@
+//! An embedded synthetic sky: deterministic per sky position (the sky is cut into cells of about
+//! 0.1 deg; each cell's stars come from its own seed, so any cone anywhere gives the same stars
+//! every time), with star counts that follow magnitude and Galactic latitude, binaries and
+//! realistic proper motions and parallaxes.
+//!
+//! # The count model
+//! Stars per square degree brighter than G at Galactic latitude b:
+//!
+//! `N(<G, b) = Nbar(G) x L(b, G)`,  `L = (1 / (sin|b| + eps(G))) / ln((1 + eps) / eps)`,
+//!
+//! - `Nbar(G)`, the sky average, interpolates (in log N) two published figures: the cumulative
+//!   counts of the combined Tycho-2 and UCAC4 catalogues to magnitude 16 (HNSKY, "Counting stars",
+//!   <http://hnsky.com/star_count.htm>, Table 1: 0.129 per deg^2 to 6, 1.18 to 8, 9.28 to 10, 71.7 to 12, 417 to 14, 2155 to 16) and
+//!   the Gaia DR3 total of 1 811 709 771 sources (Gaia Collaboration, Vallenari et al. 2023,
+//!   A&A 674, A1), i.e. 43 900 per deg^2 to G = 20.7; beyond, the last slope continues. The
+//!   Tycho/UCAC magnitudes are V-like, a few tenths fainter than G for typical stars.
+//! - `L`, a disc seen from inside: to a depth d(G) the counts grow as `1 / (sin|b| + h/d)`, so
+//!   the contrast between plane and pole grows with depth. The denominator `ln((1+eps)/eps)` is
+//!   the sphere average (uniform in sin b), so that `L` averages to one and `Nbar` stays the sky
+//!   average. `eps(G) = max(0.03, 0.5 x 10^(-0.2 (G - 8)))`: 0.5 at G = 8 reproduces the
+//!   Hipparcos counts by latitude (plane / pole = 2.2 at Hp < 8, `tests/data/hipparcos_counts.csv`,
+//!   made by `scripts/hipparcos_counts.py`); the floor 0.03 stands for extinction in the plane,
+//!   and the faint-end contrast (about 10 between |b| < 10 and |b| > 50 at G = 20) is the model's
+//!   assumption, NOT checked against published per-latitude counts (none available here).
+//!
+//! # Stars
+//! Positions uniform within a cell; magnitudes by inverting the cell's own `N(<G, b)`;
+//! parallaxes exponential with mean `3 x 10^(-0.2 (G - 12))` mas; tangential velocities normal,
+//! 25 km/s per axis (halo-like 150 km/s for 5 % of stars); proper motion = v x parallax / 4.74.
+//! 10 % of stars have a companion 0.1-10 arcsec away (log-uniform), 0-4 mag fainter.
+//!
+//! # Truth and catalogue
+//! [`SyntheticSky::truth_cone`] is what the camera renders: every star to `truth_limit_g`
+//! (21.5 by default), companions separate. [`SyntheticSky`]'s [`CatalogueSource`] is what the AG
+//! sees, as Gaia would give it: stars to `catalogue_limit_g` (20.7), pairs closer than 0.5 arcsec
+//! merged into one entry at the photocentre with the combined magnitude, and small position
+//! errors (0.02 mas x 10^(0.2 (G - 13)) per axis).
+
+use ag_astrometry::CatalogueStar;
+use ag_catalog::{CatalogError, CatalogueSource, GaiaStar};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal, Poisson};
+
+/// Cell height in declination (deg).
+const CELL_DEG: f64 = 0.1;
+/// Brightest magnitude generated.
+const G_MIN: f64 = 4.0;
+
+/// Sky-average cumulative counts (G, per deg^2), the published figures `Nbar` interpolates.
+const NBAR: [(f64, f64); 7] =
+    [(6.0, 0.1291), (8.0, 1.177), (10.0, 9.28), (12.0, 71.65), (14.0, 417.3), (16.0, 2155.0), (20.7, 43_900.0)];
+
+/// The synthetic sky.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SyntheticSky {
+    /// Seed of the whole sky.
+    pub seed: u64,
+    /// Faintest star rendered.
+    pub truth_limit_g: f64,
+    /// Faintest star in the catalogue the AG sees.
+    pub catalogue_limit_g: f64,
+    /// Fraction of stars with a companion.
+    pub binary_fraction: f64,
+}
+
+impl Default for SyntheticSky {
+    fn default() -> Self {
+        SyntheticSky { seed: 2016, truth_limit_g: 21.5, catalogue_limit_g: 20.7, binary_fraction: 0.1 }
+    }
+}
+
+/// Sky-average stars per square degree brighter than `g`.
+pub fn nbar(g: f64) -> f64 {
+    let l: Vec<(f64, f64)> = NBAR.iter().map(|&(m, n)| (m, n.log10())).collect();
+    let (i, j) = if g <= l[0].0 {
+        (0, 1)
+    } else if g >= l[l.len() - 1].0 {
+        (l.len() - 2, l.len() - 1)
+    } else {
+        let k = l.iter().position(|p| p.0 >= g).unwrap_or(l.len() - 1);
+        (k - 1, k)
+    };
+    let slope = (l[j].1 - l[i].1) / (l[j].0 - l[i].0);
+    10f64.powf(l[i].1 + slope * (g - l[i].0))
+}
+
+fn eps(g: f64) -> f64 {
+    (0.5 * 10f64.powf(-0.2 * (g - 8.0))).max(0.03)
+}
+
+/// Stars per square degree brighter than `g` at Galactic latitude `b_deg` (the model above).
+pub fn density_per_deg2(b_deg: f64, g: f64) -> f64 {
+    let e = eps(g);
+    let l = 1.0 / (b_deg.to_radians().sin().abs() + e) / ((1.0 + e) / e).ln();
+    nbar(g) * l
+}
+
+/// Galactic latitude (deg) of an ICRS direction (deg), with the IAU rotation (as SOFA icrs2g).
+pub fn galactic_latitude_deg(ra_deg: f64, dec_deg: f64) -> f64 {
+    let (a, d) = (ra_deg.to_radians(), dec_deg.to_radians());
+    let v = [d.cos() * a.cos(), d.cos() * a.sin(), d.sin()];
+    let r = [-0.867_666_149_019_004_7, -0.198_076_373_431_201_53, 0.455_983_776_175_066_9];
+    (r[0] * v[0] + r[1] * v[1] + r[2] * v[2]).clamp(-1.0, 1.0).asin().to_degrees()
+}
+
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// A cell: declination band `i`, RA slot `j` of `n` in the band.
+#[derive(Debug, Clone, Copy)]
+struct Cell {
+    i: i64,
+    j: i64,
+    n: i64,
+}
+
+impl Cell {
+    fn bands() -> i64 {
+        (180.0 / CELL_DEG).round() as i64
+    }
+
+    fn dec_range(i: i64) -> (f64, f64) {
+        (-90.0 + i as f64 * CELL_DEG, -90.0 + (i + 1) as f64 * CELL_DEG)
+    }
+
+    fn slots(i: i64) -> i64 {
+        let (lo, hi) = Self::dec_range(i);
+        let c = ((lo + hi) / 2.0).to_radians().cos();
+        ((360.0 * c / CELL_DEG).round() as i64).max(1)
+    }
+
+    fn area_deg2(&self) -> f64 {
+        let (lo, hi) = Self::dec_range(self.i);
+        (hi.to_radians().sin() - lo.to_radians().sin()) * (360.0 / self.n as f64) * (180.0 / std::f64::consts::PI)
+    }
+
+    fn id(&self) -> u64 {
+        (self.i as u64) << 20 | self.j as u64
+    }
+}
+
+/// One generated star with its companion (if any), before catalogue effects.
+#[derive(Debug, Clone, Copy)]
+struct System {
+    primary: GaiaStar,
+    companion: Option<GaiaStar>,
+}
+
+impl SyntheticSky {
+    /// Cells touching a cone.
+    fn cells(&self, ra_deg: f64, dec_deg: f64, radius_deg: f64) -> Vec<Cell> {
+        let lo = ((dec_deg - radius_deg + 90.0) / CELL_DEG).floor().max(0.0) as i64;
+        let hi = (((dec_deg + radius_deg + 90.0) / CELL_DEG).floor() as i64).min(Cell::bands() - 1);
+        let mut out = Vec::new();
+        for i in lo..=hi {
+            let n = Cell::slots(i);
+            let (dlo, dhi) = Cell::dec_range(i);
+            let cmin = dlo.to_radians().cos().min(dhi.to_radians().cos()).max(1e-9);
+            // The RA half-width of the cone in this band (all of it near the poles).
+            let near_pole = dlo.abs().max(dhi.abs()) + radius_deg >= 89.9 || radius_deg / cmin > 170.0;
+            if near_pole {
+                out.extend((0..n).map(|j| Cell { i, j, n }));
+                continue;
+            }
+            let half = radius_deg / cmin + 360.0 / n as f64;
+            let w = 360.0 / n as f64;
+            let j0 = ((ra_deg - half) / w).floor() as i64;
+            let j1 = ((ra_deg + half) / w).floor() as i64;
+            let mut seen = std::collections::BTreeSet::new();
+            for j in j0..=j1 {
+                seen.insert(j.rem_euclid(n));
+            }
+            out.extend(seen.into_iter().map(|j| Cell { i, j, n }));
+        }
+        out
+    }
+
+    /// The systems of one cell, brighter than `g_max` (deterministic).
+    fn cell_systems(&self, cell: &Cell, g_max: f64) -> Vec<System> {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(self.seed ^ mix(cell.id())));
+        let (dlo, dhi) = Cell::dec_range(cell.i);
+        let w = 360.0 / cell.n as f64;
+        let (ra_mid, dec_mid) = ((cell.j as f64 + 0.5) * w, (dlo + dhi) / 2.0);
+        let b = galactic_latitude_deg(ra_mid, dec_mid);
+        let limit = self.truth_limit_g;
+        // Cumulative counts on a grid, for inverting; always to the truth limit so that the
+        // stars of a cell do not depend on the magnitude asked for.
+        let grid: Vec<(f64, f64)> = (0..=((limit - G_MIN) / 0.1).ceil() as usize)
+            .map(|k| {
+                let g = (G_MIN + k as f64 * 0.1).min(limit);
+                (g, density_per_deg2(b, g))
+            })
+            .collect();
+        let total = grid.last().map(|p| p.1).unwrap_or(0.0) * cell.area_deg2();
+        let n = if total > 0.0 { Poisson::new(total).map(|p| p.sample(&mut rng) as usize).unwrap_or(0) } else { 0 };
+        let unit = Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!("unit normal"));
+        let mut out = Vec::with_capacity(n);
+        for k in 0..n {
+            // Draw everything for every star, so the sequence never depends on g_max.
+            let u_ra: f64 = rng.gen();
+            let u_dec: f64 = rng.gen();
+            let u_mag: f64 = rng.gen();
+            let u_plx: f64 = rng.gen_range(f64::EPSILON..1.0);
+            let halo = rng.gen_bool(0.05);
+            let (vx, vy): (f64, f64) = (unit.sample(&mut rng), unit.sample(&mut rng));
+            let has_companion = rng.gen_bool(self.binary_fraction.clamp(0.0, 1.0));
+            let (u_sep, u_pa, u_dm): (f64, f64, f64) = (rng.gen(), rng.gen(), rng.gen());
+            let target = u_mag * grid.last().map(|p| p.1).unwrap_or(1.0);
+            let g = invert(&grid, target);
+            if g > g_max {
+                continue;
+            }
+            let (slo, shi) = (dlo.to_radians().sin(), dhi.to_radians().sin());
+            let dec = (slo + u_dec * (shi - slo)).asin().to_degrees();
+            let ra = (cell.j as f64 + u_ra) * w;
+            let plx_mean = 3.0 * 10f64.powf(-0.2 * (g - 12.0));
+            let plx = -u_plx.ln() * plx_mean;
+            let v = if halo { 150.0 } else { 25.0 };
+            let star = CatalogueStar {
+                ra_deg: ra,
+                dec_deg: dec,
+                pmra_masyr: vx * v * plx / 4.74,
+                pmdec_masyr: vy * v * plx / 4.74,
+                parallax_mas: plx,
+                rv_kms: 0.0,
+                ref_epoch_jyear: 2016.0,
+            };
+            let id = (cell.id() << 24 | (k as u64) << 1) as i64;
+            let primary = GaiaStar { source_id: id, star, g_mag: g };
+            let companion = has_companion.then(|| {
+                let sep = 0.1 * 100f64.powf(u_sep) / 3600.0;
+                let pa = u_pa * std::f64::consts::TAU;
+                let dd = sep * pa.cos();
+                let da = sep * pa.sin() / dec.to_radians().cos().max(1e-6);
+                GaiaStar {
+                    source_id: id | 1,
+                    star: CatalogueStar {
+                        ra_deg: (ra + da).rem_euclid(360.0),
+                        dec_deg: (dec + dd).clamp(-90.0, 90.0),
+                        ..star
+                    },
+                    g_mag: g + 4.0 * u_dm,
+                }
+            });
+            out.push(System { primary, companion });
+        }
+        out
+    }
+
+    fn systems(&self, ra_deg: f64, dec_deg: f64, radius_deg: f64, g_max: f64) -> Vec<System> {
+        let mut out = Vec::new();
+        for cell in self.cells(ra_deg, dec_deg, radius_deg) {
+            for s in self.cell_systems(&cell, g_max) {
+                let p = &s.primary.star;
+                if ag_catalog::separation_deg(ra_deg, dec_deg, p.ra_deg, p.dec_deg) <= radius_deg {
+                    out.push(s);
+                }
+            }
+        }
+        out
+    }
+
+    /// Every star to the truth limit (or `g_max`, if brighter) within the cone: what the camera
+    /// renders.
+    pub fn truth_cone(
+        &self,
+        ra_deg: f64,
+        dec_deg: f64,
+        radius_deg: f64,
+        g_max: Option<f64>,
+    ) -> Result<Vec<GaiaStar>, CatalogError> {
+        check(ra_deg, dec_deg, radius_deg)?;
+        let g_max = g_max.unwrap_or(self.truth_limit_g).min(self.truth_limit_g);
+        let mut out = Vec::new();
+        for s in self.systems(ra_deg, dec_deg, radius_deg, g_max) {
+            out.push(s.primary);
+            if let Some(c) = s.companion {
+                if c.g_mag <= g_max {
+                    out.push(c);
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn check(ra_deg: f64, dec_deg: f64, radius_deg: f64) -> Result<(), CatalogError> {
+    if !(ra_deg.is_finite() && dec_deg.is_finite() && (-90.0..=90.0).contains(&dec_deg)) {
+        return Err(CatalogError::BadQuery(format!("({ra_deg}, {dec_deg}) deg is not a sky position")));
+    }
+    if !(radius_deg.is_finite() && radius_deg > 0.0 && radius_deg <= 5.0) {
+        return Err(CatalogError::BadQuery(format!(
+            "radius {radius_deg} deg is not in (0, 5] (the synthetic sky serves fields, not the sky)"
+        )));
+    }
+    Ok(())
+}
+
+/// The magnitude at which the cumulative grid reaches `target`.
+fn invert(grid: &[(f64, f64)], target: f64) -> f64 {
+    match grid.iter().position(|p| p.1 >= target) {
+        None => grid.last().map(|p| p.0).unwrap_or(G_MIN),
+        Some(0) => grid[0].0,
+        Some(k) => {
+            let (a, b) = (grid[k - 1], grid[k]);
+            // Interpolate in log N (counts grow exponentially with magnitude).
+            let (la, lb, lt) = (a.1.max(1e-300).ln(), b.1.ln(), target.ln());
+            a.0 + (b.0 - a.0) * ((lt - la) / (lb - la)).clamp(0.0, 1.0)
+        }
+    }
+}
+
+/// Combined magnitude of two stars.
+fn combined(g1: f64, g2: f64) -> f64 {
+    -2.5 * (10f64.powf(-0.4 * g1) + 10f64.powf(-0.4 * g2)).log10()
+}
+
+impl CatalogueSource for SyntheticSky {
+    fn name(&self) -> String {
+        format!("synthetic sky (seed {})", self.seed)
+    }
+
+    fn cone(
+        &self,
+        ra_deg: f64,
+        dec_deg: f64,
+        radius_deg: f64,
+        g_max: Option<f64>,
+    ) -> Result<Vec<GaiaStar>, CatalogError> {
+        check(ra_deg, dec_deg, radius_deg)?;
+        let limit = g_max.unwrap_or(self.catalogue_limit_g).min(self.catalogue_limit_g);
+        // Merging can brighten a pair past the limit: generate a little deeper, cut after.
+        let systems = self.systems(ra_deg, dec_deg, radius_deg, limit + 0.76);
+        let mut out = Vec::new();
+        for s in systems {
+            let p = s.primary;
+            let mut entries = vec![p];
+            if let Some(c) = s.companion {
+                let sep =
+                    ag_catalog::separation_deg(p.star.ra_deg, p.star.dec_deg, c.star.ra_deg, c.star.dec_deg) * 3600.0;
+                if sep < 0.5 {
+                    // Unresolved: one entry at the photocentre, combined magnitude.
+                    let (f1, f2) = (10f64.powf(-0.4 * p.g_mag), 10f64.powf(-0.4 * c.g_mag));
+                    let w = f2 / (f1 + f2);
+                    entries[0] = GaiaStar {
+                        star: CatalogueStar {
+                            ra_deg: p.star.ra_deg + w * (c.star.ra_deg - p.star.ra_deg),
+                            dec_deg: p.star.dec_deg + w * (c.star.dec_deg - p.star.dec_deg),
+                            ..p.star
+                        },
+                        g_mag: combined(p.g_mag, c.g_mag),
+                        ..p
+                    };
+                } else {
+                    entries.push(c);
+                }
+            }
+            for e in entries {
+                if e.g_mag > limit {
+                    continue;
+                }
+                // Catalogue position errors, reproducible per source.
+                let mut rng = ChaCha8Rng::seed_from_u64(mix(self.seed ^ e.source_id as u64 ^ 0xCA7A));
+                let sigma_mas = 0.02 * 10f64.powf(0.2 * (e.g_mag - 13.0));
+                let n = Normal::new(0.0, sigma_mas / 3.6e6).unwrap_or_else(|_| unreachable!("positive sigma"));
+                let mut star = e.star;
+                star.dec_deg += n.sample(&mut rng);
+                star.ra_deg += n.sample(&mut rng) / star.dec_deg.to_radians().cos().max(1e-6);
+                out.push(GaiaStar { star, ..e });
+            }
+        }
+        Ok(out)
+    }
+}
