@@ -45,6 +45,7 @@ pub struct SimCamera {
     lamp: bool,
     plate: Plate,
     image_motion: bool,
+    noise: bool,
     /// Stars near the detector or fibres for the pointing they were chosen at.
     near: Option<(Pointing, Vec<GaiaStar>)>,
     last_truth: Vec<RenderedStar>,
@@ -79,9 +80,16 @@ impl SimCamera {
             lamp: false,
             plate: Plate::A,
             image_motion: true,
+            noise: true,
             near: None,
             last_truth: Vec::new(),
         }
+    }
+
+    /// Render without noise (and without image motion): for checking positions.
+    pub fn set_noise(&mut self, on: bool) {
+        self.noise = on;
+        self.image_motion = on;
     }
 
     /// Turn atmospheric image motion off (for tests that need still frames).
@@ -277,7 +285,7 @@ impl Camera for SimCamera {
             seeing_arcsec: seeing,
             blur_rms_arcsec: truth.smear_rms_arcsec,
             defocus_mm: truth.defocus_mm,
-            seed: Some(frame_seed),
+            seed: self.noise.then_some(frame_seed),
         };
         let stars = if self.lamp { Vec::new() } else { self.stars_near(&conditions, &actual)?.to_vec() };
         let (data, rendered) = match &self.mode {

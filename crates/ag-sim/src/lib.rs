@@ -8,6 +8,7 @@
 
 pub mod camera;
 pub mod device;
+pub mod setup;
 pub mod sky;
 pub mod tcs;
 pub mod tracking;

@@ -6,7 +6,9 @@ mod cmd_detect;
 mod cmd_diffrefr;
 mod cmd_match;
 mod cmd_predict;
+mod cmd_sim;
 mod frame_header;
+mod frames;
 mod output;
 mod plot;
 
@@ -122,11 +124,79 @@ enum Command {
         #[arg(long)]
         output: PathBuf,
     },
+    /// The simulators: render a frame, export the synthetic catalogue.
+    Sim {
+        #[command(subcommand)]
+        command: SimCommand,
+    },
     /// Print the embedded instrument profile (TOML), or check a profile file.
     Profile {
         /// A profile to validate instead of printing the embedded one.
         #[arg(long)]
         check: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum SimCommand {
+    /// Render one AG frame (FITS) of the synthetic sky (or a Gaia CSV) from a simulated telescope
+    /// pointing exactly at the field.
+    ///
+    /// The primary header holds DATE-OBS, EXPTIME, AGMODE, FLDRA, FLDDEC, SKYPA, ROTANGLE, DUT1,
+    /// XPOLE, YPOLE, AMBTEMP, PRESSURE, HUMIDITY, WAVELEN, SEEING, AGPROF and, for LIFU, a TAN
+    /// WCS. MOS frames place the eight guide fibres on guide stars chosen from the catalogue.
+    Render {
+        /// lifu or mos.
+        #[arg(long)]
+        mode: String,
+        /// Field centre RA,DEC (ICRS, deg).
+        #[arg(long)]
+        field: String,
+        /// UTC at the start of the exposure (ISO 8601).
+        #[arg(long)]
+        time: String,
+        /// Sky position angle (deg).
+        #[arg(long, default_value_t = 0.0)]
+        pa: f64,
+        /// Seeing FWHM (arcsec).
+        #[arg(long, default_value_t = 0.8)]
+        seeing: f64,
+        /// Exposure time (s).
+        #[arg(long, default_value_t = 5.0)]
+        exposure: f64,
+        /// Noise seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Render without noise and image motion (float pixels).
+        #[arg(long)]
+        no_noise: bool,
+        /// Render the stars of this Gaia CSV instead of the synthetic sky.
+        #[arg(long)]
+        catalog: Option<PathBuf>,
+        /// The frame (FITS).
+        #[arg(long)]
+        output: PathBuf,
+        /// Every rendered star (CSV: source_id, x_px, y_px, flux, g_mag, fibre_id).
+        #[arg(long)]
+        truth: Option<PathBuf>,
+        /// MOS: the fibre set-up (CSV: fibre_id, source_id, plate_x_mm, plate_y_mm, g_mag).
+        #[arg(long)]
+        fibres: Option<PathBuf>,
+    },
+    /// Export the synthetic sky's catalogue (what the AG sees) as Gaia CSV.
+    Catalog {
+        /// Field centre RA,DEC (ICRS, deg).
+        #[arg(long)]
+        field: String,
+        /// Cone radius (deg, at most 5).
+        #[arg(long)]
+        radius: f64,
+        /// Faintest G.
+        #[arg(long)]
+        mag_limit: Option<f64>,
+        /// Output CSV.
+        #[arg(long)]
+        output: PathBuf,
     },
 }
 
@@ -150,6 +220,7 @@ fn main() -> ExitCode {
             })
         }
         Command::Predict { frame, catalog, output } => cmd_predict::run(&frame, &catalog, &output),
+        Command::Sim { command } => run_sim(command),
         Command::Profile { check } => run_profile(check),
     };
     match result {
@@ -157,6 +228,41 @@ fn main() -> ExitCode {
         Err(e) => {
             eprintln!("weave-ag: error: {e:#}");
             ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_sim(command: SimCommand) -> anyhow::Result<()> {
+    match command {
+        SimCommand::Render {
+            mode,
+            field,
+            time,
+            pa,
+            seeing,
+            exposure,
+            seed,
+            no_noise,
+            catalog,
+            output,
+            truth,
+            fibres,
+        } => cmd_sim::render(&cmd_sim::RenderOptions {
+            mode: &mode,
+            field: cmd_sim::parse_field(&field)?,
+            time: &time,
+            pa,
+            seeing,
+            exposure,
+            seed,
+            no_noise,
+            catalog: catalog.as_deref(),
+            output: &output,
+            truth: truth.as_deref(),
+            fibres: fibres.as_deref(),
+        }),
+        SimCommand::Catalog { field, radius, mag_limit, output } => {
+            cmd_sim::catalog(cmd_sim::parse_field(&field)?, radius, mag_limit, &output)
         }
     }
 }

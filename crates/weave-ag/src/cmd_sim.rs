@@ -1,0 +1,163 @@
+//! `weave-ag sim ...`: the simulators as commands (a frame, the synthetic catalogue).
+
+use std::path::Path;
+use std::sync::Arc;
+
+use ag_astrometry::{InstrumentProfile, ObservingConditions, Pointing, UtcTime};
+use ag_catalog::{write_gaia_csv, CatalogueSource, GaiaCsv, GaiaStar};
+use ag_devices::{Camera, ExposeRequest, SimulatedClock, Tcs};
+use ag_imaging::{write_fits, Storage};
+use ag_sim::camera::{CameraConfig, Seeing};
+use ag_sim::device::{CameraMode, SimCamera};
+use ag_sim::setup::{allocate_guide_fibres, fibre_setups};
+use ag_sim::sky::SyntheticSky;
+use ag_sim::tcs::{SimTcs, SimTcsConfig};
+use anyhow::{bail, Context, Result};
+
+use crate::output::AtomicFile;
+
+/// Parse "RA,DEC" in degrees.
+pub fn parse_field(text: &str) -> Result<(f64, f64)> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    let [ra, dec] = parts.as_slice() else { bail!("--field {text:?}: expected RA,DEC in degrees, e.g. 150.0,30.0") };
+    let ra: f64 = ra.parse().with_context(|| format!("--field {text:?}: RA {ra:?} is not a number"))?;
+    let dec: f64 = dec.parse().with_context(|| format!("--field {text:?}: Dec {dec:?} is not a number"))?;
+    if !(ra.is_finite() && (0.0..360.0).contains(&ra)) {
+        bail!("--field: RA {ra} is not in 0..360 deg");
+    }
+    if !(dec.is_finite() && (-90.0..=90.0).contains(&dec)) {
+        bail!("--field: Dec {dec} is not in -90..90 deg");
+    }
+    Ok((ra, dec))
+}
+
+/// Options of `sim render`.
+pub struct RenderOptions<'a> {
+    /// "lifu" or "mos".
+    pub mode: &'a str,
+    /// Field centre.
+    pub field: (f64, f64),
+    /// UTC start of the exposure.
+    pub time: &'a str,
+    /// Sky PA (deg).
+    pub pa: f64,
+    /// Seeing FWHM (arcsec).
+    pub seeing: f64,
+    /// Exposure (s).
+    pub exposure: f64,
+    /// Noise seed.
+    pub seed: u64,
+    /// No noise, no image motion.
+    pub no_noise: bool,
+    /// Render this Gaia CSV instead of the synthetic sky.
+    pub catalog: Option<&'a Path>,
+    /// The frame.
+    pub output: &'a Path,
+    /// Every rendered star.
+    pub truth: Option<&'a Path>,
+    /// MOS: the fibre set-up (fibre_id, source_id, plate_x_mm, plate_y_mm, g_mag).
+    pub fibres: Option<&'a Path>,
+}
+
+/// Run `sim render`.
+pub fn render(o: &RenderOptions) -> Result<()> {
+    let profile = InstrumentProfile::weave();
+    let start = UtcTime::parse_iso(o.time).with_context(|| format!("--time {:?}", o.time))?;
+    if !(o.seeing.is_finite() && o.seeing > 0.05 && o.seeing < 10.0) {
+        bail!("--seeing {} arcsec is not in (0.05, 10)", o.seeing);
+    }
+    let clock = Arc::new(SimulatedClock::new(start, None).context("--time")?);
+    let mut tcs = SimTcs::new(SimTcsConfig { seed: o.seed, ..SimTcsConfig::default() }, clock);
+    let pointing = Pointing { ra_deg: o.field.0, dec_deg: o.field.1, sky_pa_deg: o.pa };
+    tcs.slew(pointing).context("slewing the simulated telescope")?;
+    let sky = SyntheticSky::default();
+    let (radius, mos) = match o.mode.to_ascii_lowercase().as_str() {
+        "lifu" => (0.6, false),
+        "mos" => (1.05, true),
+        other => bail!("--mode {other:?}: expected lifu or mos"),
+    };
+    let (truth_stars, catalogue): (Vec<GaiaStar>, Vec<GaiaStar>) = match o.catalog {
+        Some(path) => {
+            let stars = GaiaCsv::from_path(path)?.cone(o.field.0, o.field.1, radius, None)?;
+            (stars.clone(), stars)
+        }
+        None => (
+            sky.truth_cone(o.field.0, o.field.1, radius, None)?,
+            if mos { sky.cone(o.field.0, o.field.1, radius, None)? } else { Vec::new() },
+        ),
+    };
+    let mode = if mos {
+        let cfg = tcs.config();
+        let mid = start.plus_seconds(o.exposure / 2.0)?;
+        let conditions = ObservingConditions { utc: mid, site: cfg.site, eop: cfg.eop, weather: cfg.weather };
+        let guides = allocate_guide_fibres(&profile, &conditions, &pointing, &catalogue, (13.0, 17.5), 0.9)?;
+        if guides.is_empty() {
+            bail!("no guide star with 13 <= G <= 17.5 in the field: nothing for the MOS fibres to see");
+        }
+        if let Some(path) = o.fibres {
+            let mut out = AtomicFile::create(path)?;
+            {
+                let mut w = csv::Writer::from_writer(out.writer());
+                w.write_record(["fibre_id", "source_id", "plate_x_mm", "plate_y_mm", "g_mag"])?;
+                for g in &guides {
+                    w.write_record([
+                        g.fibre_id.to_string(),
+                        g.source_id.to_string(),
+                        format!("{:.6}", g.plate.x_mm),
+                        format!("{:.6}", g.plate.y_mm),
+                        format!("{:.4}", g.g_mag),
+                    ])?;
+                }
+                w.flush()?;
+            }
+            out.commit()?;
+        }
+        CameraMode::Mos(fibre_setups(&profile, &guides))
+    } else {
+        CameraMode::Lifu
+    };
+    let mut cam = SimCamera::new(
+        tcs.clone(),
+        profile,
+        CameraConfig::default(),
+        mode,
+        truth_stars,
+        Seeing::Fixed(o.seeing),
+        o.seed,
+    );
+    cam.set_noise(!o.no_noise);
+    let frame = cam.expose(&ExposeRequest { exposure_s: o.exposure, window: None }).context("exposing")?;
+    let image = crate::frames::to_image(&frame);
+    let storage = if o.no_noise { Storage::Float32 } else { Storage::Unsigned16 };
+    let mut out = AtomicFile::create(o.output)?;
+    std::io::Write::write_all(out.writer(), &write_fits(&image, storage, &[]))?;
+    out.commit()?;
+    if let Some(path) = o.truth {
+        let mut out = AtomicFile::create(path)?;
+        {
+            let mut w = csv::Writer::from_writer(out.writer());
+            w.write_record(["source_id", "x_px", "y_px", "flux", "g_mag", "fibre_id"])?;
+            for s in cam.last_truth() {
+                w.write_record([
+                    s.source_id.to_string(),
+                    format!("{:.4}", s.x_px),
+                    format!("{:.4}", s.y_px),
+                    format!("{:.2}", s.flux_e),
+                    format!("{:.4}", s.g_mag),
+                    s.fibre_id.to_string(),
+                ])?;
+            }
+            w.flush()?;
+        }
+        out.commit()?;
+    }
+    Ok(())
+}
+
+/// Run `sim catalog`: the synthetic sky as the AG's catalogue.
+pub fn catalog(field: (f64, f64), radius: f64, mag_limit: Option<f64>, output: &Path) -> Result<()> {
+    let stars = SyntheticSky::default().cone(field.0, field.1, radius, mag_limit)?;
+    let mut out = AtomicFile::create(output)?;
+    write_gaia_csv(&stars, out.writer()).with_context(|| format!("writing {}", output.display()))?;
+    out.commit()
+}
