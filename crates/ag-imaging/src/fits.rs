@@ -450,9 +450,14 @@ pub fn write_fits(image: &Image, storage: Storage, tables: &[Table]) -> Vec<u8> 
     let mut h = Header::new();
     h.set("SIMPLE", Value::Logical(true), "conforms to FITS standard");
     h.set("BITPIX", Value::Int(if storage == Storage::Float32 { -32 } else { 16 }), "");
-    h.set("NAXIS", Value::Int(2), "");
-    h.set("NAXIS1", Value::Int(image.nx as i64), "");
-    h.set("NAXIS2", Value::Int(image.ny as i64), "");
+    if image.nx == 0 || image.ny == 0 {
+        // No image: an empty primary HDU (tables follow).
+        h.set("NAXIS", Value::Int(0), "");
+    } else {
+        h.set("NAXIS", Value::Int(2), "");
+        h.set("NAXIS1", Value::Int(image.nx as i64), "");
+        h.set("NAXIS2", Value::Int(image.ny as i64), "");
+    }
     h.set("EXTEND", Value::Logical(true), "");
     if storage == Storage::Unsigned16 {
         h.set("BZERO", Value::Int(32768), "unsigned 16-bit data");
@@ -530,13 +535,22 @@ fn write_table(t: &Table, out: &mut Vec<u8>) {
 
 /// Read every binary-table extension after the primary HDU.
 pub fn read_tables(bytes: &[u8]) -> Result<Vec<Table>, FitsError> {
-    let image = read_image(bytes)?;
-    let bitpix = int_key(&image.header, "BITPIX")?;
-    let mut pos = {
-        let (_, data) = read_header(bytes, 0)?;
-        let size = image.nx * image.ny * (bitpix.unsigned_abs() as usize / 8);
-        data + size.div_ceil(BLOCK) * BLOCK
-    };
+    // The primary HDU may be an image or empty (NAXIS = 0, as a telemetry file's is).
+    let (h0, data) = read_header(bytes, 0)?;
+    let bitpix = int_key(&h0, "BITPIX")?;
+    let naxis = int_key(&h0, "NAXIS")?;
+    if !(0..=3).contains(&naxis) {
+        return Err(FitsError::Unsupported(format!("primary NAXIS = {naxis}")));
+    }
+    let mut size = if naxis == 0 { 0usize } else { bitpix.unsigned_abs() as usize / 8 };
+    for i in 1..=naxis {
+        let n = int_key(&h0, &format!("NAXIS{i}"))?;
+        if n < 0 || n as usize > MAX_PIXELS {
+            return Err(FitsError::BadKeyword { key: format!("NAXIS{i}"), reason: format!("{n}") });
+        }
+        size = size.saturating_mul(n as usize);
+    }
+    let mut pos = data + size.div_ceil(BLOCK) * BLOCK;
     let mut tables = Vec::new();
     while pos + BLOCK <= bytes.len() {
         let (h, data) = read_header(bytes, pos)?;

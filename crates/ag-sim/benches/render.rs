@@ -3,7 +3,7 @@
 
 use ag_astrometry::*;
 use ag_catalog::GaiaStar;
-use ag_sim::camera::{render_lifu, CameraConfig, Exposure};
+use ag_sim::camera::{render_lifu_on, CameraConfig, Exposure, LifuCcd};
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 
 fn bench(c: &mut Criterion) {
@@ -35,13 +35,20 @@ fn bench(c: &mut Criterion) {
         .collect();
     let exposure = Exposure::still(conditions, actual, 10.0, 0.8, Some(1));
     let camera = CameraConfig::default();
+    // The camera device builds its CCD model once and renders every frame on it.
+    let ccd = LifuCcd::new(&profile, &camera);
     c.bench_function("render_lifu 200 stars with noise", |b| {
-        b.iter(|| render_lifu(&profile, &camera, black_box(&exposure), &stars).unwrap().0.len())
+        b.iter(|| render_lifu_on(&ccd, &profile, &camera, black_box(&exposure), &stars).unwrap().0.len())
+    });
+    c.bench_function("render_lifu empty frame without noise (fixed cost)", |b| {
+        let quiet = Exposure { seed: None, ..exposure };
+        b.iter(|| render_lifu_on(&ccd, &profile, &camera, black_box(&quiet), &[]).unwrap().0.len())
     });
     let quiet = Exposure { seed: None, ..exposure };
     c.bench_function("render_lifu 200 stars without noise", |b| {
-        b.iter(|| render_lifu(&profile, &camera, black_box(&quiet), &stars).unwrap().0.len())
+        b.iter(|| render_lifu_on(&ccd, &profile, &camera, black_box(&quiet), &stars).unwrap().0.len())
     });
+    c.bench_function("LifuCcd::new (once per camera)", |b| b.iter(|| LifuCcd::new(&profile, black_box(&camera))));
 }
 
 criterion_group! {

@@ -25,8 +25,8 @@ use ag_astrometry::{
     AstrometryError, FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, PlateXY, Pointing, PreparedStar,
 };
 use ag_catalog::GaiaStar;
+use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 
@@ -228,8 +228,71 @@ fn flux_e(camera: &CameraConfig, exposure: &Exposure, g: f64) -> f64 {
 }
 
 /// Render a LIFU AG frame (ADU, row-major, profile size) and the truth list of stars that fall
-/// on (or within 20 px of) the detector.
+/// on (or within 20 px of) the detector. Builds the CCD's fixed structure first; a camera that
+/// renders many frames keeps a [`LifuCcd`] and calls [`render_lifu_on`].
 pub fn render_lifu(
+    profile: &InstrumentProfile,
+    camera: &CameraConfig,
+    exposure: &Exposure,
+    stars: &[GaiaStar],
+) -> Result<(Vec<f32>, Vec<RenderedStar>), AstrometryError> {
+    render_lifu_on(&LifuCcd::new(profile, camera), profile, camera, exposure, stars)
+}
+
+/// The fixed structure of a LIFU AG CCD: response (flat field: vignetting and pixel response
+/// non-uniformity), extra dark signal (hot pixels and bright columns, e- per second) and the
+/// overscan columns. The same in every frame of a camera: it belongs to the CCD.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LifuCcd {
+    nx: usize,
+    response: Vec<f32>,
+    dark_e_per_s: Vec<f32>,
+}
+
+impl LifuCcd {
+    /// The CCD of `profile` with the artefacts of `camera` (drawn from its detector seed).
+    pub fn new(profile: &InstrumentProfile, camera: &CameraConfig) -> Self {
+        let (nx, ny) = (profile.lifu.detector.nx, profile.lifu.detector.ny);
+        let hot_threshold = (camera.hot_pixel_fraction.clamp(0.0, 1.0) * u64::MAX as f64) as u64;
+        let mut response = vec![1.0f32; nx * ny];
+        let mut dark = vec![0.0f32; nx * ny];
+        for y in 0..ny {
+            for x in 0..nx {
+                let u = (x as f64 / nx as f64 - 0.5) * 2.0;
+                let v = (y as f64 / ny as f64 - 0.5) * 2.0;
+                let key = (y as u64) << 32 | x as u64;
+                let prnu = if camera.prnu > 0.0 {
+                    camera.prnu * hash_unit(mix(camera.detector_seed ^ key)) as f64
+                } else {
+                    0.0
+                };
+                response[y * nx + x] = ((1.0 - camera.vignetting * (u * u + v * v) / 2.0) * (1.0 + prnu)) as f32;
+                if hot_threshold > 0 && mix(!camera.detector_seed ^ key) < hot_threshold {
+                    dark[y * nx + x] += 200.0;
+                }
+            }
+        }
+        for &(c, rate) in &camera.bright_columns {
+            if c < nx {
+                for y in 0..ny {
+                    dark[y * nx + c] += rate as f32;
+                }
+            }
+        }
+        // Overscan columns see no light and no dark signal: bias and read noise only.
+        for x in (0..nx).filter(|x| profile.lifu.overscan_columns.iter().any(|r| *x >= r[0] && *x < r[1])) {
+            for y in 0..ny {
+                response[y * nx + x] = 0.0;
+                dark[y * nx + x] = 0.0;
+            }
+        }
+        LifuCcd { nx, response, dark_e_per_s: dark }
+    }
+}
+
+/// Render a LIFU frame on a prepared CCD.
+pub fn render_lifu_on(
+    ccd: &LifuCcd,
     profile: &InstrumentProfile,
     camera: &CameraConfig,
     exposure: &Exposure,
@@ -237,6 +300,13 @@ pub fn render_lifu(
 ) -> Result<(Vec<f32>, Vec<RenderedStar>), AstrometryError> {
     let det = &profile.lifu.detector;
     let (nx, ny) = (det.nx, det.ny);
+    if ccd.nx != nx || ccd.response.len() != nx * ny {
+        return Err(AstrometryError::OutOfRange {
+            name: "LIFU CCD model size",
+            value: ccd.response.len() as f64,
+            expected: "the profile's detector size",
+        });
+    }
     let tracks = plate_tracks(exposure, &profile.lifu.plate_geometry(&profile.optics), stars)?;
     let fwhm_px =
         exposure.fwhm_arcsec(profile, camera.focal_ratio, exposure.defocus_mm) / profile.lifu.pixel_scale_arcsec;
@@ -261,50 +331,9 @@ pub fn render_lifu(
             fibre_id: 0,
         });
     }
-    let sky = camera.sky_e_per_px_s * exposure.exposure_s;
-    let overscan: Vec<bool> =
-        (0..nx).map(|x| profile.lifu.overscan_columns.iter().any(|r| x >= r[0] && x < r[1])).collect();
-    let mut bright = vec![0.0f32; nx];
-    for &(c, rate) in &camera.bright_columns {
-        if c < nx {
-            bright[c] = (rate * exposure.exposure_s) as f32;
-        }
-    }
-    let flat = lifu_flat(camera, nx, ny);
-    let hot_rate = 200.0 * exposure.exposure_s;
-    let data = finish(camera, exposure, &electrons, nx, ny, |x, y, e| {
-        if overscan[x] {
-            return 0.0;
-        }
-        let mut e = (e + sky as f32) * flat.response(x, y) + bright[x];
-        if flat.is_hot(x, y) {
-            e += hot_rate as f32;
-        }
-        e
-    });
+    let sky = (camera.sky_e_per_px_s * exposure.exposure_s) as f32;
+    let data = finish(camera, exposure, electrons, nx, sky, &ccd.response, Some(&ccd.dark_e_per_s));
     Ok((data, truth))
-}
-
-/// The fixed response of a LIFU CCD: vignetting and hot pixels from the detector seed, and a
-/// pixel response non-uniformity drawn by a hash of (seed, x, y), so no table is stored.
-struct LifuFlat {
-    nx: f64,
-    ny: f64,
-    seed: u64,
-    prnu: f32,
-    vignetting: f32,
-    hot_threshold: u64,
-}
-
-fn lifu_flat(camera: &CameraConfig, nx: usize, ny: usize) -> LifuFlat {
-    LifuFlat {
-        nx: nx as f64,
-        ny: ny as f64,
-        seed: camera.detector_seed,
-        prnu: camera.prnu as f32,
-        vignetting: camera.vignetting as f32,
-        hot_threshold: (camera.hot_pixel_fraction.clamp(0.0, 1.0) * u64::MAX as f64) as u64,
-    }
 }
 
 /// SplitMix64: a fast, well-mixed hash for fixed patterns.
@@ -322,51 +351,54 @@ fn hash_unit(h: u64) -> f32 {
     (s as f32 - 131_070.0) / 37_837.23
 }
 
-impl LifuFlat {
-    #[inline]
-    fn response(&self, x: usize, y: usize) -> f32 {
-        let u = (x as f64 / self.nx - 0.5) * 2.0;
-        let v = (y as f64 / self.ny - 0.5) * 2.0;
-        let vig = 1.0 - self.vignetting * ((u * u + v * v) / 2.0) as f32;
-        if self.prnu == 0.0 {
-            return vig;
-        }
-        vig * (1.0 + self.prnu * hash_unit(mix(self.seed ^ ((y as u64) << 32 | x as u64))))
-    }
-
-    #[inline]
-    fn is_hot(&self, x: usize, y: usize) -> bool {
-        self.hot_threshold > 0 && mix(!self.seed ^ ((y as u64) << 32 | x as u64)) < self.hot_threshold
-    }
-}
-
-/// Electrons to ADU row by row (rows in parallel, each with its own generator seeded from the
-/// frame seed and the row, so the frame does not depend on the number of threads).
+/// Electrons to ADU row by row, in place (rows in parallel, each with its own generator seeded
+/// from the frame seed and the row, so the frame does not depend on the number of threads).
+/// Per pixel: `e = (electrons + sky) x response + dark x t`, then gain, bias, noise, saturation.
 fn finish(
     camera: &CameraConfig,
     exposure: &Exposure,
-    electrons: &[f32],
+    mut data: Vec<f32>,
     nx: usize,
-    ny: usize,
-    signal: impl Fn(usize, usize, f32) -> f32 + Sync,
+    sky: f32,
+    response: &[f32],
+    dark: Option<&[f32]>,
 ) -> Vec<f32> {
     let rn2 = (camera.read_noise_adu * camera.read_noise_adu) as f32;
     let (bias, inv_gain, sat) = (camera.bias_adu as f32, (1.0 / camera.gain) as f32, camera.saturation_adu as f32);
-    let mut data = vec![0.0f32; nx * ny];
-    data.par_chunks_mut(nx).zip(electrons.par_chunks(nx)).enumerate().for_each(|(y, (row, row_e))| {
-        let mut rng = exposure.seed.map(|s| ChaCha8Rng::seed_from_u64(mix(s ^ mix(y as u64))));
-        for (x, (d, &e)) in row.iter_mut().zip(row_e).enumerate() {
-            let e = signal(x, y, e);
-            let mut adu = bias + e * inv_gain;
-            if let Some(rng) = rng.as_mut() {
-                let var = e.max(0.0) * inv_gain * inv_gain + rn2;
-                let z: f32 = StandardNormal.sample(rng);
-                adu += z * var.sqrt();
+    let t = exposure.exposure_s as f32;
+    data.par_chunks_mut(nx).enumerate().for_each(|(y, row)| {
+        let resp = &response[y * nx..(y + 1) * nx];
+        // Signal in electrons (a loop the compiler vectorises).
+        match dark {
+            Some(d) => {
+                let d = &d[y * nx..(y + 1) * nx];
+                for ((v, &r), &k) in row.iter_mut().zip(resp).zip(d) {
+                    *v = (*v + sky) * r + k * t;
+                }
             }
-            *d = adu.clamp(0.0, sat);
+            None => {
+                for (v, &r) in row.iter_mut().zip(resp) {
+                    *v = (*v + sky) * r;
+                }
+            }
+        }
+        match exposure.seed {
+            None => {
+                for v in row.iter_mut() {
+                    *v = (bias + *v * inv_gain).clamp(0.0, sat);
+                }
+            }
+            Some(seed) => {
+                let mut rng = SmallRng::seed_from_u64(mix(seed ^ mix(y as u64)));
+                for v in row.iter_mut() {
+                    let e = *v;
+                    let var = e.max(0.0) * inv_gain * inv_gain + rn2;
+                    let z: f32 = StandardNormal.sample(&mut rng);
+                    *v = (bias + e * inv_gain + z * var.sqrt()).clamp(0.0, sat);
+                }
+            }
         }
     });
-    debug_assert_eq!(data.len(), ny * nx);
     data
 }
 
@@ -459,14 +491,7 @@ pub fn render_mos(
         }
     }
     let sky = if lamp { camera.lamp_e_per_px_s } else { camera.sky_e_per_px_s } * exposure.exposure_s;
-    let data = finish(camera, exposure, &electrons, nx, ny, |x, y, e| {
-        let m = mask[y * nx + x];
-        if m == 0.0 {
-            0.0
-        } else {
-            (e + sky as f32) * m
-        }
-    });
+    let data = finish(camera, exposure, electrons, nx, sky as f32, &mask, None);
     Ok((data, truth))
 }
 
@@ -564,20 +589,43 @@ impl Moffat {
     #[allow(clippy::too_many_arguments)]
     fn add(&self, img: &mut [f32], nx: usize, x: f64, y: f64, flux: f64, w: (i64, i64, i64, i64), fine: bool) {
         let norm = flux * (self.beta - 1.0) / (std::f64::consts::PI * self.alpha2);
-        let r = self.radius(norm, 0.1).min(40.0).ceil() as i64;
+        let rf = self.radius(norm, 0.1).min(40.0);
+        let r = rf.ceil() as i64;
+        let r2_max = (rf + 0.5) * (rf + 0.5);
         let (cx, cy) = (x.round() as i64, y.round() as i64);
+        let inv_step = 1.0 / self.step;
+        let last = self.values.len() - 1;
+        let v = &self.values;
         for py in (cy - r).max(w.1)..=(cy + r).min(w.3) {
+            let dy = py as f64 - y;
+            let dy2 = dy * dy;
+            let row = &mut img[py as usize * nx..(py as usize + 1) * nx];
             for px in (cx - r).max(w.0)..=(cx + r).min(w.2) {
-                let ns = if fine && (px - cx).abs() <= 3 && (py - cy).abs() <= 3 { 5 } else { 1 };
-                let mut s = 0.0;
-                for sy in 0..ns {
-                    for sx in 0..ns {
-                        let dx = px as f64 - 0.5 + (sx as f64 + 0.5) / ns as f64 - x;
-                        let dy = py as f64 - 0.5 + (sy as f64 + 0.5) / ns as f64 - y;
-                        s += self.at(dx * dx + dy * dy);
-                    }
+                let dx = px as f64 - x;
+                let r2 = dx * dx + dy2;
+                if r2 > r2_max {
+                    continue;
                 }
-                img[py as usize * nx + px as usize] += (norm * s / (ns * ns) as f64) as f32;
+                let value = if fine && (px - cx).abs() <= 3 && (py - cy).abs() <= 3 {
+                    let mut s = 0.0;
+                    for sy in 0..5 {
+                        for sx in 0..5 {
+                            let ddx = dx - 0.5 + (sx as f64 + 0.5) / 5.0;
+                            let ddy = dy - 0.5 + (sy as f64 + 0.5) / 5.0;
+                            s += self.at(ddx * ddx + ddy * ddy);
+                        }
+                    }
+                    s / 25.0
+                } else {
+                    let u = r2 * inv_step;
+                    let i = u as usize;
+                    if i >= last {
+                        continue;
+                    }
+                    let f = u - i as f64;
+                    v[i] + (v[i + 1] - v[i]) * f
+                };
+                row[px as usize] += (norm * value) as f32;
             }
         }
     }

@@ -17,7 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use crate::camera::{
-    image_motion_rms_arcsec, offset_pointing, render_lifu, render_mos, CameraConfig, Exposure, FibreSetup,
+    image_motion_rms_arcsec, offset_pointing, render_lifu_on, render_mos, CameraConfig, Exposure, FibreSetup, LifuCcd,
     RenderedStar, Seeing,
 };
 use crate::tcs::SimTcs;
@@ -46,6 +46,8 @@ pub struct SimCamera {
     plate: Plate,
     image_motion: bool,
     noise: bool,
+    /// The LIFU CCD's fixed structure, built on the first frame.
+    ccd: Option<LifuCcd>,
     /// Stars near the detector or fibres for the pointing they were chosen at.
     near: Option<(Pointing, Vec<GaiaStar>)>,
     last_truth: Vec<RenderedStar>,
@@ -81,6 +83,7 @@ impl SimCamera {
             plate: Plate::A,
             image_motion: true,
             noise: true,
+            ccd: None,
             near: None,
             last_truth: Vec::new(),
         }
@@ -106,6 +109,7 @@ impl SimCamera {
     /// Change the sky conditions (transparency, sky brightness) and seeing.
     pub fn set_sky(&mut self, transparency: f64, sky_e_per_px_s: f64, seeing: Seeing) {
         self.config.transparency = transparency;
+        self.ccd = None;
         self.config.sky_e_per_px_s = sky_e_per_px_s;
         self.seeing = seeing;
     }
@@ -289,7 +293,10 @@ impl Camera for SimCamera {
         };
         let stars = if self.lamp { Vec::new() } else { self.stars_near(&conditions, &actual)?.to_vec() };
         let (data, rendered) = match &self.mode {
-            CameraMode::Lifu => render_lifu(&self.profile, &self.config, &exposure, &stars),
+            CameraMode::Lifu => {
+                let ccd = self.ccd.get_or_insert_with(|| LifuCcd::new(&self.profile, &self.config));
+                render_lifu_on(ccd, &self.profile, &self.config, &exposure, &stars)
+            }
             CameraMode::Mos(fibres) => render_mos(&self.profile, &self.config, &exposure, fibres, &stars, self.lamp),
         }
         .map_err(|e| err(e.to_string()))?;

@@ -6,8 +6,8 @@ use ag_astrometry::{FrameAstrometry, InstrumentProfile, PreparedStar};
 use ag_catalog::{CatalogueSource, GaiaCsv};
 use anyhow::{Context, Result};
 
-use crate::frame_header::{frame_context, AgMode};
 use crate::output::AtomicFile;
+use ag_guide::context::{frame_context, AgMode};
 
 /// The CSV columns, in order.
 pub const COLUMNS: [&str; 6] = ["source_id", "plate_x_mm", "plate_y_mm", "x_px", "y_px", "on_detector"];

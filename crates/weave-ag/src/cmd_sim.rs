@@ -127,7 +127,7 @@ pub fn render(o: &RenderOptions) -> Result<()> {
     );
     cam.set_noise(!o.no_noise);
     let frame = cam.expose(&ExposeRequest { exposure_s: o.exposure, window: None }).context("exposing")?;
-    let image = crate::frames::to_image(&frame);
+    let image = ag_guide::frame::to_image(&frame);
     let storage = if o.no_noise { Storage::Float32 } else { Storage::Unsigned16 };
     let mut out = AtomicFile::create(o.output)?;
     std::io::Write::write_all(out.writer(), &write_fits(&image, storage, &[]))?;

@@ -2,13 +2,14 @@
 //! library crates; nothing else lives here. See `README.md` for what each command does.
 
 mod cmd_astrometry;
+mod cmd_campaign;
 mod cmd_detect;
 mod cmd_diffrefr;
 mod cmd_match;
 mod cmd_predict;
 mod cmd_sim;
-mod frame_header;
-mod frames;
+mod cmd_simulate;
+mod cmd_solve;
 mod output;
 mod plot;
 
@@ -124,10 +125,110 @@ enum Command {
         #[arg(long)]
         output: PathBuf,
     },
+    /// A whole observation (OB) in simulated time: acquisition, then guiding through the
+    /// science exposures, against the simulated TCS and camera on the synthetic sky.
+    ///
+    /// Writes DIR/summary.json (acquisition and guiding figures, with the simulator's truth),
+    /// DIR/telemetry.csv (one row per AG frame, flushed as it goes), DIR/telemetry.fits (the
+    /// same as a binary table) and DIR/replay.txt (one line that replays the OB with --replay).
+    Simulate {
+        /// lifu (mos comes with the MOS AG).
+        #[arg(long, default_value = "lifu")]
+        mode: String,
+        /// Seed: chooses everything not given.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Field centre RA,DEC (deg).
+        #[arg(long)]
+        field: Option<String>,
+        /// UTC start (ISO 8601).
+        #[arg(long)]
+        start: Option<String>,
+        /// Median seeing (arcsec).
+        #[arg(long)]
+        seeing: Option<f64>,
+        /// Guide star magnitude (the AG picks the star nearest to it).
+        #[arg(long)]
+        guide_mag: Option<f64>,
+        /// Initial pointing error (arcsec, random direction).
+        #[arg(long)]
+        pointing_error: Option<f64>,
+        /// Initial rotator error (deg).
+        #[arg(long)]
+        rotation_error: Option<f64>,
+        /// Science exposures.
+        #[arg(long, default_value_t = 3)]
+        exposures: u32,
+        /// Science exposure time (s).
+        #[arg(long, default_value_t = 1020.0)]
+        exposure_time: f64,
+        /// The paper's algorithm (one star, x/y only, guide pixel per exposure).
+        #[arg(long)]
+        baseline: bool,
+        /// Replay the OB described by this line (DIR/replay.txt of an earlier run).
+        #[arg(long)]
+        replay: Option<String>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Many simulated OBs (seeds S, S+1, ...) in parallel, then their statistics.
+    ///
+    /// Writes DIR/telemetry.csv (every OB's frames), DIR/obs.json (each OB's summary) and
+    /// DIR/campaign.json (acquisition success, iterations, final errors, guiding rms).
+    Campaign {
+        /// lifu (mos comes with the MOS AG).
+        #[arg(long, default_value = "lifu")]
+        mode: String,
+        /// Number of OBs.
+        #[arg(long, default_value_t = 20)]
+        obs: usize,
+        /// First seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The paper's algorithm.
+        #[arg(long)]
+        baseline: bool,
+        /// Science exposures per OB.
+        #[arg(long, default_value_t = 3)]
+        exposures: u32,
+        /// Science exposure time (s).
+        #[arg(long, default_value_t = 1020.0)]
+        exposure_time: f64,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The simulators: render a frame, export the synthetic catalogue.
     Sim {
         #[command(subcommand)]
         command: SimCommand,
+    },
+    /// Solve one LIFU AG frame (FITS) against a Gaia CSV: matched stars, the plate transform and
+    /// the pointing correction (JSON).
+    ///
+    /// JSON: status ("matched", "no_match", "sparse", "ambiguous", "no_stars" or "error"), mode,
+    /// n_detected, n_reference, n_matched, tx_mm, ty_mm, dx_arcsec, dy_arcsec, drot_deg,
+    /// rms_arcsec, method, elapsed_ms, message, matches (source_id, x_px, y_px, expected_x_px,
+    /// expected_y_px), pointing_error (east_arcsec, north_arcsec, pa_deg: where the telescope
+    /// points relative to FLDRA/FLDDEC). Measured plate position = R(drot) expected + (tx, ty),
+    /// rotation counter-clockwise about the plate origin. The context comes from the header
+    /// keywords `predict` reads.
+    Solve {
+        /// The frame (FITS, AGMODE = 'LIFU').
+        frame: PathBuf,
+        /// Catalogue (Gaia CSV).
+        #[arg(long)]
+        catalog: PathBuf,
+        /// Report this guide star's expected and measured pixel.
+        #[arg(long)]
+        guide_star: Option<i64>,
+        /// Instrument profile (TOML; default: the embedded WEAVE profile).
+        #[arg(long)]
+        profile: Option<PathBuf>,
+        /// Output JSON (default: standard output).
+        #[arg(long)]
+        output: Option<PathBuf>,
     },
     /// Print the embedded instrument profile (TOML), or check a profile file.
     Profile {
@@ -221,6 +322,55 @@ fn main() -> ExitCode {
         }
         Command::Predict { frame, catalog, output } => cmd_predict::run(&frame, &catalog, &output),
         Command::Sim { command } => run_sim(command),
+        Command::Solve { frame, catalog, guide_star, profile, output } => cmd_solve::run(&cmd_solve::SolveOptions {
+            frame: &frame,
+            catalog: &catalog,
+            guide_star,
+            profile: profile.as_deref(),
+            output: output.as_deref(),
+        }),
+        Command::Campaign { mode, obs, seed, baseline, exposures, exposure_time, out } => {
+            if !mode.eq_ignore_ascii_case("lifu") {
+                eprintln!("weave-ag: error: --mode {mode:?}: only lifu is simulated so far (the MOS AG is issue 7)");
+                return ExitCode::FAILURE;
+            }
+            cmd_campaign::run(&cmd_campaign::CampaignOptions { obs, seed, baseline, exposures, exposure_time }, &out)
+        }
+        Command::Simulate {
+            mode,
+            seed,
+            field,
+            start,
+            seeing,
+            guide_mag,
+            pointing_error,
+            rotation_error,
+            exposures,
+            exposure_time,
+            baseline,
+            replay,
+            out,
+        } => (|| {
+            if !mode.eq_ignore_ascii_case("lifu") {
+                anyhow::bail!("--mode {mode:?}: only lifu is simulated so far (the MOS AG is issue 7)");
+            }
+            let scenario = match replay {
+                Some(line) => cmd_simulate::Scenario::from_line(&line)?,
+                None => cmd_simulate::draw(&cmd_simulate::SimulateOptions {
+                    seed,
+                    field: field.as_deref().map(cmd_sim::parse_field).transpose()?,
+                    start,
+                    seeing,
+                    guide_mag,
+                    pointing_error,
+                    rotation_error,
+                    exposures,
+                    exposure_time,
+                    baseline,
+                })?,
+            };
+            cmd_simulate::run(&scenario, &out)
+        })(),
         Command::Profile { check } => run_profile(check),
     };
     match result {

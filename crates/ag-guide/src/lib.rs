@@ -1,0 +1,14 @@
+//! The AG itself: per-frame solving and the acquisition and guiding loops, talking to the
+//! telescope and camera only through the `ag-devices` traits (real or simulated alike).
+//!
+//! - [`context`]: the observing context of a frame from its FITS header (the keywords any
+//!   frame must carry to be solved, whoever wrote it).
+//! - [`frame`]: device frames as FITS images.
+//! - [`lifu`]: the LIFU AG: frame solver, acquisition, guiding.
+//! - [`telemetry`]: per-frame records, CSV (flushed per frame) and FITS binary tables.
+#![deny(missing_docs)]
+
+pub mod context;
+pub mod frame;
+pub mod lifu;
+pub mod telemetry;

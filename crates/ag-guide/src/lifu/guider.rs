@@ -1,0 +1,700 @@
+//! The LIFU AG loop: acquisition (solve, offset, repeat until converged) and guiding (keep the
+//! guide stars on their guide pixels, with rotation from all stars through a Kalman filter and a
+//! conditioning monitor), against the device traits only.
+
+use ag_astrometry::{FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, PlateXY, Pointing};
+use ag_catalog::CatalogueSource;
+use ag_devices::{Camera, Clock, ExposeRequest, GuideCorrection, Tcs};
+use ag_match::{fit_rigid, PointPair, RigidConfig};
+use anyhow::{anyhow, bail, Context, Result};
+use serde::Serialize;
+
+use super::solve::{
+    median, pa_rotation_sign, pointing_error_at_target, reference_stars, seeing_estimate, usable, FrameView, RefStar,
+    SolveConfig, Solver,
+};
+use crate::context::{frame_context, FrameContext};
+use crate::frame::to_image;
+use crate::telemetry::TelemetryRow;
+
+/// How guiding measures the error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum Strategy {
+    /// The paper's WEAVE algorithm: one guide star, x and y only, guide pixel recomputed per
+    /// science exposure.
+    Baseline,
+    /// All matched stars, rotation through a Kalman filter with a conditioning monitor, guide
+    /// positions recomputed every frame.
+    Improved,
+}
+
+/// LIFU AG settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LifuConfig {
+    /// The frame solver.
+    pub solve: SolveConfig,
+    /// First acquisition exposure (s).
+    pub acq_exposure_s: f64,
+    /// Longest acquisition exposure when stars are missing (clouds) (s).
+    pub max_acq_exposure_s: f64,
+    /// Once the error is within 4 x the convergence limits, the next frame is this many times
+    /// longer (image motion averages as 1/sqrt(t)).
+    pub final_exposure_factor: f64,
+    /// Acquisition frames at most.
+    pub max_iterations: usize,
+    /// Acquisition is done when the pointing error is below this (arcsec)...
+    pub converge_arcsec: f64,
+    /// ... and the PA error below this (deg).
+    pub converge_rot_deg: f64,
+    /// Never offset the telescope by more than this (arcsec): a larger solution is refused.
+    pub max_offset_arcsec: f64,
+    /// A PA correction larger than this (deg) is reported as a possible rotator-encoder fault.
+    pub encoder_fault_deg: f64,
+    /// Guide exposure (s).
+    pub guide_exposure_s: f64,
+    /// Camera readout and processing between guide frames (s).
+    pub frame_overhead_s: f64,
+    /// Guiding strategy.
+    pub strategy: Strategy,
+    /// Gain the TCS applies to guide corrections (for the rotation filter's prediction).
+    pub tcs_gain: f64,
+    /// Rotation filter: random-walk process noise (deg^2 per s).
+    pub rotation_process_deg2_per_s: f64,
+    /// Rotation measurements worse than this (1 sigma, deg) are not used.
+    pub rotation_max_sigma_deg: f64,
+    /// Rotation is corrected only once the filter's sigma is below this (deg).
+    pub rotation_enable_sigma_deg: f64,
+    /// Guide stars are searched this far (arcsec) from their expected place.
+    pub guide_search_arcsec: f64,
+    /// Consecutive frames without a guide star before guiding gives up.
+    pub max_lost_frames: usize,
+    /// Faintest guide star (G).
+    pub guide_mag_limit: f64,
+}
+
+impl LifuConfig {
+    /// Defaults for the profile.
+    pub fn new(profile: &InstrumentProfile) -> Self {
+        LifuConfig {
+            solve: SolveConfig::lifu(profile),
+            acq_exposure_s: 10.0,
+            max_acq_exposure_s: 40.0,
+            final_exposure_factor: 3.0,
+            max_iterations: 8,
+            converge_arcsec: 0.25,
+            converge_rot_deg: 0.02,
+            max_offset_arcsec: 120.0,
+            encoder_fault_deg: 1.0,
+            guide_exposure_s: 5.0,
+            frame_overhead_s: 0.5,
+            strategy: Strategy::Improved,
+            tcs_gain: 0.3,
+            rotation_process_deg2_per_s: 1e-8,
+            rotation_max_sigma_deg: 0.1,
+            rotation_enable_sigma_deg: 0.01,
+            guide_search_arcsec: 2.5,
+            max_lost_frames: 6,
+            guide_mag_limit: 20.0,
+        }
+    }
+}
+
+/// What to observe.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObPlan {
+    /// OB identifier (telemetry).
+    pub ob_id: u64,
+    /// Field (FLDRA, FLDDEC, sky PA): the target is at the field centre.
+    pub field: Pointing,
+    /// Guide star, or the AG's choice.
+    pub guide_star: Option<i64>,
+    /// Science exposures.
+    pub exposures: u32,
+    /// Science exposure time (s).
+    pub exposure_s: f64,
+    /// Readout gap between science exposures (s); guiding continues.
+    pub readout_s: f64,
+}
+
+/// How acquisition ended.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AcquisitionResult {
+    /// Converged.
+    pub success: bool,
+    /// Acquisition frames taken.
+    pub iterations: usize,
+    /// From the first exposure to convergence (s).
+    pub duration_s: f64,
+    /// Why it failed ("" on success).
+    pub failure: String,
+    /// Warnings (encoder fault, clouds, sparse field).
+    pub warnings: Vec<String>,
+    /// Last measured pointing error (arcsec, East/North) and PA error (deg).
+    pub last_error: Option<(f64, f64, f64)>,
+}
+
+/// How guiding went.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GuidingResult {
+    /// Guide frames.
+    pub n_frames: usize,
+    /// Frames without a usable measurement.
+    pub n_lost: usize,
+    /// Why guiding stopped early ("" if it completed).
+    pub failure: String,
+    /// The guide star.
+    pub guide_star: i64,
+}
+
+/// Everything the guider prepared for an OB.
+struct Prepared {
+    refs: Vec<RefStar>,
+    guide: usize,
+}
+
+/// The LIFU autoguider.
+pub struct LifuGuider<'a> {
+    profile: &'a InstrumentProfile,
+    /// Settings.
+    pub config: LifuConfig,
+    solver: Solver,
+    frame: u32,
+}
+
+fn seconds(a: &ag_astrometry::UtcTime, b: &ag_astrometry::UtcTime) -> f64 {
+    match (a.tt(), b.tt()) {
+        (Ok(x), Ok(y)) => x.years_since(&y) * 365.25 * 86400.0,
+        _ => 0.0,
+    }
+}
+
+/// The rotation Kalman filter (state: plate rotation error, rad).
+#[derive(Debug, Clone, Copy)]
+struct RotationFilter {
+    x: f64,
+    p: f64,
+    initialised: bool,
+}
+
+impl<'a> LifuGuider<'a> {
+    /// A guider for the profile's LIFU.
+    pub fn new(profile: &'a InstrumentProfile, config: LifuConfig) -> Self {
+        let solver = Solver::new(config.solve.clone());
+        LifuGuider { profile, config, solver, frame: 0 }
+    }
+
+    fn conditions(&self, tcs: &dyn Tcs) -> Result<(ObservingConditions, Pointing)> {
+        let s = tcs.state().context("reading the TCS state")?;
+        let c = ObservingConditions {
+            utc: s.utc,
+            site: self.profile.site(),
+            eop: tcs.earth_orientation(),
+            weather: tcs.weather(),
+        };
+        Ok((c, s.field))
+    }
+
+    /// Catalogue stars around the detector, prepared for tonight, and the guide star.
+    fn prepare(&self, tcs: &dyn Tcs, catalogue: &dyn CatalogueSource, plan: &ObPlan) -> Result<Prepared> {
+        let (cond, field) = self.conditions(tcs)?;
+        let geometry = self.profile.lifu.plate_geometry(&self.profile.optics);
+        let fa = FrameAstrometry::new(&cond, &field, &geometry).context("astrometry of the field")?;
+        let refs = reference_stars(
+            self.profile,
+            &fa,
+            catalogue,
+            self.config.solve.mag_range.1,
+            self.config.max_offset_arcsec,
+        )?;
+        let guide = match plan.guide_star {
+            Some(id) => refs
+                .iter()
+                .position(|r| r.source_id == id)
+                .ok_or_else(|| anyhow!("guide star {id} is not in the catalogue around the AG detector"))?,
+            None => self.choose_guide_star(&fa, &refs).ok_or_else(|| {
+                anyhow!(
+                    "no guide star: no catalogue star with G <= {} falls on the AG detector",
+                    self.config.guide_mag_limit
+                )
+            })?,
+        };
+        Ok(Prepared { refs, guide })
+    }
+
+    /// The brightest star on the detector (40 px from the edges), fainter than G = 11 (saturation),
+    /// without a neighbour within 5 arcsec brighter than itself + 2.5 mag.
+    fn choose_guide_star(&self, fa: &FrameAstrometry, refs: &[RefStar]) -> Option<usize> {
+        let det = &self.profile.lifu.detector;
+        let placed: Vec<(usize, PixelXY)> =
+            refs.iter().enumerate().filter_map(|(i, r)| Some((i, det.pixel(fa.plate(&r.prepared)?)))).collect();
+        let scale = self.profile.lifu.pixel_scale_arcsec;
+        placed
+            .iter()
+            .filter(|(i, p)| {
+                let g = refs[*i].g_mag;
+                g >= 11.0
+                    && g <= self.config.guide_mag_limit
+                    && p.x > 40.0
+                    && p.y > 40.0
+                    && p.x < det.nx as f64 - 40.0
+                    && p.y < det.ny as f64 - 40.0
+                    && !placed
+                        .iter()
+                        .any(|(j, q)| j != i && refs[*j].g_mag < g + 2.5 && (q.x - p.x).hypot(q.y - p.y) * scale < 5.0)
+            })
+            .min_by(|a, b| refs[a.0].g_mag.total_cmp(&refs[b.0].g_mag))
+            .map(|(i, _)| *i)
+    }
+
+    /// The catalogue star on the detector closest to magnitude `g` (for choosing a guide star
+    /// of a given brightness), or `None` if none is within 1 mag.
+    pub fn star_near_magnitude(&self, tcs: &dyn Tcs, catalogue: &dyn CatalogueSource, g: f64) -> Result<Option<i64>> {
+        let plan = ObPlan {
+            ob_id: 0,
+            field: tcs.state()?.field,
+            guide_star: None,
+            exposures: 0,
+            exposure_s: 0.0,
+            readout_s: 0.0,
+        };
+        let prepared = self.prepare(tcs, catalogue, &plan)?;
+        let (cond, field) = self.conditions(tcs)?;
+        let fa = FrameAstrometry::new(&cond, &field, &self.profile.lifu.plate_geometry(&self.profile.optics))?;
+        let det = &self.profile.lifu.detector;
+        Ok(prepared
+            .refs
+            .iter()
+            .filter(|r| {
+                fa.plate(&r.prepared).map(|p| det.pixel(p)).is_some_and(|p| {
+                    p.x > 40.0 && p.y > 40.0 && p.x < det.nx as f64 - 40.0 && p.y < det.ny as f64 - 40.0
+                })
+            })
+            .filter(|r| (r.g_mag - g).abs() < 1.0)
+            .min_by(|a, b| (a.g_mag - g).abs().total_cmp(&(b.g_mag - g).abs()))
+            .map(|r| r.source_id))
+    }
+
+    fn expose(&mut self, camera: &mut dyn Camera, exposure_s: f64) -> Result<(ag_devices::Frame, FrameContext)> {
+        let frame = camera.expose(&ExposeRequest { exposure_s, window: None }).context("camera")?;
+        self.frame += 1;
+        let image = to_image(&frame);
+        let ctx = frame_context(&image.header, self.profile, &format!("AG frame {}", self.frame))?;
+        Ok((frame, ctx))
+    }
+
+    /// Acquire: returns the result and calls `record` for every frame.
+    pub fn acquire(
+        &mut self,
+        tcs: &mut dyn Tcs,
+        camera: &mut dyn Camera,
+        refs: &[RefStar],
+        plan: &ObPlan,
+        record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
+    ) -> AcquisitionResult {
+        let t_start = tcs.time();
+        let mut exposure = self.config.acq_exposure_s;
+        let mut warnings = Vec::new();
+        let mut last = None;
+        let mut ambiguous = 0;
+        let fail = |iterations, failure: String, warnings, last, t_end| AcquisitionResult {
+            success: false,
+            iterations,
+            duration_s: seconds(&t_end, &t_start),
+            failure,
+            warnings,
+            last_error: last,
+        };
+        let mut close = false;
+        for iteration in 1..=self.config.max_iterations {
+            // Close to the target, a longer exposure averages down the atmospheric image motion
+            // that sets the floor of a single measurement.
+            let t_exp = if close {
+                (exposure * self.config.final_exposure_factor).min(self.config.max_acq_exposure_s)
+            } else {
+                exposure
+            };
+            let (frame, ctx) = match self.expose(camera, t_exp) {
+                Ok(f) => f,
+                Err(e) => return fail(iteration, format!("{e:#}"), warnings, last, tcs.time()),
+            };
+            let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t_exp };
+            let sol = self.solver.solve(self.profile, view, &ctx, refs);
+            let mut row = self.row(plan, 0, "acquisition", &ctx, sol.status);
+            row.n_stars = sol.n_matched;
+            row.fwhm_arcsec = sol.fwhm_arcsec.unwrap_or(f64::NAN);
+            row.transparency = sol.transparency.unwrap_or(f64::NAN);
+            row.snr = median(sol.matches.iter().map(|m| m.snr)).unwrap_or(f64::NAN);
+            let Some(pe) = sol.pointing_error.filter(|_| sol.status == "matched") else {
+                record(row, tcs);
+                match sol.status {
+                    "no_stars" | "no_match" | "sparse" if exposure < self.config.max_acq_exposure_s => {
+                        warnings.push(format!(
+                            "frame {}: {} ({}); lengthening the exposure to {:.0} s",
+                            self.frame,
+                            sol.status,
+                            sol.message,
+                            (exposure * 2.0).min(self.config.max_acq_exposure_s)
+                        ));
+                        exposure = (exposure * 2.0).min(self.config.max_acq_exposure_s);
+                        continue;
+                    }
+                    "ambiguous" if ambiguous == 0 => {
+                        ambiguous += 1;
+                        continue;
+                    }
+                    _ => {
+                        let why = match sol.status {
+                            "sparse" => format!("sparse field: {}", sol.message),
+                            "no_stars" => {
+                                format!("no stars even in {exposure:.0} s exposures (cloud?): {}", sol.message)
+                            }
+                            _ => format!("{}: {}", sol.status, sol.message),
+                        };
+                        return fail(iteration, why, warnings, last, tcs.time());
+                    }
+                }
+            };
+            last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
+            row.dx_arcsec = pe.east_arcsec;
+            row.dy_arcsec = pe.north_arcsec;
+            row.drot_mdeg = pe.pa_deg * 1e3;
+            let size = pe.east_arcsec.hypot(pe.north_arcsec);
+            if size > self.config.max_offset_arcsec || !size.is_finite() {
+                record(row, tcs);
+                return fail(
+                    iteration,
+                    format!(
+                        "solution asks for a {size:.0} arcsec offset, beyond the {:.0} arcsec limit: refused",
+                        self.config.max_offset_arcsec
+                    ),
+                    warnings,
+                    last,
+                    tcs.time(),
+                );
+            }
+            if pe.pa_deg.abs() > self.config.encoder_fault_deg {
+                warnings.push(format!(
+                    "frame {}: rotation correction of {:.2} deg exceeds {:.1} deg: possible rotator-encoder fault",
+                    self.frame, pe.pa_deg, self.config.encoder_fault_deg
+                ));
+            }
+            let converged = size < self.config.converge_arcsec && pe.pa_deg.abs() < self.config.converge_rot_deg;
+            close = size < 4.0 * self.config.converge_arcsec && pe.pa_deg.abs() < 4.0 * self.config.converge_rot_deg;
+            // Apply the correction (the last, small one too: it costs nothing).
+            let applied = tcs.offset(-pe.east_arcsec, -pe.north_arcsec).and_then(|_| {
+                if pe.pa_deg.abs() > 1e-5 {
+                    tcs.rotator_offset(-pe.pa_deg)
+                } else {
+                    Ok(())
+                }
+            });
+            if let Err(e) = applied {
+                record(row, tcs);
+                return fail(iteration, format!("TCS refused the offset: {e}"), warnings, last, tcs.time());
+            }
+            row.applied_dx_arcsec = -pe.east_arcsec;
+            row.applied_dy_arcsec = -pe.north_arcsec;
+            row.applied_drot_mdeg = -pe.pa_deg * 1e3;
+            record(row, tcs);
+            if converged {
+                return AcquisitionResult {
+                    success: true,
+                    iterations: iteration,
+                    duration_s: seconds(&tcs.time(), &t_start),
+                    failure: String::new(),
+                    warnings,
+                    last_error: last,
+                };
+            }
+        }
+        fail(
+            self.config.max_iterations,
+            format!("not converged after {} frames", self.config.max_iterations),
+            warnings,
+            last,
+            tcs.time(),
+        )
+    }
+
+    fn row(&self, plan: &ObPlan, exposure: u32, phase: &'static str, ctx: &FrameContext, status: &str) -> TelemetryRow {
+        TelemetryRow {
+            ob_id: plan.ob_id,
+            exposure,
+            frame: self.frame,
+            time_utc: ctx.conditions.utc.to_iso(),
+            mode: "LIFU",
+            phase,
+            dx_arcsec: f64::NAN,
+            dy_arcsec: f64::NAN,
+            drot_mdeg: f64::NAN,
+            applied_dx_arcsec: 0.0,
+            applied_dy_arcsec: 0.0,
+            applied_drot_mdeg: 0.0,
+            n_stars: 0,
+            fwhm_arcsec: f64::NAN,
+            transparency: f64::NAN,
+            snr: f64::NAN,
+            status: status.to_string(),
+            true_dx_arcsec: f64::NAN,
+            true_dy_arcsec: f64::NAN,
+            true_drot_mdeg: f64::NAN,
+        }
+    }
+
+    /// Run a whole OB: prepare, acquire, guide through the exposures. `record` receives every
+    /// telemetry row (with the TCS, so a simulator can add its truth).
+    pub fn run_ob(
+        &mut self,
+        tcs: &mut dyn Tcs,
+        camera: &mut dyn Camera,
+        clock: &dyn Clock,
+        catalogue: &dyn CatalogueSource,
+        plan: &ObPlan,
+        record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
+    ) -> Result<(AcquisitionResult, Option<GuidingResult>)> {
+        let prepared = self.prepare(tcs, catalogue, plan)?;
+        let acq = self.acquire(tcs, camera, &prepared.refs, plan, record);
+        if !acq.success {
+            return Ok((acq, None));
+        }
+        let guiding = self.guide(tcs, camera, clock, &prepared, plan, record)?;
+        Ok((acq, Some(guiding)))
+    }
+
+    fn guide(
+        &mut self,
+        tcs: &mut dyn Tcs,
+        camera: &mut dyn Camera,
+        clock: &dyn Clock,
+        prepared: &Prepared,
+        plan: &ObPlan,
+        record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
+    ) -> Result<GuidingResult> {
+        let refs = &prepared.refs;
+        let profile = self.profile;
+        let det = &profile.lifu.detector;
+        let geometry = profile.lifu.plate_geometry(&profile.optics);
+        let px_mm = det_px_mm(profile);
+        tcs.set_guiding(true).context("closing the guide loop")?;
+        let mut filter = RotationFilter { x: 0.0, p: 0.0, initialised: false };
+        let mut n_frames = 0;
+        let mut n_lost = 0;
+        let mut lost_run = 0;
+        let mut shift_px = (0.0, 0.0);
+        let mut last_sent_rot = 0.0f64; // plate rad
+        let mut last_time = tcs.time();
+        let mut failure = String::new();
+        let c = self.config.clone();
+        let (strategy, gain) = (c.strategy, c.tcs_gain);
+        'exposures: for exposure in 1..=plan.exposures {
+            let start = tcs.time();
+            // Baseline: guide positions fixed for the exposure, from its start.
+            let mut fixed: Option<FrameAstrometry> = None;
+            if strategy == Strategy::Baseline {
+                let (cond, field) = self.conditions(tcs)?;
+                let cond = ObservingConditions { utc: cond.utc.plus_seconds(c.guide_exposure_s / 2.0)?, ..cond };
+                fixed = Some(FrameAstrometry::new(&cond, &field, &geometry)?);
+            }
+            let span = plan.exposure_s + if exposure < plan.exposures { plan.readout_s } else { 0.0 };
+            while seconds(&tcs.time(), &start) + c.guide_exposure_s <= span + 1e-9 {
+                let (frame, ctx) = self.expose(camera, c.guide_exposure_s)?;
+                clock.sleep(c.frame_overhead_s);
+                n_frames += 1;
+                let fa_now;
+                let fa = match &fixed {
+                    Some(f) => f,
+                    None => {
+                        fa_now = FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &geometry)?;
+                        &fa_now
+                    }
+                };
+                let detection = self.solver.detect(&frame.data, frame.nx, frame.ny);
+                // Identify: each expected star on the detector with the nearest usable source
+                // within the search radius of its expected place (plus the last measured shift).
+                let search_px = c.guide_search_arcsec / profile.lifu.pixel_scale_arcsec;
+                // Expected places of the stars on the detector; a star with a catalogue neighbour
+                // closer than the search radius is a blend and is not used (its centroid is not
+                // the catalogue position), nor is a detection claimed by two stars.
+                let on: Vec<(usize, PlateXY, PixelXY)> = refs
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(i, r)| {
+                        let plate = fa.plate(&r.prepared)?;
+                        let e = det.pixel(plate);
+                        det.contains(e).then_some((i, plate, e))
+                    })
+                    .collect();
+                let mut pairs = Vec::new(); // (ref index, expected plate, measured plate, sigma mm, snr, fwhm px, expected px, flux, source)
+                for &(i, plate, e) in &on {
+                    if strategy == Strategy::Baseline && i != prepared.guide {
+                        continue;
+                    }
+                    let blended = on.iter().any(|&(j, _, f)| {
+                        j != i && (f.x - e.x).hypot(f.y - e.y) < search_px && refs[j].g_mag < refs[i].g_mag + 3.0
+                    });
+                    if blended && i != prepared.guide {
+                        continue;
+                    }
+                    let (ex, ey) = (e.x + shift_px.0, e.y + shift_px.1);
+                    let best = detection
+                        .sources
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, s)| usable(s))
+                        .map(|(k, s)| (k, s, (s.x - ex).hypot(s.y - ey)))
+                        .filter(|(_, _, d)| *d < search_px)
+                        .min_by(|a, b| a.2.total_cmp(&b.2));
+                    if let Some((k, s, _)) = best {
+                        let m = det.plate(PixelXY { x: s.x, y: s.y });
+                        // A floor of 0.02 px for what the centroid error does not know (PSF
+                        // asymmetry, flat field, image motion across the field).
+                        let sigma = (s.x_err.hypot(s.y_err) / std::f64::consts::SQRT_2).max(0.02) * px_mm;
+                        pairs.push((i, plate, m, sigma, s.snr, s.fwhm, e, s.flux, k));
+                    }
+                }
+                // One detection, one star.
+                let mut claims = std::collections::HashMap::new();
+                for p in &pairs {
+                    *claims.entry(p.8).or_insert(0) += 1;
+                }
+                pairs.retain(|p| claims[&p.8] == 1 || p.0 == prepared.guide);
+                let mut row = self.row(plan, exposure, "guiding", &ctx, "guiding");
+                row.n_stars = pairs.len();
+                row.fwhm_arcsec = seeing_estimate(pairs.iter().map(|p| (p.4, p.5 * profile.lifu.pixel_scale_arcsec)))
+                    .unwrap_or(f64::NAN);
+                let zp = c.solve.zero_point_g;
+                row.transparency =
+                    median(pairs.iter().map(|p| {
+                        p.7 * c.solve.gain / (10f64.powf(-0.4 * (refs[p.0].g_mag - zp)) * c.guide_exposure_s)
+                    }))
+                    .unwrap_or(f64::NAN);
+                row.snr = pairs.iter().find(|p| p.0 == prepared.guide).map(|p| p.4).unwrap_or(f64::NAN);
+                let guide_seen = pairs.iter().any(|p| p.0 == prepared.guide);
+                if pairs.is_empty() || (strategy == Strategy::Baseline && !guide_seen) {
+                    n_lost += 1;
+                    lost_run += 1;
+                    row.status = if detection.sources.is_empty() { "no_stars".into() } else { "lost".into() };
+                    record(row, tcs);
+                    if lost_run >= c.max_lost_frames {
+                        failure = format!("guide star lost for {lost_run} consecutive frames");
+                        break 'exposures;
+                    }
+                    continue;
+                }
+                lost_run = 0;
+                // Shift for the next frame's search.
+                let n = pairs.len() as f64;
+                shift_px = (
+                    pairs.iter().map(|p| det.pixel(p.2).x - p.6.x).sum::<f64>() / n,
+                    pairs.iter().map(|p| det.pixel(p.2).y - p.6.y).sum::<f64>() / n,
+                );
+                let now = ctx.conditions.utc;
+                let dt = seconds(&now, &last_time).max(0.0);
+                last_time = now;
+                let sign = pa_rotation_sign(fa, &ctx.pointing, &geometry);
+                let (rot, t_mm, status) = match strategy {
+                    Strategy::Baseline => {
+                        let p = pairs.iter().find(|p| p.0 == prepared.guide).unwrap_or(&pairs[0]);
+                        (0.0, (p.2.x_mm - p.1.x_mm, p.2.y_mm - p.1.y_mm), "guiding")
+                    }
+                    Strategy::Improved => {
+                        // Predict: the TCS removed gain x what was sent last time.
+                        if filter.initialised {
+                            filter.x -= gain * last_sent_rot;
+                            filter.p += c.rotation_process_deg2_per_s.to_radians().to_radians() * dt;
+                        }
+                        let mut status = "guiding";
+                        if pairs.len() >= 3 {
+                            let pp: Vec<PointPair> = pairs
+                                .iter()
+                                .map(|p| PointPair {
+                                    rx: p.1.x_mm,
+                                    ry: p.1.y_mm,
+                                    mx: p.2.x_mm,
+                                    my: p.2.y_mm,
+                                    wx: 1.0 / (p.3 * p.3),
+                                    wy: 1.0 / (p.3 * p.3),
+                                })
+                                .collect();
+                            let centre =
+                                det.plate(PixelXY { x: (det.nx as f64 - 1.0) / 2.0, y: (det.ny as f64 - 1.0) / 2.0 });
+                            let rc = RigidConfig {
+                                centre: (centre.x_mm, centre.y_mm),
+                                weights_are_inverse_variances: true,
+                                clip_sigma: Some(3.0),
+                                ..RigidConfig::default()
+                            };
+                            if let Ok(fit) = fit_rigid(&pp, &rc) {
+                                let var = fit.covariance[0][0];
+                                let good = fit.rotation_solved
+                                    && var.is_finite()
+                                    && var.sqrt().to_degrees() < c.rotation_max_sigma_deg;
+                                if good {
+                                    if filter.initialised {
+                                        let k = filter.p / (filter.p + var);
+                                        filter.x += k * (fit.rotation_rad - filter.x);
+                                        filter.p *= 1.0 - k;
+                                    } else {
+                                        filter = RotationFilter { x: fit.rotation_rad, p: var, initialised: true };
+                                    }
+                                } else {
+                                    status = "rot_degenerate";
+                                }
+                            }
+                        } else {
+                            status = "rot_off";
+                        }
+                        let rot = if filter.initialised { filter.x } else { 0.0 };
+                        // Translation with the rotation fixed at the filtered value (weighted mean).
+                        let (sn, cs) = rot.sin_cos();
+                        let (mut sx, mut sy, mut sw) = (0.0, 0.0, 0.0);
+                        for p in &pairs {
+                            let w = 1.0 / (p.3 * p.3);
+                            sx += w * (p.2.x_mm - (cs * p.1.x_mm - sn * p.1.y_mm));
+                            sy += w * (p.2.y_mm - (sn * p.1.x_mm + cs * p.1.y_mm));
+                            sw += w;
+                        }
+                        (rot, (sx / sw, sy / sw), status)
+                    }
+                };
+                let pe = pointing_error_at_target(profile, fa, rot, t_mm, sign, filter.p);
+                // Rotation is corrected only once the filter knows it well (conditioning monitor).
+                let rot_enabled = strategy == Strategy::Improved
+                    && filter.initialised
+                    && filter.p.sqrt().to_degrees() < c.rotation_enable_sigma_deg;
+                let drot_deg = if rot_enabled { pe.pa_deg } else { 0.0 };
+                last_sent_rot = if rot_enabled { rot } else { 0.0 };
+                let correction = GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg };
+                let wild = pe.east_arcsec.hypot(pe.north_arcsec) > c.guide_search_arcsec * 4.0 || drot_deg.abs() > 0.2;
+                row.dx_arcsec = pe.east_arcsec;
+                row.dy_arcsec = pe.north_arcsec;
+                row.drot_mdeg = pe.pa_deg * 1e3;
+                if wild {
+                    row.status = "refused_wild".into();
+                    n_lost += 1;
+                    last_sent_rot = 0.0;
+                } else {
+                    tcs.guide(correction).context("sending the guide correction")?;
+                    row.applied_dx_arcsec = correction.dx_arcsec;
+                    row.applied_dy_arcsec = correction.dy_arcsec;
+                    row.applied_drot_mdeg = correction.drot_deg * 1e3;
+                    row.status = status.into();
+                }
+                record(row, tcs);
+            }
+        }
+        tcs.set_guiding(false).ok();
+        if n_frames == 0 {
+            bail!("no guide frame fits in the exposures");
+        }
+        Ok(GuidingResult { n_frames, n_lost, failure, guide_star: refs[prepared.guide].source_id })
+    }
+}
+
+/// Pixel size on the plate (mm).
+fn det_px_mm(profile: &InstrumentProfile) -> f64 {
+    let d = &profile.lifu.detector;
+    let a = d.plate(PixelXY { x: 0.0, y: 0.0 });
+    let b = d.plate(PixelXY { x: 1.0, y: 0.0 });
+    (b.x_mm - a.x_mm).hypot(b.y_mm - a.y_mm)
+}

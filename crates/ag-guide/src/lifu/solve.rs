@@ -1,0 +1,556 @@
+//! One LIFU AG frame: detect, convert to plate coordinates, match against the expected plate
+//! positions of the catalogue stars, solve (x, y, rotation), and express the result both as the
+//! contract's plate transform and as a telescope correction.
+//!
+//! Conventions (issue 6 contract): measured plate position = R(drot) expected plate position +
+//! (tx, ty), rotation counter-clockwise about the plate origin; dx/dy are tx/ty in arcsec at the
+//! focal-plane scale. The telescope correction is derived at the target: the central LIFU fibre
+//! (on the optical axis) is where the target should be; the fitted transform says where it is;
+//! the standard coordinates of that place (expected astrometry) give the pointing error on the
+//! sky, East and North. Because the sky-PA direction on the plate depends on the optics' flips,
+//! the sign between plate rotation and PA is measured from the astrometry, not assumed.
+
+use std::time::Instant;
+
+use ag_astrometry::{FrameAstrometry, InstrumentProfile, PixelXY, PlateXY, Pointing, PreparedStar, ARCSEC_PER_RAD};
+use ag_catalog::CatalogueSource;
+use ag_imaging::{DetectConfig, Detection, Detector, Source};
+use ag_match::{fit_rigid, MatchConfig, MatchStatus, Matcher, Point, PointPair, RigidConfig};
+use serde::Serialize;
+
+use crate::context::FrameContext;
+
+/// A reference star, prepared (space motion applied) for the night.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefStar {
+    /// Gaia source id.
+    pub source_id: i64,
+    /// G magnitude.
+    pub g_mag: f64,
+    /// Astrometric place at the epoch of the observation.
+    pub prepared: PreparedStar,
+}
+
+/// Settings of the frame solver.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SolveConfig {
+    /// Detection settings (the FWHM is the expected seeing in pixels).
+    pub detect: DetectConfig,
+    /// Matcher settings, in arcsec.
+    pub matching: MatchConfig,
+    /// Reference stars used: G range.
+    pub mag_range: (f64, f64),
+    /// At most this many reference stars (the brightest).
+    pub max_reference: usize,
+    /// Reference stars predicted up to this far outside the detector are kept (px).
+    pub margin_px: f64,
+    /// G magnitude giving 1 e- per second on the AG detector (for the transparency estimate).
+    /// ILLUSTRATIVE until calibrated on sky.
+    pub zero_point_g: f64,
+    /// Gain (e-/ADU) of the camera.
+    pub gain: f64,
+}
+
+impl SolveConfig {
+    /// Defaults for the profile's LIFU camera (overscan excluded from the detection region).
+    pub fn lifu(profile: &InstrumentProfile) -> Self {
+        let det = &profile.lifu.detector;
+        let os = &profile.lifu.overscan_columns;
+        let x0 = os.iter().filter(|r| r[0] == 0).map(|r| r[1]).max().unwrap_or(0);
+        let x1 = os.iter().filter(|r| r[1] == det.nx).map(|r| r[0]).min().unwrap_or(det.nx);
+        SolveConfig {
+            detect: DetectConfig {
+                fwhm_px: 0.8 / profile.lifu.pixel_scale_arcsec,
+                region: Some([x0, x1, 0, det.ny]),
+                overscan_columns: os.clone(),
+                ..DetectConfig::default()
+            },
+            matching: MatchConfig { tolerance: 1.0, max_shift: 40.0, ..MatchConfig::default() },
+            mag_range: (8.0, 20.5),
+            max_reference: 150,
+            margin_px: 20.0,
+            zero_point_g: 25.0,
+            gain: 1.0,
+        }
+    }
+}
+
+impl SolveConfig {
+    /// Match the detection filter to the expected seeing.
+    pub fn set_fwhm_arcsec(&mut self, seeing_arcsec: f64, profile: &InstrumentProfile) {
+        if seeing_arcsec.is_finite() && seeing_arcsec > 0.1 {
+            self.detect.fwhm_px = seeing_arcsec / profile.lifu.pixel_scale_arcsec;
+        }
+    }
+}
+
+/// A matched star, in the contract's JSON.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MatchRow {
+    /// Gaia source id.
+    pub source_id: i64,
+    /// Measured pixel.
+    pub x_px: f64,
+    /// See `x_px`.
+    pub y_px: f64,
+    /// Expected pixel (telescope exactly at FLDRA/FLDDEC).
+    pub expected_x_px: f64,
+    /// See `expected_x_px`.
+    pub expected_y_px: f64,
+    /// Centroid errors (px).
+    #[serde(skip)]
+    pub err_px: (f64, f64),
+    /// Flux (e-).
+    #[serde(skip)]
+    pub flux: f64,
+    /// G magnitude.
+    #[serde(skip)]
+    pub g_mag: f64,
+    /// FWHM (px).
+    #[serde(skip)]
+    pub fwhm_px: f64,
+    /// SNR.
+    #[serde(skip)]
+    pub snr: f64,
+}
+
+/// The pointing error the frame shows: where the telescope points relative to FLDRA/FLDDEC.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PointingError {
+    /// Displacement of the optical axis towards East (arcsec).
+    pub east_arcsec: f64,
+    /// Towards North (arcsec).
+    pub north_arcsec: f64,
+    /// Sky PA error (deg): the field is turned by this much.
+    pub pa_deg: f64,
+    /// 1-sigma of the PA error (deg), from the fit.
+    pub pa_sigma_deg: f64,
+}
+
+/// The result of solving one frame (the contract's JSON, plus the correction for the loop).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Solution {
+    /// "matched", "no_match", "sparse", "ambiguous", "no_stars" or "error".
+    pub status: &'static str,
+    /// "LIFU".
+    pub mode: &'static str,
+    /// Stars detected.
+    pub n_detected: usize,
+    /// Reference stars expected on the detector.
+    pub n_reference: usize,
+    /// Stars matched.
+    pub n_matched: usize,
+    /// Transform (plate mm).
+    pub tx_mm: f64,
+    /// See `tx_mm`.
+    pub ty_mm: f64,
+    /// tx in arcsec at the focal-plane scale.
+    pub dx_arcsec: f64,
+    /// ty in arcsec.
+    pub dy_arcsec: f64,
+    /// Rotation (deg, counter-clockwise about the plate origin).
+    pub drot_deg: f64,
+    /// Rms of the fit residuals (arcsec).
+    pub rms_arcsec: f64,
+    /// Matching method ("vote", "hash", "wide_vote") or "".
+    pub method: &'static str,
+    /// Processing time (ms).
+    pub elapsed_ms: f64,
+    /// What happened, in words.
+    pub message: String,
+    /// Matched stars.
+    pub matches: Vec<MatchRow>,
+    /// The pointing error on the sky (matched frames only).
+    pub pointing_error: Option<PointingError>,
+    /// Median FWHM of the matched stars (arcsec).
+    pub fwhm_arcsec: Option<f64>,
+    /// Median measured / expected flux of the matched stars.
+    pub transparency: Option<f64>,
+    /// Rotation variance inflation factor of the fit (large: rotation poorly determined).
+    pub rotation_vif: Option<f64>,
+}
+
+impl Solution {
+    fn failed(status: &'static str, message: String, n_detected: usize, n_reference: usize, t0: Instant) -> Self {
+        Solution {
+            status,
+            mode: "LIFU",
+            n_detected,
+            n_reference,
+            n_matched: 0,
+            tx_mm: 0.0,
+            ty_mm: 0.0,
+            dx_arcsec: 0.0,
+            dy_arcsec: 0.0,
+            drot_deg: 0.0,
+            rms_arcsec: 0.0,
+            method: "",
+            elapsed_ms: t0.elapsed().as_secs_f64() * 1e3,
+            message,
+            matches: Vec::new(),
+            pointing_error: None,
+            fwhm_arcsec: None,
+            transparency: None,
+            rotation_vif: None,
+        }
+    }
+}
+
+/// The pixels of a frame and its exposure time.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameView<'a> {
+    /// Pixels, row-major.
+    pub data: &'a [f32],
+    /// Columns.
+    pub nx: usize,
+    /// Rows.
+    pub ny: usize,
+    /// Exposure time (s).
+    pub exposure_s: f64,
+}
+
+/// A reference star expected on (or near) the detector.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Expected {
+    /// Index into the reference list.
+    pub index: usize,
+    /// Expected plate position.
+    pub plate: PlateXY,
+    /// Expected pixel.
+    pub pixel: PixelXY,
+}
+
+/// Expected positions of `refs` for a frame, brightest first, limited as `config` says.
+pub fn expected_positions(
+    profile: &InstrumentProfile,
+    fa: &FrameAstrometry,
+    refs: &[RefStar],
+    config: &SolveConfig,
+) -> Vec<Expected> {
+    let det = &profile.lifu.detector;
+    let m = config.margin_px;
+    let mut out: Vec<Expected> = refs
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.g_mag >= config.mag_range.0 && r.g_mag <= config.mag_range.1)
+        .filter_map(|(index, r)| {
+            let plate = fa.plate(&r.prepared)?;
+            let pixel = det.pixel(plate);
+            (pixel.x > -m && pixel.y > -m && pixel.x < det.nx as f64 + m && pixel.y < det.ny as f64 + m)
+                .then_some(Expected { index, plate, pixel })
+        })
+        .collect();
+    out.sort_by(|a, b| refs[a.index].g_mag.total_cmp(&refs[b.index].g_mag));
+    out.truncate(config.max_reference);
+    out
+}
+
+/// Catalogue stars that can fall on the LIFU AG detector: a cone about the detector's sky
+/// position (expected astrometry `fa`) reaching `margin_arcsec` beyond its corners, brighter than
+/// `g_max`, prepared (space motion) for the epoch of `fa`.
+pub fn reference_stars(
+    profile: &InstrumentProfile,
+    fa: &FrameAstrometry,
+    catalogue: &dyn CatalogueSource,
+    g_max: f64,
+    margin_arcsec: f64,
+) -> anyhow::Result<Vec<RefStar>> {
+    use anyhow::Context;
+    let det = &profile.lifu.detector;
+    let centre = det.plate(PixelXY { x: (det.nx as f64 - 1.0) / 2.0, y: (det.ny as f64 - 1.0) / 2.0 });
+    let (ra, dec) = fa.icrs_of_plate(&centre);
+    let half_diag = (det.nx as f64).hypot(det.ny as f64) / 2.0 * profile.lifu.pixel_scale_arcsec;
+    let radius = (half_diag + margin_arcsec) / 3600.0;
+    let stars = catalogue
+        .cone(ra.to_degrees(), dec.to_degrees(), radius, Some(g_max))
+        .with_context(|| format!("catalogue {}", catalogue.name()))?;
+    let tt = fa.sky().tt();
+    Ok(stars
+        .iter()
+        .filter_map(|s| {
+            Some(RefStar {
+                source_id: s.source_id,
+                g_mag: s.g_mag,
+                prepared: PreparedStar::propagate(&s.star, tt).ok()?,
+            })
+        })
+        .collect())
+}
+
+/// The sign s with which a sky-PA change of +d turns the plate image by s x d (counter-clockwise
+/// positive), measured from the astrometry.
+pub fn pa_rotation_sign(fa: &FrameAstrometry, pointing: &Pointing, geometry: &ag_astrometry::PlateGeometry) -> f64 {
+    let turned = Pointing { sky_pa_deg: pointing.sky_pa_deg + 0.01, ..*pointing };
+    let Ok(fb) = FrameAstrometry::with_sky(fa.sky().clone(), &turned, geometry) else { return 1.0 };
+    // A point 0.1 deg North of the centre, on both plates, seen from the axis.
+    let s = ag_astrometry::Standard { xi: 0.0, eta: 0.1f64.to_radians() };
+    let axis = fa.plate_of_standard(&ag_astrometry::Standard { xi: 0.0, eta: 0.0 });
+    let (a, b) = (fa.plate_of_standard(&s), fb.plate_of_standard(&s));
+    let ang = |p: PlateXY| (p.y_mm - axis.y_mm).atan2(p.x_mm - axis.x_mm);
+    let d = ang(b) - ang(a);
+    if d.sin() >= 0.0 {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// The frame solver (keeps the detector's buffers between frames).
+#[derive(Debug, Clone)]
+pub struct Solver {
+    /// Settings.
+    pub config: SolveConfig,
+    detector: Detector,
+}
+
+/// Usable for matching: not saturated, not on a bad column, not a hot pixel, fit converged.
+pub fn usable(s: &Source) -> bool {
+    s.flags & (1 | 4 | 16 | 32) == 0
+}
+
+impl Solver {
+    /// A solver with these settings.
+    pub fn new(config: SolveConfig) -> Self {
+        let detector = Detector::new(config.detect.clone());
+        Solver { config, detector }
+    }
+
+    /// Set the expected FWHM (px) of the matched filter.
+    pub fn set_fwhm_px(&mut self, fwhm: f64) {
+        if fwhm.is_finite() && fwhm > 1.0 && fwhm < 40.0 {
+            self.config.detect.fwhm_px = fwhm;
+            self.detector = Detector::new(self.config.detect.clone());
+        }
+    }
+
+    /// Detect the stars of a frame.
+    pub fn detect(&mut self, data: &[f32], nx: usize, ny: usize) -> Detection {
+        self.detector.detect(data, nx, ny, None)
+    }
+
+    /// Solve one frame taken in `ctx`, against `refs`.
+    pub fn solve(
+        &mut self,
+        profile: &InstrumentProfile,
+        frame: FrameView,
+        ctx: &FrameContext,
+        refs: &[RefStar],
+    ) -> Solution {
+        let FrameView { data, nx, ny, exposure_s: exptime_s } = frame;
+        let t0 = Instant::now();
+        let det = &profile.lifu.detector;
+        if (nx, ny) != (det.nx, det.ny) {
+            return Solution::failed(
+                "error",
+                format!("frame is {nx} x {ny} px; the LIFU AG detector is {} x {}", det.nx, det.ny),
+                0,
+                0,
+                t0,
+            );
+        }
+        let geometry = profile.lifu.plate_geometry(&profile.optics);
+        let fa = match FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &geometry) {
+            Ok(fa) => fa,
+            Err(e) => return Solution::failed("error", format!("astrometry: {e}"), 0, 0, t0),
+        };
+        let detection = self.detect(data, nx, ny);
+        let expected = expected_positions(profile, &fa, refs, &self.config);
+        let n_ref = expected.iter().filter(|e| det.contains(e.pixel)).count();
+        if let Some(reason) = detection.empty {
+            return Solution::failed("no_stars", format!("no stars: {}", reason.describe()), 0, n_ref, t0);
+        }
+        let sparse = expected.len() < 4;
+        let sources: Vec<&Source> =
+            detection.sources.iter().filter(|s| usable(s) || (sparse && s.flags & 1 == 0)).collect();
+        let n_det = detection.sources.len();
+        if sources.is_empty() {
+            let msg = format!(
+                "no usable stars detected ({} sources, background sigma {:.1} ADU); {} expected",
+                n_det, detection.background_sigma, n_ref
+            );
+            return Solution::failed("no_stars", msg, n_det, n_ref, t0);
+        }
+        if expected.is_empty() {
+            return Solution::failed(
+                "sparse",
+                "no catalogue star is expected on the detector: nothing to match".into(),
+                n_det,
+                0,
+                t0,
+            );
+        }
+        // Match in arcsec about the detector centre (keeps the rotation prior meaningful for an
+        // off-axis camera).
+        let scale = profile.optics.focal_plane_scale_um_per_arcsec * 1e-3; // mm per arcsec
+        let centre = det.plate(PixelXY { x: (det.nx as f64 - 1.0) / 2.0, y: (det.ny as f64 - 1.0) / 2.0 });
+        let to_arc = |p: PlateXY| ((p.x_mm - centre.x_mm) / scale, (p.y_mm - centre.y_mm) / scale);
+        let measured: Vec<Point> = sources
+            .iter()
+            .map(|s| {
+                let (x, y) = to_arc(det.plate(PixelXY { x: s.x, y: s.y }));
+                Point { x, y, mag: Some(s.instrumental_mag()) }
+            })
+            .collect();
+        let reference: Vec<Point> = expected
+            .iter()
+            .map(|e| {
+                let (x, y) = to_arc(e.plate);
+                Point { x, y, mag: Some(refs[e.index].g_mag) }
+            })
+            .collect();
+        let result = match Matcher::new(self.config.matching.clone()).auto(&measured, &reference, None) {
+            Ok(r) => r,
+            Err(e) => return Solution::failed("error", format!("matching: {e}"), n_det, n_ref, t0),
+        };
+        let fit = match (result.status, &result.fit) {
+            // Refine on the identified pairs with inverse-variance weights (the matcher's fit
+            // weighs every star alike; bright stars know the rotation far better), with a floor
+            // of 0.02 px for what the centroid error does not know, and 3-sigma clipping.
+            (MatchStatus::Matched, Some(f)) => {
+                let px_arcsec = profile.lifu.pixel_scale_arcsec;
+                let pairs: Vec<PointPair> = result
+                    .pairs
+                    .iter()
+                    .map(|&(mi, ri)| {
+                        let s = sources[mi];
+                        let sig = (s.x_err.hypot(s.y_err) / std::f64::consts::SQRT_2).max(0.02) * px_arcsec;
+                        let w = 1.0 / (sig * sig);
+                        PointPair {
+                            rx: reference[ri].x,
+                            ry: reference[ri].y,
+                            mx: measured[mi].x,
+                            my: measured[mi].y,
+                            wx: w,
+                            wy: w,
+                        }
+                    })
+                    .collect();
+                let rc = RigidConfig {
+                    weights_are_inverse_variances: true,
+                    clip_sigma: Some(3.0),
+                    ..RigidConfig::default()
+                };
+                match fit_rigid(&pairs, &rc) {
+                    Ok(refined)
+                        if refined.rotation_rad.is_finite() && (refined.rotation_rad - f.rotation_rad).abs() < 0.01 =>
+                    {
+                        refined
+                    }
+                    _ => f.clone(),
+                }
+            }
+            (MatchStatus::Ambiguous, _) => {
+                return Solution::failed("ambiguous", result.message, n_det, n_ref, t0);
+            }
+            _ => {
+                let status = if sparse { "sparse" } else { "no_match" };
+                let msg = format!("{} ({} detected, {} expected)", result.message, n_det, expected.len());
+                return Solution::failed(status, msg, n_det, n_ref, t0);
+            }
+        };
+        // Back to plate mm about the plate origin: m = R r + (c - R c + t).
+        let (sn, cs) = fit.rotation_rad.sin_cos();
+        let rc = (cs * centre.x_mm - sn * centre.y_mm, sn * centre.x_mm + cs * centre.y_mm);
+        let tx_mm = centre.x_mm - rc.0 + fit.tx * scale;
+        let ty_mm = centre.y_mm - rc.1 + fit.ty * scale;
+        let matches: Vec<MatchRow> = result
+            .pairs
+            .iter()
+            .map(|&(mi, ri)| {
+                let s = sources[mi];
+                let e = &expected[ri];
+                MatchRow {
+                    source_id: refs[e.index].source_id,
+                    x_px: s.x,
+                    y_px: s.y,
+                    expected_x_px: e.pixel.x,
+                    expected_y_px: e.pixel.y,
+                    err_px: (s.x_err, s.y_err),
+                    flux: s.flux * self.config.gain,
+                    g_mag: refs[e.index].g_mag,
+                    fwhm_px: s.fwhm,
+                    snr: s.snr,
+                }
+            })
+            .collect();
+        let sign = pa_rotation_sign(&fa, &ctx.pointing, &geometry);
+        let pe = pointing_error_at_target(profile, &fa, fit.rotation_rad, (tx_mm, ty_mm), sign, fit.covariance[0][0]);
+        let pixel_scale = profile.lifu.pixel_scale_arcsec;
+        Solution {
+            status: "matched",
+            mode: "LIFU",
+            n_detected: n_det,
+            n_reference: n_ref,
+            n_matched: matches.len(),
+            tx_mm,
+            ty_mm,
+            dx_arcsec: tx_mm / scale,
+            dy_arcsec: ty_mm / scale,
+            drot_deg: fit.rotation_rad.to_degrees(),
+            rms_arcsec: fit.rms,
+            method: result.method.map(|m| m.name()).unwrap_or(""),
+            elapsed_ms: t0.elapsed().as_secs_f64() * 1e3,
+            message: result.message,
+            fwhm_arcsec: seeing_estimate(matches.iter().map(|m| (m.snr, m.fwhm_px * pixel_scale))),
+            transparency: transparency(&matches, self.config.zero_point_g, exptime_s),
+            matches,
+            pointing_error: Some(pe),
+            rotation_vif: Some(fit.rotation_vif),
+        }
+    }
+}
+
+/// The pointing error implied by a plate transform (rotation `rot_rad` about the plate origin,
+/// translation `t_mm`): where the target (the central LIFU fibre's expected place) has gone.
+pub fn pointing_error_at_target(
+    profile: &InstrumentProfile,
+    fa: &FrameAstrometry,
+    rot_rad: f64,
+    t_mm: (f64, f64),
+    pa_sign: f64,
+    rot_variance: f64,
+) -> PointingError {
+    let a = profile.lifu.central_fibre_plate;
+    let (sn, cs) = rot_rad.sin_cos();
+    let moved = PlateXY { x_mm: cs * a.x_mm - sn * a.y_mm + t_mm.0, y_mm: sn * a.x_mm + cs * a.y_mm + t_mm.1 };
+    let s = fa.standard_of_plate(&moved);
+    let s0 = fa.standard_of_plate(&a);
+    // The target appears displaced by s - s0 on the sky: the axis is displaced the other way.
+    PointingError {
+        east_arcsec: -(s.xi - s0.xi) * ARCSEC_PER_RAD,
+        north_arcsec: -(s.eta - s0.eta) * ARCSEC_PER_RAD,
+        pa_deg: pa_sign * rot_rad.to_degrees(),
+        pa_sigma_deg: rot_variance.max(0.0).sqrt().to_degrees(),
+    }
+}
+
+/// Median of an iterator (None if empty).
+pub fn median(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let mut v: Vec<f64> = values.filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 })
+}
+
+/// The seeing from measured stars (SNR, FWHM arcsec): the median FWHM of the stars with SNR
+/// of at least 20 (fainter stars' windowed widths are biased high), or of the five best.
+pub fn seeing_estimate(stars: impl Iterator<Item = (f64, f64)>) -> Option<f64> {
+    let mut v: Vec<(f64, f64)> = stars.filter(|s| s.0.is_finite() && s.1.is_finite() && s.1 > 0.0).collect();
+    let good: Vec<f64> = v.iter().filter(|s| s.0 >= 20.0).map(|s| s.1).collect();
+    if !good.is_empty() {
+        return median(good.into_iter());
+    }
+    v.sort_by(|a, b| b.0.total_cmp(&a.0));
+    median(v.iter().take(5).map(|s| s.1))
+}
+
+/// Median ratio of measured to catalogue-predicted flux.
+pub fn transparency(matches: &[MatchRow], zero_point_g: f64, exptime_s: f64) -> Option<f64> {
+    if exptime_s <= 0.0 {
+        return None;
+    }
+    median(matches.iter().map(|m| m.flux / (10f64.powf(-0.4 * (m.g_mag - zero_point_g)) * exptime_s)))
+}

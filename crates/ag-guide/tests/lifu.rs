@@ -1,0 +1,174 @@
+//! The LIFU AG against the simulated TCS and camera: the solver recovers known pointing and
+//! rotator errors at any sky PA, acquisition converges, and failures stop with a reason and
+//! without moving the telescope.
+
+use std::sync::Arc;
+
+use ag_astrometry::*;
+use ag_devices::{Camera, ExposeRequest, SimulatedClock, Tcs};
+use ag_guide::context::frame_context;
+use ag_guide::frame::to_image;
+use ag_guide::lifu::{reference_stars, FrameView, LifuConfig, LifuGuider, ObPlan, SolveConfig, Solver, Strategy};
+use ag_sim::camera::{CameraConfig, Seeing};
+use ag_sim::device::{CameraMode, SimCamera};
+use ag_sim::sky::SyntheticSky;
+use ag_sim::tcs::{SimTcs, SimTcsConfig};
+
+struct Rig {
+    tcs: SimTcs,
+    camera: SimCamera,
+    clock: Arc<SimulatedClock>,
+    sky: SyntheticSky,
+    profile: InstrumentProfile,
+}
+
+fn rig(config: SimTcsConfig, field: Pointing, transparency: f64) -> Rig {
+    let profile = InstrumentProfile::weave();
+    let clock = Arc::new(SimulatedClock::new(UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap(), None).unwrap());
+    let mut tcs = SimTcs::new(config, clock.clone());
+    tcs.slew(field).unwrap();
+    let sky = SyntheticSky::default();
+    let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 0.65, None).unwrap();
+    let camera = SimCamera::new(
+        tcs.clone(),
+        profile.clone(),
+        CameraConfig { transparency, ..CameraConfig::default() },
+        CameraMode::Lifu,
+        truth,
+        Seeing::Fixed(0.8),
+        11,
+    );
+    Rig { tcs, camera, clock, sky, profile }
+}
+
+#[test]
+fn the_solver_recovers_known_pointing_and_rotator_errors_at_any_sky_pa() {
+    for pa in [0.0, 90.0, 213.0] {
+        let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: pa };
+        let config =
+            SimTcsConfig { pointing_error_arcsec: (12.0, -7.0), rotator_error_deg: 0.2, ..SimTcsConfig::default() };
+        let mut r = rig(config, field, 1.0);
+        r.camera.set_image_motion(false);
+        let frame = r.camera.expose(&ExposeRequest { exposure_s: 10.0, window: None }).unwrap();
+        let image = to_image(&frame);
+        let ctx = frame_context(&image.header, &r.profile, "test").unwrap();
+        let fa =
+            FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &r.profile.lifu.plate_geometry(&r.profile.optics))
+                .unwrap();
+        let refs = reference_stars(&r.profile, &fa, &r.sky, 20.5, 150.0).unwrap();
+        let mut solver = Solver::new(SolveConfig::lifu(&r.profile));
+        let sol = solver.solve(
+            &r.profile,
+            FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: 10.0 },
+            &ctx,
+            &refs,
+        );
+        assert_eq!(sol.status, "matched", "PA {pa}: {}", sol.message);
+        let pe = sol.pointing_error.unwrap();
+        // The simulator's errors are in the ICRS tangent plane, the AG measures in the observed
+        // one: they differ by the precession since J2000 (0.36 deg), 0.09 arcsec on 14 arcsec.
+        assert!(
+            (pe.east_arcsec - 12.0).abs() < 0.3 && (pe.north_arcsec + 7.0).abs() < 0.3,
+            "PA {pa}: measured ({:.3}, {:.3}) arcsec",
+            pe.east_arcsec,
+            pe.north_arcsec
+        );
+        assert!((pe.pa_deg - 0.2).abs() < 0.01, "PA {pa}: rotation {:.4} deg", pe.pa_deg);
+        assert!(sol.n_matched >= 10 && sol.rms_arcsec < 0.1, "{} matched, rms {}", sol.n_matched, sol.rms_arcsec);
+    }
+}
+
+fn plan(field: Pointing) -> ObPlan {
+    ObPlan { ob_id: 7, field, guide_star: None, exposures: 1, exposure_s: 120.0, readout_s: 0.0 }
+}
+
+#[test]
+fn acquisition_converges_and_guiding_holds_the_target() {
+    let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 40.0 };
+    for strategy in [Strategy::Improved, Strategy::Baseline] {
+        let config = SimTcsConfig {
+            pointing_error_arcsec: (-18.0, 9.0),
+            rotator_error_deg: -0.25,
+            drift_arcsec_per_hour: (25.0, -10.0),
+            wind_speed_m_s: 6.0,
+            ..SimTcsConfig::default()
+        };
+        let mut r = rig(config, field, 1.0);
+        let mut lifu = LifuConfig::new(&r.profile);
+        lifu.strategy = strategy;
+        let mut guider = LifuGuider::new(&r.profile, lifu);
+        let mut rows = Vec::new();
+        let (acq, guiding) = guider
+            .run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan(field), &mut |row, _| rows.push(row))
+            .unwrap();
+        assert!(acq.success, "{strategy:?}: {}", acq.failure);
+        assert!(acq.iterations <= 3, "{strategy:?}: {} iterations", acq.iterations);
+        let g = guiding.unwrap();
+        assert!(g.n_frames >= 20 && g.n_lost == 0, "{g:?}");
+        // Truth: the telescope's remaining error (the simulator's, not the AG's).
+        let (dx, dy, drot) = r.tcs.pointing_error().unwrap();
+        assert!(dx.hypot(dy) < 0.5, "{strategy:?}: true error after guiding ({dx:.3}, {dy:.3}) arcsec");
+        if strategy == Strategy::Improved {
+            assert!(drot.abs() < 0.01, "rotation held: {drot} deg");
+        }
+        assert!(rows.iter().any(|r| r.phase == "acquisition") && rows.iter().any(|r| r.phase == "guiding"));
+        assert!(rows.windows(2).all(|w| w[1].frame == w[0].frame + 1), "frames numbered in order");
+    }
+}
+
+#[test]
+fn clouds_stop_acquisition_with_a_reason_and_the_telescope_untouched() {
+    let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 40.0 };
+    let config = SimTcsConfig { pointing_error_arcsec: (5.0, 5.0), ..SimTcsConfig::default() };
+    let mut r = rig(config, field, 1e-4);
+    let mut guider = LifuGuider::new(&r.profile, LifuConfig::new(&r.profile));
+    let (acq, guiding) =
+        guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan(field), &mut |_, _| {}).unwrap();
+    assert!(!acq.success && guiding.is_none());
+    assert!(acq.failure.contains("cloud"), "{}", acq.failure);
+    assert!(acq.warnings.iter().any(|w| w.contains("lengthening the exposure")), "{:?}", acq.warnings);
+    assert_eq!(r.tcs.state().unwrap().offset_arcsec, (0.0, 0.0), "no offset sent");
+}
+
+#[test]
+fn a_solution_beyond_the_offset_limit_is_refused_and_an_encoder_fault_reported() {
+    let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 40.0 };
+    let config = SimTcsConfig { pointing_error_arcsec: (20.0, 0.0), ..SimTcsConfig::default() };
+    let mut r = rig(config, field, 1.0);
+    let mut lifu = LifuConfig::new(&r.profile);
+    lifu.max_offset_arcsec = 5.0;
+    let mut guider = LifuGuider::new(&r.profile, lifu);
+    let (acq, _) =
+        guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan(field), &mut |_, _| {}).unwrap();
+    assert!(!acq.success && acq.failure.contains("beyond the 5 arcsec limit"), "{}", acq.failure);
+    assert_eq!(r.tcs.state().unwrap().offset_arcsec, (0.0, 0.0), "no offset sent");
+    // A 1.5 deg rotator error: acquired, and reported as a possible encoder fault.
+    let config = SimTcsConfig { rotator_error_deg: 1.5, ..SimTcsConfig::default() };
+    let mut r = rig(config, field, 1.0);
+    let mut guider = LifuGuider::new(&r.profile, LifuConfig::new(&r.profile));
+    let (acq, _) =
+        guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan(field), &mut |_, _| {}).unwrap();
+    assert!(acq.success, "{}", acq.failure);
+    assert!(acq.warnings.iter().any(|w| w.contains("rotator-encoder fault")), "{:?}", acq.warnings);
+}
+
+#[test]
+fn empty_and_corrupt_frames_give_a_status_that_names_the_problem() {
+    let profile = InstrumentProfile::weave();
+    let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 40.0 };
+    let r = rig(SimTcsConfig::default(), field, 1.0);
+    let mut camera = r.camera;
+    let frame = camera.expose(&ExposeRequest { exposure_s: 5.0, window: None }).unwrap();
+    let ctx = frame_context(&to_image(&frame).header, &profile, "test").unwrap();
+    let mut solver = Solver::new(SolveConfig::lifu(&profile));
+    let flat = vec![1000.0f32; frame.nx * frame.ny];
+    let sol = solver.solve(&profile, FrameView { data: &flat, nx: frame.nx, ny: frame.ny, exposure_s: 5.0 }, &ctx, &[]);
+    assert_eq!(sol.status, "no_stars");
+    assert!(sol.message.contains("all pixels are equal"), "{}", sol.message);
+    let nan = vec![f32::NAN; frame.nx * frame.ny];
+    let sol = solver.solve(&profile, FrameView { data: &nan, nx: frame.nx, ny: frame.ny, exposure_s: 5.0 }, &ctx, &[]);
+    assert_eq!(sol.status, "no_stars", "{}", sol.message);
+    let sol = solver.solve(&profile, FrameView { data: &flat[..100], nx: 10, ny: 10, exposure_s: 5.0 }, &ctx, &[]);
+    assert_eq!(sol.status, "error");
+    assert!(sol.message.contains("10 x 10"), "{}", sol.message);
+}

@@ -1,0 +1,390 @@
+//! `weave-ag simulate`: a whole OB in simulated time. The AG (`ag-guide`) runs unmodified
+//! against the simulated TCS and camera (`ag-sim`), on the synthetic sky; the simulator's truth
+//! is recorded beside the AG's own measurements.
+//!
+//! Every drawn quantity of the observation is a field of [`Scenario`], written to
+//! `DIR/replay.txt` as one line; `--replay LINE` runs the same observation again.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use ag_astrometry::{FrameAstrometry, InstrumentProfile, Pointing, PreparedStar, UtcTime, Weather};
+use ag_devices::{Clock, SimulatedClock, Tcs};
+use ag_guide::lifu::{LifuConfig, LifuGuider, ObPlan, Strategy};
+use ag_guide::telemetry::{fits_table, CsvTelemetry, TelemetryRow};
+use ag_imaging::{write_fits, Image, Storage};
+use ag_sim::camera::{CameraConfig, Seeing};
+use ag_sim::device::{CameraMode, SimCamera};
+use ag_sim::sky::{galactic_latitude_deg, SyntheticSky};
+use ag_sim::tcs::{SimTcs, SimTcsConfig};
+use anyhow::{bail, Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+
+use crate::output::AtomicFile;
+
+/// Everything that defines a simulated OB.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenario {
+    /// Seed (noise, windshake, the sky's realisation is fixed).
+    pub seed: u64,
+    /// Start (UTC).
+    pub start: String,
+    /// Field centre (deg) and sky PA (deg).
+    pub field: (f64, f64, f64),
+    /// Median seeing (arcsec).
+    pub seeing: f64,
+    /// Initial pointing error (arcsec East, North).
+    pub pointing_error: (f64, f64),
+    /// Initial rotator error (deg).
+    pub rotation_error: f64,
+    /// Tracking drift (arcsec/h East, North).
+    pub drift: (f64, f64),
+    /// Rotator drift (deg/h).
+    pub rotator_drift: f64,
+    /// Wind speed (m/s).
+    pub wind: f64,
+    /// Transparency (1 = clear).
+    pub transparency: f64,
+    /// Weather.
+    pub weather: (f64, f64, f64),
+    /// Guide star magnitude wanted (0 = the AG's choice).
+    pub guide_mag: f64,
+    /// Science exposures and their length (s).
+    pub exposures: (u32, f64),
+    /// The paper's algorithm.
+    pub baseline: bool,
+}
+
+impl Scenario {
+    /// The one-line form (key=value pairs; numbers in their shortest exact form, so that a
+    /// replay is bit-identical).
+    pub fn to_line(&self) -> String {
+        format!(
+            "weave-ag-replay v1 mode=lifu seed={} start={} field={},{},{} seeing={} pointing_error={},{} \
+             rotation_error={} drift={},{} rotator_drift={} wind={} transparency={} weather={},{},{} \
+             guide_mag={} exposures={},{} baseline={}",
+            self.seed,
+            self.start,
+            self.field.0,
+            self.field.1,
+            self.field.2,
+            self.seeing,
+            self.pointing_error.0,
+            self.pointing_error.1,
+            self.rotation_error,
+            self.drift.0,
+            self.drift.1,
+            self.rotator_drift,
+            self.wind,
+            self.transparency,
+            self.weather.0,
+            self.weather.1,
+            self.weather.2,
+            self.guide_mag,
+            self.exposures.0,
+            self.exposures.1,
+            self.baseline
+        )
+    }
+
+    /// Parse [`Self::to_line`]'s output.
+    pub fn from_line(line: &str) -> Result<Self> {
+        let mut words = line.split_whitespace();
+        if words.next() != Some("weave-ag-replay") || words.next() != Some("v1") {
+            bail!("--replay: the line must start with 'weave-ag-replay v1' (as DIR/replay.txt does)");
+        }
+        let mut map = std::collections::HashMap::new();
+        for w in words {
+            let (k, v) = w.split_once('=').with_context(|| format!("--replay: {w:?} is not key=value"))?;
+            map.insert(k, v);
+        }
+        let get = |k: &str| map.get(k).copied().with_context(|| format!("--replay: no {k}="));
+        let nums = |k: &str, n: usize| -> Result<Vec<f64>> {
+            let v: Vec<f64> = get(k)?
+                .split(',')
+                .map(|x| x.parse::<f64>().with_context(|| format!("--replay: {k}={x:?} is not a number")))
+                .collect::<Result<_>>()?;
+            if v.len() != n {
+                bail!("--replay: {k} needs {n} values");
+            }
+            Ok(v)
+        };
+        if get("mode")? != "lifu" {
+            bail!("--replay: only mode=lifu is simulated so far");
+        }
+        let f = nums("field", 3)?;
+        let pe = nums("pointing_error", 2)?;
+        let d = nums("drift", 2)?;
+        let w = nums("weather", 3)?;
+        let e = nums("exposures", 2)?;
+        Ok(Scenario {
+            seed: get("seed")?.parse().context("--replay: seed")?,
+            start: get("start")?.to_string(),
+            field: (f[0], f[1], f[2]),
+            seeing: nums("seeing", 1)?[0],
+            pointing_error: (pe[0], pe[1]),
+            rotation_error: nums("rotation_error", 1)?[0],
+            drift: (d[0], d[1]),
+            rotator_drift: nums("rotator_drift", 1)?[0],
+            wind: nums("wind", 1)?[0],
+            transparency: nums("transparency", 1)?[0],
+            weather: (w[0], w[1], w[2]),
+            guide_mag: nums("guide_mag", 1)?[0],
+            exposures: (e[0] as u32, e[1]),
+            baseline: get("baseline")? == "true",
+        })
+    }
+}
+
+/// Command-line choices; `None` = drawn from the seed.
+#[derive(Debug, Clone, Default)]
+pub struct SimulateOptions {
+    /// Seed.
+    pub seed: u64,
+    /// Field RA,DEC.
+    pub field: Option<(f64, f64)>,
+    /// Start.
+    pub start: Option<String>,
+    /// Seeing.
+    pub seeing: Option<f64>,
+    /// Guide star magnitude.
+    pub guide_mag: Option<f64>,
+    /// Pointing error size (arcsec).
+    pub pointing_error: Option<f64>,
+    /// Rotator error (deg).
+    pub rotation_error: Option<f64>,
+    /// Exposures.
+    pub exposures: u32,
+    /// Exposure time.
+    pub exposure_time: f64,
+    /// Baseline algorithm.
+    pub baseline: bool,
+}
+
+/// Local sidereal time (deg) at La Palma, from the GMST polynomial (good to a second: only used
+/// to choose fields that are up).
+fn lst_deg(utc: &UtcTime, lon_deg: f64) -> f64 {
+    let (a, b) = utc.jd();
+    let d = a + b - 2_451_545.0;
+    (280.460_618_37 + 360.985_647_366_29 * d + lon_deg).rem_euclid(360.0)
+}
+
+/// Draw a scenario (what the options leave open comes from the seed).
+pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
+    let mut rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0x0B5E_55ED);
+    let start = match &o.start {
+        Some(s) => UtcTime::parse_iso(s).with_context(|| format!("--start {s:?}"))?,
+        None => {
+            let day = rng.gen_range(0..365);
+            let hours = 21.5 + rng.gen_range(0.0..7.0);
+            UtcTime::parse_iso("2026-01-01T00:00:00Z")?.plus_seconds(day as f64 * 86400.0 + hours * 3600.0)?
+        }
+    };
+    let lst = lst_deg(&start, InstrumentProfile::weave().site().longitude_rad.to_degrees());
+    let (ra, dec) = match o.field {
+        Some(f) => f,
+        None => loop {
+            // Up for the whole OB: hour angle -3..+1 h, declination -20..75; |b| >= 10.
+            let ha: f64 = rng.gen_range(-45.0..15.0);
+            let dec: f64 = rng.gen_range(-20.0..75.0);
+            let ra = (lst - ha).rem_euclid(360.0);
+            let (lat, h) = (28.76f64.to_radians(), ha.to_radians());
+            let alt = (lat.sin() * dec.to_radians().sin() + lat.cos() * dec.to_radians().cos() * h.cos()).asin();
+            if alt.to_degrees() > 35.0 && galactic_latitude_deg(ra, dec).abs() >= 10.0 {
+                break (ra, dec);
+            }
+        },
+    };
+    let pa = rng.gen_range(0.0..360.0);
+    let size = o.pointing_error.unwrap_or_else(|| rng.gen_range(2.0..30.0));
+    let dir = rng.gen_range(0.0..std::f64::consts::TAU);
+    let rot = o.rotation_error.unwrap_or_else(|| rng.gen_range(-0.3..0.3));
+    let drift = rng.gen_range(10.0..40.0);
+    let ddir = rng.gen_range(0.0..std::f64::consts::TAU);
+    Ok(Scenario {
+        seed: o.seed,
+        start: start.to_iso(),
+        field: (ra, dec, pa),
+        seeing: o.seeing.unwrap_or_else(|| rng.gen_range(0.5..1.5)),
+        pointing_error: (size * dir.cos(), size * dir.sin()),
+        rotation_error: rot,
+        drift: (drift * ddir.cos(), drift * ddir.sin()),
+        rotator_drift: rng.gen_range(-0.05..0.05),
+        wind: rng.gen_range(0.0..12.0),
+        transparency: 1.0,
+        weather: (rng.gen_range(0.0..15.0), rng.gen_range(765.0..780.0), rng.gen_range(0.1..0.8)),
+        guide_mag: o.guide_mag.unwrap_or(0.0),
+        exposures: (o.exposures, o.exposure_time),
+        baseline: o.baseline,
+    })
+}
+
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = v.filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+fn finite_or_null(v: f64) -> serde_json::Value {
+    if v.is_finite() {
+        json!(v)
+    } else {
+        serde_json::Value::Null
+    }
+}
+
+/// What one simulated OB gave.
+pub struct Outcome {
+    /// summary.json's content.
+    pub summary: serde_json::Value,
+    /// Every telemetry row.
+    pub rows: Vec<TelemetryRow>,
+}
+
+/// Run one OB of `scenario`, streaming telemetry rows to `sink`.
+pub fn run_scenario(sc: &Scenario, ob_id: u64, sink: &mut dyn FnMut(&TelemetryRow) -> Result<()>) -> Result<Outcome> {
+    let profile = InstrumentProfile::weave();
+    let start = UtcTime::parse_iso(&sc.start).with_context(|| format!("start {:?}", sc.start))?;
+    let clock: Arc<SimulatedClock> = Arc::new(SimulatedClock::new(start, None)?);
+    let weather = Weather {
+        temperature_c: sc.weather.0,
+        pressure_hpa: sc.weather.1,
+        relative_humidity: sc.weather.2,
+        wavelength_um: profile.optics.wavelength_um,
+    };
+    let config = SimTcsConfig {
+        weather,
+        wind_speed_m_s: sc.wind,
+        pointing_error_arcsec: sc.pointing_error,
+        rotator_error_deg: sc.rotation_error,
+        drift_arcsec_per_hour: sc.drift,
+        rotator_drift_deg_per_hour: sc.rotator_drift,
+        seed: sc.seed,
+        ..SimTcsConfig::default()
+    };
+    let mut tcs = SimTcs::new(config, clock.clone());
+    let field = Pointing { ra_deg: sc.field.0, dec_deg: sc.field.1, sky_pa_deg: sc.field.2 };
+    tcs.slew(field).context("slewing")?;
+    let sky = SyntheticSky::default();
+    let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 0.65, None)?;
+    let camera_config = CameraConfig { transparency: sc.transparency, ..CameraConfig::default() };
+    let seeing = Seeing::Range(sc.seeing * 0.9, sc.seeing * 1.1);
+    let mut camera =
+        SimCamera::new(tcs.clone(), profile.clone(), camera_config, CameraMode::Lifu, truth, seeing, sc.seed);
+    let mut config = LifuConfig::new(&profile);
+    config.strategy = if sc.baseline { Strategy::Baseline } else { Strategy::Improved };
+    config.solve.set_fwhm_arcsec(sc.seeing, &profile);
+    let mut guider = LifuGuider::new(&profile, config);
+    let guide_star = if sc.guide_mag > 0.0 { guider.star_near_magnitude(&tcs, &sky, sc.guide_mag)? } else { None };
+    let plan =
+        ObPlan { ob_id, field, guide_star, exposures: sc.exposures.0, exposure_s: sc.exposures.1, readout_s: 60.0 };
+    // The truth: where the target falls relative to the central LIFU fibre, just after each
+    // frame's correction, in the AG's East/North convention.
+    let truth_tcs = tcs.clone();
+    let geometry = profile.lifu.plate_geometry(&profile.optics);
+    let target_error = |now: &UtcTime| -> Option<(f64, f64, f64)> {
+        let actual = truth_tcs.actual_pointing_at(now)?;
+        let st = truth_tcs.state().ok()?;
+        let c = ag_astrometry::ObservingConditions {
+            utc: *now,
+            site: profile.site(),
+            eop: truth_tcs.earth_orientation(),
+            weather: truth_tcs.weather(),
+        };
+        let fa = FrameAstrometry::new(&c, &actual, &geometry).ok()?;
+        let target = PreparedStar::fixed(field.ra_deg.to_radians(), field.dec_deg.to_radians(), fa.sky().tt());
+        let p = fa.plate(&target)?;
+        let a = profile.lifu.central_fibre_plate;
+        // Express the plate displacement on the sky with the demanded frame's axes.
+        let demanded = FrameAstrometry::new(&c, &st.field, &geometry).ok()?;
+        let s = demanded.standard_of_plate(&p);
+        let s0 = demanded.standard_of_plate(&a);
+        let (_, _, drot) = truth_tcs.pointing_error_at(now)?;
+        Some((-(s.xi - s0.xi) * ag_astrometry::ARCSEC_PER_RAD, -(s.eta - s0.eta) * ag_astrometry::ARCSEC_PER_RAD, drot))
+    };
+    let mut rows: Vec<TelemetryRow> = Vec::new();
+    let mut sink_error = None;
+    let mut record = |mut row: TelemetryRow, t: &dyn Tcs| {
+        if let Some((x, y, r)) = target_error(&t.time()) {
+            // Sign: the truth is the displacement of the axis (same convention as dx, dy).
+            row.true_dx_arcsec = x;
+            row.true_dy_arcsec = y;
+            row.true_drot_mdeg = r * 1e3;
+        }
+        if let Err(e) = sink(&row) {
+            sink_error.get_or_insert(e);
+        }
+        rows.push(row);
+    };
+    let t0 = clock.now();
+    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &sky, &plan, &mut record)?;
+    if let Some(e) = sink_error {
+        return Err(e.context("writing telemetry"));
+    }
+    let final_truth =
+        rows.iter().rfind(|r| r.phase == "acquisition").map(|r| (r.true_dx_arcsec, r.true_dy_arcsec, r.true_drot_mdeg));
+    let g: Vec<&TelemetryRow> = rows.iter().filter(|r| r.phase == "guiding" && r.dx_arcsec.is_finite()).collect();
+    let (rx, ry) = (rms(g.iter().map(|r| r.dx_arcsec)), rms(g.iter().map(|r| r.dy_arcsec)));
+    let true_rms = rms(g.iter().map(|r| r.true_dx_arcsec.hypot(r.true_dy_arcsec)));
+    let summary = json!({
+        "mode": "LIFU",
+        "strategy": if sc.baseline { "baseline" } else { "improved" },
+        "seed": sc.seed,
+        "field": {"ra_deg": field.ra_deg, "dec_deg": field.dec_deg, "sky_pa_deg": field.sky_pa_deg,
+                  "galactic_latitude_deg": galactic_latitude_deg(field.ra_deg, field.dec_deg)},
+        "start": sc.start,
+        "seeing_arcsec": sc.seeing,
+        "replay": sc.to_line(),
+        "acquisition": {
+            "success": acq.success,
+            "iterations": acq.iterations,
+            "duration_s": acq.duration_s,
+            "final_error_arcsec": final_truth.map(|t| finite_or_null(t.0.hypot(t.1))),
+            "final_rotation_error_deg": final_truth.map(|t| finite_or_null(t.2 / 1e3)),
+            "failure": if acq.success { serde_json::Value::Null } else { json!(acq.failure) },
+            "warnings": acq.warnings,
+        },
+        "guiding": guiding.as_ref().map(|gr| json!({
+            "n_frames": gr.n_frames,
+            "n_lost": gr.n_lost,
+            "guide_star": gr.guide_star,
+            "failure": if gr.failure.is_empty() { serde_json::Value::Null } else { json!(gr.failure) },
+            "rms_x_arcsec": finite_or_null(rx),
+            "rms_y_arcsec": finite_or_null(ry),
+            "rms_xy_arcsec": finite_or_null(rx.hypot(ry)),
+            "rms_rot_mdeg": finite_or_null(rms(g.iter().map(|r| r.drot_mdeg))),
+            "true_rms_xy_arcsec": finite_or_null(true_rms),
+        })),
+        "simulated_s": (clock.now().tt()?.years_since(&t0.tt()?) * 365.25 * 86400.0),
+    });
+    Ok(Outcome { summary, rows })
+}
+
+/// Run `simulate` into `out`.
+pub fn run(scenario: &Scenario, out: &Path) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::write(out.join("replay.txt"), scenario.to_line() + "\n")
+        .with_context(|| format!("writing {}", out.join("replay.txt").display()))?;
+    let path = out.join("telemetry.csv");
+    let file = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    let mut csv = CsvTelemetry::new(std::io::BufWriter::new(file))?;
+    let wall = std::time::Instant::now();
+    let outcome = run_scenario(scenario, 1, &mut |row| Ok(csv.write(row)?))?;
+    let mut summary = outcome.summary;
+    summary["wall_s"] = json!(wall.elapsed().as_secs_f64());
+    // The telemetry as a FITS binary table too (an empty primary image, then AGTELEM).
+    let table = fits_table(&outcome.rows);
+    let empty = Image { nx: 0, ny: 0, data: vec![], header: Default::default() };
+    let mut f = AtomicFile::create(&out.join("telemetry.fits"))?;
+    std::io::Write::write_all(f.writer(), &write_fits(&empty, Storage::Float32, &[table]))?;
+    f.commit()?;
+    let mut f = AtomicFile::create(&out.join("summary.json"))?;
+    serde_json::to_writer_pretty(&mut *f.writer(), &summary)?;
+    f.commit()?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}

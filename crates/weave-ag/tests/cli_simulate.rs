@@ -1,0 +1,145 @@
+//! `weave-ag simulate` (a short OB end to end), its replay line, and `weave-ag solve` on a
+//! rendered frame, with the contract's JSON fields and named errors for bad input.
+
+mod common;
+use common::*;
+
+fn json(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn a_short_ob_acquires_guides_and_replays_identically() {
+    let dir = tmpdir("simulate");
+    let out = dir.join("a");
+    let o =
+        run(&["simulate", "--seed", "3", "--exposures", "1", "--exposure-time", "90", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = json(&out.join("summary.json"));
+    let a = &s["acquisition"];
+    assert_eq!(a["success"], true, "{a}");
+    for k in ["iterations", "duration_s", "final_error_arcsec", "final_rotation_error_deg"] {
+        assert!(a[k].is_number(), "acquisition.{k}: {a}");
+    }
+    let g = &s["guiding"];
+    for k in ["n_frames", "rms_x_arcsec", "rms_y_arcsec", "rms_xy_arcsec", "rms_rot_mdeg", "true_rms_xy_arcsec"] {
+        assert!(g[k].is_number(), "guiding.{k}: {g}");
+    }
+    assert!(g["true_rms_xy_arcsec"].as_f64().unwrap() < 0.5, "{g}");
+    // Telemetry: the contract's columns, one row per frame, as many as the summary says.
+    let text = std::fs::read_to_string(out.join("telemetry.csv")).unwrap();
+    let header = text.lines().next().unwrap();
+    for c in [
+        "ob_id",
+        "exposure",
+        "frame",
+        "time_utc",
+        "mode",
+        "phase",
+        "dx_arcsec",
+        "dy_arcsec",
+        "drot_mdeg",
+        "applied_dx_arcsec",
+        "applied_dy_arcsec",
+        "applied_drot_mdeg",
+        "n_stars",
+        "fwhm_arcsec",
+        "transparency",
+        "snr",
+        "status",
+    ] {
+        assert!(header.split(',').any(|h| h == c), "column {c} missing from {header}");
+    }
+    let guiding_rows = text.lines().filter(|l| l.contains(",guiding,")).count();
+    assert_eq!(guiding_rows as u64, g["n_frames"].as_u64().unwrap());
+    let tables = ag_imaging::read_tables(&std::fs::read(out.join("telemetry.fits")).unwrap()).unwrap();
+    assert_eq!(tables[0].n_rows(), text.lines().count() - 1, "FITS table holds every row");
+    // Replay: the same line gives the same observation.
+    let line = std::fs::read_to_string(out.join("replay.txt")).unwrap();
+    let out_b = dir.join("b");
+    let o = run(&["simulate", "--replay", line.trim(), "--out", out_b.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(text, std::fs::read_to_string(out_b.join("telemetry.csv")).unwrap(), "replay differs");
+    // A malformed replay line is named.
+    let o =
+        run(&["simulate", "--replay", "weave-ag-replay v1 mode=lifu seed=x", "--out", dir.join("c").to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--replay"));
+}
+
+#[test]
+fn solve_matches_a_rendered_frame_and_names_bad_input() {
+    let dir = tmpdir("solve");
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    let o = run(&[
+        "sim",
+        "render",
+        "--mode",
+        "lifu",
+        "--field",
+        "201.5,-12.0",
+        "--pa",
+        "66",
+        "--time",
+        "2026-04-20T00:40:00Z",
+        "--output",
+        &p("f.fits"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&["sim", "catalog", "--field", "201.5,-12.0", "--radius", "0.6", "--output", &p("c.csv")]);
+    assert!(o.status.success());
+    let o = run(&["solve", &p("f.fits"), "--catalog", &p("c.csv"), "--output", &p("s.json")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = json(&dir.join("s.json"));
+    assert_eq!(s["status"], "matched", "{s}");
+    assert_eq!(s["mode"], "LIFU");
+    for k in [
+        "n_detected",
+        "n_reference",
+        "n_matched",
+        "tx_mm",
+        "ty_mm",
+        "dx_arcsec",
+        "dy_arcsec",
+        "drot_deg",
+        "rms_arcsec",
+        "elapsed_ms",
+    ] {
+        assert!(s[k].is_number(), "{k}: {s}");
+    }
+    for k in ["method", "message"] {
+        assert!(s[k].is_string(), "{k}");
+    }
+    // The render points the telescope exactly: the transform is the identity within the noise.
+    assert!(s["dx_arcsec"].as_f64().unwrap().abs() < 0.1 && s["dy_arcsec"].as_f64().unwrap().abs() < 0.1, "{s}");
+    let m = &s["matches"][0];
+    for k in ["source_id", "x_px", "y_px", "expected_x_px", "expected_y_px"] {
+        assert!(m[k].is_number(), "matches[0].{k}");
+    }
+    let id = m["source_id"].as_i64().unwrap().to_string();
+    let o = run(&["solve", &p("f.fits"), "--catalog", &p("c.csv"), "--guide-star", &id]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["guide_star"]["source_id"].as_i64().unwrap().to_string(), id);
+    // Bad input.
+    std::fs::write(dir.join("bad.fits"), b"SIMPLE  =                    T / truncated").unwrap();
+    let o = run(&["solve", &p("bad.fits"), "--catalog", &p("c.csv")]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("bad.fits"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&["solve", &p("f.fits"), "--catalog", &p("missing.csv")]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("missing.csv"));
+    let o = run(&[
+        "sim",
+        "render",
+        "--mode",
+        "mos",
+        "--field",
+        "201.5,-12.0",
+        "--time",
+        "2026-04-20T00:40:00Z",
+        "--output",
+        &p("m.fits"),
+    ]);
+    assert!(o.status.success());
+    let o = run(&["solve", &p("m.fits"), "--catalog", &p("c.csv")]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("MOS"));
+}
