@@ -7,6 +7,9 @@
 //! - [`Camera`], the AG camera (LIFU or MOS), returning frames with their FITS header.
 #![deny(missing_docs)]
 
+pub mod link;
+pub mod net;
+
 use std::sync::Mutex;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 

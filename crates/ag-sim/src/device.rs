@@ -7,11 +7,9 @@
 //! it renders and writes the header: its own keywords (DATE-OBS, EXPTIME, AGMODE, SEEING, AGPROF,
 //! GAIN, RDNOISE, and for LIFU a TAN WCS from the demanded pointing) and the TCS's.
 
-use std::sync::Arc;
-
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, Pointing};
 use ag_catalog::GaiaStar;
-use ag_devices::{Camera, CardValue, Clock, DeviceError, ExposeRequest, Frame, Plate, Tcs};
+use ag_devices::{Camera, CardValue, DeviceError, ExposeRequest, Frame, Plate};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -20,6 +18,9 @@ use crate::camera::{
     image_motion_rms_arcsec, offset_pointing, render_lifu_on, render_mos, CameraConfig, Exposure, FibreSetup, LifuCcd,
     RenderedStar, Seeing,
 };
+use crate::server::Telescope;
+use crate::sky::SyntheticSky;
+#[cfg(doc)]
 use crate::tcs::SimTcs;
 
 /// Which AG camera.
@@ -33,8 +34,7 @@ pub enum CameraMode {
 
 /// The simulated AG camera.
 pub struct SimCamera {
-    tcs: SimTcs,
-    clock: Arc<dyn Clock>,
+    tcs: Box<dyn Telescope>,
     profile: InstrumentProfile,
     config: CameraConfig,
     mode: CameraMode,
@@ -46,6 +46,8 @@ pub struct SimCamera {
     plate: Plate,
     image_motion: bool,
     noise: bool,
+    /// A synthetic sky to follow, and the field its truth was drawn for.
+    follow: Option<(SyntheticSky, Option<(f64, f64)>)>,
     /// The LIFU CCD's fixed structure, built on the first frame.
     ccd: Option<LifuCcd>,
     /// Stars near the detector or fibres for the pointing they were chosen at.
@@ -58,9 +60,9 @@ fn err(reason: impl Into<String>) -> DeviceError {
 }
 
 impl SimCamera {
-    /// A camera looking through `tcs` at the truth sky `sky`.
+    /// A camera looking through `tcs` (a [`SimTcs`] or a TCS server) at the truth sky `sky`.
     pub fn new(
-        tcs: SimTcs,
+        tcs: impl Telescope + 'static,
         profile: InstrumentProfile,
         config: CameraConfig,
         mode: CameraMode,
@@ -68,10 +70,8 @@ impl SimCamera {
         seeing: Seeing,
         seed: u64,
     ) -> Self {
-        let clock = tcs.clock();
         SimCamera {
-            tcs,
-            clock,
+            tcs: Box::new(tcs),
             profile,
             config,
             mode,
@@ -84,6 +84,7 @@ impl SimCamera {
             image_motion: true,
             noise: true,
             ccd: None,
+            follow: None,
             near: None,
             last_truth: Vec::new(),
         }
@@ -93,6 +94,12 @@ impl SimCamera {
     pub fn set_noise(&mut self, on: bool) {
         self.noise = on;
         self.image_motion = on;
+    }
+
+    /// Draw the truth sky from `sky` around wherever the telescope points (regenerated when it
+    /// moves by more than 0.2 deg): for a camera server that does not know the field in advance.
+    pub fn follow_sky(&mut self, sky: SyntheticSky) {
+        self.follow = Some((sky, None));
     }
 
     /// Turn atmospheric image motion off (for tests that need still frames).
@@ -262,14 +269,23 @@ impl Camera for SimCamera {
         if !(t_exp.is_finite() && (0.0..=3600.0).contains(&t_exp)) {
             return Err(err(format!("exposure time {t_exp} s is not in 0..3600 s")));
         }
-        let cfg = self.tcs.config();
+        let (site, eop) = self.tcs.site_eop()?;
         let state = self.tcs.state()?;
+        if let Some((sky, centre)) = &mut self.follow {
+            let (ra, dec) = (state.field.ra_deg, state.field.dec_deg);
+            if centre.is_none_or(|c| ag_catalog::separation_deg(c.0, c.1, ra, dec) > 0.2) {
+                let radius = if matches!(self.mode, CameraMode::Lifu) { 0.65 } else { 1.1 };
+                self.sky = sky.truth_cone(ra, dec, radius, None).map_err(|e| err(e.to_string()))?;
+                *centre = Some((ra, dec));
+                self.near = None;
+            }
+        }
         let tcs_cards = self.tcs.header_cards()?;
-        let start = self.clock.now();
-        self.clock.sleep(t_exp);
-        let end = self.clock.now();
+        let start = self.tcs.now();
+        self.tcs.sleep(t_exp);
+        let end = self.tcs.now();
         let mid = start.plus_seconds(t_exp / 2.0).map_err(|e| err(e.to_string()))?;
-        let truth = self.tcs.truth_over(&start, &end).ok_or_else(|| err("the telescope has not slewed"))?;
+        let truth = self.tcs.truth_over(&start, &end)?;
         self.frames += 1;
         let frame_seed = self.seed ^ self.frames.wrapping_mul(0xD1B5_4A32_D192_ED03);
         let mut rng = ChaCha8Rng::seed_from_u64(frame_seed);
@@ -280,7 +296,7 @@ impl Camera for SimCamera {
             let g = Normal::new(0.0, s).map_err(|e| err(e.to_string()))?;
             actual = offset_pointing(&actual, g.sample(&mut rng), g.sample(&mut rng));
         }
-        let conditions = ObservingConditions { utc: mid, site: cfg.site, eop: cfg.eop, weather: self.tcs.weather() };
+        let conditions = ObservingConditions { utc: mid, site, eop, weather: self.tcs.weather()? };
         let exposure = Exposure {
             conditions,
             actual,

@@ -8,6 +8,8 @@
 
 pub mod camera;
 pub mod device;
+pub mod pty;
+pub mod server;
 pub mod setup;
 pub mod sky;
 pub mod tcs;

@@ -161,3 +161,61 @@ pub fn catalog(field: (f64, f64), radius: f64, mag_limit: Option<f64>, output: &
     write_gaia_csv(&stars, out.writer()).with_context(|| format!("writing {}", output.display()))?;
     out.commit()
 }
+
+/// Run `sim tcs`: serve a simulated TCS (and optionally its pty guide link) until killed.
+pub fn serve_tcs(
+    listen: &str,
+    start: &str,
+    speed: Option<f64>,
+    pointing_error: &str,
+    rotation_error: f64,
+    seed: u64,
+    pty: bool,
+) -> Result<()> {
+    let t0 = UtcTime::parse_iso(start).with_context(|| format!("--start {start:?}"))?;
+    let pe: Vec<f64> = pointing_error
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--pointing-error {pointing_error:?}: expected EAST,NORTH in arcsec"))?;
+    let [ex, ey] = pe.as_slice() else { bail!("--pointing-error {pointing_error:?}: expected EAST,NORTH in arcsec") };
+    let clock = Arc::new(SimulatedClock::new(t0, speed).context("--speed")?);
+    let config = SimTcsConfig {
+        pointing_error_arcsec: (*ex, *ey),
+        rotator_error_deg: rotation_error,
+        seed,
+        ..SimTcsConfig::default()
+    };
+    let tcs = SimTcs::new(config, clock);
+    let listener = std::net::TcpListener::bind(listen).with_context(|| format!("--listen {listen}"))?;
+    println!("listening on {}", listener.local_addr()?);
+    if pty {
+        let link = ag_sim::pty::PtyLink::open().context("opening a pty for the guide link")?;
+        println!("guide link on {}", link.path().display());
+        let t = tcs.clone();
+        std::thread::spawn(move || link.serve(t));
+    }
+    std::io::Write::flush(&mut std::io::stdout())?;
+    ag_sim::server::serve_tcs(listener, tcs);
+    Ok(())
+}
+
+/// Run `sim camera`: serve a simulated LIFU camera looking through a TCS server.
+pub fn serve_camera(listen: &str, tcs_addr: &str, seeing: f64, seed: u64) -> Result<()> {
+    let telescope = ag_sim::server::RemoteTelescope::connect(tcs_addr).with_context(|| format!("--tcs {tcs_addr}"))?;
+    let mut cam = SimCamera::new(
+        telescope,
+        InstrumentProfile::weave(),
+        CameraConfig::default(),
+        CameraMode::Lifu,
+        Vec::new(),
+        Seeing::Fixed(seeing),
+        seed,
+    );
+    cam.follow_sky(SyntheticSky::default());
+    let listener = std::net::TcpListener::bind(listen).with_context(|| format!("--listen {listen}"))?;
+    println!("listening on {}", listener.local_addr()?);
+    std::io::Write::flush(&mut std::io::stdout())?;
+    ag_sim::server::serve_camera(listener, cam);
+    Ok(())
+}

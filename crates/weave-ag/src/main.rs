@@ -284,6 +284,51 @@ enum SimCommand {
         #[arg(long)]
         fibres: Option<PathBuf>,
     },
+    /// Serve a simulated TCS on the network (weave-ag's line protocol; see ag_devices::net), so
+    /// that separate processes share one simulated telescope and its clock.
+    ///
+    /// Prints "listening on ADDR" (and "guide link on /dev/pts/N" with --pty) and serves until
+    /// killed.
+    Tcs {
+        /// host:port to listen on (port 0: any free port).
+        #[arg(long)]
+        listen: String,
+        /// UTC at the start (ISO 8601).
+        #[arg(long, default_value = "2026-03-10T23:30:00Z")]
+        start: String,
+        /// Simulated time runs this many times faster than real time (default: as fast as
+        /// sleeps ask).
+        #[arg(long)]
+        speed: Option<f64>,
+        /// Pointing error after a slew (arcsec, East,North).
+        #[arg(long, default_value = "0,0")]
+        pointing_error: String,
+        /// Rotator error after a slew (deg).
+        #[arg(long, default_value_t = 0.0)]
+        rotation_error: f64,
+        /// Seed (windshake, glitches).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Also receive guide packets on an emulated serial line (a pty).
+        #[arg(long)]
+        pty: bool,
+    },
+    /// Serve a simulated LIFU AG camera on the network, looking through a TCS server at the
+    /// synthetic sky around wherever the telescope points.
+    Camera {
+        /// host:port to listen on.
+        #[arg(long)]
+        listen: String,
+        /// The TCS server (host:port).
+        #[arg(long)]
+        tcs: String,
+        /// Seeing FWHM (arcsec).
+        #[arg(long, default_value_t = 0.8)]
+        seeing: f64,
+        /// Noise seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Export the synthetic sky's catalogue (what the AG sees) as Gaia CSV.
     Catalog {
         /// Field centre RA,DEC (ICRS, deg).
@@ -411,6 +456,10 @@ fn run_sim(command: SimCommand) -> anyhow::Result<()> {
             truth: truth.as_deref(),
             fibres: fibres.as_deref(),
         }),
+        SimCommand::Tcs { listen, start, speed, pointing_error, rotation_error, seed, pty } => {
+            cmd_sim::serve_tcs(&listen, &start, speed, &pointing_error, rotation_error, seed, pty)
+        }
+        SimCommand::Camera { listen, tcs, seeing, seed } => cmd_sim::serve_camera(&listen, &tcs, seeing, seed),
         SimCommand::Catalog { field, radius, mag_limit, output } => {
             cmd_sim::catalog(cmd_sim::parse_field(&field)?, radius, mag_limit, &output)
         }

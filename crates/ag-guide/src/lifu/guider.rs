@@ -79,7 +79,7 @@ impl LifuConfig {
             solve: SolveConfig::lifu(profile),
             acq_exposure_s: 10.0,
             max_acq_exposure_s: 40.0,
-            final_exposure_factor: 3.0,
+            final_exposure_factor: 2.0,
             max_iterations: 8,
             converge_arcsec: 0.25,
             converge_rot_deg: 0.02,
@@ -378,7 +378,20 @@ impl<'a> LifuGuider<'a> {
                     self.frame, pe.pa_deg, self.config.encoder_fault_deg
                 ));
             }
-            let converged = size < self.config.converge_arcsec && pe.pa_deg.abs() < self.config.converge_rot_deg;
+            let mut converged = size < self.config.converge_arcsec && pe.pa_deg.abs() < self.config.converge_rot_deg;
+            // Tracking drift during the exposures can hold the error at the limit; from the
+            // fourth frame, twice the limit is close enough for guiding to take over.
+            if !converged
+                && iteration >= 4
+                && size < 2.0 * self.config.converge_arcsec
+                && pe.pa_deg.abs() < 2.0 * self.config.converge_rot_deg
+            {
+                converged = true;
+                warnings.push(format!(
+                    "frame {}: error {size:.2} arcsec holds near the {:.2} arcsec limit (drift?); guiding takes over",
+                    self.frame, self.config.converge_arcsec
+                ));
+            }
             close = size < 4.0 * self.config.converge_arcsec && pe.pa_deg.abs() < 4.0 * self.config.converge_rot_deg;
             // Apply the correction (the last, small one too: it costs nothing).
             let applied = tcs.offset(-pe.east_arcsec, -pe.north_arcsec).and_then(|_| {

@@ -1,0 +1,285 @@
+//! The simulators as network servers (the line protocol of `ag_devices::net`), so that separate
+//! processes share one simulated telescope: `weave-ag sim tcs --listen ADDR` serves a
+//! [`SimTcs`] and its clock; `weave-ag sim camera --listen ADDR --tcs ADDR` serves a
+//! [`SimCamera`] that asks the TCS server what the telescope did ([`RemoteTelescope`]).
+//!
+//! Beyond the TCS commands, the TCS server answers the simulator-only `site`, `config` and
+//! `truth {t0, t1}` (what the camera needs) and `sleep {s}` (the shared clock).
+
+use std::io::{BufRead, BufReader, Write};
+use std::net::{TcpListener, TcpStream};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use ag_astrometry::{EarthOrientation, Pointing, Site, UtcTime, Weather};
+use ag_devices::net::{cards_from, cards_json, state_from, state_json, time_from, time_json, window_from, Connection};
+use ag_devices::{Camera, CardValue, DeviceError, ExposeRequest, GuideCorrection, Plate, Tcs, TcsState};
+use serde_json::{json, Value};
+
+use crate::device::SimCamera;
+use crate::tcs::{IntervalTruth, SimTcs};
+
+/// What the camera simulator needs from the telescope: time, conditions, the TCS's header, and
+/// the truth of what the telescope did. Implemented by [`SimTcs`] (same process) and
+/// [`RemoteTelescope`] (a TCS server).
+pub trait Telescope: Send {
+    /// Now (the telescope's clock).
+    fn now(&self) -> UtcTime;
+    /// Let `seconds` of the telescope's time pass.
+    fn sleep(&self, seconds: f64);
+    /// Site and Earth orientation.
+    fn site_eop(&self) -> Result<(Site, EarthOrientation), DeviceError>;
+    /// Weather.
+    fn weather(&self) -> Result<Weather, DeviceError>;
+    /// The TCS's state.
+    fn state(&self) -> Result<TcsState, DeviceError>;
+    /// The TCS's header keywords.
+    fn header_cards(&self) -> Result<Vec<(String, CardValue, String)>, DeviceError>;
+    /// What the telescope did between two instants.
+    fn truth_over(&self, t0: &UtcTime, t1: &UtcTime) -> Result<IntervalTruth, DeviceError>;
+}
+
+impl Telescope for SimTcs {
+    fn now(&self) -> UtcTime {
+        self.clock().now()
+    }
+    fn sleep(&self, seconds: f64) {
+        self.clock().sleep(seconds)
+    }
+    fn site_eop(&self) -> Result<(Site, EarthOrientation), DeviceError> {
+        let c = self.config();
+        Ok((c.site, c.eop))
+    }
+    fn weather(&self) -> Result<Weather, DeviceError> {
+        Ok(Tcs::weather(self))
+    }
+    fn state(&self) -> Result<TcsState, DeviceError> {
+        Tcs::state(self)
+    }
+    fn header_cards(&self) -> Result<Vec<(String, CardValue, String)>, DeviceError> {
+        Tcs::header_cards(self)
+    }
+    fn truth_over(&self, t0: &UtcTime, t1: &UtcTime) -> Result<IntervalTruth, DeviceError> {
+        SimTcs::truth_over(self, t0, t1)
+            .ok_or_else(|| DeviceError { device: "simulated TCS", reason: "the telescope has not slewed".into() })
+    }
+}
+
+fn weather_json(w: &Weather) -> Value {
+    json!({"temperature_c": w.temperature_c, "pressure_hpa": w.pressure_hpa,
+           "relative_humidity": w.relative_humidity, "wavelength_um": w.wavelength_um})
+}
+
+fn num(v: &Value, k: &str) -> Result<f64, String> {
+    v[k].as_f64().ok_or_else(|| format!("{k}: expected a number"))
+}
+
+/// Answer one TCS-server request.
+fn tcs_request(tcs: &mut SimTcs, req: &Value) -> Result<Value, String> {
+    let e = |d: DeviceError| d.reason;
+    let ok = |v: Value| {
+        let mut v = v;
+        v["ok"] = json!(true);
+        v
+    };
+    match req["cmd"].as_str().unwrap_or("") {
+        "time" => Ok(ok(time_json(&tcs.clock().now()))),
+        "sleep" => {
+            let s = num(req, "s")?;
+            if !(s.is_finite() && (0.0..=86400.0).contains(&s)) {
+                return Err(format!("sleep of {s} s is not in 0..86400"));
+            }
+            tcs.clock().sleep(s);
+            Ok(ok(time_json(&tcs.clock().now())))
+        }
+        "state" => Ok(ok(json!({"state": state_json(&Tcs::state(tcs).map_err(e)?)}))),
+        "weather" => Ok(ok(weather_json(&Tcs::weather(tcs)))),
+        "eop" => {
+            let p = tcs.earth_orientation();
+            Ok(ok(json!({"dut1_s": p.dut1_s, "xp_rad": p.xp_rad, "yp_rad": p.yp_rad})))
+        }
+        "site" => {
+            let s = tcs.config().site;
+            Ok(ok(
+                json!({"lon_deg": s.longitude_rad.to_degrees(), "lat_deg": s.latitude_rad.to_degrees(), "height_m": s.height_m}),
+            ))
+        }
+        "slew" => {
+            let p = Pointing { ra_deg: num(req, "ra")?, dec_deg: num(req, "dec")?, sky_pa_deg: num(req, "pa")? };
+            tcs.slew(p).map_err(e).map(|_| ok(json!({})))
+        }
+        "offset" => tcs.offset(num(req, "dx")?, num(req, "dy")?).map_err(e).map(|_| ok(json!({}))),
+        "rotator_offset" => tcs.rotator_offset(num(req, "d")?).map_err(e).map(|_| ok(json!({}))),
+        "set_guiding" => {
+            let on = req["on"].as_bool().ok_or("on: expected true or false")?;
+            tcs.set_guiding(on).map_err(e).map(|_| ok(json!({})))
+        }
+        "guide" => {
+            let c =
+                GuideCorrection { dx_arcsec: num(req, "dx")?, dy_arcsec: num(req, "dy")?, drot_deg: num(req, "drot")? };
+            tcs.guide(c).map_err(e).map(|_| ok(json!({})))
+        }
+        "set_focus" => tcs.set_focus(num(req, "mm")?).map_err(e).map(|_| ok(json!({}))),
+        "set_offset_rate" => tcs.set_offset_rate(num(req, "rx")?, num(req, "ry")?).map_err(e).map(|_| ok(json!({}))),
+        "header" => Ok(ok(json!({"cards": cards_json(&Tcs::header_cards(tcs).map_err(e)?)}))),
+        "truth" => {
+            let (t0, t1) =
+                (time_from(&req["t0"]).ok_or("t0: expected {jd1, jd2}")?, time_from(&req["t1"]).ok_or("t1")?);
+            let t = SimTcs::truth_over(tcs, &t0, &t1).ok_or("the telescope has not slewed")?;
+            Ok(ok(json!({
+                "pointing": [t.pointing.ra_deg, t.pointing.dec_deg, t.pointing.sky_pa_deg],
+                "motion": [t.motion_arcsec.0, t.motion_arcsec.1],
+                "smear": t.smear_rms_arcsec, "defocus": t.defocus_mm,
+            })))
+        }
+        "" => Err("request without a \"cmd\"".into()),
+        other => Err(format!("unknown command {other:?}")),
+    }
+}
+
+fn reply(w: &mut TcpStream, r: Result<Value, String>) -> std::io::Result<()> {
+    let v = r.unwrap_or_else(|e| json!({"ok": false, "error": e}));
+    let mut line = v.to_string();
+    line.push('\n');
+    w.write_all(line.as_bytes())
+}
+
+/// Serve `tcs` on `listener` until the process ends: one thread per connection, all sharing the
+/// telescope (a `SimTcs` clone shares its state).
+pub fn serve_tcs(listener: TcpListener, tcs: SimTcs) {
+    for stream in listener.incoming().flatten() {
+        let mut tcs = tcs.clone();
+        std::thread::spawn(move || {
+            let Ok(mut writer) = stream.try_clone() else { return };
+            for line in BufReader::new(stream).lines() {
+                let Ok(line) = line else { return };
+                let r = serde_json::from_str::<Value>(&line)
+                    .map_err(|e| format!("malformed request ({e})"))
+                    .and_then(|req| tcs_request(&mut tcs, &req));
+                if reply(&mut writer, r).is_err() {
+                    return;
+                }
+            }
+        });
+    }
+}
+
+/// Serve `camera` on `listener` (one client at a time: a camera has one controller).
+pub fn serve_camera(listener: TcpListener, camera: SimCamera) {
+    let camera = Arc::new(Mutex::new(camera));
+    for stream in listener.incoming().flatten() {
+        let camera = camera.clone();
+        let Ok(mut writer) = stream.try_clone() else { continue };
+        for line in BufReader::new(stream).lines() {
+            let Ok(line) = line else { break };
+            let mut cam = camera.lock().unwrap_or_else(|p| p.into_inner());
+            let req: Value = match serde_json::from_str(&line) {
+                Ok(v) => v,
+                Err(e) => {
+                    let _ = reply(&mut writer, Err(format!("malformed request ({e})")));
+                    continue;
+                }
+            };
+            let r = match req["cmd"].as_str().unwrap_or("") {
+                "expose" => {
+                    let t = req["t"].as_f64().unwrap_or(f64::NAN);
+                    let window = if req["window"].is_null() { None } else { window_from(&req["window"]) };
+                    match cam.expose(&ExposeRequest { exposure_s: t, window }) {
+                        Ok(frame) => {
+                            let head = json!({"ok": true, "nx": frame.nx, "ny": frame.ny, "bytes": frame.data.len() * 4,
+                                              "header": cards_json(&frame.header)});
+                            let mut bytes = head.to_string().into_bytes();
+                            bytes.push(b'\n');
+                            bytes.extend(frame.data.iter().flat_map(|v| v.to_le_bytes()));
+                            if writer.write_all(&bytes).is_err() {
+                                break;
+                            }
+                            continue;
+                        }
+                        Err(e) => Err(e.reason),
+                    }
+                }
+                "lamp" => cam
+                    .set_lamp(req["on"].as_bool().unwrap_or(false))
+                    .map(|_| json!({"ok": true}))
+                    .map_err(|e| e.reason),
+                "plate" => {
+                    let p = if req["p"] == json!("B") { Plate::B } else { Plate::A };
+                    cam.select_plate(p).map(|_| json!({"ok": true})).map_err(|e| e.reason)
+                }
+                other => Err(format!("unknown command {other:?}")),
+            };
+            if reply(&mut writer, r).is_err() {
+                break;
+            }
+        }
+    }
+}
+
+/// A TCS server seen by the camera simulator.
+pub struct RemoteTelescope {
+    conn: Mutex<Connection>,
+}
+
+impl RemoteTelescope {
+    /// Connect to a TCS server.
+    pub fn connect(addr: &str) -> Result<Self, DeviceError> {
+        Ok(RemoteTelescope { conn: Mutex::new(Connection::connect("TCS server", addr, Duration::from_secs(3600))?) })
+    }
+
+    fn call(&self, v: Value) -> Result<Value, DeviceError> {
+        self.conn.lock().unwrap_or_else(|p| p.into_inner()).call(v)
+    }
+}
+
+fn bad(what: &str) -> DeviceError {
+    DeviceError { device: "TCS server", reason: format!("malformed {what} in the answer") }
+}
+
+impl Telescope for RemoteTelescope {
+    fn now(&self) -> UtcTime {
+        self.call(json!({"cmd": "time"})).ok().and_then(|v| time_from(&v)).unwrap_or(UtcTime::from_jd(2451545.0, 0.0))
+    }
+    fn sleep(&self, seconds: f64) {
+        let _ = self.call(json!({"cmd": "sleep", "s": seconds}));
+    }
+    fn site_eop(&self) -> Result<(Site, EarthOrientation), DeviceError> {
+        let s = self.call(json!({"cmd": "site"}))?;
+        let e = self.call(json!({"cmd": "eop"}))?;
+        let g = |v: &Value, k: &str| v[k].as_f64().ok_or_else(|| bad(k));
+        Ok((
+            Site::from_degrees(g(&s, "lon_deg")?, g(&s, "lat_deg")?, g(&s, "height_m")?),
+            EarthOrientation { dut1_s: g(&e, "dut1_s")?, xp_rad: g(&e, "xp_rad")?, yp_rad: g(&e, "yp_rad")? },
+        ))
+    }
+    fn weather(&self) -> Result<Weather, DeviceError> {
+        let v = self.call(json!({"cmd": "weather"}))?;
+        let g = |k: &str| v[k].as_f64().ok_or_else(|| bad(k));
+        Ok(Weather {
+            temperature_c: g("temperature_c")?,
+            pressure_hpa: g("pressure_hpa")?,
+            relative_humidity: g("relative_humidity")?,
+            wavelength_um: g("wavelength_um")?,
+        })
+    }
+    fn state(&self) -> Result<TcsState, DeviceError> {
+        let v = self.call(json!({"cmd": "state"}))?;
+        state_from(&v["state"]).ok_or_else(|| bad("state"))
+    }
+    fn header_cards(&self) -> Result<Vec<(String, CardValue, String)>, DeviceError> {
+        let v = self.call(json!({"cmd": "header"}))?;
+        cards_from(&v["cards"]).ok_or_else(|| bad("header"))
+    }
+    fn truth_over(&self, t0: &UtcTime, t1: &UtcTime) -> Result<IntervalTruth, DeviceError> {
+        let v = self.call(json!({"cmd": "truth", "t0": time_json(t0), "t1": time_json(t1)}))?;
+        let p = v["pointing"].as_array().ok_or_else(|| bad("pointing"))?;
+        let m = v["motion"].as_array().ok_or_else(|| bad("motion"))?;
+        let n = |x: Option<&Value>| x.and_then(|x| x.as_f64()).ok_or_else(|| bad("truth"));
+        Ok(IntervalTruth {
+            pointing: Pointing { ra_deg: n(p.first())?, dec_deg: n(p.get(1))?, sky_pa_deg: n(p.get(2))? },
+            motion_arcsec: (n(m.first())?, n(m.get(1))?),
+            smear_rms_arcsec: n(v.get("smear"))?,
+            defocus_mm: n(v.get("defocus"))?,
+        })
+    }
+}
