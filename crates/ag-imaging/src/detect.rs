@@ -900,16 +900,35 @@ pub fn measure_fibres(
     fibres: &[FibreRegion],
     cfg: &DetectConfig,
 ) -> Option<(Level, Vec<FibreMeasurement>)> {
-    let inside = |x: usize, y: usize| {
-        fibres.iter().any(|f| (x as f64 - f.x).powi(2) + (y as f64 - f.y).powi(2) <= (f.radius + 2.0).powi(2))
-    };
     // Subsample the outside for speed: every 12th pixel in x and y (7000 of a 1072 x 977 CCD)
-    // fixes the level to 0.015 sigma.
-    let mut outside = Vec::with_capacity(nx * ny / 144 + 1);
-    for y in (0..ny).step_by(12) {
-        for x in (0..nx).step_by(12) {
-            if !inside(x, y) {
-                outside.push(raw[y * nx + x]);
+    // fixes the level to 0.015 sigma. The regions are painted onto the subsample grid once
+    // (cost proportional to their area, not to regions x samples).
+    const STEP: usize = 12;
+    let (gx, gy) = (nx.div_ceil(STEP), ny.div_ceil(STEP));
+    let mut covered = vec![false; gx * gy];
+    for f in fibres {
+        let r = f.radius + 2.0;
+        if !(f.x.is_finite() && f.y.is_finite() && r.is_finite()) {
+            continue;
+        }
+        let j0 = ((f.y - r) / STEP as f64).ceil().max(0.0) as usize;
+        let j1 = (((f.y + r) / STEP as f64).floor().max(-1.0) + 1.0) as usize;
+        let i0 = ((f.x - r) / STEP as f64).ceil().max(0.0) as usize;
+        let i1 = (((f.x + r) / STEP as f64).floor().max(-1.0) + 1.0) as usize;
+        for j in j0..j1.min(gy) {
+            for i in i0..i1.min(gx) {
+                let (x, y) = ((i * STEP) as f64, (j * STEP) as f64);
+                if (x - f.x).powi(2) + (y - f.y).powi(2) <= r * r {
+                    covered[j * gx + i] = true;
+                }
+            }
+        }
+    }
+    let mut outside = Vec::with_capacity(gx * gy);
+    for j in 0..gy {
+        for i in 0..gx {
+            if !covered[j * gx + i] {
+                outside.push(raw[j * STEP * nx + i * STEP]);
             }
         }
     }

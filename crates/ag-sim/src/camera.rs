@@ -27,7 +27,6 @@ use ag_astrometry::{
 use ag_catalog::GaiaStar;
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 
 /// Camera and sky settings. Values not given by the paper are ILLUSTRATIVE.
@@ -393,7 +392,7 @@ fn finish(
                 for v in row.iter_mut() {
                     let e = *v;
                     let var = e.max(0.0) * inv_gain * inv_gain + rn2;
-                    let z: f32 = StandardNormal.sample(&mut rng);
+                    let z = crate::noise::standard_normal(&mut rng);
                     *v = (bias + e * inv_gain + z * var.sqrt()).clamp(0.0, sat);
                 }
             }

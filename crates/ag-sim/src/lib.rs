@@ -8,6 +8,7 @@
 
 pub mod camera;
 pub mod device;
+pub mod noise;
 pub mod pty;
 pub mod server;
 pub mod setup;

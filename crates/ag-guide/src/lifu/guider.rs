@@ -5,6 +5,7 @@
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, PlateXY, Pointing};
 use ag_catalog::CatalogueSource;
 use ag_devices::{Camera, Clock, ExposeRequest, GuideCorrection, Tcs};
+use ag_imaging::{measure_fibres, FibreRegion};
 use ag_match::{fit_rigid, PointPair, RigidConfig};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
@@ -68,6 +69,8 @@ pub struct LifuConfig {
     pub guide_search_arcsec: f64,
     /// Consecutive frames without a guide star before guiding gives up.
     pub max_lost_frames: usize,
+    /// Stars measured per guide frame at most (the brightest unblended).
+    pub max_guide_stars: usize,
     /// Faintest guide star (G).
     pub guide_mag_limit: f64,
 }
@@ -94,6 +97,7 @@ impl LifuConfig {
             rotation_enable_sigma_deg: 0.01,
             guide_search_arcsec: 2.5,
             max_lost_frames: 6,
+            max_guide_stars: 40,
             guide_mag_limit: 20.0,
         }
     }
@@ -521,56 +525,68 @@ impl<'a> LifuGuider<'a> {
                         &fa_now
                     }
                 };
-                let detection = self.solver.detect(&frame.data, frame.nx, frame.ny);
-                // Identify: each expected star on the detector with the nearest usable source
-                // within the search radius of its expected place (plus the last measured shift).
-                let search_px = c.guide_search_arcsec / profile.lifu.pixel_scale_arcsec;
-                // Expected places of the stars on the detector; a star with a catalogue neighbour
+                // Identify: each expected star is measured in a region of interest of the search
+                // radius about its expected place (plus the last measured shift), as a guider
+                // reads its boxes: no full-frame detection. A star with a catalogue neighbour
                 // closer than the search radius is a blend and is not used (its centroid is not
-                // the catalogue position), nor is a detection claimed by two stars.
-                let on: Vec<(usize, PlateXY, PixelXY)> = refs
+                // the catalogue position), nor is a measurement claimed by two stars.
+                let search_px = c.guide_search_arcsec / profile.lifu.pixel_scale_arcsec;
+                let (x_lo, x_hi) = valid_columns(profile);
+                let mut on: Vec<(usize, PlateXY, PixelXY)> = refs
                     .iter()
                     .enumerate()
                     .filter_map(|(i, r)| {
                         let plate = fa.plate(&r.prepared)?;
                         let e = det.pixel(plate);
-                        det.contains(e).then_some((i, plate, e))
+                        let (ex, ey) = (e.x + shift_px.0, e.y + shift_px.1);
+                        let inside = ex - search_px >= x_lo
+                            && ex + search_px <= x_hi
+                            && ey - search_px >= 0.0
+                            && ey + search_px <= det.ny as f64 - 1.0;
+                        inside.then_some((i, plate, e))
                     })
                     .collect();
-                let mut pairs = Vec::new(); // (ref index, expected plate, measured plate, sigma mm, snr, fwhm px, expected px, flux, source)
-                for &(i, plate, e) in &on {
-                    if strategy == Strategy::Baseline && i != prepared.guide {
-                        continue;
-                    }
-                    let blended = on.iter().any(|&(j, _, f)| {
-                        j != i && (f.x - e.x).hypot(f.y - e.y) < search_px && refs[j].g_mag < refs[i].g_mag + 3.0
-                    });
-                    if blended && i != prepared.guide {
-                        continue;
-                    }
-                    let (ex, ey) = (e.x + shift_px.0, e.y + shift_px.1);
-                    let best = detection
-                        .sources
-                        .iter()
-                        .enumerate()
-                        .filter(|(_, s)| usable(s))
-                        .map(|(k, s)| (k, s, (s.x - ex).hypot(s.y - ey)))
-                        .filter(|(_, _, d)| *d < search_px)
-                        .min_by(|a, b| a.2.total_cmp(&b.2));
-                    if let Some((k, s, _)) = best {
+                on.sort_by(|a, b| refs[a.0].g_mag.total_cmp(&refs[b.0].g_mag));
+                let chosen: Vec<(usize, PlateXY, PixelXY)> = on
+                    .iter()
+                    .filter(|&&(i, _, e)| {
+                        if strategy == Strategy::Baseline {
+                            return i == prepared.guide;
+                        }
+                        let blended = on.iter().any(|&(j, _, f)| {
+                            j != i && (f.x - e.x).hypot(f.y - e.y) < search_px && refs[j].g_mag < refs[i].g_mag + 3.0
+                        });
+                        i == prepared.guide || !blended
+                    })
+                    .take(c.max_guide_stars)
+                    .copied()
+                    .collect();
+                let regions: Vec<FibreRegion> = chosen
+                    .iter()
+                    .map(|&(_, _, e)| FibreRegion { x: e.x + shift_px.0, y: e.y + shift_px.1, radius: search_px })
+                    .collect();
+                let measured = measure_fibres(&frame.data, frame.nx, frame.ny, &regions, &c.solve.detect);
+                // (ref index, expected plate, measured plate, sigma mm, snr, fwhm px, expected px, flux)
+                let mut pairs = Vec::new();
+                if let Some((_, ms)) = &measured {
+                    for (&(i, plate, e), m) in chosen.iter().zip(ms) {
+                        let Some(s) = m.source.as_ref().filter(|s| usable(s)) else { continue };
                         let m = det.plate(PixelXY { x: s.x, y: s.y });
                         // A floor of 0.02 px for what the centroid error does not know (PSF
                         // asymmetry, flat field, image motion across the field).
                         let sigma = (s.x_err.hypot(s.y_err) / std::f64::consts::SQRT_2).max(0.02) * px_mm;
-                        pairs.push((i, plate, m, sigma, s.snr, s.fwhm, e, s.flux, k));
+                        pairs.push((i, plate, m, sigma, s.snr, s.fwhm, e, s.flux));
                     }
                 }
-                // One detection, one star.
-                let mut claims = std::collections::HashMap::new();
-                for p in &pairs {
-                    *claims.entry(p.8).or_insert(0) += 1;
-                }
-                pairs.retain(|p| claims[&p.8] == 1 || p.0 == prepared.guide);
+                // One star, one measurement: two regions that found the same star drop both.
+                let same = |a: &PlateXY, b: &PlateXY| (a.x_mm - b.x_mm).hypot(a.y_mm - b.y_mm) < px_mm;
+                let shared: Vec<bool> =
+                    pairs.iter().map(|p| pairs.iter().filter(|q| same(&p.2, &q.2)).count() > 1).collect();
+                let mut k = 0;
+                pairs.retain(|p| {
+                    k += 1;
+                    !shared[k - 1] || p.0 == prepared.guide
+                });
                 let mut row = self.row(plan, exposure, "guiding", &ctx, "guiding");
                 row.n_stars = pairs.len();
                 row.fwhm_arcsec = seeing_estimate(pairs.iter().map(|p| (p.4, p.5 * profile.lifu.pixel_scale_arcsec)))
@@ -586,7 +602,7 @@ impl<'a> LifuGuider<'a> {
                 if pairs.is_empty() || (strategy == Strategy::Baseline && !guide_seen) {
                     n_lost += 1;
                     lost_run += 1;
-                    row.status = if detection.sources.is_empty() { "no_stars".into() } else { "lost".into() };
+                    row.status = if measured.is_none() { "no_stars".into() } else { "lost".into() };
                     record(row, tcs);
                     if lost_run >= c.max_lost_frames {
                         failure = format!("guide star lost for {lost_run} consecutive frames");
@@ -702,6 +718,15 @@ impl<'a> LifuGuider<'a> {
         }
         Ok(GuidingResult { n_frames, n_lost, failure, guide_star: refs[prepared.guide].source_id })
     }
+}
+
+/// The columns that can hold stars (the overscan excluded), as a closed range of centres.
+fn valid_columns(profile: &InstrumentProfile) -> (f64, f64) {
+    let d = &profile.lifu.detector;
+    let os = &profile.lifu.overscan_columns;
+    let lo = os.iter().filter(|r| r[0] == 0).map(|r| r[1]).max().unwrap_or(0);
+    let hi = os.iter().filter(|r| r[1] == d.nx).map(|r| r[0]).min().unwrap_or(d.nx);
+    (lo as f64, hi as f64 - 1.0)
 }
 
 /// Pixel size on the plate (mm).
