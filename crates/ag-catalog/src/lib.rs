@@ -8,14 +8,17 @@
 //!   motion, parallax or radial velocity means zero, i.e. distant and unknown).
 //! - [`TapClient`]: an ADQL cone query to a TAP service (the Gaia archive by default), asking
 //!   for CSV, parsed by the same reader.
+//! - [`Hips2Fits`]: sky cut-outs (FITS) from the CDS hips2fits service, for finding charts.
 //!
 //! This crate knows nothing of pixels, matching or devices.
 #![deny(missing_docs)]
 
 mod csvfile;
+mod hips;
 mod tap;
 
 pub use csvfile::{write_gaia_csv, GaiaCsv};
+pub use hips::{Cutout, Hips2Fits, HIPS2FITS};
 pub use tap::TapClient;
 
 use ag_astrometry::CatalogueStar;

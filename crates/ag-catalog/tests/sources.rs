@@ -121,3 +121,40 @@ fn tap_errors_are_reported_with_their_cause() {
     let e = TapClient::new(&url).cone(280.0, 35.0, 0.3, None).unwrap_err();
     assert!(matches!(e, CatalogError::Network { .. }) && e.to_string().contains(&url), "{e}");
 }
+
+#[test]
+fn hips2fits_client_asks_for_a_tan_cutout_and_refuses_what_is_not_fits() {
+    use ag_catalog::{Cutout, Hips2Fits};
+    // A minimal FITS file (header only, NAXIS = 0), as text.
+    let mut fits = String::new();
+    for card in
+        ["SIMPLE  =                    T", "BITPIX  =                    8", "NAXIS   =                    0", "END"]
+    {
+        fits.push_str(&format!("{card:<80}"));
+    }
+    while fits.len() % 2880 != 0 {
+        fits.push(' ');
+    }
+    let body: &'static str = Box::leak(fits.into_boxed_str());
+    let (url, server) = serve_once("200 OK", body);
+    let cut = Cutout { ra_deg: 150.0, dec_deg: 30.0, fov_deg: 0.1, width: 300, height: 280, rotation_deg: 12.5 };
+    let bytes = Hips2Fits::new(&url).fetch(&cut).unwrap();
+    assert!(bytes.starts_with(b"SIMPLE") && bytes.len() == 2880);
+    let request = server.join().unwrap();
+    for needle in [
+        "GET /tap?hips=CDS%2FP%2FDSS2%2Fred",
+        "projection=TAN",
+        "width=300",
+        "height=280",
+        "format=fits",
+        "rotation_angle=12.5",
+    ] {
+        assert!(request.contains(needle), "request lacks {needle}: {request}");
+    }
+    // An HTML error page with status 200 is not a cut-out.
+    let (url, server) = serve_once("200 OK", "<html>service down</html>");
+    let e = Hips2Fits::new(&url).fetch(&cut).unwrap_err().to_string();
+    server.join().unwrap();
+    assert!(e.contains("not a FITS file"), "{e}");
+    assert!(Hips2Fits::new(&url).fetch(&Cutout { fov_deg: 0.0, ..cut }).is_err());
+}

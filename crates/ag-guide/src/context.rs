@@ -19,7 +19,7 @@ pub enum AgMode {
 }
 
 /// Everything the astrometry needs for a frame.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct FrameContext {
     /// Mode.
     pub mode: AgMode,

@@ -243,6 +243,8 @@ pub struct Outcome {
     pub summary: serde_json::Value,
     /// Every telemetry row.
     pub rows: Vec<TelemetryRow>,
+    /// The first acquisition frame's context and solution.
+    pub first: Option<(ag_guide::context::FrameContext, ag_guide::lifu::Solution)>,
 }
 
 /// Run one OB of `scenario`, streaming telemetry rows to `sink`.
@@ -361,11 +363,45 @@ pub fn run_scenario(sc: &Scenario, ob_id: u64, sink: &mut dyn FnMut(&TelemetryRo
         })),
         "simulated_s": (clock.now().tt()?.years_since(&t0.tt()?) * 365.25 * 86400.0),
     });
-    Ok(Outcome { summary, rows })
+    Ok(Outcome { summary, rows, first: acq.first })
 }
 
-/// Run `simulate` into `out`.
-pub fn run(scenario: &Scenario, out: &Path) -> Result<()> {
+/// The finding chart of an OB's first acquisition frame.
+fn finding_chart(
+    summary: &serde_json::Value,
+    first: Option<&(ag_guide::context::FrameContext, ag_guide::lifu::Solution)>,
+    survey: Option<&str>,
+    out: &Path,
+) -> Result<serde_json::Value> {
+    let Some((ctx, sol)) = first else { return Ok(serde_json::Value::Null) };
+    let profile = InstrumentProfile::weave();
+    let fa = FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &profile.lifu.plate_geometry(&profile.optics))?;
+    let refs = ag_guide::lifu::reference_stars(&profile, &fa, &SyntheticSky::default(), 20.5, 150.0)?;
+    let hips = survey.map(|url| ag_catalog::Hips2Fits {
+        timeout: std::time::Duration::from_secs(3),
+        ..ag_catalog::Hips2Fits::new(url)
+    });
+    let guide = summary["guiding"]["guide_star"].as_i64();
+    let bg = crate::chart::write_atomic(
+        &out.join("finding_chart.png"),
+        &profile,
+        &fa,
+        &refs,
+        Some(sol),
+        guide,
+        hips.as_ref(),
+    )?;
+    Ok(match bg {
+        crate::chart::Background::Hips(s) => json!({"file": "finding_chart.png", "background": s}),
+        crate::chart::Background::Catalogue(why) => {
+            json!({"file": "finding_chart.png", "background": "catalogue", "survey_unavailable": why})
+        }
+    })
+}
+
+/// Run `simulate` into `out`; `survey` is the hips2fits service for the chart background
+/// (`None`: render it from the catalogue).
+pub fn run(scenario: &Scenario, out: &Path, survey: Option<&str>) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     std::fs::write(out.join("replay.txt"), scenario.to_line() + "\n")
         .with_context(|| format!("writing {}", out.join("replay.txt").display()))?;
@@ -376,6 +412,7 @@ pub fn run(scenario: &Scenario, out: &Path) -> Result<()> {
     let outcome = run_scenario(scenario, 1, &mut |row| Ok(csv.write(row)?))?;
     let mut summary = outcome.summary;
     summary["wall_s"] = json!(wall.elapsed().as_secs_f64());
+    summary["finding_chart"] = finding_chart(&summary, outcome.first.as_ref(), survey, out)?;
     // The telemetry as a FITS binary table too (an empty primary image, then AGTELEM).
     let table = fits_table(&outcome.rows);
     let empty = Image { nx: 0, ny: 0, data: vec![], header: Default::default() };

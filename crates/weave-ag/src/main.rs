@@ -1,6 +1,7 @@
 //! `weave-ag`: the command-line entry point. Parses flags, validates them, and hands over to the
 //! library crates; nothing else lives here. See `README.md` for what each command does.
 
+mod chart;
 mod cmd_astrometry;
 mod cmd_campaign;
 mod cmd_detect;
@@ -168,6 +169,10 @@ enum Command {
         /// Replay the OB described by this line (DIR/replay.txt of an earlier run).
         #[arg(long)]
         replay: Option<String>,
+        /// hips2fits service for the finding chart's background ("none": render it from the
+        /// catalogue; so it is also when the service cannot be reached).
+        #[arg(long, default_value = ag_catalog::HIPS2FITS)]
+        survey: String,
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
@@ -394,6 +399,7 @@ fn main() -> ExitCode {
             exposure_time,
             baseline,
             replay,
+            survey,
             out,
         } => (|| {
             if !mode.eq_ignore_ascii_case("lifu") {
@@ -414,7 +420,8 @@ fn main() -> ExitCode {
                     baseline,
                 })?,
             };
-            cmd_simulate::run(&scenario, &out)
+            let survey = (survey != "none").then_some(survey.as_str());
+            cmd_simulate::run(&scenario, &out, survey)
         })(),
         Command::Profile { check } => run_profile(check),
     };

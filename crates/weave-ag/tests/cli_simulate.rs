@@ -12,8 +12,19 @@ fn json(path: &std::path::Path) -> serde_json::Value {
 fn a_short_ob_acquires_guides_and_replays_identically() {
     let dir = tmpdir("simulate");
     let out = dir.join("a");
-    let o =
-        run(&["simulate", "--seed", "3", "--exposures", "1", "--exposure-time", "90", "--out", out.to_str().unwrap()]);
+    let o = run(&[
+        "simulate",
+        "--seed",
+        "3",
+        "--exposures",
+        "1",
+        "--exposure-time",
+        "90",
+        "--survey",
+        "none",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s = json(&out.join("summary.json"));
     let a = &s["acquisition"];
@@ -54,10 +65,14 @@ fn a_short_ob_acquires_guides_and_replays_identically() {
     assert_eq!(guiding_rows as u64, g["n_frames"].as_u64().unwrap());
     let tables = ag_imaging::read_tables(&std::fs::read(out.join("telemetry.fits")).unwrap()).unwrap();
     assert_eq!(tables[0].n_rows(), text.lines().count() - 1, "FITS table holds every row");
+    // The finding chart (the test machine has no internet: rendered from the catalogue).
+    let png = std::fs::read(out.join("finding_chart.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000);
+    assert_eq!(s["finding_chart"]["file"], "finding_chart.png");
     // Replay: the same line gives the same observation.
     let line = std::fs::read_to_string(out.join("replay.txt")).unwrap();
     let out_b = dir.join("b");
-    let o = run(&["simulate", "--replay", line.trim(), "--out", out_b.to_str().unwrap()]);
+    let o = run(&["simulate", "--replay", line.trim(), "--survey", "none", "--out", out_b.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(text, std::fs::read_to_string(out_b.join("telemetry.csv")).unwrap(), "replay differs");
     // A malformed replay line is named.

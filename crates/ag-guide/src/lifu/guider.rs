@@ -10,6 +10,7 @@ use ag_match::{fit_rigid, PointPair, RigidConfig};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
 
+use super::solve::Solution;
 use super::solve::{
     median, pa_rotation_sign, pointing_error_at_target, reference_stars, seeing_estimate, usable, FrameView, RefStar,
     SolveConfig, Solver,
@@ -135,6 +136,9 @@ pub struct AcquisitionResult {
     pub warnings: Vec<String>,
     /// Last measured pointing error (arcsec, East/North) and PA error (deg).
     pub last_error: Option<(f64, f64, f64)>,
+    /// The first frame's context and solution (for the finding chart).
+    #[serde(skip)]
+    pub first: Option<(FrameContext, Solution)>,
 }
 
 /// How guiding went.
@@ -300,13 +304,15 @@ impl<'a> LifuGuider<'a> {
         let mut warnings = Vec::new();
         let mut last = None;
         let mut ambiguous = 0;
-        let fail = |iterations, failure: String, warnings, last, t_end| AcquisitionResult {
+        let mut first: Option<(FrameContext, Solution)> = None;
+        let fail = |iterations, failure: String, warnings, last, t_end, first| AcquisitionResult {
             success: false,
             iterations,
             duration_s: seconds(&t_end, &t_start),
             failure,
             warnings,
             last_error: last,
+            first,
         };
         let mut close = false;
         for iteration in 1..=self.config.max_iterations {
@@ -319,10 +325,13 @@ impl<'a> LifuGuider<'a> {
             };
             let (frame, ctx) = match self.expose(camera, t_exp) {
                 Ok(f) => f,
-                Err(e) => return fail(iteration, format!("{e:#}"), warnings, last, tcs.time()),
+                Err(e) => return fail(iteration, format!("{e:#}"), warnings, last, tcs.time(), first),
             };
             let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t_exp };
             let sol = self.solver.solve(self.profile, view, &ctx, refs);
+            if first.is_none() {
+                first = Some((ctx.clone(), sol.clone()));
+            }
             let mut row = self.row(plan, 0, "acquisition", &ctx, sol.status);
             row.n_stars = sol.n_matched;
             row.fwhm_arcsec = sol.fwhm_arcsec.unwrap_or(f64::NAN);
@@ -354,7 +363,7 @@ impl<'a> LifuGuider<'a> {
                             }
                             _ => format!("{}: {}", sol.status, sol.message),
                         };
-                        return fail(iteration, why, warnings, last, tcs.time());
+                        return fail(iteration, why, warnings, last, tcs.time(), first);
                     }
                 }
             };
@@ -374,6 +383,7 @@ impl<'a> LifuGuider<'a> {
                     warnings,
                     last,
                     tcs.time(),
+                    first,
                 );
             }
             if pe.pa_deg.abs() > self.config.encoder_fault_deg {
@@ -407,7 +417,7 @@ impl<'a> LifuGuider<'a> {
             });
             if let Err(e) = applied {
                 record(row, tcs);
-                return fail(iteration, format!("TCS refused the offset: {e}"), warnings, last, tcs.time());
+                return fail(iteration, format!("TCS refused the offset: {e}"), warnings, last, tcs.time(), first);
             }
             row.applied_dx_arcsec = -pe.east_arcsec;
             row.applied_dy_arcsec = -pe.north_arcsec;
@@ -421,6 +431,7 @@ impl<'a> LifuGuider<'a> {
                     failure: String::new(),
                     warnings,
                     last_error: last,
+                    first,
                 };
             }
         }
@@ -430,6 +441,7 @@ impl<'a> LifuGuider<'a> {
             warnings,
             last,
             tcs.time(),
+            first,
         )
     }
 
