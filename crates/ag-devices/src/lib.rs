@@ -196,6 +196,9 @@ pub trait Tcs: Send {
     fn earth_orientation(&self) -> EarthOrientation;
     /// Slew to a field (clears offsets).
     fn slew(&mut self, field: Pointing) -> Result<(), DeviceError>;
+    /// Move to new field coordinates close by (a dither: FLDRA, FLDDEC and sky PA change; the
+    /// telescope keeps its tracking, errors and offsets, unlike a slew).
+    fn move_field(&mut self, field: Pointing) -> Result<(), DeviceError>;
     /// Offset the pointing in the tangent plane (arcsec, East and North).
     fn offset(&mut self, dx_arcsec: f64, dy_arcsec: f64) -> Result<(), DeviceError>;
     /// Offset the rotator (deg).

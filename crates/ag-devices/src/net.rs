@@ -9,7 +9,8 @@
 //! The answer to `expose` is a JSON line with `nx`, `ny`, `header` and `bytes`, followed by that
 //! many bytes of little-endian f32 pixels.
 //!
-//! TCS commands: `time`, `state`, `weather`, `eop`, `slew {ra, dec, pa}`, `offset {dx, dy}`,
+//! TCS commands: `time`, `state`, `weather`, `eop`, `slew {ra, dec, pa}`, `move_field {ra, dec,
+//! pa}`, `offset {dx, dy}`,
 //! `rotator_offset {d}`, `set_guiding {on}`, `guide {dx, dy, drot}`, `set_focus {mm}`,
 //! `set_offset_rate {rx, ry}`, `header`. Time server: `time`, `sleep {s}`. Camera: `expose {t,
 //! window?}`, `lamp {on}`, `plate {p}`. Every call has a timeout; a dead or silent server is a
@@ -226,6 +227,10 @@ impl Tcs for RemoteTcs {
 
     fn slew(&mut self, p: Pointing) -> Result<(), DeviceError> {
         self.call(json!({"cmd": "slew", "ra": p.ra_deg, "dec": p.dec_deg, "pa": p.sky_pa_deg})).map(|_| ())
+    }
+
+    fn move_field(&mut self, p: Pointing) -> Result<(), DeviceError> {
+        self.call(json!({"cmd": "move_field", "ra": p.ra_deg, "dec": p.dec_deg, "pa": p.sky_pa_deg})).map(|_| ())
     }
 
     fn offset(&mut self, dx: f64, dy: f64) -> Result<(), DeviceError> {

@@ -85,7 +85,15 @@ fn closed_loop(c: &mut Criterion) {
             3,
         );
         let mut guider = LifuGuider::new(&profile, LifuConfig::new(&profile));
-        let plan = ObPlan { ob_id: 1, field, guide_star: None, exposures: 1, exposure_s: 300.0, readout_s: 0.0 };
+        let plan = ObPlan {
+            ob_id: 1,
+            field,
+            guide_star: None,
+            exposures: 1,
+            exposure_s: 300.0,
+            readout_s: 0.0,
+            dithers: Vec::new(),
+        };
         let t0 = clock.elapsed_s();
         let (acq, g) = guider.run_ob(&mut tcs, &mut cam, clock.as_ref(), &sky, &plan, &mut |_, _| {}).unwrap();
         assert!(acq.success);

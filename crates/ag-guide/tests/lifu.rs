@@ -79,7 +79,7 @@ fn the_solver_recovers_known_pointing_and_rotator_errors_at_any_sky_pa() {
 }
 
 fn plan(field: Pointing) -> ObPlan {
-    ObPlan { ob_id: 7, field, guide_star: None, exposures: 1, exposure_s: 120.0, readout_s: 0.0 }
+    ObPlan { ob_id: 7, field, guide_star: None, exposures: 1, exposure_s: 120.0, readout_s: 0.0, dithers: Vec::new() }
 }
 
 #[test]
@@ -171,4 +171,31 @@ fn empty_and_corrupt_frames_give_a_status_that_names_the_problem() {
     let sol = solver.solve(&profile, FrameView { data: &flat[..100], nx: 10, ny: 10, exposure_s: 5.0 }, &ctx, &[]);
     assert_eq!(sol.status, "error");
     assert!(sol.message.contains("10 x 10"), "{}", sol.message);
+}
+
+#[test]
+fn dithers_move_the_field_and_guiding_follows_without_losing_the_stars() {
+    let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 40.0 };
+    let config = SimTcsConfig { pointing_error_arcsec: (6.0, 4.0), rotator_error_deg: 0.05, ..SimTcsConfig::default() };
+    let mut r = rig(config, field, 1.0);
+    let mut guider = LifuGuider::new(&r.profile, LifuConfig::new(&r.profile));
+    let plan = ObPlan {
+        ob_id: 3,
+        field,
+        guide_star: None,
+        exposures: 3,
+        exposure_s: 60.0,
+        readout_s: 10.0,
+        dithers: vec![(0.0, 0.0), (8.0, 0.0), (0.0, -8.0)],
+    };
+    let (acq, g) = guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan, &mut |_, _| {}).unwrap();
+    assert!(acq.success, "{}", acq.failure);
+    let g = g.unwrap();
+    assert_eq!(g.n_lost, 0, "{g:?}");
+    // The TCS has the third exposure's field, and the telescope points at it.
+    let s = r.tcs.state().unwrap();
+    let want = ag_guide::lifu::dithered(&field, 0.0, -8.0);
+    assert!((s.field.dec_deg - want.dec_deg).abs() < 1e-12 && (s.field.ra_deg - want.ra_deg).abs() < 1e-12);
+    let (dx, dy, _) = r.tcs.pointing_error().unwrap();
+    assert!(dx.hypot(dy) < 0.5, "true error after the dithers ({dx:.3}, {dy:.3}) arcsec");
 }

@@ -45,7 +45,15 @@ fn the_ag_acquires_through_tcs_and_camera_servers() {
     let clock = RemoteClock::connect(&tcs_addr).unwrap();
     let profile = InstrumentProfile::weave();
     let mut guider = LifuGuider::new(&profile, LifuConfig::new(&profile));
-    let plan = ObPlan { ob_id: 1, field, guide_star: None, exposures: 1, exposure_s: 30.0, readout_s: 0.0 };
+    let plan = ObPlan {
+        ob_id: 1,
+        field,
+        guide_star: None,
+        exposures: 1,
+        exposure_s: 30.0,
+        readout_s: 0.0,
+        dithers: Vec::new(),
+    };
     let mut frames = 0;
     let (acq, guiding) = guider.run_ob(&mut tcs, &mut cam, &clock, &sky, &plan, &mut |_, _| frames += 1).unwrap();
     assert!(acq.success, "{}", acq.failure);

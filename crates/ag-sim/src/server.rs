@@ -108,6 +108,10 @@ fn tcs_request(tcs: &mut SimTcs, req: &Value) -> Result<Value, String> {
             let p = Pointing { ra_deg: num(req, "ra")?, dec_deg: num(req, "dec")?, sky_pa_deg: num(req, "pa")? };
             tcs.slew(p).map_err(e).map(|_| ok(json!({})))
         }
+        "move_field" => {
+            let p = Pointing { ra_deg: num(req, "ra")?, dec_deg: num(req, "dec")?, sky_pa_deg: num(req, "pa")? };
+            tcs.move_field(p).map_err(e).map(|_| ok(json!({})))
+        }
         "offset" => tcs.offset(num(req, "dx")?, num(req, "dy")?).map_err(e).map(|_| ok(json!({}))),
         "rotator_offset" => tcs.rotator_offset(num(req, "d")?).map_err(e).map(|_| ok(json!({}))),
         "set_guiding" => {

@@ -467,6 +467,37 @@ impl Tcs for SimTcs {
         Ok(())
     }
 
+    fn move_field(&mut self, field: Pointing) -> Result<(), DeviceError> {
+        finite("field RA (deg)", field.ra_deg)?;
+        finite("field Dec (deg)", field.dec_deg)?;
+        finite("field sky PA (deg)", field.sky_pa_deg)?;
+        let now = self.clock.now();
+        let mut g = Inner::lock(&self.inner);
+        let c = g.config;
+        let s = g.slewed.as_mut().ok_or_else(|| err("field change before any slew"))?;
+        let sep = ag_catalog::separation_deg(s.field.ra_deg, s.field.dec_deg, field.ra_deg, field.dec_deg) * 3600.0;
+        if sep > 600.0 || (field.sky_pa_deg - s.field.sky_pa_deg).abs() > 1.0 {
+            return Err(err(format!(
+                "a field change of {sep:.0} arcsec and {:.2} deg in PA is not a dither (limits 600 arcsec, 1 deg): slew",
+                field.sky_pa_deg - s.field.sky_pa_deg
+            )));
+        }
+        let conditions = ObservingConditions { utc: now, site: c.site, eop: c.eop, weather: c.weather };
+        let target = PreparedStar::fixed(
+            field.ra_deg.to_radians(),
+            field.dec_deg.to_radians(),
+            now.tt().map_err(|e| err(e.to_string()))?,
+        );
+        let tracker = Tracker::new(&conditions, &target).map_err(|e| err(e.to_string()))?;
+        let since = seconds_between(&now, &s.at).ok_or_else(|| err("time outside the supported calendar"))?;
+        // The errors are displacements from the demanded field: they move with it. Tracking
+        // restarts for the new centre from now.
+        s.field = field;
+        s.tracker = tracker;
+        s.tracked_s = since;
+        Ok(())
+    }
+
     fn offset(&mut self, dx_arcsec: f64, dy_arcsec: f64) -> Result<(), DeviceError> {
         finite("offset x (arcsec)", dx_arcsec)?;
         finite("offset y (arcsec)", dy_arcsec)?;

@@ -55,6 +55,17 @@ pub struct Scenario {
     pub exposures: (u32, f64),
     /// The paper's algorithm.
     pub baseline: bool,
+    /// Dither step (arcsec; 0: none).
+    pub dither: f64,
+}
+
+/// The dither pattern of `n` exposures with step `d`: centre, East, North, West, South, ...
+pub fn dither_pattern(d: f64, n: u32) -> Vec<(f64, f64)> {
+    if d == 0.0 {
+        return Vec::new();
+    }
+    let steps = [(0.0, 0.0), (d, 0.0), (0.0, d), (-d, 0.0), (0.0, -d)];
+    (0..n as usize).map(|k| steps[k % steps.len()]).collect()
 }
 
 impl Scenario {
@@ -64,7 +75,7 @@ impl Scenario {
         format!(
             "weave-ag-replay v1 mode=lifu seed={} start={} field={},{},{} seeing={} pointing_error={},{} \
              rotation_error={} drift={},{} rotator_drift={} wind={} transparency={} weather={},{},{} \
-             guide_mag={} exposures={},{} baseline={}",
+             guide_mag={} exposures={},{} baseline={} dither={}",
             self.seed,
             self.start,
             self.field.0,
@@ -85,7 +96,8 @@ impl Scenario {
             self.guide_mag,
             self.exposures.0,
             self.exposures.1,
-            self.baseline
+            self.baseline,
+            self.dither
         )
     }
 
@@ -134,6 +146,10 @@ impl Scenario {
             guide_mag: nums("guide_mag", 1)?[0],
             exposures: (e[0] as u32, e[1]),
             baseline: get("baseline")? == "true",
+            dither: match map.get("dither") {
+                Some(v) => v.parse().with_context(|| format!("--replay: dither={v:?} is not a number"))?,
+                None => 0.0,
+            },
         })
     }
 }
@@ -161,6 +177,8 @@ pub struct SimulateOptions {
     pub exposure_time: f64,
     /// Baseline algorithm.
     pub baseline: bool,
+    /// Dither step (arcsec).
+    pub dither: f64,
 }
 
 /// Local sidereal time (deg) at La Palma, from the GMST polynomial (good to a second: only used
@@ -218,6 +236,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         guide_mag: o.guide_mag.unwrap_or(0.0),
         exposures: (o.exposures, o.exposure_time),
         baseline: o.baseline,
+        dither: o.dither,
     })
 }
 
@@ -282,8 +301,15 @@ pub fn run_scenario(sc: &Scenario, ob_id: u64, sink: &mut dyn FnMut(&TelemetryRo
     config.solve.set_fwhm_arcsec(sc.seeing, &profile);
     let mut guider = LifuGuider::new(&profile, config);
     let guide_star = if sc.guide_mag > 0.0 { guider.star_near_magnitude(&tcs, &sky, sc.guide_mag)? } else { None };
-    let plan =
-        ObPlan { ob_id, field, guide_star, exposures: sc.exposures.0, exposure_s: sc.exposures.1, readout_s: 60.0 };
+    let plan = ObPlan {
+        ob_id,
+        field,
+        guide_star,
+        exposures: sc.exposures.0,
+        exposure_s: sc.exposures.1,
+        readout_s: 60.0,
+        dithers: dither_pattern(sc.dither, sc.exposures.0),
+    };
     // The truth: where the target falls relative to the central LIFU fibre, just after each
     // frame's correction, in the AG's East/North convention.
     let truth_tcs = tcs.clone();
@@ -298,7 +324,8 @@ pub fn run_scenario(sc: &Scenario, ob_id: u64, sink: &mut dyn FnMut(&TelemetryRo
             weather: truth_tcs.weather(),
         };
         let fa = FrameAstrometry::new(&c, &actual, &geometry).ok()?;
-        let target = PreparedStar::fixed(field.ra_deg.to_radians(), field.dec_deg.to_radians(), fa.sky().tt());
+        // The target of the moment: FLDRA/FLDDEC as the TCS now has them (dithers move it).
+        let target = PreparedStar::fixed(st.field.ra_deg.to_radians(), st.field.dec_deg.to_radians(), fa.sky().tt());
         let p = fa.plate(&target)?;
         let a = profile.lifu.central_fibre_plate;
         // Express the plate displacement on the sky with the demanded frame's axes.

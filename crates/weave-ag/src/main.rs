@@ -166,6 +166,9 @@ enum Command {
         /// The paper's algorithm (one star, x/y only, guide pixel per exposure).
         #[arg(long)]
         baseline: bool,
+        /// Dither between exposures by this step (arcsec): centre, East, North, West, South.
+        #[arg(long, default_value_t = 0.0)]
+        dither: f64,
         /// Replay the OB described by this line (DIR/replay.txt of an earlier run).
         #[arg(long)]
         replay: Option<String>,
@@ -398,6 +401,7 @@ fn main() -> ExitCode {
             exposures,
             exposure_time,
             baseline,
+            dither,
             replay,
             survey,
             out,
@@ -418,6 +422,7 @@ fn main() -> ExitCode {
                     exposures,
                     exposure_time,
                     baseline,
+                    dither,
                 })?,
             };
             let survey = (survey != "none").then_some(survey.as_str());

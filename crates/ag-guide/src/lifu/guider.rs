@@ -119,6 +119,20 @@ pub struct ObPlan {
     pub exposure_s: f64,
     /// Readout gap between science exposures (s); guiding continues.
     pub readout_s: f64,
+    /// Dither pattern: the field of exposure k is FLDRA/FLDDEC moved by `dithers[k - 1]`
+    /// (arcsec East and North in the tangent plane); empty for no dithers.
+    pub dithers: Vec<(f64, f64)>,
+}
+
+/// `field` moved by (dx, dy) arcsec in its tangent plane (gnomonic).
+pub fn dithered(field: &Pointing, dx_arcsec: f64, dy_arcsec: f64) -> Pointing {
+    let r = std::f64::consts::PI / (180.0 * 3600.0);
+    let (xi, eta) = (dx_arcsec * r, dy_arcsec * r);
+    let (a0, d0) = (field.ra_deg.to_radians(), field.dec_deg.to_radians());
+    let den = d0.cos() - eta * d0.sin();
+    let ra = a0 + xi.atan2(den);
+    let dec = (d0.sin() + eta * d0.cos()).atan2((xi * xi + den * den).sqrt());
+    Pointing { ra_deg: ra.to_degrees().rem_euclid(360.0), dec_deg: dec.to_degrees(), sky_pa_deg: field.sky_pa_deg }
 }
 
 /// How acquisition ended.
@@ -264,6 +278,7 @@ impl<'a> LifuGuider<'a> {
             exposures: 0,
             exposure_s: 0.0,
             readout_s: 0.0,
+            dithers: Vec::new(),
         };
         let prepared = self.prepare(tcs, catalogue, &plan)?;
         let (cond, field) = self.conditions(tcs)?;
@@ -516,6 +531,21 @@ impl<'a> LifuGuider<'a> {
         let c = self.config.clone();
         let (strategy, gain) = (c.strategy, c.tcs_gain);
         'exposures: for exposure in 1..=plan.exposures {
+            // A dither: guiding is suspended, the field coordinates change, guiding resumes on
+            // the new expected positions (they follow from FLDRA/FLDDEC in every frame header).
+            if let Some(&(dx, dy)) = plan.dithers.get(exposure as usize - 1) {
+                let target = dithered(&plan.field, dx, dy);
+                let now_field = tcs.state().context("reading the TCS state")?.field;
+                if (target.ra_deg - now_field.ra_deg).abs() > 1e-12
+                    || (target.dec_deg - now_field.dec_deg).abs() > 1e-12
+                {
+                    tcs.set_guiding(false).context("suspending guiding for a dither")?;
+                    tcs.move_field(target).context("dithering")?;
+                    tcs.set_guiding(true).context("resuming guiding after a dither")?;
+                    shift_px = (0.0, 0.0);
+                    last_sent_rot = 0.0;
+                }
+            }
             let start = tcs.time();
             // Baseline: guide positions fixed for the exposure, from its start.
             let mut fixed: Option<FrameAstrometry> = None;
