@@ -199,3 +199,45 @@ fn dithers_move_the_field_and_guiding_follows_without_losing_the_stars() {
     let (dx, dy, _) = r.tcs.pointing_error().unwrap();
     assert!(dx.hypot(dy) < 0.5, "true error after the dithers ({dx:.3}, {dy:.3}) arcsec");
 }
+
+#[test]
+fn a_sparse_field_is_acquired_at_an_offset_and_the_telescope_returns_to_the_target() {
+    // A shallow catalogue (G <= 15.5) at high latitude: a LIFU field with one or two stars.
+    let sky = SyntheticSky { catalogue_limit_g: 15.5, ..SyntheticSky::default() };
+    let profile = InstrumentProfile::weave();
+    let mut tried = 0;
+    for k in 0..200 {
+        let field = Pointing { ra_deg: 150.0 + 0.2 * k as f64, dec_deg: 38.0, sky_pa_deg: 0.0 };
+        let config = SimTcsConfig { pointing_error_arcsec: (4.0, -3.0), ..SimTcsConfig::default() };
+        let mut r = rig(config, field, 1.0);
+        r.sky = sky;
+        let mut lifu = LifuConfig::new(&profile);
+        lifu.solve.mag_range.1 = 15.5;
+        let mut guider = LifuGuider::new(&profile, lifu);
+        let plan = ObPlan {
+            ob_id: 1,
+            field,
+            guide_star: None,
+            exposures: 1,
+            exposure_s: 30.0,
+            readout_s: 0.0,
+            dithers: Vec::new(),
+        };
+        let Ok((acq, _)) = guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan, &mut |_, _| {})
+        else {
+            continue; // no guide star at all on the detector: not this test's case
+        };
+        if !acq.warnings.iter().any(|w| w.starts_with("sparse field")) {
+            continue;
+        }
+        tried += 1;
+        assert!(acq.success, "field {k}: {} ({:?})", acq.failure, acq.warnings);
+        // Back at the target: the offset was undone exactly, the pointing error is gone.
+        let (dx, dy, _) = r.tcs.pointing_error().unwrap();
+        assert!(dx.hypot(dy) < 0.6, "field {k}: true error ({dx:.2}, {dy:.2}) arcsec after returning");
+        if tried == 3 {
+            return;
+        }
+    }
+    panic!("only {tried} sparse fields found in 200");
+}

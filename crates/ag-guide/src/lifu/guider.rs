@@ -70,6 +70,12 @@ pub struct LifuConfig {
     pub guide_search_arcsec: f64,
     /// Consecutive frames without a guide star before guiding gives up.
     pub max_lost_frames: usize,
+    /// A field with fewer catalogue stars than this on the detector is sparse.
+    pub sparse_min_stars: usize,
+    /// Only stars this bright count for the sparse-field test (G).
+    pub sparse_mag_limit: f64,
+    /// The sparse-field search looks this far for a richer field (arcsec).
+    pub sparse_search_arcsec: f64,
     /// Stars measured per guide frame at most (the brightest unblended).
     pub max_guide_stars: usize,
     /// Faintest guide star (G).
@@ -98,6 +104,9 @@ impl LifuConfig {
             rotation_enable_sigma_deg: 0.01,
             guide_search_arcsec: 2.5,
             max_lost_frames: 6,
+            sparse_min_stars: 3,
+            sparse_mag_limit: 20.0,
+            sparse_search_arcsec: 180.0,
             max_guide_stars: 40,
             guide_mag_limit: 20.0,
         }
@@ -226,7 +235,7 @@ impl<'a> LifuGuider<'a> {
             &fa,
             catalogue,
             self.config.solve.mag_range.1,
-            self.config.max_offset_arcsec,
+            self.config.max_offset_arcsec + self.config.sparse_search_arcsec,
         )?;
         let guide = match plan.guide_star {
             Some(id) => refs
@@ -311,12 +320,29 @@ impl<'a> LifuGuider<'a> {
         tcs: &mut dyn Tcs,
         camera: &mut dyn Camera,
         refs: &[RefStar],
+        guide: Option<usize>,
         plan: &ObPlan,
         record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
     ) -> AcquisitionResult {
         let t_start = tcs.time();
         let mut exposure = self.config.acq_exposure_s;
         let mut warnings = Vec::new();
+        // Sparse field: acquire at a nearby offset with more stars, then return blind.
+        let mut sparse = (0.0, 0.0);
+        match self.sparse_offset(tcs, refs, guide) {
+            Ok(Some((dx, dy, n0, n1))) => match tcs.offset(dx, dy) {
+                Ok(()) => {
+                    sparse = (dx, dy);
+                    warnings.push(format!(
+                        "sparse field: {n0} catalogue stars expected on the detector; acquiring at an offset of \
+                         ({dx:+.0}, {dy:+.0}) arcsec where {n1} are, then returning blind"
+                    ));
+                }
+                Err(e) => warnings.push(format!("sparse field: the offset to a richer field was refused: {e}")),
+            },
+            Ok(None) => {}
+            Err(e) => warnings.push(format!("sparse-field check failed: {e:#}")),
+        }
         let mut last = None;
         let mut ambiguous = 0;
         let mut first: Option<(FrameContext, Solution)> = None;
@@ -338,10 +364,14 @@ impl<'a> LifuGuider<'a> {
             } else {
                 exposure
             };
-            let (frame, ctx) = match self.expose(camera, t_exp) {
+            let (frame, mut ctx) = match self.expose(camera, t_exp) {
                 Ok(f) => f,
                 Err(e) => return fail(iteration, format!("{e:#}"), warnings, last, tcs.time(), first),
             };
+            if sparse != (0.0, 0.0) {
+                // Where the telescope is meant to point now: the field plus the sparse offset.
+                ctx.pointing = dithered(&ctx.pointing, sparse.0, sparse.1);
+            }
             let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t_exp };
             let sol = self.solver.solve(self.profile, view, &ctx, refs);
             if first.is_none() {
@@ -438,6 +468,18 @@ impl<'a> LifuGuider<'a> {
             row.applied_dy_arcsec = -pe.north_arcsec;
             row.applied_drot_mdeg = -pe.pa_deg * 1e3;
             record(row, tcs);
+            if converged && sparse != (0.0, 0.0) {
+                if let Err(e) = tcs.offset(-sparse.0, -sparse.1) {
+                    return fail(
+                        iteration,
+                        format!("acquired at the sparse-field offset, but the TCS refused the offset back: {e}"),
+                        warnings,
+                        last,
+                        tcs.time(),
+                        first,
+                    );
+                }
+            }
             if converged {
                 return AcquisitionResult {
                     success: true,
@@ -458,6 +500,53 @@ impl<'a> LifuGuider<'a> {
             tcs.time(),
             first,
         )
+    }
+
+    /// Whether the field is sparse (fewer than `sparse_min_stars` catalogue stars expected on the
+    /// detector) and, if so, the telescope offset within `sparse_search_arcsec` (a 20-arcsec grid)
+    /// that puts the most stars there while the guide star stays on the detector: (dx, dy, stars
+    /// now, stars there). `None` when the field is not sparse or no offset does better.
+    fn sparse_offset(
+        &self,
+        tcs: &dyn Tcs,
+        refs: &[RefStar],
+        guide: Option<usize>,
+    ) -> Result<Option<(f64, f64, usize, usize)>> {
+        let (cond, field) = self.conditions(tcs)?;
+        let geometry = self.profile.lifu.plate_geometry(&self.profile.optics);
+        let det = &self.profile.lifu.detector;
+        let lim = self.config.sparse_mag_limit;
+        let count = |fa: &FrameAstrometry| -> (usize, bool) {
+            let on = |r: &RefStar| {
+                fa.plate(&r.prepared).map(|p| det.pixel(p)).is_some_and(|p| {
+                    p.x > 40.0 && p.y > 40.0 && p.x < det.nx as f64 - 40.0 && p.y < det.ny as f64 - 40.0
+                })
+            };
+            (refs.iter().filter(|r| r.g_mag <= lim && on(r)).count(), guide.is_none_or(|g| on(&refs[g])))
+        };
+        let fa0 = FrameAstrometry::new(&cond, &field, &geometry)?;
+        let (n0, _) = count(&fa0);
+        if n0 >= self.config.sparse_min_stars {
+            return Ok(None);
+        }
+        let step = 20.0;
+        let k = (self.config.sparse_search_arcsec / step).floor() as i32;
+        let mut best: Option<(f64, f64, usize)> = None;
+        for i in -k..=k {
+            for j in -k..=k {
+                let (dx, dy) = (i as f64 * step, j as f64 * step);
+                if dx.hypot(dy) > self.config.sparse_search_arcsec || (i, j) == (0, 0) {
+                    continue;
+                }
+                let fa = FrameAstrometry::with_sky(fa0.sky().clone(), &dithered(&field, dx, dy), &geometry)?;
+                let (n, guide_ok) = count(&fa);
+                let better = best.is_none_or(|b| n > b.2 || (n == b.2 && dx.hypot(dy) < b.0.hypot(b.1)));
+                if guide_ok && n > n0 && better {
+                    best = Some((dx, dy, n));
+                }
+            }
+        }
+        Ok(best.map(|(dx, dy, n)| (dx, dy, n0, n)))
     }
 
     fn row(&self, plan: &ObPlan, exposure: u32, phase: &'static str, ctx: &FrameContext, status: &str) -> TelemetryRow {
@@ -497,7 +586,7 @@ impl<'a> LifuGuider<'a> {
         record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
     ) -> Result<(AcquisitionResult, Option<GuidingResult>)> {
         let prepared = self.prepare(tcs, catalogue, plan)?;
-        let acq = self.acquire(tcs, camera, &prepared.refs, plan, record);
+        let acq = self.acquire(tcs, camera, &prepared.refs, Some(prepared.guide), plan, record);
         if !acq.success {
             return Ok((acq, None));
         }

@@ -360,8 +360,13 @@ impl Solver {
             return Solution::failed("no_stars", format!("no stars: {}", reason.describe()), 0, n_ref, t0);
         }
         let sparse = expected.len() < 4;
-        let sources: Vec<&Source> =
+        let mut sources: Vec<&Source> =
             detection.sources.iter().filter(|s| usable(s) || (sparse && s.flags & 1 == 0)).collect();
+        // Match against the brightest detections only, as many as the catalogue could explain
+        // (the camera sees deeper than the catalogue; faint detections only dilute the
+        // significance of a match).
+        sources.sort_by(|a, b| b.flux.total_cmp(&a.flux));
+        sources.truncate((4 * expected.len()).max(15));
         let n_det = detection.sources.len();
         if sources.is_empty() {
             let msg = format!(
