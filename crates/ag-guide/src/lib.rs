@@ -5,10 +5,13 @@
 //!   frame must carry to be solved, whoever wrote it).
 //! - [`frame`]: device frames as FITS images.
 //! - [`lifu`]: the LIFU AG: frame solver, acquisition, guiding.
+//! - [`mos`]: the MOS/mIFU AG: per-fibre measurement, solver, acquisition with a spiral search,
+//!   guiding.
 //! - [`telemetry`]: per-frame records, CSV (flushed per frame) and FITS binary tables.
 #![deny(missing_docs)]
 
 pub mod context;
 pub mod frame;
 pub mod lifu;
+pub mod mos;
 pub mod telemetry;

@@ -38,6 +38,7 @@ fn generated_counts_follow_the_model_in_the_plane_and_at_the_pole() {
             let expected = density_per_deg2(b, g) * area;
             // Poisson, 5 sigma, and the model varies across the cone by a few per cent.
             let tol = 5.0 * expected.sqrt() + 0.05 * expected;
+            eprintln!("b = {b:.1}, G < {g}: {n} generated in the cone, model {expected:.0}");
             assert!((n - expected).abs() < tol, "b = {b:.1}, G < {g}: {n} stars, model {expected:.0}");
         }
     }
@@ -56,6 +57,7 @@ fn the_sky_average_reproduces_the_published_counts() {
             })
             .sum::<f64>()
             / n as f64;
+        eprintln!("sky average G < {g}: model {mean:.2} per deg2, published {published:.2}");
         assert!((mean / published - 1.0).abs() < 0.3, "G < {g}: {mean:.1} per deg2 vs {published:.1}");
         assert!((nbar(g) / published - 1.0).abs() < 0.01);
     }
@@ -86,6 +88,7 @@ fn the_latitude_dependence_matches_hipparcos_at_the_bright_end() {
                 .sum::<f64>()
                 / k as f64;
             let (shape_model, shape_hip) = (model / nbar(m), r[4] / avg);
+            eprintln!("Hp < {m}, |b| {lo}-{hi}: model {shape_model:.3} x sky average, Hipparcos {shape_hip:.3}");
             assert!(
                 (shape_model / shape_hip - 1.0).abs() < 0.3,
                 "Hp < {m}, |b| {lo}-{hi}: model {shape_model:.2} x average, Hipparcos {shape_hip:.2}"

@@ -26,6 +26,8 @@ pub struct CampaignOptions {
     pub exposures: u32,
     /// Their length (s).
     pub exposure_time: f64,
+    /// MOS instead of LIFU.
+    pub mos: bool,
 }
 
 fn quantile(v: &[f64], q: f64) -> Value {
@@ -62,6 +64,7 @@ pub fn run(o: &CampaignOptions, out: &Path) -> Result<()> {
                 exposures: o.exposures,
                 exposure_time: o.exposure_time,
                 baseline: o.baseline,
+                mos: o.mos,
                 ..SimulateOptions::default()
             })?;
             let outcome = run_scenario(&sc, k as u64 + 1, &mut |_| Ok(()))
@@ -110,6 +113,7 @@ pub fn run(o: &CampaignOptions, out: &Path) -> Result<()> {
         .collect();
     let stats = json!({
         "obs": o.obs,
+        "mode": if o.mos { "MOS" } else { "LIFU" },
         "strategy": if o.baseline { "baseline" } else { "improved" },
         "first_seed": o.seed,
         "exposures": o.exposures,
@@ -139,6 +143,6 @@ pub fn run(o: &CampaignOptions, out: &Path) -> Result<()> {
     serde_json::to_writer_pretty(&mut *f.writer(), &stats)?;
     f.writer().flush()?;
     f.commit()?;
-    println!("{}", serde_json::to_string_pretty(&stats)?);
+    crate::output::print_line(&serde_json::to_string_pretty(&stats)?)?;
     Ok(())
 }

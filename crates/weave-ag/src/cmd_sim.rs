@@ -55,8 +55,10 @@ pub struct RenderOptions<'a> {
     pub output: &'a Path,
     /// Every rendered star.
     pub truth: Option<&'a Path>,
-    /// MOS: the fibre set-up (fibre_id, source_id, plate_x_mm, plate_y_mm, g_mag).
+    /// MOS: the fibre set-up (FIBRES.csv: the guide stars' Gaia astrometry and plate positions).
     pub fibres: Option<&'a Path>,
+    /// MOS: the fibre calibration in use (CAL.csv).
+    pub calibration: Option<&'a Path>,
 }
 
 /// Run `sim render`.
@@ -95,21 +97,26 @@ pub fn render(o: &RenderOptions) -> Result<()> {
             bail!("no guide star with 13 <= G <= 17.5 in the field: nothing for the MOS fibres to see");
         }
         if let Some(path) = o.fibres {
+            let targets: Vec<ag_guide::mos::FibreTarget> = guides
+                .iter()
+                .filter_map(|g| {
+                    let s = catalogue.iter().find(|s| s.source_id == g.source_id)?;
+                    Some(ag_guide::mos::FibreTarget {
+                        fibre_id: g.fibre_id,
+                        source_id: g.source_id,
+                        star: s.star,
+                        g_mag: s.g_mag,
+                        plate: g.plate,
+                    })
+                })
+                .collect();
             let mut out = AtomicFile::create(path)?;
-            {
-                let mut w = csv::Writer::from_writer(out.writer());
-                w.write_record(["fibre_id", "source_id", "plate_x_mm", "plate_y_mm", "g_mag"])?;
-                for g in &guides {
-                    w.write_record([
-                        g.fibre_id.to_string(),
-                        g.source_id.to_string(),
-                        format!("{:.6}", g.plate.x_mm),
-                        format!("{:.6}", g.plate.y_mm),
-                        format!("{:.4}", g.g_mag),
-                    ])?;
-                }
-                w.flush()?;
-            }
+            ag_guide::mos::write_fibres(&targets, out.writer())?;
+            out.commit()?;
+        }
+        if let Some(path) = o.calibration {
+            let mut out = AtomicFile::create(path)?;
+            ag_guide::mos::write_calibration(&ag_guide::mos::default_calibration(&profile), out.writer())?;
             out.commit()?;
         }
         CameraMode::Mos(fibre_setups(&profile, &guides))

@@ -57,6 +57,8 @@ pub struct Scenario {
     pub baseline: bool,
     /// Dither step (arcsec; 0: none).
     pub dither: f64,
+    /// MOS (guide fibres) instead of LIFU.
+    pub mos: bool,
 }
 
 /// The dither pattern of `n` exposures with step `d`: centre, East, North, West, South, ...
@@ -73,9 +75,10 @@ impl Scenario {
     /// replay is bit-identical).
     pub fn to_line(&self) -> String {
         format!(
-            "weave-ag-replay v1 mode=lifu seed={} start={} field={},{},{} seeing={} pointing_error={},{} \
+            "weave-ag-replay v1 mode={} seed={} start={} field={},{},{} seeing={} pointing_error={},{} \
              rotation_error={} drift={},{} rotator_drift={} wind={} transparency={} weather={},{},{} \
              guide_mag={} exposures={},{} baseline={} dither={}",
+            if self.mos { "mos" } else { "lifu" },
             self.seed,
             self.start,
             self.field.0,
@@ -123,9 +126,11 @@ impl Scenario {
             }
             Ok(v)
         };
-        if get("mode")? != "lifu" {
-            bail!("--replay: only mode=lifu is simulated so far");
-        }
+        let mos = match get("mode")? {
+            "lifu" => false,
+            "mos" => true,
+            other => bail!("--replay: mode={other:?}; expected lifu or mos"),
+        };
         let f = nums("field", 3)?;
         let pe = nums("pointing_error", 2)?;
         let d = nums("drift", 2)?;
@@ -146,6 +151,7 @@ impl Scenario {
             guide_mag: nums("guide_mag", 1)?[0],
             exposures: (e[0] as u32, e[1]),
             baseline: get("baseline")? == "true",
+            mos,
             dither: match map.get("dither") {
                 Some(v) => v.parse().with_context(|| format!("--replay: dither={v:?} is not a number"))?,
                 None => 0.0,
@@ -179,6 +185,8 @@ pub struct SimulateOptions {
     pub baseline: bool,
     /// Dither step (arcsec).
     pub dither: f64,
+    /// MOS instead of LIFU.
+    pub mos: bool,
 }
 
 /// Local sidereal time (deg) at La Palma, from the GMST polynomial (good to a second: only used
@@ -216,7 +224,10 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         },
     };
     let pa = rng.gen_range(0.0..360.0);
-    let size = o.pointing_error.unwrap_or_else(|| rng.gen_range(2.0..30.0));
+    // LIFU acquisition is blind over tens of arcsec; MOS fibres see 4.8 arcsec, after a pointing
+    // model good to a few arcsec.
+    let size =
+        o.pointing_error.unwrap_or_else(|| if o.mos { rng.gen_range(0.5..5.0) } else { rng.gen_range(2.0..30.0) });
     let dir = rng.gen_range(0.0..std::f64::consts::TAU);
     let rot = o.rotation_error.unwrap_or_else(|| rng.gen_range(-0.3..0.3));
     let drift = rng.gen_range(10.0..40.0);
@@ -237,6 +248,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         exposures: (o.exposures, o.exposure_time),
         baseline: o.baseline,
         dither: o.dither,
+        mos: o.mos,
     })
 }
 
@@ -291,9 +303,12 @@ pub fn run_scenario(sc: &Scenario, ob_id: u64, sink: &mut dyn FnMut(&TelemetryRo
     let field = Pointing { ra_deg: sc.field.0, dec_deg: sc.field.1, sky_pa_deg: sc.field.2 };
     tcs.slew(field).context("slewing")?;
     let sky = SyntheticSky::default();
-    let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 0.65, None)?;
     let camera_config = CameraConfig { transparency: sc.transparency, ..CameraConfig::default() };
     let seeing = Seeing::Range(sc.seeing * 0.9, sc.seeing * 1.1);
+    if sc.mos {
+        return run_mos(sc, ob_id, sink, tcs, clock, camera_config, seeing);
+    }
+    let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 0.65, None)?;
     let mut camera =
         SimCamera::new(tcs.clone(), profile.clone(), camera_config, CameraMode::Lifu, truth, seeing, sc.seed);
     let mut config = LifuConfig::new(&profile);
@@ -354,17 +369,116 @@ pub fn run_scenario(sc: &Scenario, ob_id: u64, sink: &mut dyn FnMut(&TelemetryRo
     if let Some(e) = sink_error {
         return Err(e.context("writing telemetry"));
     }
+    let summary = summarise(sc, "LIFU", &acq, guiding.as_ref(), &rows, seconds_since(&clock.now(), &t0));
+    Ok(Outcome { summary, rows, first: acq.first })
+}
+
+/// A MOS OB: guide fibres allocated for the planned time, the MOS AG against the simulated
+/// MOS camera; the truth is the telescope's own pointing error.
+fn run_mos(
+    sc: &Scenario,
+    ob_id: u64,
+    sink: &mut dyn FnMut(&TelemetryRow) -> Result<()>,
+    mut tcs: SimTcs,
+    clock: Arc<SimulatedClock>,
+    camera_config: CameraConfig,
+    seeing: Seeing,
+) -> Result<Outcome> {
+    use ag_catalog::CatalogueSource;
+    use ag_guide::mos::{FibreTarget, MosConfig, MosGuider, MosPlan};
+    let profile = InstrumentProfile::weave();
+    let field = Pointing { ra_deg: sc.field.0, dec_deg: sc.field.1, sky_pa_deg: sc.field.2 };
+    let sky = SyntheticSky::default();
+    let catalogue = sky.cone(field.ra_deg, field.dec_deg, 1.0, None)?;
+    let c = tcs.config();
+    let start = clock.now();
+    let planned = ag_astrometry::ObservingConditions {
+        utc: start.plus_seconds(600.0)?,
+        site: c.site,
+        eop: c.eop,
+        weather: c.weather,
+    };
+    let guides = ag_sim::setup::allocate_guide_fibres(&profile, &planned, &field, &catalogue, (13.0, 17.0), 0.9)?;
+    if guides.is_empty() {
+        bail!("no guide star with 13 <= G <= 17 in the field");
+    }
+    let fibres: Vec<FibreTarget> = guides
+        .iter()
+        .filter_map(|g| {
+            let s = catalogue.iter().find(|s| s.source_id == g.source_id)?;
+            Some(FibreTarget {
+                fibre_id: g.fibre_id,
+                source_id: g.source_id,
+                star: s.star,
+                g_mag: s.g_mag,
+                plate: g.plate,
+            })
+        })
+        .collect();
+    let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 1.05, None)?;
+    let mut camera = SimCamera::new(
+        tcs.clone(),
+        profile.clone(),
+        camera_config,
+        CameraMode::Mos(ag_sim::setup::fibre_setups(&profile, &guides)),
+        truth,
+        seeing,
+        sc.seed,
+    );
+    let mut config = MosConfig::new(&profile);
+    config.detect.fwhm_px = sc.seeing * profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * profile.mos.px_per_mm();
+    let mut guider = MosGuider::new(&profile, config);
+    let plan = MosPlan { ob_id, field, fibres, exposures: sc.exposures.0, exposure_s: sc.exposures.1, readout_s: 60.0 };
+    let truth_tcs = tcs.clone();
+    let mut rows: Vec<TelemetryRow> = Vec::new();
+    let mut sink_error = None;
+    let mut record = |mut row: TelemetryRow, t: &dyn Tcs| {
+        if let Some((x, y, r)) = truth_tcs.pointing_error_at(&t.time()) {
+            row.true_dx_arcsec = x;
+            row.true_dy_arcsec = y;
+            row.true_drot_mdeg = r * 1e3;
+        }
+        if let Err(e) = sink(&row) {
+            sink_error.get_or_insert(e);
+        }
+        rows.push(row);
+    };
+    let t0 = clock.now();
+    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut record)?;
+    if let Some(e) = sink_error {
+        return Err(e.context("writing telemetry"));
+    }
+    let summary = summarise(sc, "MOS", &acq, guiding.as_ref(), &rows, seconds_since(&clock.now(), &t0));
+    Ok(Outcome { summary, rows, first: None })
+}
+
+fn seconds_since(a: &UtcTime, b: &UtcTime) -> f64 {
+    match (a.tt(), b.tt()) {
+        (Ok(x), Ok(y)) => x.years_since(&y) * 365.25 * 86400.0,
+        _ => f64::NAN,
+    }
+}
+
+/// summary.json of an OB.
+fn summarise(
+    sc: &Scenario,
+    mode: &str,
+    acq: &ag_guide::lifu::AcquisitionResult,
+    guiding: Option<&ag_guide::lifu::GuidingResult>,
+    rows: &[TelemetryRow],
+    simulated_s: f64,
+) -> serde_json::Value {
     let final_truth =
         rows.iter().rfind(|r| r.phase == "acquisition").map(|r| (r.true_dx_arcsec, r.true_dy_arcsec, r.true_drot_mdeg));
     let g: Vec<&TelemetryRow> = rows.iter().filter(|r| r.phase == "guiding" && r.dx_arcsec.is_finite()).collect();
     let (rx, ry) = (rms(g.iter().map(|r| r.dx_arcsec)), rms(g.iter().map(|r| r.dy_arcsec)));
     let true_rms = rms(g.iter().map(|r| r.true_dx_arcsec.hypot(r.true_dy_arcsec)));
-    let summary = json!({
-        "mode": "LIFU",
+    json!({
+        "mode": mode,
         "strategy": if sc.baseline { "baseline" } else { "improved" },
         "seed": sc.seed,
-        "field": {"ra_deg": field.ra_deg, "dec_deg": field.dec_deg, "sky_pa_deg": field.sky_pa_deg,
-                  "galactic_latitude_deg": galactic_latitude_deg(field.ra_deg, field.dec_deg)},
+        "field": {"ra_deg": sc.field.0, "dec_deg": sc.field.1, "sky_pa_deg": sc.field.2,
+                  "galactic_latitude_deg": galactic_latitude_deg(sc.field.0, sc.field.1)},
         "start": sc.start,
         "seeing_arcsec": sc.seeing,
         "replay": sc.to_line(),
@@ -377,7 +491,7 @@ pub fn run_scenario(sc: &Scenario, ob_id: u64, sink: &mut dyn FnMut(&TelemetryRo
             "failure": if acq.success { serde_json::Value::Null } else { json!(acq.failure) },
             "warnings": acq.warnings,
         },
-        "guiding": guiding.as_ref().map(|gr| json!({
+        "guiding": guiding.map(|gr| json!({
             "n_frames": gr.n_frames,
             "n_lost": gr.n_lost,
             "guide_star": gr.guide_star,
@@ -388,9 +502,8 @@ pub fn run_scenario(sc: &Scenario, ob_id: u64, sink: &mut dyn FnMut(&TelemetryRo
             "rms_rot_mdeg": finite_or_null(rms(g.iter().map(|r| r.drot_mdeg))),
             "true_rms_xy_arcsec": finite_or_null(true_rms),
         })),
-        "simulated_s": (clock.now().tt()?.years_since(&t0.tt()?) * 365.25 * 86400.0),
-    });
-    Ok(Outcome { summary, rows, first: acq.first })
+        "simulated_s": simulated_s,
+    })
 }
 
 /// The finding chart of an OB's first acquisition frame.
@@ -449,6 +562,6 @@ pub fn run(scenario: &Scenario, out: &Path, survey: Option<&str>) -> Result<()> 
     let mut f = AtomicFile::create(&out.join("summary.json"))?;
     serde_json::to_writer_pretty(&mut *f.writer(), &summary)?;
     f.commit()?;
-    println!("{}", serde_json::to_string_pretty(&summary)?);
+    crate::output::print_line(&serde_json::to_string_pretty(&summary)?)?;
     Ok(())
 }

@@ -16,8 +16,14 @@ use crate::output::AtomicFile;
 pub struct SolveOptions<'a> {
     /// The frame.
     pub frame: &'a Path,
-    /// Gaia CSV.
-    pub catalog: &'a Path,
+    /// LIFU: Gaia CSV.
+    pub catalog: Option<&'a Path>,
+    /// MOS: fibre set-up.
+    pub fibres: Option<&'a Path>,
+    /// MOS: calibration.
+    pub calibration: Option<&'a Path>,
+    /// MOS: excluded fibres.
+    pub exclude: &'a [u32],
     /// Guide star to report.
     pub guide_star: Option<i64>,
     /// Instrument profile (default: embedded).
@@ -40,15 +46,26 @@ pub fn run(o: &SolveOptions) -> Result<()> {
     let image = ag_imaging::read_image(&bytes).with_context(|| format!("{}", o.frame.display()))?;
     let origin = o.frame.display().to_string();
     let ctx = frame_context(&image.header, &profile, &origin)?;
-    if ctx.mode != AgMode::Lifu {
-        bail!("{origin}: AGMODE = 'MOS': MOS frames need --fibres and --calibration (the MOS AG, issue 7)");
-    }
     let exptime = image.header.require_f64("EXPTIME").with_context(|| format!("{origin}: EXPTIME"))?;
+    if ctx.mode == AgMode::Mos {
+        let Some(fibres) = o.fibres else { bail!("{origin}: AGMODE = 'MOS': give the fibre set-up with --fibres") };
+        let targets = ag_guide::mos::read_fibres(fibres)?;
+        let cal = match o.calibration {
+            Some(p) => ag_guide::mos::read_calibration(p)?,
+            None => ag_guide::mos::default_calibration(&profile),
+        };
+        let mut config = ag_guide::mos::MosConfig::new(&profile);
+        config.exclude = o.exclude.to_vec();
+        let view = FrameView { data: &image.data, nx: image.nx, ny: image.ny, exposure_s: exptime };
+        let solution = ag_guide::mos::solve_mos(&profile, view, &ctx, &targets, &cal, &config);
+        return emit(serde_json::to_value(&solution)?, o.output, solution.status, &solution.message, &origin);
+    }
+    let Some(catalog) = o.catalog else { bail!("{origin}: AGMODE = 'LIFU': give the catalogue with --catalog") };
     let geometry = profile.lifu.plate_geometry(&profile.optics);
     let fa = FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &geometry)
         .with_context(|| format!("{origin}: astrometry"))?;
     let config = SolveConfig::lifu(&profile);
-    let catalogue = GaiaCsv::from_path(o.catalog)?;
+    let catalogue = GaiaCsv::from_path(catalog)?;
     let refs = reference_stars(&profile, &fa, &catalogue, config.mag_range.1, 150.0)?;
     let mut solver = Solver::new(config);
     let view = FrameView { data: &image.data, nx: image.nx, ny: image.ny, exposure_s: exptime };
@@ -58,7 +75,7 @@ pub fn run(o: &SolveOptions) -> Result<()> {
         let r = refs
             .iter()
             .find(|r| r.source_id == id)
-            .with_context(|| format!("--guide-star {id}: not in {} near the AG detector", o.catalog.display()))?;
+            .with_context(|| format!("--guide-star {id}: not in {} near the AG detector", catalog.display()))?;
         let expected = fa.plate(&r.prepared).map(|p| profile.lifu.detector.pixel(p));
         let measured = solution.matches.iter().find(|m| m.source_id == id);
         value["guide_star"] = json!({
@@ -71,18 +88,23 @@ pub fn run(o: &SolveOptions) -> Result<()> {
             "y_px": measured.map(|m| m.y_px),
         });
     }
+    emit(value, o.output, solution.status, &solution.message, &origin)
+}
+
+/// Write the JSON (file or stdout); an "error" status fails the command after writing.
+fn emit(value: serde_json::Value, output: Option<&Path>, status: &str, message: &str, origin: &str) -> Result<()> {
     let text = serde_json::to_string_pretty(&value)?;
-    match o.output {
+    match output {
         Some(path) => {
             let mut f = AtomicFile::create(path)?;
             std::io::Write::write_all(f.writer(), text.as_bytes())?;
             std::io::Write::write_all(f.writer(), b"\n")?;
             f.commit()?;
         }
-        None => println!("{text}"),
+        None => crate::output::print_line(&text)?,
     }
-    if solution.status == "error" {
-        bail!("{origin}: {}", solution.message);
+    if status == "error" {
+        bail!("{origin}: {message}");
     }
     Ok(())
 }

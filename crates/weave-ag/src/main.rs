@@ -185,7 +185,7 @@ enum Command {
     /// Writes DIR/telemetry.csv (every OB's frames), DIR/obs.json (each OB's summary) and
     /// DIR/campaign.json (acquisition success, iterations, final errors, guiding rms).
     Campaign {
-        /// lifu (mos comes with the MOS AG).
+        /// lifu or mos.
         #[arg(long, default_value = "lifu")]
         mode: String,
         /// Number of OBs.
@@ -223,11 +223,20 @@ enum Command {
     /// rotation counter-clockwise about the plate origin. The context comes from the header
     /// keywords `predict` reads.
     Solve {
-        /// The frame (FITS, AGMODE = 'LIFU').
+        /// The frame (FITS, AGMODE = 'LIFU' or 'MOS').
         frame: PathBuf,
-        /// Catalogue (Gaia CSV).
+        /// LIFU: the catalogue (Gaia CSV).
         #[arg(long)]
-        catalog: PathBuf,
+        catalog: Option<PathBuf>,
+        /// MOS: the fibre set-up (FIBRES.csv, as `sim render --fibres` writes it).
+        #[arg(long)]
+        fibres: Option<PathBuf>,
+        /// MOS: the fibre calibration (CAL.csv; default: the profile's).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// MOS: fibres to leave out (comma-separated ids).
+        #[arg(long, value_delimiter = ',')]
+        exclude: Vec<u32>,
         /// Report this guide star's expected and measured pixel.
         #[arg(long)]
         guide_star: Option<i64>,
@@ -288,9 +297,13 @@ enum SimCommand {
         /// Every rendered star (CSV: source_id, x_px, y_px, flux, g_mag, fibre_id).
         #[arg(long)]
         truth: Option<PathBuf>,
-        /// MOS: the fibre set-up (CSV: fibre_id, source_id, plate_x_mm, plate_y_mm, g_mag).
+        /// MOS: the fibre set-up (CSV: fibre_id, source_id, ra, dec, pmra, pmdec, parallax,
+        /// radial_velocity, phot_g_mean_mag, ref_epoch, plate_x_mm, plate_y_mm).
         #[arg(long)]
         fibres: Option<PathBuf>,
+        /// MOS: the fibre calibration (CSV: fibre_id, ccd_x_px, ccd_y_px, orientation_deg).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
     },
     /// Serve a simulated TCS on the network (weave-ag's line protocol; see ag_devices::net), so
     /// that separate processes share one simulated telescope and its clock.
@@ -375,19 +388,26 @@ fn main() -> ExitCode {
         }
         Command::Predict { frame, catalog, output } => cmd_predict::run(&frame, &catalog, &output),
         Command::Sim { command } => run_sim(command),
-        Command::Solve { frame, catalog, guide_star, profile, output } => cmd_solve::run(&cmd_solve::SolveOptions {
-            frame: &frame,
-            catalog: &catalog,
-            guide_star,
-            profile: profile.as_deref(),
-            output: output.as_deref(),
-        }),
+        Command::Solve { frame, catalog, fibres, calibration, exclude, guide_star, profile, output } => {
+            cmd_solve::run(&cmd_solve::SolveOptions {
+                frame: &frame,
+                catalog: catalog.as_deref(),
+                fibres: fibres.as_deref(),
+                calibration: calibration.as_deref(),
+                exclude: &exclude,
+                guide_star,
+                profile: profile.as_deref(),
+                output: output.as_deref(),
+            })
+        }
         Command::Campaign { mode, obs, seed, baseline, exposures, exposure_time, out } => {
-            if !mode.eq_ignore_ascii_case("lifu") {
-                eprintln!("weave-ag: error: --mode {mode:?}: only lifu is simulated so far (the MOS AG is issue 7)");
-                return ExitCode::FAILURE;
+            match mode.to_ascii_lowercase().as_str() {
+                m @ ("lifu" | "mos") => cmd_campaign::run(
+                    &cmd_campaign::CampaignOptions { obs, seed, baseline, exposures, exposure_time, mos: m == "mos" },
+                    &out,
+                ),
+                other => Err(anyhow::anyhow!("--mode {other:?}: expected lifu or mos")),
             }
-            cmd_campaign::run(&cmd_campaign::CampaignOptions { obs, seed, baseline, exposures, exposure_time }, &out)
         }
         Command::Simulate {
             mode,
@@ -406,9 +426,11 @@ fn main() -> ExitCode {
             survey,
             out,
         } => (|| {
-            if !mode.eq_ignore_ascii_case("lifu") {
-                anyhow::bail!("--mode {mode:?}: only lifu is simulated so far (the MOS AG is issue 7)");
-            }
+            let mos = match mode.to_ascii_lowercase().as_str() {
+                "lifu" => false,
+                "mos" => true,
+                other => anyhow::bail!("--mode {other:?}: expected lifu or mos"),
+            };
             let scenario = match replay {
                 Some(line) => cmd_simulate::Scenario::from_line(&line)?,
                 None => cmd_simulate::draw(&cmd_simulate::SimulateOptions {
@@ -423,6 +445,7 @@ fn main() -> ExitCode {
                     exposure_time,
                     baseline,
                     dither,
+                    mos,
                 })?,
             };
             let survey = (survey != "none").then_some(survey.as_str());
@@ -454,6 +477,7 @@ fn run_sim(command: SimCommand) -> anyhow::Result<()> {
             output,
             truth,
             fibres,
+            calibration,
         } => cmd_sim::render(&cmd_sim::RenderOptions {
             mode: &mode,
             field: cmd_sim::parse_field(&field)?,
@@ -467,6 +491,7 @@ fn run_sim(command: SimCommand) -> anyhow::Result<()> {
             output: &output,
             truth: truth.as_deref(),
             fibres: fibres.as_deref(),
+            calibration: calibration.as_deref(),
         }),
         SimCommand::Tcs { listen, start, speed, pointing_error, rotation_error, seed, pty } => {
             cmd_sim::serve_tcs(&listen, &start, speed, &pointing_error, rotation_error, seed, pty)

@@ -47,3 +47,13 @@ impl Drop for AtomicFile {
         }
     }
 }
+
+/// Print a line to standard output; a closed pipe (`weave-ag ... | head`) is not an error.
+pub fn print_line(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match writeln!(out, "{text}").and_then(|_| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
+}

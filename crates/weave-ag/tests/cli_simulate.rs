@@ -158,3 +158,82 @@ fn solve_matches_a_rendered_frame_and_names_bad_input() {
     let o = run(&["solve", &p("m.fits"), "--catalog", &p("c.csv")]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("MOS"));
 }
+
+#[test]
+fn mos_frames_are_solved_fibre_by_fibre_and_a_mos_ob_runs_end_to_end() {
+    let dir = tmpdir("solve-mos");
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    let o = run(&[
+        "sim",
+        "render",
+        "--mode",
+        "mos",
+        "--field",
+        "150,30",
+        "--time",
+        "2025-03-01T23:00:00Z",
+        "--output",
+        &p("m.fits"),
+        "--fibres",
+        &p("fib.csv"),
+        "--calibration",
+        &p("cal.csv"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&[
+        "solve",
+        &p("m.fits"),
+        "--fibres",
+        &p("fib.csv"),
+        "--calibration",
+        &p("cal.csv"),
+        "--exclude",
+        "3,5",
+        "--output",
+        &p("s.json"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = json(&dir.join("s.json"));
+    assert_eq!(s["status"], "matched", "{s}");
+    assert_eq!(s["mode"], "MOS");
+    assert_eq!(s["n_reference"], 6, "two fibres excluded");
+    let m = s["matches"].as_array().unwrap();
+    assert!(m.len() >= 5 && m.iter().all(|f| f["fibre_id"] != 3 && f["fibre_id"] != 5));
+    for k in ["fibre_id", "source_id", "x_px", "y_px", "expected_x_px", "expected_y_px", "snr"] {
+        assert!(m[0][k].is_number(), "matches[0].{k}");
+    }
+    // The telescope pointed exactly: measured on expected within a fraction of a pixel.
+    for f in m {
+        let d = (f["x_px"].as_f64().unwrap() - f["expected_x_px"].as_f64().unwrap())
+            .hypot(f["y_px"].as_f64().unwrap() - f["expected_y_px"].as_f64().unwrap());
+        assert!(d < 0.3, "fibre {}: {d} px", f["fibre_id"]);
+    }
+    // Missing set-up or a broken calibration file is named.
+    let o = run(&["solve", &p("m.fits")]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--fibres"));
+    std::fs::write(dir.join("bad.csv"), "fibre_id,ccd_x_px,ccd_y_px,orientation_deg\n1,abc,3,4\n").unwrap();
+    let o = run(&["solve", &p("m.fits"), "--fibres", &p("fib.csv"), "--calibration", &p("bad.csv")]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("bad.csv line 2, column ccd_x_px"), "{e}");
+    // A whole MOS OB in simulated time.
+    let out = dir.join("ob");
+    let o = run(&[
+        "simulate",
+        "--mode",
+        "mos",
+        "--seed",
+        "3",
+        "--exposures",
+        "1",
+        "--exposure-time",
+        "60",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = json(&out.join("summary.json"));
+    assert_eq!(s["mode"], "MOS");
+    assert_eq!(s["acquisition"]["success"], true, "{s}");
+    assert!(s["guiding"]["true_rms_xy_arcsec"].as_f64().unwrap() < 0.4, "{s}");
+    assert!(std::fs::read_to_string(out.join("replay.txt")).unwrap().contains("mode=mos"));
+}

@@ -1,0 +1,111 @@
+//! The MOS AG against the simulated TCS and the simulated MOS camera: stars at the fibre edge are
+//! pulled in, no signal at all triggers the spiral search, excluded fibres are ignored, and the
+//! telescope ends on the field.
+
+use std::sync::Arc;
+
+use ag_astrometry::*;
+use ag_catalog::CatalogueSource;
+use ag_devices::{SimulatedClock, Tcs};
+use ag_guide::mos::{FibreTarget, MosConfig, MosGuider, MosPlan};
+use ag_sim::camera::{CameraConfig, Seeing};
+use ag_sim::device::{CameraMode, SimCamera};
+use ag_sim::setup::{allocate_guide_fibres, fibre_setups};
+use ag_sim::sky::SyntheticSky;
+use ag_sim::tcs::{SimTcs, SimTcsConfig};
+
+struct Rig {
+    tcs: SimTcs,
+    camera: SimCamera,
+    clock: Arc<SimulatedClock>,
+    plan: MosPlan,
+    profile: InstrumentProfile,
+}
+
+fn rig(config: SimTcsConfig) -> Rig {
+    let profile = InstrumentProfile::weave();
+    let field = Pointing { ra_deg: 150.0, dec_deg: 30.0, sky_pa_deg: 20.0 };
+    let start = UtcTime::parse_iso("2026-03-10T22:30:00Z").unwrap();
+    let clock = Arc::new(SimulatedClock::new(start, None).unwrap());
+    let mut tcs = SimTcs::new(config, clock.clone());
+    tcs.slew(field).unwrap();
+    let sky = SyntheticSky::default();
+    let catalogue = sky.cone(field.ra_deg, field.dec_deg, 1.0, None).unwrap();
+    let c = tcs.config();
+    let conditions =
+        ObservingConditions { utc: start.plus_seconds(300.0).unwrap(), site: c.site, eop: c.eop, weather: c.weather };
+    let guides = allocate_guide_fibres(&profile, &conditions, &field, &catalogue, (13.0, 17.0), 0.9).unwrap();
+    assert_eq!(guides.len(), 8);
+    let fibres: Vec<FibreTarget> = guides
+        .iter()
+        .map(|g| {
+            let s = catalogue.iter().find(|s| s.source_id == g.source_id).unwrap();
+            FibreTarget { fibre_id: g.fibre_id, source_id: g.source_id, star: s.star, g_mag: s.g_mag, plate: g.plate }
+        })
+        .collect();
+    let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 1.05, None).unwrap();
+    let camera = SimCamera::new(
+        tcs.clone(),
+        profile.clone(),
+        CameraConfig::default(),
+        CameraMode::Mos(fibre_setups(&profile, &guides)),
+        truth,
+        Seeing::Fixed(0.8),
+        17,
+    );
+    let plan = MosPlan { ob_id: 2, field, fibres, exposures: 1, exposure_s: 90.0, readout_s: 0.0 };
+    Rig { tcs, camera, clock, plan, profile }
+}
+
+#[test]
+fn stars_near_the_fibre_edge_are_pulled_in_and_guiding_holds() {
+    let mut r =
+        rig(SimTcsConfig { pointing_error_arcsec: (1.6, -0.8), rotator_error_deg: 0.02, ..SimTcsConfig::default() });
+    let mut guider = MosGuider::new(&r.profile, MosConfig::new(&r.profile));
+    let mut rows = Vec::new();
+    let (acq, g) =
+        guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.plan, &mut |row, _| rows.push(row)).unwrap();
+    assert!(acq.success, "{} {:?}", acq.failure, acq.warnings);
+    assert!(acq.iterations <= 4, "{} iterations", acq.iterations);
+    let g = g.unwrap();
+    assert!(g.n_frames >= 10 && g.n_lost == 0, "{g:?}");
+    let (dx, dy, dr) = r.tcs.pointing_error().unwrap();
+    assert!(dx.hypot(dy) < 0.3 && dr.abs() < 0.01, "true error ({dx:.3}, {dy:.3}) arcsec, {dr:.4} deg");
+    assert!(rows.iter().all(|r| r.mode == "MOS"));
+    assert!(rows.iter().filter(|r| r.phase == "guiding").all(|r| r.n_stars >= 6), "most fibres used while guiding");
+}
+
+#[test]
+fn no_signal_in_any_fibre_starts_the_spiral_search_which_hands_over() {
+    let mut r = rig(SimTcsConfig { pointing_error_arcsec: (9.0, 6.0), ..SimTcsConfig::default() });
+    let mut guider = MosGuider::new(&r.profile, MosConfig::new(&r.profile));
+    let (acq, _) = guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.plan, &mut |_, _| {}).unwrap();
+    assert!(acq.warnings.iter().any(|w| w.starts_with("no signal in any fibre")), "{:?}", acq.warnings);
+    assert!(acq.warnings.iter().any(|w| w.starts_with("spiral search: a star appeared")), "{:?}", acq.warnings);
+    assert!(acq.success, "{}", acq.failure);
+    let (dx, dy, _) = r.tcs.pointing_error().unwrap();
+    assert!(dx.hypot(dy) < 0.3, "({dx:.2}, {dy:.2})");
+    // Without the search it stops at once, with the reason and the telescope untouched.
+    let mut r = rig(SimTcsConfig { pointing_error_arcsec: (9.0, 6.0), ..SimTcsConfig::default() });
+    let mut config = MosConfig::new(&r.profile);
+    config.spiral_step_arcsec = 0.0;
+    let mut guider = MosGuider::new(&r.profile, config);
+    let (acq, _) = guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.plan, &mut |_, _| {}).unwrap();
+    assert!(!acq.success && acq.iterations == 1 && acq.failure.contains("no stars in the fibres"), "{acq:?}");
+    assert_eq!(r.tcs.state().unwrap().offset_arcsec, (0.0, 0.0));
+}
+
+#[test]
+fn excluded_fibres_are_not_used_and_one_star_gives_translation_only() {
+    let mut r = rig(SimTcsConfig { pointing_error_arcsec: (1.0, 0.5), ..SimTcsConfig::default() });
+    let mut config = MosConfig::new(&r.profile);
+    config.exclude = vec![2, 3, 4, 5, 6, 7, 8];
+    let mut guider = MosGuider::new(&r.profile, config);
+    let mut rows = Vec::new();
+    let (acq, _) =
+        guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.plan, &mut |row, _| rows.push(row)).unwrap();
+    assert!(acq.success, "{}", acq.failure);
+    assert!(rows.iter().all(|r| r.n_stars <= 1 && r.applied_drot_mdeg == 0.0), "one fibre: no rotation");
+    let (dx, dy, _) = r.tcs.pointing_error().unwrap();
+    assert!(dx.hypot(dy) < 0.4, "({dx:.2}, {dy:.2})");
+}
