@@ -66,6 +66,11 @@ pub struct LifuConfig {
     pub rotation_max_sigma_deg: f64,
     /// Rotation is corrected only once the filter's sigma is below this (deg).
     pub rotation_enable_sigma_deg: f64,
+    /// Improved guiding: gain of the AG's own integral of the measured error (removes the
+    /// fixed-gain TCS loop's lag behind steady drifts; 0 disables).
+    pub drift_gain: f64,
+    /// Largest correction the integral may add (arcsec).
+    pub drift_integral_limit_arcsec: f64,
     /// Guide stars are searched this far (arcsec) from their expected place.
     pub guide_search_arcsec: f64,
     /// Consecutive frames without a guide star before guiding gives up.
@@ -102,6 +107,8 @@ impl LifuConfig {
             rotation_process_deg2_per_s: 1e-8,
             rotation_max_sigma_deg: 0.1,
             rotation_enable_sigma_deg: 0.01,
+            drift_gain: 0.05,
+            drift_integral_limit_arcsec: 1.0,
             guide_search_arcsec: 2.5,
             max_lost_frames: 6,
             sparse_min_stars: 3,
@@ -252,9 +259,14 @@ impl<'a> LifuGuider<'a> {
         Ok(Prepared { refs, guide })
     }
 
-    /// The brightest star on the detector (40 px from the edges), fainter than G = 11 (saturation),
-    /// without a neighbour within 5 arcsec brighter than itself + 2.5 mag.
+    /// The brightest star on the detector (40 px from the edges) fainter than G = 12.5 (brighter
+    /// ones saturate in good seeing), without a neighbour within 5 arcsec brighter than itself +
+    /// 2.5 mag; failing that, the same down from G = 11.
     fn choose_guide_star(&self, fa: &FrameAstrometry, refs: &[RefStar]) -> Option<usize> {
+        self.choose_guide_star_from(fa, refs, 12.5).or_else(|| self.choose_guide_star_from(fa, refs, 11.0))
+    }
+
+    fn choose_guide_star_from(&self, fa: &FrameAstrometry, refs: &[RefStar], g_min: f64) -> Option<usize> {
         let det = &self.profile.lifu.detector;
         let placed: Vec<(usize, PixelXY)> =
             refs.iter().enumerate().filter_map(|(i, r)| Some((i, det.pixel(fa.plate(&r.prepared)?)))).collect();
@@ -263,7 +275,7 @@ impl<'a> LifuGuider<'a> {
             .iter()
             .filter(|(i, p)| {
                 let g = refs[*i].g_mag;
-                g >= 11.0
+                g >= g_min
                     && g <= self.config.guide_mag_limit
                     && p.x > 40.0
                     && p.y > 40.0
@@ -610,6 +622,8 @@ impl<'a> LifuGuider<'a> {
         let px_mm = det_px_mm(profile);
         tcs.set_guiding(true).context("closing the guide loop")?;
         let mut filter = RotationFilter { x: 0.0, p: 0.0, initialised: false };
+        let mut rejected = 0;
+        let mut integral = (0.0f64, 0.0f64, 0.0f64);
         let mut n_frames = 0;
         let mut n_lost = 0;
         let mut lost_run = 0;
@@ -633,6 +647,7 @@ impl<'a> LifuGuider<'a> {
                     tcs.set_guiding(true).context("resuming guiding after a dither")?;
                     shift_px = (0.0, 0.0);
                     last_sent_rot = 0.0;
+                    integral = (0.0, 0.0, 0.0);
                 }
             }
             let start = tcs.time();
@@ -780,7 +795,10 @@ impl<'a> LifuGuider<'a> {
                                 det.plate(PixelXY { x: (det.nx as f64 - 1.0) / 2.0, y: (det.ny as f64 - 1.0) / 2.0 });
                             let rc = RigidConfig {
                                 centre: (centre.x_mm, centre.y_mm),
-                                weights_are_inverse_variances: true,
+                                // Relative weights: the covariance is scaled by the reduced
+                                // chi-square, so an optimistic centroid error does not make
+                                // the filter overconfident.
+                                weights_are_inverse_variances: false,
                                 clip_sigma: Some(3.0),
                                 ..RigidConfig::default()
                             };
@@ -790,12 +808,22 @@ impl<'a> LifuGuider<'a> {
                                     && var.is_finite()
                                     && var.sqrt().to_degrees() < c.rotation_max_sigma_deg;
                                 if good {
-                                    if filter.initialised {
+                                    let nu = fit.rotation_rad - filter.x;
+                                    let gate = 16.0 * (filter.p + var);
+                                    if filter.initialised && nu * nu > gate && rejected < 3 {
+                                        // An outlier (a misidentified or blended star, a cosmic
+                                        // ray): more than 4 sigma from the prediction. Three in a
+                                        // row are believed: the rotator really moved.
+                                        rejected += 1;
+                                        status = "rot_outlier";
+                                    } else if filter.initialised && rejected < 3 {
                                         let k = filter.p / (filter.p + var);
-                                        filter.x += k * (fit.rotation_rad - filter.x);
+                                        filter.x += k * nu;
                                         filter.p *= 1.0 - k;
+                                        rejected = 0;
                                     } else {
                                         filter = RotationFilter { x: fit.rotation_rad, p: var, initialised: true };
+                                        rejected = 0;
                                     }
                                 } else {
                                     status = "rot_degenerate";
@@ -823,9 +851,23 @@ impl<'a> LifuGuider<'a> {
                     && filter.initialised
                     && filter.p.sqrt().to_degrees() < c.rotation_enable_sigma_deg;
                 let drot_deg = if rot_enabled { pe.pa_deg } else { 0.0 };
-                last_sent_rot = if rot_enabled { rot } else { 0.0 };
-                let correction = GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg };
                 let wild = pe.east_arcsec.hypot(pe.north_arcsec) > c.guide_search_arcsec * 4.0 || drot_deg.abs() > 0.2;
+                // Improved: a slow integral of the measured error on top of it, so that a steady
+                // drift leaves no lag (the TCS's fixed-gain integrator alone trails a ramp by the
+                // drift per frame over its gain: 0.1-0.2 arcsec for the drifts of Fig. 11).
+                let mut correction =
+                    GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg };
+                if strategy == Strategy::Improved && !wild && c.drift_gain > 0.0 {
+                    let lim = c.drift_integral_limit_arcsec / c.drift_gain;
+                    integral.0 = (integral.0 + pe.east_arcsec).clamp(-lim, lim);
+                    integral.1 = (integral.1 + pe.north_arcsec).clamp(-lim, lim);
+                    integral.2 = (integral.2 + drot_deg).clamp(-0.05 / c.drift_gain, 0.05 / c.drift_gain);
+                    correction.dx_arcsec += c.drift_gain * integral.0;
+                    correction.dy_arcsec += c.drift_gain * integral.1;
+                    correction.drot_deg += c.drift_gain * integral.2;
+                }
+                // What the TCS will remove of the rotation, in plate radians (the filter's prediction).
+                last_sent_rot = if rot_enabled { sign * correction.drot_deg.to_radians() } else { 0.0 };
                 row.dx_arcsec = pe.east_arcsec;
                 row.dy_arcsec = pe.north_arcsec;
                 row.drot_mdeg = pe.pa_deg * 1e3;
