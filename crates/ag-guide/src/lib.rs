@@ -6,7 +6,7 @@
 //! - [`frame`]: device frames as FITS images.
 //! - [`lifu`]: the LIFU AG: frame solver, acquisition, guiding.
 //! - [`mos`]: the MOS/mIFU AG: per-fibre measurement, solver, acquisition with a spiral search,
-//!   guiding.
+//!   guiding; [`mos_calib`]: fibre positions from lamp flats, orientations from streaks.
 //! - [`telemetry`]: per-frame records, CSV (flushed per frame) and FITS binary tables.
 #![deny(missing_docs)]
 
@@ -14,4 +14,5 @@ pub mod context;
 pub mod frame;
 pub mod lifu;
 pub mod mos;
+pub mod mos_calib;
 pub mod telemetry;

@@ -109,3 +109,76 @@ fn excluded_fibres_are_not_used_and_one_star_gives_translation_only() {
     let (dx, dy, _) = r.tcs.pointing_error().unwrap();
     assert!(dx.hypot(dy) < 0.4, "({dx:.2}, {dy:.2})");
 }
+
+/// A rig whose fibres truly sit 1.2, -0.7 px and 3 deg away from the profile's calibration.
+fn miscalibrated() -> (Rig, Vec<ag_guide::mos::FibreCalibration>) {
+    let mut r = rig(SimTcsConfig::default());
+    let profile = r.profile.clone();
+    let field = r.plan.field;
+    let start = r.clock.now();
+    let sky = SyntheticSky::default();
+    let catalogue = sky.cone(field.ra_deg, field.dec_deg, 1.0, None).unwrap();
+    let c = r.tcs.config();
+    let conditions = ObservingConditions { utc: start, site: c.site, eop: c.eop, weather: c.weather };
+    let guides = allocate_guide_fibres(&profile, &conditions, &field, &catalogue, (13.0, 17.0), 0.9).unwrap();
+    let mut setups = fibre_setups(&profile, &guides);
+    for s in &mut setups {
+        s.ccd.x += 1.2;
+        s.ccd.y -= 0.7;
+        s.orientation_deg += 3.0;
+    }
+    r.camera.set_fibres(setups);
+    r.camera.set_image_motion(false);
+    r.plan.fibres = guides
+        .iter()
+        .map(|g| {
+            let s = catalogue.iter().find(|s| s.source_id == g.source_id).unwrap();
+            FibreTarget { fibre_id: g.fibre_id, source_id: g.source_id, star: s.star, g_mag: s.g_mag, plate: g.plate }
+        })
+        .collect();
+    (r, ag_guide::mos::default_calibration(&profile))
+}
+
+use ag_devices::Clock;
+
+#[test]
+fn lamp_flats_find_the_fibres_where_they_really_are() {
+    let (mut r, cal) = miscalibrated();
+    let ups = ag_guide::mos_calib::lamp_positions(&r.profile, &mut r.camera, &cal, 1.0, 5.0).unwrap();
+    assert_eq!(ups.len(), 8);
+    for u in &ups {
+        let truth = (u.old.0 + 1.2, u.old.1 - 0.7);
+        let err = (u.new.0 - truth.0).hypot(u.new.1 - truth.1);
+        assert!(err < 0.1, "fibre {}: measured {:?}, truth {:?} ({err:.3} px)", u.fibre_id, u.new, truth);
+        assert!((u.change - 1.389).abs() < 0.15);
+    }
+}
+
+#[test]
+fn streaks_give_the_fibre_orientations() {
+    let (mut r, cal) = miscalibrated();
+    let ups = ag_guide::mos_calib::streak_orientations(
+        &r.profile,
+        &mut r.tcs,
+        &mut r.camera,
+        &r.plan.fibres,
+        &cal,
+        10.0,
+        20.0,
+    )
+    .unwrap();
+    assert!(ups.len() >= 6, "{} fibres measured", ups.len());
+    for u in &ups {
+        let truth = u.old.0 + 3.0;
+        assert!(
+            (u.new.0 - truth).abs() < 1.0,
+            "fibre {}: {:.2} deg, truth {truth:.2} (elongation {:.1})",
+            u.fibre_id,
+            u.new.0,
+            u.quality
+        );
+    }
+    // The telescope is back where it was.
+    let o = r.tcs.state().unwrap().offset_arcsec;
+    assert!(o.0.abs() < 1e-6 && o.1.abs() < 1e-6, "{o:?}");
+}
