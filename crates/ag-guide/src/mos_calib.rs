@@ -74,7 +74,7 @@ pub fn lamp_positions(
         levels.sort_by(f32::total_cmp);
         // The lit level: the median of the brightest third (well inside the disc).
         let lit = levels[levels.len() - levels.len() / 6 - 1];
-        if !(lit > 10.0 * noise.max(1e-3)) {
+        if lit.is_nan() || lit <= 10.0 * noise.max(1e-3) {
             bail!(
                 "fibre {}: no lamp light near ({:.1}, {:.1}) (level {lit:.1} ADU over noise {noise:.1})",
                 c.fibre_id,
