@@ -98,6 +98,8 @@ pub struct MosConfig {
     pub zero_point_g: f64,
     /// A fibre's star must give at least this fraction of the guide star's expected flux.
     pub min_flux_fraction: f64,
+    /// Gain of the AG's integral of the measured error while guiding (0 disables).
+    pub drift_gain: f64,
 }
 
 impl MosConfig {
@@ -122,6 +124,7 @@ impl MosConfig {
             encoder_fault_deg: 1.0,
             zero_point_g: 25.0,
             min_flux_fraction: 0.05,
+            drift_gain: 0.05,
         }
     }
 }
@@ -663,6 +666,7 @@ impl<'a> MosGuider<'a> {
         let c = self.config.clone();
         tcs.set_guiding(true).context("closing the guide loop")?;
         let (mut n_frames, mut n_lost, mut lost_run) = (0, 0, 0);
+        let mut integral = (0.0f64, 0.0f64, 0.0f64);
         let mut failure = String::new();
         'exposures: for exposure in 1..=plan.exposures {
             let start = tcs.time();
@@ -685,8 +689,19 @@ impl<'a> MosGuider<'a> {
                 };
                 lost_run = 0;
                 let rot = if sol.n_detected >= 2 { pe.pa_deg } else { 0.0 };
-                let corr = GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg: rot };
-                if pe.east_arcsec.hypot(pe.north_arcsec) > 5.0 || rot.abs() > 0.2 {
+                let wild = pe.east_arcsec.hypot(pe.north_arcsec) > 5.0 || rot.abs() > 0.2;
+                let mut corr = GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg: rot };
+                // As for LIFU: a slow integral removes the fixed-gain loop's lag behind drifts.
+                if !wild && c.drift_gain > 0.0 {
+                    let lim = 1.0 / c.drift_gain;
+                    integral.0 = (integral.0 + pe.east_arcsec).clamp(-lim, lim);
+                    integral.1 = (integral.1 + pe.north_arcsec).clamp(-lim, lim);
+                    integral.2 = (integral.2 + rot).clamp(-0.05 / c.drift_gain, 0.05 / c.drift_gain);
+                    corr.dx_arcsec += c.drift_gain * integral.0;
+                    corr.dy_arcsec += c.drift_gain * integral.1;
+                    corr.drot_deg += c.drift_gain * integral.2;
+                }
+                if wild {
                     row.status = "refused_wild".into();
                     n_lost += 1;
                 } else {
@@ -708,10 +723,14 @@ impl<'a> MosGuider<'a> {
     }
 }
 
-/// The columns of a fibre set-up file (FIBRES.csv): the Gaia astrometry of each guide star and
-/// the plate position its fibre was placed at.
-pub const FIBRE_COLUMNS: [&str; 12] = [
+/// The columns of a fibre set-up file (FIBRES.csv, issue 7 contract): each fibre, whether it
+/// is deployed, its plate position and rotation, then the guide star's Gaia astrometry.
+pub const FIBRE_COLUMNS: [&str; 14] = [
     "fibre_id",
+    "deployed",
+    "plate_x_mm",
+    "plate_y_mm",
+    "plate_rot_deg",
     "source_id",
     "ra",
     "dec",
@@ -721,40 +740,52 @@ pub const FIBRE_COLUMNS: [&str; 12] = [
     "radial_velocity",
     "phot_g_mean_mag",
     "ref_epoch",
-    "plate_x_mm",
-    "plate_y_mm",
 ];
 
-/// The columns of a fibre calibration file (CAL.csv).
-pub const CALIBRATION_COLUMNS: [&str; 4] = ["fibre_id", "ccd_x_px", "ccd_y_px", "orientation_deg"];
+/// The columns of a fibre calibration file (CAL.csv). A star displaced by (u, v) mm along the
+/// fibre's own plate axes (the plate axes turned by plate_rot_deg) appears at
+/// `ccd + R(orientation) Flip s (u, v)` px, where `s` = relay magnification / pixel size, `Flip`
+/// negates u when the profile's `mos.flip_x` is set, and `R` turns counter-clockwise.
+pub const CALIBRATION_COLUMNS: [&str; 5] = ["fibre_id", "ccd_x_px", "ccd_y_px", "orientation_deg", "diameter_px"];
 
-/// Write a fibre set-up.
-pub fn write_fibres(targets: &[FibreTarget], w: impl std::io::Write) -> Result<()> {
+/// Write a fibre set-up: the deployed fibres, then the profile's other fibres as parked.
+pub fn write_fibres(profile: &InstrumentProfile, targets: &[FibreTarget], w: impl std::io::Write) -> Result<()> {
     let mut w = csv::Writer::from_writer(w);
     w.write_record(FIBRE_COLUMNS)?;
-    for t in targets {
-        let s = &t.star;
-        w.write_record([
-            t.fibre_id.to_string(),
-            t.source_id.to_string(),
-            format!("{:.12}", s.ra_deg),
-            format!("{:.12}", s.dec_deg),
-            format!("{:.6}", s.pmra_masyr),
-            format!("{:.6}", s.pmdec_masyr),
-            format!("{:.6}", s.parallax_mas),
-            format!("{:.3}", s.rv_kms),
-            format!("{:.5}", t.g_mag),
-            format!("{:.1}", s.ref_epoch_jyear),
-            format!("{:.6}", t.plate.x_mm),
-            format!("{:.6}", t.plate.y_mm),
-        ])?;
+    for f in &profile.mos.fibres {
+        match targets.iter().find(|t| t.fibre_id == f.id) {
+            Some(t) => {
+                let s = &t.star;
+                w.write_record([
+                    t.fibre_id.to_string(),
+                    "1".into(),
+                    format!("{:.6}", t.plate.x_mm),
+                    format!("{:.6}", t.plate.y_mm),
+                    "0.0".into(),
+                    t.source_id.to_string(),
+                    format!("{:.12}", s.ra_deg),
+                    format!("{:.12}", s.dec_deg),
+                    format!("{:.6}", s.pmra_masyr),
+                    format!("{:.6}", s.pmdec_masyr),
+                    format!("{:.6}", s.parallax_mas),
+                    format!("{:.3}", s.rv_kms),
+                    format!("{:.5}", t.g_mag),
+                    format!("{:.1}", s.ref_epoch_jyear),
+                ])?;
+            }
+            None => {
+                let mut rec = vec![f.id.to_string(), "0".into()];
+                rec.extend(std::iter::repeat_n(String::new(), FIBRE_COLUMNS.len() - 2));
+                w.write_record(rec)?;
+            }
+        }
     }
     w.flush()?;
     Ok(())
 }
 
 /// Write a calibration.
-pub fn write_calibration(cal: &[FibreCalibration], w: impl std::io::Write) -> Result<()> {
+pub fn write_calibration(profile: &InstrumentProfile, cal: &[FibreCalibration], w: impl std::io::Write) -> Result<()> {
     let mut w = csv::Writer::from_writer(w);
     w.write_record(CALIBRATION_COLUMNS)?;
     for c in cal {
@@ -763,6 +794,7 @@ pub fn write_calibration(cal: &[FibreCalibration], w: impl std::io::Write) -> Re
             format!("{:.4}", c.ccd.x),
             format!("{:.4}", c.ccd.y),
             format!("{:.4}", c.orientation_deg),
+            format!("{:.3}", profile.mos.fibre_diameter_px()),
         ])?;
     }
     w.flush()?;
@@ -805,49 +837,73 @@ fn rows(path: &std::path::Path, columns: &[&str]) -> Result<Vec<Vec<f64>>> {
     Ok(out)
 }
 
-/// Read a fibre set-up (FIBRES.csv). The source_id column is read as text (Gaia ids exceed f64).
+/// Read a fibre set-up (FIBRES.csv): the deployed fibres (parked ones are skipped).
 pub fn read_fibres(path: &std::path::Path) -> Result<Vec<FibreTarget>> {
-    let numbers = rows(path, &FIBRE_COLUMNS)?;
-    let mut r = csv::Reader::from_path(path)?;
+    let mut r = csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
     let header: Vec<String> = r.headers()?.iter().map(|h| h.trim().to_string()).collect();
-    let id_col = header.iter().position(|h| h == "source_id").context("no source_id column")?;
-    let ids: Vec<i64> = r
-        .records()
-        .enumerate()
-        .map(|(n, rec)| {
-            let rec = rec?;
-            let t = rec.get(id_col).unwrap_or("").trim();
-            t.parse::<i64>().with_context(|| format!("{} line {}, column source_id: {t:?}", path.display(), n + 2))
-        })
-        .collect::<Result<_>>()?;
-    let out: Vec<FibreTarget> = numbers
-        .iter()
-        .zip(ids)
-        .map(|(v, id)| FibreTarget {
-            fibre_id: v[0] as u32,
-            source_id: id,
+    let col =
+        |c: &str| header.iter().position(|h| h == c).with_context(|| format!("{}: no column {c:?}", path.display()));
+    let idx: Vec<usize> = FIBRE_COLUMNS.iter().map(|c| col(c)).collect::<Result<_>>()?;
+    let mut out = Vec::new();
+    for (n, rec) in r.records().enumerate() {
+        let line = n + 2;
+        let rec = rec.with_context(|| format!("{} line {line}", path.display()))?;
+        let field = |k: usize| rec.get(idx[k]).unwrap_or("").trim().to_string();
+        let num = |k: usize, default: Option<f64>| -> Result<f64> {
+            let t = field(k);
+            if t.is_empty() {
+                if let Some(d) = default {
+                    return Ok(d);
+                }
+            }
+            let v: f64 = t.parse().with_context(|| {
+                format!("{} line {line}, column {}: {t:?} is not a number", path.display(), FIBRE_COLUMNS[k])
+            })?;
+            if !v.is_finite() {
+                bail!("{} line {line}, column {}: {t:?} is not finite", path.display(), FIBRE_COLUMNS[k]);
+            }
+            Ok(v)
+        };
+        let deployed = num(1, None)?;
+        if deployed == 0.0 {
+            continue;
+        }
+        let id_text = field(5);
+        let source_id: i64 = id_text
+            .parse()
+            .with_context(|| format!("{} line {line}, column source_id: {id_text:?}", path.display()))?;
+        let rot = num(4, Some(0.0))?;
+        if rot != 0.0 {
+            bail!(
+                "{} line {line}: plate_rot_deg {rot} is not supported yet (fibre ends are assumed plate-aligned)",
+                path.display()
+            );
+        }
+        out.push(FibreTarget {
+            fibre_id: num(0, None)? as u32,
+            source_id,
             star: CatalogueStar {
-                ra_deg: v[2],
-                dec_deg: v[3],
-                pmra_masyr: v[4],
-                pmdec_masyr: v[5],
-                parallax_mas: v[6],
-                rv_kms: v[7],
-                ref_epoch_jyear: v[9],
+                ra_deg: num(6, None)?,
+                dec_deg: num(7, None)?,
+                pmra_masyr: num(8, Some(0.0))?,
+                pmdec_masyr: num(9, Some(0.0))?,
+                parallax_mas: num(10, Some(0.0))?,
+                rv_kms: num(11, Some(0.0))?,
+                ref_epoch_jyear: num(13, Some(2016.0))?,
             },
-            g_mag: v[8],
-            plate: PlateXY { x_mm: v[10], y_mm: v[11] },
-        })
-        .collect();
+            g_mag: num(12, None)?,
+            plate: PlateXY { x_mm: num(2, None)?, y_mm: num(3, None)? },
+        });
+    }
     if out.is_empty() {
-        bail!("{}: no fibres", path.display());
+        bail!("{}: no deployed fibres", path.display());
     }
     Ok(out)
 }
 
 /// Read a fibre calibration (CAL.csv).
 pub fn read_calibration(path: &std::path::Path) -> Result<Vec<FibreCalibration>> {
-    let out: Vec<FibreCalibration> = rows(path, &CALIBRATION_COLUMNS)?
+    let out: Vec<FibreCalibration> = rows(path, &CALIBRATION_COLUMNS[..4])?
         .iter()
         .map(|v| FibreCalibration { fibre_id: v[0] as u32, ccd: PixelXY { x: v[1], y: v[2] }, orientation_deg: v[3] })
         .collect();

@@ -111,12 +111,12 @@ pub fn render(o: &RenderOptions) -> Result<()> {
                 })
                 .collect();
             let mut out = AtomicFile::create(path)?;
-            ag_guide::mos::write_fibres(&targets, out.writer())?;
+            ag_guide::mos::write_fibres(&profile, &targets, out.writer())?;
             out.commit()?;
         }
         if let Some(path) = o.calibration {
             let mut out = AtomicFile::create(path)?;
-            ag_guide::mos::write_calibration(&ag_guide::mos::default_calibration(&profile), out.writer())?;
+            ag_guide::mos::write_calibration(&profile, &ag_guide::mos::default_calibration(&profile), out.writer())?;
             out.commit()?;
         }
         CameraMode::Mos(fibre_setups(&profile, &guides))

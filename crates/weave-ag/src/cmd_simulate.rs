@@ -229,7 +229,10 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
     let size =
         o.pointing_error.unwrap_or_else(|| if o.mos { rng.gen_range(0.5..5.0) } else { rng.gen_range(2.0..30.0) });
     let dir = rng.gen_range(0.0..std::f64::consts::TAU);
-    let rot = o.rotation_error.unwrap_or_else(|| rng.gen_range(-0.3..0.3));
+    // The rotator after a slew: within 0.3 deg for the LIFU's blind acquisition, 0.03 deg for
+    // MOS (issue 7's range: the stars then sit partly or wholly outside their fibres).
+    let rot =
+        o.rotation_error.unwrap_or_else(|| if o.mos { rng.gen_range(-0.03..0.03) } else { rng.gen_range(-0.3..0.3) });
     let drift = rng.gen_range(10.0..40.0);
     let ddir = rng.gen_range(0.0..std::f64::consts::TAU);
     Ok(Scenario {
@@ -427,6 +430,10 @@ fn run_mos(
     );
     let mut config = MosConfig::new(&profile);
     config.detect.fwhm_px = sc.seeing * profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * profile.mos.px_per_mm();
+    if sc.baseline {
+        // The paper's MOS loop: every measured error sent as it is, the TCS integrating at 0.3.
+        config.drift_gain = 0.0;
+    }
     let mut guider = MosGuider::new(&profile, config);
     let plan = MosPlan { ob_id, field, fibres, exposures: sc.exposures.0, exposure_s: sc.exposures.1, readout_s: 60.0 };
     let truth_tcs = tcs.clone();
