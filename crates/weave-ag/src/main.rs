@@ -3,9 +3,11 @@
 
 mod chart;
 mod cmd_astrometry;
+mod cmd_calibrate;
 mod cmd_campaign;
 mod cmd_detect;
 mod cmd_diffrefr;
+mod cmd_fibre_view;
 mod cmd_match;
 mod cmd_predict;
 mod cmd_sim;
@@ -247,6 +249,41 @@ enum Command {
         #[arg(long)]
         output: Option<PathBuf>,
     },
+    /// MOS fibre calibrations against the simulated TCS and camera: fibre positions from a lamp
+    /// flat, orientations from streaks. Prints old, new and the simulator's truth (JSON) and
+    /// writes CAL.csv when every fibre was measured.
+    Calibrate {
+        /// positions or orientations.
+        what: String,
+        /// Run against the simulator (the only mode so far; required).
+        #[arg(long)]
+        simulate: bool,
+        /// Seed (the simulated fibres' true displacement).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The new calibration (CSV: fibre_id, ccd_x_px, ccd_y_px, orientation_deg, diameter_px).
+        #[arg(long)]
+        output: PathBuf,
+    },
+    /// The MOS fibre views of a frame: the remapped image (FITS: fibre crops side by side, gaps
+    /// filled with bias-like noise) and the fibre representation (PNG: deployed fibres North up
+    /// at their plate positions, measured centroid and expected position overlaid).
+    FibreView {
+        /// The frame (FITS, AGMODE = 'MOS').
+        frame: PathBuf,
+        /// The fibre set-up (FIBRES.csv).
+        #[arg(long)]
+        fibres: PathBuf,
+        /// The calibration (CAL.csv; default: the profile's).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// The remapped image (FITS).
+        #[arg(long)]
+        remapped: PathBuf,
+        /// The representation (PNG).
+        #[arg(long)]
+        representation: PathBuf,
+    },
     /// Print the embedded instrument profile (TOML), or check a profile file.
     Profile {
         /// A profile to validate instead of printing the embedded one.
@@ -388,6 +425,16 @@ fn main() -> ExitCode {
         }
         Command::Predict { frame, catalog, output } => cmd_predict::run(&frame, &catalog, &output),
         Command::Sim { command } => run_sim(command),
+        Command::FibreView { frame, fibres, calibration, remapped, representation } => {
+            cmd_fibre_view::run(&frame, &fibres, calibration.as_deref(), &remapped, &representation)
+        }
+        Command::Calibrate { what, simulate, seed, output } => {
+            if simulate {
+                cmd_calibrate::run(&what, seed, &output)
+            } else {
+                Err(anyhow::anyhow!("calibrate: only --simulate is available (real devices need their drivers)"))
+            }
+        }
         Command::Solve { frame, catalog, fibres, calibration, exclude, guide_star, profile, output } => {
             cmd_solve::run(&cmd_solve::SolveOptions {
                 frame: &frame,

@@ -237,3 +237,54 @@ fn mos_frames_are_solved_fibre_by_fibre_and_a_mos_ob_runs_end_to_end() {
     assert!(s["guiding"]["true_rms_xy_arcsec"].as_f64().unwrap() < 0.4, "{s}");
     assert!(std::fs::read_to_string(out.join("replay.txt")).unwrap().contains("mode=mos"));
 }
+
+#[test]
+fn calibrations_and_fibre_views_from_the_command_line() {
+    let dir = tmpdir("calibrate");
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    for (what, tol) in [("positions", 0.1), ("orientations", 1.0)] {
+        let o = run(&["calibrate", what, "--simulate", "--seed", "2", "--output", &p("cal.csv")]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(v["accepted"], true);
+        let worst =
+            v["fibres"].as_array().unwrap().iter().map(|f| f["truth_error"].as_f64().unwrap()).fold(0.0, f64::max);
+        assert!(worst < tol, "{what}: worst {worst} against the simulator's truth");
+        let text = std::fs::read_to_string(dir.join("cal.csv")).unwrap();
+        assert!(text.starts_with("fibre_id,ccd_x_px,ccd_y_px,orientation_deg,diameter_px"));
+        assert_eq!(text.lines().count(), 9);
+    }
+    assert!(!run(&["calibrate", "focus", "--simulate", "--output", &p("x.csv")]).status.success());
+    assert!(!run(&["calibrate", "positions", "--output", &p("x.csv")]).status.success(), "--simulate is required");
+    // Fibre views of a rendered MOS frame.
+    let o = run(&[
+        "sim",
+        "render",
+        "--mode",
+        "mos",
+        "--field",
+        "150,30",
+        "--time",
+        "2025-03-01T23:00:00Z",
+        "--output",
+        &p("m.fits"),
+        "--fibres",
+        &p("fib.csv"),
+    ]);
+    assert!(o.status.success());
+    let o = run(&[
+        "fibre-view",
+        &p("m.fits"),
+        "--fibres",
+        &p("fib.csv"),
+        "--remapped",
+        &p("r.fits"),
+        "--representation",
+        &p("r.png"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = ag_imaging::read_image(&std::fs::read(dir.join("r.fits")).unwrap()).unwrap();
+    assert_eq!(r.ny, 29);
+    assert!(r.nx > 8 * 25, "eight tiles side by side: {} px", r.nx);
+    assert!(std::fs::read(dir.join("r.png")).unwrap().starts_with(b"\x89PNG"));
+}

@@ -1,0 +1,204 @@
+//! `weave-ag fibre-view`: the two MOS displays of paper section 3.1.
+//!
+//! - The remapped image (FITS, for ds9): each fibre's square crop pasted next to the others on
+//!   a small raster, in fibre order; the gaps filled with noise of the bias's mean and standard
+//!   deviation (seeded, so the file is reproducible).
+//! - The fibre representation (PNG): only deployed fibres, each normalised to the same peak and
+//!   resampled North up, East left (through the frame's astrometry, so sky PA, the relay's
+//!   mirror and each fibre's orientation are all undone), placed at its relative plate position;
+//!   the measured centroid (red cross) and the expected position (green circle) overlaid; North,
+//!   East and the zenith direction in the corners.
+
+use std::path::Path;
+
+use ag_astrometry::{FrameAstrometry, InstrumentProfile, PixelXY, Standard, ARCSEC_PER_RAD};
+use ag_guide::context::{frame_context, AgMode};
+use ag_guide::lifu::FrameView;
+use ag_guide::mos::{default_calibration, read_calibration, read_fibres, solve_mos, MosConfig};
+use ag_imaging::stats::sigma_clipped_stats;
+use ag_imaging::{write_fits, Header, Image, Storage, Value};
+use anyhow::{bail, Context, Result};
+use plotters::prelude::*;
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+
+use crate::output::AtomicFile;
+use crate::plot::{init_fonts, FONT_FAMILY};
+
+fn bilinear(data: &[f32], nx: usize, ny: usize, x: f64, y: f64) -> Option<f64> {
+    if !(x >= 0.0 && y >= 0.0 && x <= (nx - 1) as f64 && y <= (ny - 1) as f64) {
+        return None;
+    }
+    let (i, j) = (x.floor() as usize, y.floor() as usize);
+    let (i1, j1) = ((i + 1).min(nx - 1), (j + 1).min(ny - 1));
+    let (fx, fy) = (x - i as f64, y - j as f64);
+    let g = |a: usize, b: usize| data[b * nx + a] as f64;
+    Some(
+        g(i, j) * (1.0 - fx) * (1.0 - fy)
+            + g(i1, j) * fx * (1.0 - fy)
+            + g(i, j1) * (1.0 - fx) * fy
+            + g(i1, j1) * fx * fy,
+    )
+}
+
+/// Run the command.
+pub fn run(
+    frame: &Path,
+    fibres: &Path,
+    calibration: Option<&Path>,
+    remapped: &Path,
+    representation: &Path,
+) -> Result<()> {
+    let profile = InstrumentProfile::weave();
+    let bytes = std::fs::read(frame).with_context(|| format!("reading {}", frame.display()))?;
+    let image = ag_imaging::read_image(&bytes).with_context(|| format!("{}", frame.display()))?;
+    let origin = frame.display().to_string();
+    let ctx = frame_context(&image.header, &profile, &origin)?;
+    if ctx.mode != AgMode::Mos {
+        bail!("{origin}: AGMODE = 'LIFU': fibre views are for MOS frames");
+    }
+    let targets = read_fibres(fibres)?;
+    let cal = match calibration {
+        Some(p) => read_calibration(p)?,
+        None => default_calibration(&profile),
+    };
+    let mos = &profile.mos;
+    let (nx, ny) = (image.nx, image.ny);
+    let r = mos.fibre_diameter_px() / 2.0;
+    // Bias from outside the fibres.
+    let mut outside = Vec::new();
+    for y in (0..ny).step_by(6) {
+        for x in (0..nx).step_by(6) {
+            if cal.iter().all(|c| (x as f64 - c.ccd.x).hypot(y as f64 - c.ccd.y) > r + 6.0) {
+                outside.push(image.data[y * nx + x]);
+            }
+        }
+    }
+    let (bias, sigma) = sigma_clipped_stats(&mut outside, 3.0).context("no pixels outside the fibres")?;
+    // 1. The remapped image: crops of (2r + 4) px in a row of tiles, 2 px gaps.
+    let tile = (2.0 * r).ceil() as usize + 4;
+    let gap = 2;
+    let (w, h) = (cal.len() * (tile + gap) + gap, tile + 2 * gap);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x000F_1B5E);
+    let noise = Normal::new(bias as f64, sigma.max(1e-3) as f64).context("bias noise")?;
+    let mut raster: Vec<f32> = (0..w * h).map(|_| noise.sample(&mut rng) as f32).collect();
+    for (k, c) in cal.iter().enumerate() {
+        let (x0, y0) = (c.ccd.x.round() as i64 - tile as i64 / 2, c.ccd.y.round() as i64 - tile as i64 / 2);
+        for j in 0..tile {
+            for i in 0..tile {
+                let (x, y) = (x0 + i as i64, y0 + j as i64);
+                if x >= 0 && y >= 0 && (x as usize) < nx && (y as usize) < ny {
+                    raster[(gap + j) * w + gap + k * (tile + gap) + i] = image.data[y as usize * nx + x as usize];
+                }
+            }
+        }
+    }
+    let mut header = Header::new();
+    header.set("AGMODE", Value::Str("MOS".into()), "remapped fibre view");
+    header.set("ORIGFILE", Value::Str(origin.chars().take(60).collect()), "frame remapped");
+    header.set("TILEPX", Value::Int(tile as i64), "tile size (px)");
+    for (k, c) in cal.iter().enumerate() {
+        header.set(&format!("FIBRE{}", k + 1), Value::Int(c.fibre_id as i64), "fibre in this tile (left to right)");
+    }
+    let mut f = AtomicFile::create(remapped)?;
+    std::io::Write::write_all(
+        f.writer(),
+        &write_fits(&Image { nx: w, ny: h, data: raster, header }, Storage::Float32, &[]),
+    )?;
+    f.commit()?;
+
+    // 2. The representation.
+    let view = FrameView { data: &image.data, nx, ny, exposure_s: image.header.get_f64("EXPTIME").unwrap_or(1.0) };
+    let sol = solve_mos(&profile, view, &ctx, &targets, &cal, &MosConfig::new(&profile));
+    let fa = FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &mos.plate_geometry(&profile.optics))?;
+    init_fonts();
+    let (cw, ch) = (820u32, 820u32);
+    let panel_arcsec = 6.0; // each panel spans 6 arcsec
+    let panel_px = 64i32;
+    let field_mm = 200.0; // the plate radius shown
+    let to_canvas = |x_mm: f64, y_mm: f64| {
+        let s = (cw as f64 / 2.0 - 60.0) / field_mm;
+        ((cw as f64 / 2.0 + x_mm * s) as i32, (ch as f64 / 2.0 - y_mm * s) as i32)
+    };
+    let tmp = representation.with_extension("partial.png");
+    {
+        let root = BitMapBackend::new(&tmp, (cw, ch)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let font = (FONT_FAMILY, 14).into_font();
+        root.draw(&Text::new(
+            format!("MOS fibre view, {}: {} ({} of {} fibres)", origin, sol.status, sol.n_detected, sol.n_reference),
+            (8, 6),
+            font.clone(),
+        ))?;
+        // Plate axes.
+        let (ox, oy) = to_canvas(0.0, 0.0);
+        root.draw(&PathElement::new(vec![(ox, oy), (ox + 40, oy)], BLACK.mix(0.4)))?;
+        root.draw(&PathElement::new(vec![(ox, oy), (ox, oy - 40)], BLACK.mix(0.4)))?;
+        root.draw(&Text::new("plate x", (ox + 42, oy - 6), font.clone()))?;
+        root.draw(&Text::new("plate y", (ox - 20, oy - 56), font.clone()))?;
+        for t in &targets {
+            let Some(c) = cal.iter().find(|c| c.fibre_id == t.fibre_id) else { continue };
+            let map = mos.fibre_mapping(t.plate, 0.0, c.ccd, c.orientation_deg);
+            let s0 = fa.standard_of_plate(&t.plate);
+            // Resample North up, East left: panel pixel (i, j) -> sky offset -> plate -> CCD.
+            let mut vals = vec![f64::NAN; (panel_px * panel_px) as usize];
+            for j in 0..panel_px {
+                for i in 0..panel_px {
+                    let east = -((i as f64 + 0.5) / panel_px as f64 - 0.5) * panel_arcsec;
+                    let north = (0.5 - (j as f64 + 0.5) / panel_px as f64) * panel_arcsec;
+                    let st = Standard { xi: s0.xi + east / ARCSEC_PER_RAD, eta: s0.eta + north / ARCSEC_PER_RAD };
+                    let p = map.pixel(fa.plate_of_standard(&st));
+                    if (p.x - c.ccd.x).hypot(p.y - c.ccd.y) <= r {
+                        vals[(j * panel_px + i) as usize] =
+                            bilinear(&image.data, nx, ny, p.x, p.y).unwrap_or(f64::NAN) - bias as f64;
+                    }
+                }
+            }
+            let peak = vals.iter().copied().filter(|v| v.is_finite()).fold(1e-9, f64::max);
+            let (cx, cy) = to_canvas(t.plate.x_mm, t.plate.y_mm);
+            let (px0, py0) = (cx - panel_px / 2, cy - panel_px / 2);
+            for j in 0..panel_px {
+                for i in 0..panel_px {
+                    let v = vals[(j * panel_px + i) as usize];
+                    if v.is_finite() {
+                        let g = (255.0 * (1.0 - (v / peak).clamp(0.0, 1.0).sqrt())) as u8;
+                        root.draw_pixel((px0 + i, py0 + j), &RGBColor(g, g, g))?;
+                    }
+                }
+            }
+            root.draw(&Circle::new((cx, cy), panel_px / 2 * (2.4 / 3.0) as i32 + 26, BLUE.mix(0.5)))?;
+            root.draw(&Text::new(format!("{}", t.fibre_id), (px0, py0 - 16), font.clone()))?;
+            // Overlays: the sky offset of a CCD position, on the panel.
+            let panel_of = |p: PixelXY| {
+                let s = fa.standard_of_plate(&map.plate(p));
+                let (e, n) = ((s.xi - s0.xi) * ARCSEC_PER_RAD, (s.eta - s0.eta) * ARCSEC_PER_RAD);
+                (cx + (-e / panel_arcsec * panel_px as f64) as i32, cy - (n / panel_arcsec * panel_px as f64) as i32)
+            };
+            if let Some(m) = sol.matches.iter().find(|m| m.fibre_id == t.fibre_id) {
+                let (ex, ey) = panel_of(PixelXY { x: m.expected_x_px, y: m.expected_y_px });
+                root.draw(&Circle::new((ex, ey), 5, GREEN.stroke_width(2)))?;
+                let (mx, my) = panel_of(PixelXY { x: m.x_px, y: m.y_px });
+                root.draw(&PathElement::new(vec![(mx - 5, my), (mx + 5, my)], RED.stroke_width(2)))?;
+                root.draw(&PathElement::new(vec![(mx, my - 5), (mx, my + 5)], RED.stroke_width(2)))?;
+            }
+        }
+        // Corners: North and East (panels are resampled North up, East left), and the zenith.
+        let (bx, by) = (60, ch as i32 - 60);
+        root.draw(&PathElement::new(vec![(bx, by), (bx, by - 40)], BLACK.stroke_width(2)))?;
+        root.draw(&Text::new("N", (bx - 4, by - 58), font.clone()))?;
+        root.draw(&PathElement::new(vec![(bx, by), (bx - 40, by)], BLACK.stroke_width(2)))?;
+        root.draw(&Text::new("E", (bx - 56, by - 8), font.clone()))?;
+        if let Some(q) = image.header.get_f64("PARANG") {
+            // The zenith lies at position angle q (from North through East).
+            let (zx, zy) = (cw as i32 - 70, ch as i32 - 60);
+            let a = q.to_radians();
+            let tip = (zx - (40.0 * a.sin()) as i32, zy - (40.0 * a.cos()) as i32);
+            root.draw(&PathElement::new(vec![(zx, zy), tip], MAGENTA.stroke_width(2)))?;
+            root.draw(&Text::new("zenith", (tip.0 - 20, tip.1 - 16), font.clone()))?;
+        }
+        root.draw(&Text::new("red: measured centroid; green: expected position", (8, ch as i32 - 22), font))?;
+        root.present().with_context(|| format!("writing {}", representation.display()))?;
+    }
+    std::fs::rename(&tmp, representation).with_context(|| format!("writing {}", representation.display()))?;
+    Ok(())
+}
