@@ -93,6 +93,7 @@ fn closed_loop(c: &mut Criterion) {
             exposure_s: 300.0,
             readout_s: 0.0,
             dithers: Vec::new(),
+            ephemeris: None,
         };
         let t0 = clock.elapsed_s();
         let (acq, g) = guider.run_ob(&mut tcs, &mut cam, clock.as_ref(), &sky, &plan, &mut |_, _| {}).unwrap();

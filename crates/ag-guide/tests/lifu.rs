@@ -79,7 +79,16 @@ fn the_solver_recovers_known_pointing_and_rotator_errors_at_any_sky_pa() {
 }
 
 fn plan(field: Pointing) -> ObPlan {
-    ObPlan { ob_id: 7, field, guide_star: None, exposures: 1, exposure_s: 120.0, readout_s: 0.0, dithers: Vec::new() }
+    ObPlan {
+        ob_id: 7,
+        field,
+        guide_star: None,
+        exposures: 1,
+        exposure_s: 120.0,
+        readout_s: 0.0,
+        dithers: Vec::new(),
+        ephemeris: None,
+    }
 }
 
 #[test]
@@ -187,6 +196,7 @@ fn dithers_move_the_field_and_guiding_follows_without_losing_the_stars() {
         exposure_s: 60.0,
         readout_s: 10.0,
         dithers: vec![(0.0, 0.0), (8.0, 0.0), (0.0, -8.0)],
+        ephemeris: None,
     };
     let (acq, g) = guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan, &mut |_, _| {}).unwrap();
     assert!(acq.success, "{}", acq.failure);
@@ -222,6 +232,7 @@ fn a_sparse_field_is_acquired_at_an_offset_and_the_telescope_returns_to_the_targ
             exposure_s: 30.0,
             readout_s: 0.0,
             dithers: Vec::new(),
+            ephemeris: None,
         };
         let Ok((acq, _)) = guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan, &mut |_, _| {})
         else {
@@ -240,4 +251,39 @@ fn a_sparse_field_is_acquired_at_an_offset_and_the_telescope_returns_to_the_targ
         }
     }
     panic!("only {tried} sparse fields found in 200");
+}
+
+#[test]
+fn a_moving_target_is_followed_through_its_ephemeris() {
+    // 60 arcsec/h East and 30 arcsec/h South: a slow asteroid.
+    let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 40.0 };
+    let config = SimTcsConfig { pointing_error_arcsec: (5.0, -3.0), ..SimTcsConfig::default() };
+    let mut r = rig(config, field, 1.0);
+    let t0 = r.tcs.time();
+    let eph = ag_guide::lifu::Ephemeris::uniform(&t0, field.ra_deg, field.dec_deg, 60.0 / 3600.0, -30.0 / 3600.0, 1.0)
+        .unwrap();
+    let mut guider = LifuGuider::new(&r.profile, LifuConfig::new(&r.profile));
+    let plan = ObPlan {
+        ob_id: 9,
+        field,
+        guide_star: None,
+        exposures: 1,
+        exposure_s: 600.0,
+        readout_s: 0.0,
+        dithers: Vec::new(),
+        ephemeris: Some(eph.clone()),
+    };
+    let (acq, g) = guider.run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan, &mut |_, _| {}).unwrap();
+    assert!(acq.success, "{}", acq.failure);
+    assert_eq!(g.unwrap().n_lost, 0);
+    // The TCS's field is the ephemeris now (to one frame's motion), and the telescope points at it.
+    let s = r.tcs.state().unwrap();
+    let (ra, dec) = eph.at(&s.utc).unwrap();
+    let sep = ag_catalog::separation_deg(ra, dec, s.field.ra_deg, s.field.dec_deg) * 3600.0;
+    assert!(sep < 0.2, "field {sep:.3} arcsec from the ephemeris");
+    let moved = ag_catalog::separation_deg(field.ra_deg, field.dec_deg, s.field.ra_deg, s.field.dec_deg) * 3600.0;
+    assert!(moved > 8.0, "the target moved {moved:.1} arcsec");
+    let (dx, dy, _) = r.tcs.pointing_error().unwrap();
+    assert!(dx.hypot(dy) < 0.5, "true error ({dx:.2}, {dy:.2})");
+    assert!(ag_guide::lifu::Ephemeris::new(&[(t0, 1.0, 2.0)]).is_err());
 }

@@ -53,6 +53,7 @@ fn the_ag_acquires_through_tcs_and_camera_servers() {
         exposure_s: 30.0,
         readout_s: 0.0,
         dithers: Vec::new(),
+        ephemeris: None,
     };
     let mut frames = 0;
     let (acq, guiding) = guider.run_ob(&mut tcs, &mut cam, &clock, &sky, &plan, &mut |_, _| frames += 1).unwrap();

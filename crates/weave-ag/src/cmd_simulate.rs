@@ -327,6 +327,7 @@ pub fn run_scenario(sc: &Scenario, ob_id: u64, sink: &mut dyn FnMut(&TelemetryRo
         exposure_s: sc.exposures.1,
         readout_s: 60.0,
         dithers: dither_pattern(sc.dither, sc.exposures.0),
+        ephemeris: None,
     };
     // The truth: where the target falls relative to the central LIFU fibre, just after each
     // frame's correction, in the AG's East/North convention.

@@ -138,6 +138,63 @@ pub struct ObPlan {
     /// Dither pattern: the field of exposure k is FLDRA/FLDDEC moved by `dithers[k - 1]`
     /// (arcsec East and North in the tangent plane); empty for no dithers.
     pub dithers: Vec<(f64, f64)>,
+    /// A non-sidereal target's ephemeris (FLDRA/FLDDEC against time); `None` for a fixed one.
+    pub ephemeris: Option<Ephemeris>,
+}
+
+/// An ephemeris table: (UTC, RA deg, Dec deg), in time order; linear interpolation between
+/// rows, linear extrapolation from the two nearest rows outside them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ephemeris {
+    rows: Vec<(f64, f64, f64)>,
+}
+
+impl Ephemeris {
+    /// A table from rows (time, RA, Dec). Needs two rows or more, in increasing time.
+    pub fn new(rows: &[(ag_astrometry::UtcTime, f64, f64)]) -> Result<Self> {
+        let mut out = Vec::with_capacity(rows.len());
+        for (t, ra, dec) in rows {
+            let (a, b) = t.jd();
+            if !(ra.is_finite() && dec.is_finite() && (-90.0..=90.0).contains(dec)) {
+                bail!("ephemeris row at {}: ({ra}, {dec}) is not a sky position", t.to_iso());
+            }
+            out.push(((a - 2_451_545.0) * 86400.0 + b * 86400.0, *ra, *dec));
+        }
+        if out.len() < 2 || out.windows(2).any(|w| w[1].0 <= w[0].0) {
+            bail!("an ephemeris needs two or more rows in increasing time");
+        }
+        Ok(Ephemeris { rows: out })
+    }
+
+    /// A target moving uniformly from (ra, dec) at `t0` at the given rates (arcsec/s; RA rate
+    /// on the sky, i.e. times cos Dec), over `hours`.
+    pub fn uniform(
+        t0: &ag_astrometry::UtcTime,
+        ra: f64,
+        dec: f64,
+        rate_ra: f64,
+        rate_dec: f64,
+        hours: f64,
+    ) -> Result<Self> {
+        let n = (hours * 6.0).ceil().max(1.0) as usize;
+        let mut rows = Vec::new();
+        for k in 0..=n {
+            let dt = k as f64 * 600.0;
+            let d = dec + rate_dec * dt / 3600.0;
+            rows.push((t0.plus_seconds(dt)?, ra + rate_ra * dt / 3600.0 / d.to_radians().cos(), d));
+        }
+        Ephemeris::new(&rows)
+    }
+
+    /// FLDRA/FLDDEC at `t`.
+    pub fn at(&self, t: &ag_astrometry::UtcTime) -> Option<(f64, f64)> {
+        let (a, b) = t.jd();
+        let x = (a - 2_451_545.0) * 86400.0 + b * 86400.0;
+        let k = self.rows.partition_point(|r| r.0 <= x).clamp(1, self.rows.len() - 1);
+        let (p, q) = (self.rows[k - 1], self.rows[k]);
+        let f = (x - p.0) / (q.0 - p.0);
+        Some((p.1 + (q.1 - p.1) * f, p.2 + (q.2 - p.2) * f))
+    }
 }
 
 /// `field` moved by (dx, dy) arcsec in its tangent plane (gnomonic).
@@ -300,6 +357,7 @@ impl<'a> LifuGuider<'a> {
             exposure_s: 0.0,
             readout_s: 0.0,
             dithers: Vec::new(),
+            ephemeris: None,
         };
         let prepared = self.prepare(tcs, catalogue, &plan)?;
         let (cond, field) = self.conditions(tcs)?;
@@ -660,6 +718,16 @@ impl<'a> LifuGuider<'a> {
             }
             let span = plan.exposure_s + if exposure < plan.exposures { plan.readout_s } else { 0.0 };
             while seconds(&tcs.time(), &start) + c.guide_exposure_s <= span + 1e-9 {
+                // A moving target: FLDRA/FLDDEC follow the ephemeris at the coming frame's
+                // mid-exposure; the TCS moves with them (it tracks the target, not the sky).
+                if let Some(eph) = &plan.ephemeris {
+                    let t_mid = tcs.time().plus_seconds(c.guide_exposure_s / 2.0)?;
+                    if let Some((ra, dec)) = eph.at(&t_mid) {
+                        let here = tcs.state().context("reading the TCS state")?.field;
+                        tcs.move_field(Pointing { ra_deg: ra, dec_deg: dec, sky_pa_deg: here.sky_pa_deg })
+                            .context("following the ephemeris")?;
+                    }
+                }
                 let (frame, ctx) = self.expose(camera, c.guide_exposure_s)?;
                 clock.sleep(c.frame_overhead_s);
                 n_frames += 1;

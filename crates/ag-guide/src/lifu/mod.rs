@@ -4,7 +4,7 @@
 mod guider;
 mod solve;
 
-pub use guider::{dithered, AcquisitionResult, GuidingResult, LifuConfig, LifuGuider, ObPlan, Strategy};
+pub use guider::{dithered, AcquisitionResult, Ephemeris, GuidingResult, LifuConfig, LifuGuider, ObPlan, Strategy};
 pub use solve::{
     expected_positions, median, pa_rotation_sign, pointing_error_at_target, reference_stars, seeing_estimate,
     transparency, usable, Expected, FrameView, MatchRow, PointingError, RefStar, Solution, SolveConfig, Solver,
