@@ -524,6 +524,7 @@ impl<'a> MosGuider<'a> {
         let mut spiral_path = path.into_iter();
         let mut spiral_at = (0.0, 0.0);
         let mut solved = 0;
+        let mut lone = 0;
         for iteration in 1..=frames {
             let (frame, ctx) = match self.expose(camera, c.acq_exposure_s) {
                 Ok(f) => f,
@@ -534,7 +535,7 @@ impl<'a> MosGuider<'a> {
             // During the spiral search one star is not enough to hand over: a field star that
             // strays into one fibre would lead the telescope astray; at the right place every
             // fibre shows its star at once.
-            let searching = spiral_at != (0.0, 0.0);
+            let searching = spiral_at != (0.0, 0.0) || lone >= 2;
             let enough = !searching || sol.n_detected >= 2.min(sol.n_reference);
             let Some(pe) = sol.pointing_error.filter(|_| sol.status == "matched" && enough) else {
                 record(row, tcs);
@@ -588,6 +589,9 @@ impl<'a> MosGuider<'a> {
                     }
                 }
             };
+            if searching {
+                lone = 0;
+            }
             if spiral_at != (0.0, 0.0) {
                 warnings.push(format!(
                     "spiral search: a star appeared at ({:+.0}, {:+.0}) arcsec; handing over",
@@ -622,6 +626,19 @@ impl<'a> MosGuider<'a> {
                 && pe.pa_deg.abs() < c.converge_rot_deg
                 && sol.rms_arcsec < c.converge_rms_arcsec
                 && sol.n_detected >= 2.min(sol.n_reference);
+            // One star centred, yet no other fibre lights up although three or more are
+            // deployed: it is a field star in a fibre, not a guide star. Search on.
+            if sol.n_detected == 1 && sol.n_reference >= 3 && size < c.converge_arcsec {
+                lone += 1;
+                if lone == 2 {
+                    warnings.push(format!(
+                        "frame {}: one fibre's star is centred but no other fibre shows one: probably a field star; spiral search",
+                        self.frame
+                    ));
+                }
+            } else if sol.n_detected >= 2 {
+                lone = 0;
+            }
             let rot = if sol.n_detected >= 2 { pe.pa_deg } else { 0.0 };
             if let Err(e) = tcs.offset(-pe.east_arcsec, -pe.north_arcsec).and_then(|_| {
                 if rot.abs() > 1e-5 {
