@@ -59,6 +59,8 @@ pub struct Scenario {
     pub dither: f64,
     /// MOS (guide fibres) instead of LIFU.
     pub mos: bool,
+    /// MOS: deployed guide fibres (1-8).
+    pub fibres: u32,
 }
 
 /// The dither pattern of `n` exposures with step `d`: centre, East, North, West, South, ...
@@ -77,7 +79,7 @@ impl Scenario {
         format!(
             "weave-ag-replay v1 mode={} seed={} start={} field={},{},{} seeing={} pointing_error={},{} \
              rotation_error={} drift={},{} rotator_drift={} wind={} transparency={} weather={},{},{} \
-             guide_mag={} exposures={},{} baseline={} dither={}",
+             guide_mag={} exposures={},{} baseline={} dither={} fibres={}",
             if self.mos { "mos" } else { "lifu" },
             self.seed,
             self.start,
@@ -100,7 +102,8 @@ impl Scenario {
             self.exposures.0,
             self.exposures.1,
             self.baseline,
-            self.dither
+            self.dither,
+            self.fibres
         )
     }
 
@@ -152,6 +155,10 @@ impl Scenario {
             exposures: (e[0] as u32, e[1]),
             baseline: get("baseline")? == "true",
             mos,
+            fibres: match map.get("fibres") {
+                Some(v) => v.parse().with_context(|| format!("--replay: fibres={v:?} is not a count"))?,
+                None => 8,
+            },
             dither: match map.get("dither") {
                 Some(v) => v.parse().with_context(|| format!("--replay: dither={v:?} is not a number"))?,
                 None => 0.0,
@@ -187,6 +194,8 @@ pub struct SimulateOptions {
     pub dither: f64,
     /// MOS instead of LIFU.
     pub mos: bool,
+    /// MOS: deployed guide fibres.
+    pub fibres: u32,
 }
 
 /// Local sidereal time (deg) at La Palma, from the GMST polynomial (good to a second: only used
@@ -252,6 +261,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         baseline: o.baseline,
         dither: o.dither,
         mos: o.mos,
+        fibres: if o.fibres == 0 { 8 } else { o.fibres },
     })
 }
 
@@ -402,7 +412,8 @@ fn run_mos(
         eop: c.eop,
         weather: c.weather,
     };
-    let guides = ag_sim::setup::allocate_guide_fibres(&profile, &planned, &field, &catalogue, (13.0, 17.0), 0.9)?;
+    let mut guides = ag_sim::setup::allocate_guide_fibres(&profile, &planned, &field, &catalogue, (13.0, 17.0), 0.9)?;
+    guides.truncate(sc.fibres.clamp(1, 8) as usize);
     if guides.is_empty() {
         bail!("no guide star with 13 <= G <= 17 in the field");
     }

@@ -171,6 +171,9 @@ enum Command {
         /// Dither between exposures by this step (arcsec): centre, East, North, West, South.
         #[arg(long, default_value_t = 0.0)]
         dither: f64,
+        /// MOS: deployed guide fibres (1-8).
+        #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=8))]
+        fibres: u32,
         /// Replay the OB described by this line (DIR/replay.txt of an earlier run).
         #[arg(long)]
         replay: Option<String>,
@@ -469,6 +472,7 @@ fn main() -> ExitCode {
             exposure_time,
             baseline,
             dither,
+            fibres,
             replay,
             survey,
             out,
@@ -493,6 +497,7 @@ fn main() -> ExitCode {
                     baseline,
                     dither,
                     mos,
+                    fibres,
                 })?,
             };
             let survey = (survey != "none").then_some(survey.as_str());
