@@ -401,28 +401,31 @@ fn seconds(a: &ag_astrometry::UtcTime, b: &ag_astrometry::UtcTime) -> f64 {
     }
 }
 
-/// Offsets of a square spiral (arcsec), outwards in `step` up to `max` (at most 10 000 points).
+/// Offsets of a hexagonal spiral (arcsec): rings of 6k points at k x `step`, out to `max` (at
+/// most 50 rings). A hexagonal lattice covers the plane with fewer points than a square one for
+/// the same largest gap (the fibre must catch the star somewhere), so a pointing error is found in
+/// fewer frames.
 pub fn spiral(step: f64, max: f64) -> Vec<(f64, f64)> {
     let mut out = Vec::new();
     if !(step > 0.0 && max >= 0.0 && max / step <= 50.0) {
         return out;
     }
-    let (mut x, mut y) = (0i64, 0i64);
-    let (mut dx, mut dy) = (1i64, 0i64);
-    let mut run = 1;
-    while (run as f64) * step <= 2.0 * max + step {
-        for _ in 0..2 {
-            for _ in 0..run {
-                x += dx;
-                y += dy;
-                let p = (x as f64 * step, y as f64 * step);
-                if p.0.abs() <= max && p.1.abs() <= max {
-                    out.push(p);
-                }
+    let rings = (max / step).floor() as i32;
+    // The six corner directions of a hexagon, walked along its sides.
+    let dirs: [(f64, f64); 6] = std::array::from_fn(|k| {
+        let a = std::f64::consts::PI / 3.0 * k as f64;
+        (a.cos(), a.sin())
+    });
+    for k in 1..=rings {
+        for side in 0..6 {
+            let (c0, c1) = (dirs[side], dirs[(side + 1) % 6]);
+            for j in 0..k {
+                let f = j as f64 / k as f64;
+                let x = (c0.0 + (c1.0 - c0.0) * f) * k as f64 * step;
+                let y = (c0.1 + (c1.1 - c0.1) * f) * k as f64 * step;
+                out.push((x, y));
             }
-            (dx, dy) = (-dy, dx);
         }
-        run += 1;
     }
     out
 }
