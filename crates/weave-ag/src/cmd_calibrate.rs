@@ -9,7 +9,7 @@ use std::sync::Arc;
 use ag_astrometry::{InstrumentProfile, ObservingConditions, PixelXY, Pointing, UtcTime};
 use ag_catalog::CatalogueSource;
 use ag_devices::{SimulatedClock, Tcs};
-use ag_guide::mos::{default_calibration, FibreCalibration, FibreTarget};
+use ag_guide::mos::{default_calibration, FibreCalibration};
 use ag_guide::mos_calib::{lamp_positions, streak_orientations};
 use ag_sim::camera::{CameraConfig, Seeing};
 use ag_sim::device::{CameraMode, SimCamera};
@@ -59,19 +59,7 @@ pub fn run(what: &str, seed: u64, output: &Path) -> Result<()> {
     );
     camera.set_image_motion(false);
     let stored = default_calibration(&profile);
-    let targets: Vec<FibreTarget> = guides
-        .iter()
-        .filter_map(|g| {
-            let s = catalogue.iter().find(|s| s.source_id == g.source_id)?;
-            Some(FibreTarget {
-                fibre_id: g.fibre_id,
-                source_id: g.source_id,
-                star: s.star,
-                g_mag: s.g_mag,
-                plate: g.plate,
-            })
-        })
-        .collect();
+    let targets = crate::cmd_sim::fibre_targets(&guides, &catalogue);
     // Orientation streaks need positions right first (the fibre images are found there).
     let mut cal: Vec<FibreCalibration> = stored.clone();
     if !positions {

@@ -399,7 +399,7 @@ fn run_mos(
     seeing: Seeing,
 ) -> Result<Outcome> {
     use ag_catalog::CatalogueSource;
-    use ag_guide::mos::{FibreTarget, MosConfig, MosGuider, MosPlan};
+    use ag_guide::mos::{MosConfig, MosGuider, MosPlan};
     let profile = InstrumentProfile::weave();
     let field = Pointing { ra_deg: sc.field.0, dec_deg: sc.field.1, sky_pa_deg: sc.field.2 };
     let sky = SyntheticSky::default();
@@ -417,19 +417,7 @@ fn run_mos(
     if guides.is_empty() {
         bail!("no guide star with 13 <= G <= 17 in the field");
     }
-    let fibres: Vec<FibreTarget> = guides
-        .iter()
-        .filter_map(|g| {
-            let s = catalogue.iter().find(|s| s.source_id == g.source_id)?;
-            Some(FibreTarget {
-                fibre_id: g.fibre_id,
-                source_id: g.source_id,
-                star: s.star,
-                g_mag: s.g_mag,
-                plate: g.plate,
-            })
-        })
-        .collect();
+    let fibres = crate::cmd_sim::fibre_targets(&guides, &catalogue);
     let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 1.05, None)?;
     let mut camera = SimCamera::new(
         tcs.clone(),
