@@ -315,4 +315,9 @@ pub trait Camera: Send {
     fn set_lamp(&mut self, on: bool) -> Result<(), DeviceError>;
     /// Select the MOS plate (guide slide). LIFU cameras refuse.
     fn select_plate(&mut self, plate: Plate) -> Result<(), DeviceError>;
+    /// Move the AG relay's internal focus actuator (mm, absolute). Cameras without one refuse.
+    fn set_internal_focus(&mut self, mm: f64) -> Result<(), DeviceError> {
+        let _ = mm;
+        Err(DeviceError { device: "camera", reason: "this camera has no internal focus mechanism".into() })
+    }
 }

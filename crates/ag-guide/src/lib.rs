@@ -4,6 +4,7 @@
 //! - [`context`]: the observing context of a frame from its FITS header (the keywords any
 //!   frame must carry to be solved, whoever wrote it).
 //! - [`frame`]: device frames as FITS images.
+//! - [`focus`]: focus sweeps (telescope or internal AG focus), parabola per star, focal-plane tilt.
 //! - [`lifu`]: the LIFU AG: frame solver, acquisition, guiding.
 //! - [`mos`]: the MOS/mIFU AG: per-fibre measurement, solver, acquisition with a spiral search,
 //!   guiding; [`mos_calib`]: fibre positions from lamp flats, orientations from streaks.
@@ -11,6 +12,7 @@
 #![deny(missing_docs)]
 
 pub mod context;
+pub mod focus;
 pub mod frame;
 pub mod lifu;
 pub mod mos;

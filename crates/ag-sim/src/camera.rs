@@ -66,6 +66,12 @@ pub struct CameraConfig {
     pub core_pattern_rms: f64,
     /// Seed of the fixed detector and bundle structure.
     pub detector_seed: u64,
+    /// MOS: best position of the relay's internal focus actuator (mm).
+    pub internal_best_focus_mm: f64,
+    /// MOS: telescope-equivalent defocus per mm of relay actuator. ILLUSTRATIVE: the relay's
+    /// beam is about 2.8 times faster than the telescope's, so its depth of focus (~25 um,
+    /// paper section 3.7.3) is that much shallower.
+    pub relay_defocus_factor: f64,
 }
 
 impl Default for CameraConfig {
@@ -87,6 +93,8 @@ impl Default for CameraConfig {
             lamp_e_per_px_s: 2000.0,
             core_pattern_rms: 0.05,
             detector_seed: 0x5EED,
+            internal_best_focus_mm: 0.0,
+            relay_defocus_factor: 2.8,
         }
     }
 }

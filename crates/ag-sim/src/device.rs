@@ -48,6 +48,8 @@ pub struct SimCamera {
     noise: bool,
     /// A synthetic sky to follow, and the field its truth was drawn for.
     follow: Option<(SyntheticSky, Option<(f64, f64)>)>,
+    /// Position of the relay's internal focus actuator (mm).
+    internal_focus_mm: f64,
     /// The LIFU CCD's fixed structure, built on the first frame.
     ccd: Option<LifuCcd>,
     /// Stars near the detector or fibres for the pointing they were chosen at.
@@ -84,6 +86,7 @@ impl SimCamera {
             image_motion: true,
             noise: true,
             ccd: None,
+            internal_focus_mm: 0.0,
             follow: None,
             near: None,
             last_truth: Vec::new(),
@@ -304,7 +307,9 @@ impl Camera for SimCamera {
             exposure_s: t_exp,
             seeing_arcsec: seeing,
             blur_rms_arcsec: truth.smear_rms_arcsec,
-            defocus_mm: truth.defocus_mm,
+            // The relay's own defocus, in telescope-beam terms (its beam is faster).
+            defocus_mm: truth.defocus_mm
+                + (self.internal_focus_mm - self.config.internal_best_focus_mm) * self.config.relay_defocus_factor,
             seed: self.noise.then_some(frame_seed),
         };
         let stars = if self.lamp { Vec::new() } else { self.stars_near(&conditions, &actual)?.to_vec() };
@@ -349,6 +354,17 @@ impl Camera for SimCamera {
             return Err(err("the LIFU AG camera has no calibration lamp"));
         }
         self.lamp = on;
+        Ok(())
+    }
+
+    fn set_internal_focus(&mut self, mm: f64) -> Result<(), DeviceError> {
+        if !(mm.is_finite() && mm.abs() <= 1.0) {
+            return Err(err(format!("internal focus {mm} mm is outside the +-1 mm travel")));
+        }
+        if self.mode == CameraMode::Lifu {
+            return Err(err("the LIFU AG camera has no internal focus mechanism"));
+        }
+        self.internal_focus_mm = mm;
         Ok(())
     }
 

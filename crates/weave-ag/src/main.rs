@@ -8,6 +8,7 @@ mod cmd_campaign;
 mod cmd_detect;
 mod cmd_diffrefr;
 mod cmd_fibre_view;
+mod cmd_focus;
 mod cmd_match;
 mod cmd_predict;
 mod cmd_sim;
@@ -287,6 +288,42 @@ enum Command {
         #[arg(long)]
         representation: PathBuf,
     },
+    /// A focus run: sweep the telescope focus (MOS fibres or LIFU stars) or the AG relay's
+    /// internal focus, fit a parabola to FWHM against focus per star, combine, and for MOS fit
+    /// the focal-plane tilt.
+    ///
+    /// Writes DIR/focus.json (best_focus_mm, best_focus_err_mm, per_star, tilt_deg,
+    /// tilt_direction_deg, plane_rms_um, warnings, and the simulator's truth), focus_curves.png,
+    /// focal_plane.png (MOS), index.html, and appends a line to DIR/focus_history.csv.
+    Focus {
+        /// Run against the simulator (the only mode so far; required).
+        #[arg(long)]
+        simulate: bool,
+        /// mos, lifu or internal.
+        #[arg(long, default_value = "mos")]
+        mode: String,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Seeing FWHM (arcsec).
+        #[arg(long, default_value_t = 0.8)]
+        seeing: f64,
+        /// The simulator's true best focus (mm; drawn within +-0.1 if not given).
+        #[arg(long)]
+        true_focus: Option<f64>,
+        /// The simulator's true focal-plane tilt (deg; drawn within 0.01-0.03 if not given).
+        #[arg(long)]
+        true_tilt: Option<f64>,
+        /// Focus positions.
+        #[arg(long, default_value_t = 9)]
+        steps: usize,
+        /// Step between positions (mm).
+        #[arg(long, default_value_t = 0.05)]
+        step: f64,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Print the embedded instrument profile (TOML), or check a profile file.
     Profile {
         /// A profile to validate instead of printing the embedded one.
@@ -428,6 +465,22 @@ fn main() -> ExitCode {
         }
         Command::Predict { frame, catalog, output } => cmd_predict::run(&frame, &catalog, &output),
         Command::Sim { command } => run_sim(command),
+        Command::Focus { simulate, mode, seed, seeing, true_focus, true_tilt, steps, step, out } => {
+            if simulate {
+                cmd_focus::run(&cmd_focus::FocusOptions {
+                    mode: &mode,
+                    seed,
+                    seeing,
+                    true_focus,
+                    true_tilt,
+                    steps,
+                    step,
+                    out: &out,
+                })
+            } else {
+                Err(anyhow::anyhow!("focus: only --simulate is available (real devices need their drivers)"))
+            }
+        }
         Command::FibreView { frame, fibres, calibration, remapped, representation } => {
             cmd_fibre_view::run(&frame, &fibres, calibration.as_deref(), &remapped, &representation)
         }

@@ -1,0 +1,311 @@
+//! `weave-ag focus --simulate`: a focus run against the simulated TCS and camera, whose true best
+//! focus and focal-plane tilt are known; writes focus.json, the focus curves and (MOS) the plane
+//! as PNG, an HTML page linking them, and appends a line to a focus history file.
+
+use std::io::Write;
+use std::path::Path;
+use std::sync::Arc;
+
+use ag_astrometry::{InstrumentProfile, ObservingConditions, Pointing, UtcTime};
+use ag_catalog::CatalogueSource;
+use ag_devices::{SimulatedClock, Tcs};
+use ag_guide::focus::{sweep_lifu, sweep_mos, FocusConfig, FocusElement, FocusResult};
+use ag_guide::mos::default_calibration;
+use ag_imaging::DetectConfig;
+use ag_sim::camera::{CameraConfig, Seeing};
+use ag_sim::device::{CameraMode, SimCamera};
+use ag_sim::setup::{allocate_guide_fibres, fibre_setups};
+use ag_sim::sky::SyntheticSky;
+use ag_sim::tcs::{SimTcs, SimTcsConfig};
+use anyhow::{bail, Context, Result};
+use plotters::prelude::*;
+use rand::{Rng, SeedableRng};
+use serde_json::json;
+
+use crate::output::AtomicFile;
+use crate::plot::{init_fonts, FONT_FAMILY};
+
+/// Options of a simulated focus run.
+pub struct FocusOptions<'a> {
+    /// mos, lifu or internal.
+    pub mode: &'a str,
+    /// Seed.
+    pub seed: u64,
+    /// Seeing (arcsec).
+    pub seeing: f64,
+    /// True best focus (mm); drawn within +-0.1 mm if not given.
+    pub true_focus: Option<f64>,
+    /// True focal-plane tilt (deg); drawn within 0.01-0.03 if not given (MOS).
+    pub true_tilt: Option<f64>,
+    /// Positions in the sweep.
+    pub steps: usize,
+    /// Step (mm).
+    pub step: f64,
+    /// Output directory.
+    pub out: &'a Path,
+}
+
+/// Run it.
+pub fn run(o: &FocusOptions) -> Result<()> {
+    let (element, mos) = match o.mode {
+        "mos" => (FocusElement::Telescope, true),
+        "lifu" => (FocusElement::Telescope, false),
+        "internal" => (FocusElement::Internal, true),
+        other => bail!("--mode {other:?}: expected mos, lifu or internal"),
+    };
+    if !((2..=41).contains(&o.steps) && o.step > 0.0 && o.step <= 1.0) {
+        bail!("--steps must be 2..41 and --step in (0, 1] mm");
+    }
+    std::fs::create_dir_all(o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(o.seed ^ 0xF0C5);
+    let true_focus = o.true_focus.unwrap_or_else(|| rng.gen_range(-0.1..0.1));
+    let true_tilt = o.true_tilt.unwrap_or_else(|| rng.gen_range(0.01..0.03));
+    let tilt_dir: f64 = rng.gen_range(0.0..360.0);
+    let profile = InstrumentProfile::weave();
+    let field = Pointing { ra_deg: 150.0 + (o.seed % 100) as f64, dec_deg: 30.0, sky_pa_deg: 20.0 };
+    let start = UtcTime::parse_iso("2026-03-10T22:30:00Z")?;
+    let clock = Arc::new(SimulatedClock::new(start, None)?);
+    let tcs_best = if element == FocusElement::Telescope { true_focus } else { 0.0 };
+    let mut tcs = SimTcs::new(SimTcsConfig { best_focus_mm: tcs_best, seed: o.seed, ..SimTcsConfig::default() }, clock);
+    tcs.slew(field)?;
+    let sky = SyntheticSky::default();
+    let mut camera_config = CameraConfig::default();
+    if element == FocusElement::Internal {
+        camera_config.internal_best_focus_mm = true_focus;
+    }
+    let positions: Vec<f64> = (0..o.steps).map(|k| (k as f64 - (o.steps - 1) as f64 / 2.0) * o.step).collect();
+    let result: FocusResult = if mos {
+        let catalogue = sky.cone(field.ra_deg, field.dec_deg, 1.0, None)?;
+        let c = tcs.config();
+        let cond = ObservingConditions { utc: start, site: c.site, eop: c.eop, weather: c.weather };
+        let guides = allocate_guide_fibres(&profile, &cond, &field, &catalogue, (13.0, 16.5), 0.9)?;
+        let mut setups = fibre_setups(&profile, &guides);
+        // The focal-plane tilt: the best focus rises along tilt_dir on the plate.
+        let (sd, cd) = tilt_dir.to_radians().sin_cos();
+        if element == FocusElement::Telescope {
+            for s in &mut setups {
+                s.focus_offset_mm = -true_tilt.to_radians().tan() * (s.plate.x_mm * cd + s.plate.y_mm * sd);
+            }
+        }
+        let targets = crate::cmd_sim::fibre_targets(&guides, &catalogue);
+        let mut camera = SimCamera::new(
+            tcs.clone(),
+            profile.clone(),
+            camera_config,
+            CameraMode::Mos(setups),
+            sky.truth_cone(field.ra_deg, field.dec_deg, 1.05, None)?,
+            Seeing::Fixed(o.seeing),
+            o.seed,
+        );
+        let px_per_arcsec = profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * profile.mos.px_per_mm();
+        let config = FocusConfig {
+            positions: positions.clone(),
+            exposure_s: 10.0,
+            element,
+            min_snr: 20.0,
+            detect: DetectConfig { fwhm_px: o.seeing * px_per_arcsec, ..DetectConfig::default() },
+        };
+        sweep_mos(&profile, &mut tcs, &mut camera, &targets, &default_calibration(&profile), &config)?
+    } else {
+        let mut camera = SimCamera::new(
+            tcs.clone(),
+            profile.clone(),
+            camera_config,
+            CameraMode::Lifu,
+            sky.truth_cone(field.ra_deg, field.dec_deg, 0.65, None)?,
+            Seeing::Fixed(o.seeing),
+            o.seed,
+        );
+        let mut solve = ag_guide::lifu::SolveConfig::lifu(&profile);
+        solve.set_fwhm_arcsec(o.seeing, &profile);
+        let config = FocusConfig {
+            positions: positions.clone(),
+            exposure_s: 10.0,
+            element,
+            min_snr: 20.0,
+            detect: solve.detect,
+        };
+        sweep_lifu(&profile, &mut tcs, &mut camera, &config)?
+    };
+    // The plane is fitted in mm of best focus against mm of plate: the simulator's tilt is a
+    // slope of best focus, so the recovered tilt compares directly.
+    let per_star: Vec<serde_json::Value> = result
+        .per_star
+        .iter()
+        .map(|c| {
+            json!({
+                "id": c.id,
+                "best_focus_mm": c.fit.map(|f| f.vertex_mm),
+                "best_focus_err_mm": c.fit.map(|f| f.vertex_err_mm),
+                "min_fwhm_arcsec": c.fit.map(|f| f.min_fwhm_arcsec),
+                "rms_residual": c.fit.map(|f| f.rms_arcsec),
+                "used": c.used,
+                "plate_mm": c.plate_mm,
+                "warnings": c.warnings,
+            })
+        })
+        .collect();
+    let summary = json!({
+        "mode": o.mode,
+        "element": format!("{:?}", result.element),
+        "seed": o.seed,
+        "seeing_arcsec": o.seeing,
+        "positions_mm": positions,
+        "best_focus_mm": result.best_focus_mm,
+        "best_focus_err_mm": result.best_focus_err_mm,
+        "per_star": per_star,
+        "tilt_deg": result.tilt_deg,
+        "tilt_direction_deg": result.tilt_direction_deg,
+        "plane_rms_um": result.plane_rms_um,
+        "warnings": result.warnings,
+        "simulator_truth": {"best_focus_mm": true_focus, "tilt_deg": if mos && element == FocusElement::Telescope { json!(true_tilt) } else { json!(null) },
+                            "tilt_direction_deg": if mos && element == FocusElement::Telescope { json!(tilt_dir) } else { json!(null) }},
+    });
+    let mut f = AtomicFile::create(&o.out.join("focus.json"))?;
+    serde_json::to_writer_pretty(&mut *f.writer(), &summary)?;
+    f.commit()?;
+    plot_curves(&o.out.join("focus_curves.png"), &result)?;
+    let plane = mos && result.tilt_deg.is_some();
+    if plane {
+        plot_plane(&o.out.join("focal_plane.png"), &result)?;
+    }
+    let mut f = AtomicFile::create(&o.out.join("index.html"))?;
+    write!(
+        f.writer(),
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>weave-ag focus run</title></head><body>\
+         <h1>Focus run ({})</h1><p>Best focus {} mm &plusmn; {} mm; tilt {} deg towards {} deg, plane rms {} um.</p>\
+         <p>Warnings:</p><ul>{}</ul><img src=\"focus_curves.png\"> {}<p><a href=\"focus.json\">focus.json</a></p></body></html>",
+        o.mode,
+        fmt(result.best_focus_mm, 4),
+        fmt(result.best_focus_err_mm, 4),
+        fmt(result.tilt_deg, 4),
+        fmt(result.tilt_direction_deg, 1),
+        fmt(result.plane_rms_um, 1),
+        result.warnings.iter().map(|w| format!("<li>{}</li>", w.replace('<', "&lt;"))).collect::<String>(),
+        if plane { "<img src=\"focal_plane.png\">" } else { "" }
+    )?;
+    f.commit()?;
+    // The long-term history: one line per run.
+    let hist = o.out.join("focus_history.csv");
+    let new = !hist.exists();
+    let mut h = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&hist)
+        .with_context(|| format!("opening {}", hist.display()))?;
+    if new {
+        writeln!(h, "utc,mode,seed,seeing_arcsec,best_focus_mm,best_focus_err_mm,tilt_deg,tilt_direction_deg,plane_rms_um,n_warnings")?;
+    }
+    writeln!(
+        h,
+        "{},{},{},{},{},{},{},{},{},{}",
+        tcs.time().to_iso(),
+        o.mode,
+        o.seed,
+        o.seeing,
+        fmt(result.best_focus_mm, 5),
+        fmt(result.best_focus_err_mm, 5),
+        fmt(result.tilt_deg, 5),
+        fmt(result.tilt_direction_deg, 2),
+        fmt(result.plane_rms_um, 2),
+        result.warnings.len()
+    )?;
+    crate::output::print_line(&serde_json::to_string_pretty(&summary)?)?;
+    Ok(())
+}
+
+fn fmt(v: Option<f64>, d: usize) -> String {
+    v.map(|x| format!("{x:.d$}")).unwrap_or_default()
+}
+
+fn plot_curves(path: &Path, r: &FocusResult) -> Result<()> {
+    init_fonts();
+    let tmp = path.with_extension("partial.png");
+    {
+        let root = BitMapBackend::new(&tmp, (900, 600)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let xs: Vec<f64> = r.per_star.iter().flat_map(|c| c.points.iter().map(|p| p.0)).collect();
+        let ys: Vec<f64> = r.per_star.iter().flat_map(|c| c.points.iter().map(|p| p.1)).collect();
+        if xs.is_empty() {
+            bail!("no measured point to plot");
+        }
+        let (x0, x1) =
+            (xs.iter().copied().fold(f64::INFINITY, f64::min), xs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+        let y1 = ys.iter().copied().fold(0.0, f64::max) * 1.1;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(
+                format!("Focus curves ({:?}): FWHM against focus, parabola per star", r.element),
+                (FONT_FAMILY, 18),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(x0 - 0.02..x1 + 0.02, 0.0..y1)?;
+        chart.configure_mesh().x_desc("focus (mm)").y_desc("FWHM (arcsec)").label_style((FONT_FAMILY, 13)).draw()?;
+        for (k, c) in r.per_star.iter().enumerate() {
+            let colour = Palette99::pick(k).to_rgba();
+            chart.draw_series(c.points.iter().map(|p| Circle::new(*p, 3, colour.filled())))?;
+            if let Some(f) = c.fit {
+                let n = 60;
+                let curve: Vec<(f64, f64)> = (0..=n)
+                    .map(|i| {
+                        let x = x0 + (x1 - x0) * i as f64 / n as f64;
+                        (x, f.a * (x - f.vertex_mm).powi(2) + f.min_fwhm_arcsec)
+                    })
+                    .collect();
+                chart.draw_series(LineSeries::new(curve, colour.stroke_width(if c.used { 2 } else { 1 })))?;
+            }
+        }
+        if let Some(b) = r.best_focus_mm {
+            chart.draw_series(LineSeries::new(vec![(b, 0.0), (b, y1)], BLACK.stroke_width(1)))?;
+        }
+        root.present()?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+fn plot_plane(path: &Path, r: &FocusResult) -> Result<()> {
+    init_fonts();
+    let tmp = path.with_extension("partial.png");
+    {
+        let root = BitMapBackend::new(&tmp, (700, 700)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(
+                format!(
+                    "Best focus on the plate: tilt {:.4} deg towards {:.0} deg, rms {:.1} um",
+                    r.tilt_deg.unwrap_or(f64::NAN),
+                    r.tilt_direction_deg.unwrap_or(f64::NAN),
+                    r.plane_rms_um.unwrap_or(f64::NAN)
+                ),
+                (FONT_FAMILY, 16),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(-220.0..220.0, -220.0..220.0)?;
+        chart.configure_mesh().x_desc("plate x (mm)").y_desc("plate y (mm)").label_style((FONT_FAMILY, 13)).draw()?;
+        let pts: Vec<(f64, f64, f64)> = r
+            .per_star
+            .iter()
+            .filter(|c| c.used)
+            .filter_map(|c| Some((c.plate_mm?.0, c.plate_mm?.1, c.fit?.vertex_mm)))
+            .collect();
+        let (lo, hi) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| (a.0.min(p.2), a.1.max(p.2)));
+        for &(x, y, z) in &pts {
+            let t = if hi > lo { (z - lo) / (hi - lo) } else { 0.5 };
+            let colour = RGBColor((255.0 * t) as u8, 40, (255.0 * (1.0 - t)) as u8);
+            chart.draw_series([Circle::new((x, y), 8, colour.filled())])?;
+            chart.draw_series([Text::new(format!("{:+.0} um", z * 1000.0), (x + 6.0, y + 6.0), (FONT_FAMILY, 12))])?;
+        }
+        // The direction of the tilt, as an arrow from the centre.
+        if let Some(d) = r.tilt_direction_deg {
+            let (s, c) = d.to_radians().sin_cos();
+            chart.draw_series(LineSeries::new(vec![(0.0, 0.0), (150.0 * c, 150.0 * s)], BLACK.stroke_width(2)))?;
+        }
+        root.present()?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}

@@ -1,0 +1,50 @@
+//! `weave-ag focus --simulate`: the best focus and the focal-plane tilt come back as the
+//! simulator set them, and a sweep that does not bracket the focus is reported, not fitted.
+
+mod common;
+use common::*;
+
+fn focus(dir: &std::path::Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["focus", "--simulate", "--out", dir.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let o = run(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_str(&std::fs::read_to_string(dir.join("focus.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn mos_focus_and_tilt_are_recovered() {
+    let dir = tmpdir("focus-mos");
+    let d = focus(&dir, &["--mode", "mos", "--seed", "3", "--true-focus", "0.04", "--true-tilt", "0.02"]);
+    let err_um = (d["best_focus_mm"].as_f64().unwrap() - 0.04).abs() * 1000.0;
+    assert!(err_um < 10.0, "best focus {err_um:.1} um off (the relay's depth of focus is 25 um)");
+    let tilt = d["tilt_deg"].as_f64().unwrap();
+    assert!((tilt - 0.02).abs() < 0.005, "tilt {tilt}");
+    assert!(d["plane_rms_um"].as_f64().unwrap() < 20.0);
+    assert_eq!(d["per_star"].as_array().unwrap().len(), 8);
+    for k in ["id", "best_focus_mm", "min_fwhm_arcsec", "rms_residual"] {
+        assert!(!d["per_star"][0][k].is_null(), "per_star[0].{k}");
+    }
+    for f in ["focus_curves.png", "focal_plane.png", "index.html", "focus_history.csv"] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    // A second run appends to the history.
+    focus(&dir, &["--mode", "mos", "--seed", "4"]);
+    assert_eq!(std::fs::read_to_string(dir.join("focus_history.csv")).unwrap().lines().count(), 3);
+}
+
+#[test]
+fn a_sweep_that_misses_the_focus_is_reported() {
+    let dir = tmpdir("focus-miss");
+    let d = focus(&dir, &["--mode", "lifu", "--seed", "2", "--true-focus", "0.45"]);
+    let w: Vec<String> = d["warnings"].as_array().unwrap().iter().map(|w| w.as_str().unwrap().to_string()).collect();
+    assert!(w.iter().any(|w| w.contains("does not bracket the focus") || w.contains("no parabola")), "{w:?}");
+    // Nothing that is outside the sweep is passed off as the best focus.
+    if let Some(b) = d["best_focus_mm"].as_f64() {
+        assert!(b.abs() <= 0.2 + 1e-9, "best focus {b} outside the sweep");
+    }
+    let dir = tmpdir("focus-internal");
+    let d = focus(&dir, &["--mode", "internal", "--seed", "1", "--true-focus=-0.03"]);
+    assert!((d["best_focus_mm"].as_f64().unwrap() + 0.03).abs() < 0.015, "{}", d["best_focus_mm"]);
+    assert!(!run(&["focus", "--mode", "mos", "--out", dir.to_str().unwrap()]).status.success(), "--simulate required");
+}
