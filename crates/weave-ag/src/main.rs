@@ -175,6 +175,10 @@ enum Command {
         /// MOS: deployed guide fibres (1-8).
         #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=8))]
         fibres: u32,
+        /// MOS: a WEAVE-Tumble-Less OB (three fields up to about 11 deg apart on one plate, a
+        /// shared central guide fibre, two field-specific ones each, blind slews between them).
+        #[arg(long)]
+        wtl: bool,
         /// Replay the OB described by this line (DIR/replay.txt of an earlier run).
         #[arg(long)]
         replay: Option<String>,
@@ -526,6 +530,7 @@ fn main() -> ExitCode {
             baseline,
             dither,
             fibres,
+            wtl,
             replay,
             survey,
             out,
@@ -535,6 +540,9 @@ fn main() -> ExitCode {
                 "mos" => true,
                 other => anyhow::bail!("--mode {other:?}: expected lifu or mos"),
             };
+            if wtl && !mos {
+                anyhow::bail!("--wtl is a MOS mode: add --mode mos");
+            }
             let scenario = match replay {
                 Some(line) => cmd_simulate::Scenario::from_line(&line)?,
                 None => cmd_simulate::draw(&cmd_simulate::SimulateOptions {
@@ -551,6 +559,7 @@ fn main() -> ExitCode {
                     dither,
                     mos,
                     fibres,
+                    wtl,
                 })?,
             };
             let survey = (survey != "none").then_some(survey.as_str());

@@ -48,3 +48,34 @@ fn a_sweep_that_misses_the_focus_is_reported() {
     assert!((d["best_focus_mm"].as_f64().unwrap() + 0.03).abs() < 0.015, "{}", d["best_focus_mm"]);
     assert!(!run(&["focus", "--mode", "mos", "--out", dir.to_str().unwrap()]).status.success(), "--simulate required");
 }
+
+#[test]
+fn a_tumble_less_ob_reacquires_after_blind_offsets_of_degrees() {
+    let dir = tmpdir("wtl");
+    let o = run(&[
+        "simulate",
+        "--mode",
+        "mos",
+        "--wtl",
+        "--seed",
+        "3",
+        "--exposure-time",
+        "60",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let f = s["wtl_fields"].as_array().unwrap();
+    assert_eq!(f.len(), 3);
+    for field in f {
+        assert_eq!(field["acquisition_success"], true, "{field}");
+        assert!(field["iterations"].as_u64().unwrap() <= 6, "{field}");
+    }
+    assert!(
+        f[1]["offset_deg"].as_f64().unwrap() > 5.0 && f[2]["offset_deg"].as_f64().unwrap() > 5.0,
+        "blind offsets of degrees"
+    );
+    assert!(!run(&["simulate", "--wtl", "--out", dir.to_str().unwrap()]).status.success(), "--wtl needs --mode mos");
+}
