@@ -193,7 +193,14 @@ fn judge(mut c: StarCurve, positions: &[f64], fibre_limit_arcsec: Option<f64>) -
             ));
         }
     }
-    let Some(fit) = fit_parabola(&pts) else {
+    // The vertex is fitted on FWHM^2: for seeing and a defocus blur adding in quadrature it is
+    // exactly quadratic in focus, so an off-centre sweep does not bias it (a parabola through
+    // FWHM itself, a hyperbola, does). The curve reported is the parabola through FWHM.
+    let squared: Vec<(f64, f64)> = pts.iter().map(|p| (p.0, p.1 * p.1)).collect();
+    let Some(fit) = fit_parabola(&pts).map(|f| match fit_parabola(&squared) {
+        Some(q) => Parabola { vertex_mm: q.vertex_mm, vertex_err_mm: q.vertex_err_mm, ..f },
+        None => f,
+    }) else {
         c.warnings.push("no parabola with a minimum through the points: repeat with a wider sweep".into());
         return c;
     };
