@@ -328,6 +328,24 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The fibre flux loss of guiding errors (the paper's section 6.2): captured fractions of a
+    /// Moffat PSF for a centred fibre and at the median and 90th-percentile offsets of the
+    /// Rayleigh law C(>R) = exp(-R^2/sigma^2). Prints JSON {centred, median_offset_arcsec, median,
+    /// p90_offset_arcsec, p90}.
+    FluxLoss {
+        /// Guiding rms (arcsec).
+        #[arg(long)]
+        sigma: f64,
+        /// Seeing FWHM (arcsec).
+        #[arg(long)]
+        seeing: f64,
+        /// Fibre diameter (arcsec).
+        #[arg(long)]
+        fibre: f64,
+        /// Moffat beta.
+        #[arg(long, default_value_t = 2.5)]
+        beta: f64,
+    },
     /// Print the embedded instrument profile (TOML), or check a profile file.
     Profile {
         /// A profile to validate instead of printing the embedded one.
@@ -469,6 +487,24 @@ fn main() -> ExitCode {
         }
         Command::Predict { frame, catalog, output } => cmd_predict::run(&frame, &catalog, &output),
         Command::Sim { command } => run_sim(command),
+        Command::FluxLoss { sigma, seeing, fibre, beta } => (|| {
+            for (name, v) in [("--sigma", sigma), ("--seeing", seeing), ("--fibre", fibre)] {
+                if !(v.is_finite() && v > 0.0 && v < 100.0) {
+                    anyhow::bail!("{name} {v} arcsec is not a positive size");
+                }
+            }
+            if !(beta.is_finite() && beta > 1.0 && beta < 100.0) {
+                anyhow::bail!("--beta {beta}: a Moffat needs beta > 1");
+            }
+            let l = ag_report::flux_loss(sigma, seeing, fibre, beta);
+            output::print_line(&serde_json::to_string_pretty(&serde_json::json!({
+                "centred": l.centred,
+                "median_offset_arcsec": l.median_offset_arcsec,
+                "median": l.median,
+                "p90_offset_arcsec": l.p90_offset_arcsec,
+                "p90": l.p90,
+            }))?)
+        })(),
         Command::Focus { simulate, mode, seed, seeing, true_focus, true_tilt, steps, step, out } => {
             if simulate {
                 cmd_focus::run(&cmd_focus::FocusOptions {

@@ -79,3 +79,16 @@ fn a_tumble_less_ob_reacquires_after_blind_offsets_of_degrees() {
     );
     assert!(!run(&["simulate", "--wtl", "--out", dir.to_str().unwrap()]).status.success(), "--wtl needs --mode mos");
 }
+
+#[test]
+fn flux_loss_prints_the_papers_figures_and_refuses_nonsense() {
+    let o = run(&["flux-loss", "--sigma", "0.21", "--seeing", "0.7", "--fibre", "1.3"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!((v["centred"].as_f64().unwrap() - 0.672).abs() < 5e-4);
+    assert!((v["median"].as_f64().unwrap() - 0.647).abs() < 1e-3);
+    assert!((v["p90_offset_arcsec"].as_f64().unwrap() - 0.3187).abs() < 1e-4);
+    assert!((v["p90"].as_f64().unwrap() - 0.588).abs() < 1.5e-3, "not the paper's 0.582: see ag-report's docs");
+    let o = run(&["flux-loss", "--sigma", "0", "--seeing", "0.7", "--fibre", "1.3"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--sigma"));
+}
