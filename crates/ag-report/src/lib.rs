@@ -1,4 +1,5 @@
-//! Telemetry analysis (issue 9, begun): so far the flux-loss estimate of the paper's section 6.2.
+//! Telemetry analysis (issue 9, begun): the flux-loss estimate of the paper's section 6.2, and
+//! per-OB statistics from telemetry ([`telemetry`]: equations 6-10).
 //!
 //! A Moffat PSF `I(r) ~ (1 + r^2/alpha^2)^-beta` of FWHM `seeing` falls on a fibre of diameter
 //! `fibre`, its centre `d` from the fibre's. The captured fraction is the PSF integrated over the
@@ -11,6 +12,8 @@
 //! 90th-percentile offset of 0.319 arcsec the fibre captures 0.588, and 0.582 belongs to an
 //! offset of about 0.33 arcsec (tested against an independent Cartesian integration).
 #![deny(missing_docs)]
+
+pub mod telemetry;
 
 /// Gauss-Legendre nodes and weights on [-1, 1] (n = 48), computed by Newton iteration.
 fn gauss_legendre(n: usize) -> Vec<(f64, f64)> {

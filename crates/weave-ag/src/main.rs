@@ -11,6 +11,7 @@ mod cmd_fibre_view;
 mod cmd_focus;
 mod cmd_match;
 mod cmd_predict;
+mod cmd_report;
 mod cmd_sim;
 mod cmd_simulate;
 mod cmd_solve;
@@ -346,6 +347,17 @@ enum Command {
         #[arg(long, default_value_t = 2.5)]
         beta: f64,
     },
+    /// The paper's per-OB statistics from telemetry CSV files (equations 6-10: rms in x, y, xy
+    /// and rotation over the guiding phase, cumulative corrections, PSD on a 10-s grid) and
+    /// their summary per mode, as DIR/report.json. Unreadable files are named and skipped.
+    Report {
+        /// Telemetry CSV files (as `simulate` and `campaign` write them).
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Print the embedded instrument profile (TOML), or check a profile file.
     Profile {
         /// A profile to validate instead of printing the embedded one.
@@ -487,6 +499,7 @@ fn main() -> ExitCode {
         }
         Command::Predict { frame, catalog, output } => cmd_predict::run(&frame, &catalog, &output),
         Command::Sim { command } => run_sim(command),
+        Command::Report { inputs, out } => cmd_report::run(&inputs, &out),
         Command::FluxLoss { sigma, seeing, fibre, beta } => (|| {
             for (name, v) in [("--sigma", sigma), ("--seeing", seeing), ("--fibre", fibre)] {
                 if !(v.is_finite() && v > 0.0 && v < 100.0) {

@@ -92,3 +92,88 @@ fn flux_loss_prints_the_papers_figures_and_refuses_nonsense() {
     let o = run(&["flux-loss", "--sigma", "0", "--seeing", "0.7", "--fibre", "1.3"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--sigma"));
 }
+
+#[test]
+fn report_numbers_equal_an_independent_recomputation_and_bad_files_are_skipped_by_name() {
+    let dir = tmpdir("report");
+    let sim = dir.join("sim");
+    let o = run(&[
+        "simulate",
+        "--seed",
+        "6",
+        "--exposures",
+        "1",
+        "--exposure-time",
+        "300",
+        "--survey",
+        "none",
+        "--out",
+        sim.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let csv = sim.join("telemetry.csv");
+    std::fs::write(dir.join("broken.csv"), "ob_id,mode,phase\n1,LIFU").unwrap();
+    let out = dir.join("rep");
+    let o = run(&[
+        "report",
+        csv.to_str().unwrap(),
+        dir.join("broken.csv").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("broken.csv"), "the bad file is named");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(r["skipped"].as_array().unwrap().len(), 1);
+    let ob = &r["obs"][0];
+    // Independent recomputation from the CSV.
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    let h: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let c = |n: &str| h.iter().position(|x| *x == n).unwrap();
+    let (mut x, mut y, mut t) = (Vec::new(), Vec::new(), Vec::new());
+    for l in lines {
+        let f: Vec<&str> = l.split(',').collect();
+        if f[c("phase")] != "guiding" || f[c("dx_arcsec")].is_empty() {
+            continue;
+        }
+        x.push(f[c("dx_arcsec")].parse::<f64>().unwrap());
+        y.push(f[c("dy_arcsec")].parse::<f64>().unwrap());
+        let ts = f[c("time_utc")];
+        let hms: Vec<f64> = ts[11..ts.len() - 1].split(':').map(|v| v.parse().unwrap()).collect();
+        t.push(hms[0] * 3600.0 + hms[1] * 60.0 + hms[2]);
+    }
+    let rel = |a: f64, b: f64| ((a - b) / b.abs().max(1e-300)).abs();
+    let rx = (x.iter().map(|v| v * v).sum::<f64>() / x.len() as f64).sqrt();
+    let ry = (y.iter().map(|v| v * v).sum::<f64>() / y.len() as f64).sqrt();
+    assert!(rel(ob["rms_x_arcsec"].as_f64().unwrap(), rx) < 1e-9);
+    assert!(rel(ob["rms_xy_arcsec"].as_f64().unwrap(), rx.hypot(ry)) < 1e-9);
+    assert!(rel(ob["cumulative_x_arcsec"].as_f64().unwrap(), x.iter().sum::<f64>()) < 1e-9);
+    // PSD: the 10-s grid by a different interpolation walk, the DFT by a rotating phasor.
+    let n = ((t[t.len() - 1] - t[0]) / 10.0).floor() as usize + 1;
+    let grid: Vec<f64> = (0..n)
+        .map(|k| {
+            let tt = t[0] + 10.0 * k as f64;
+            let j = t.iter().rposition(|v| *v <= tt).unwrap().min(t.len() - 2);
+            x[j] + (x[j + 1] - x[j]) * ((tt - t[j]) / (t[j + 1] - t[j])).clamp(0.0, 1.0)
+        })
+        .collect();
+    let got = ob["psd"]["x"].as_array().unwrap();
+    assert_eq!(got.len(), n / 2 + 1);
+    for k in [0usize, 1, 3, n / 4, n / 2] {
+        let (mut re, mut im) = (0.0f64, 0.0f64);
+        let (c0, s0) = (
+            (-2.0 * std::f64::consts::PI * k as f64 / n as f64).cos(),
+            (-2.0 * std::f64::consts::PI * k as f64 / n as f64).sin(),
+        );
+        let (mut pc, mut ps) = (1.0f64, 0.0f64);
+        for v in &grid {
+            re += v * pc;
+            im += v * ps;
+            (pc, ps) = (pc * c0 - ps * s0, pc * s0 + ps * c0);
+        }
+        let want = re * re + im * im;
+        assert!(rel(got[k].as_f64().unwrap(), want) < 1e-9 || want < 1e-20, "PSD bin {k}: {} vs {want}", got[k]);
+    }
+}

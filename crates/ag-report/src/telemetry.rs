@@ -1,0 +1,196 @@
+//! Per-OB statistics from AG telemetry CSV (the columns `weave-ag simulate` and `campaign` write):
+//! the paper's equations 6-10 over the guiding phase of each OB.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// One telemetry row (the columns the statistics need).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    /// OB.
+    pub ob_id: u64,
+    /// "LIFU" or "MOS".
+    pub mode: String,
+    /// "acquisition" or "guiding".
+    pub phase: String,
+    /// Seconds since 2000-01-01T12:00 UTC (from time_utc).
+    pub t_s: f64,
+    /// Measured residuals (arcsec, arcsec, mdeg); NaN when the frame had none.
+    pub dx: f64,
+    /// See `dx`.
+    pub dy: f64,
+    /// See `dx`.
+    pub drot: f64,
+}
+
+/// Parse an ISO UTC time (YYYY-MM-DDTHH:MM:SS[.fff][Z]) to seconds since J2000 (UTC, no leap
+/// seconds: only differences within an OB matter).
+fn iso_seconds(t: &str) -> Option<f64> {
+    let t = t.trim().trim_end_matches('Z');
+    let (date, time) = t.split_once('T')?;
+    let d: Vec<i64> = date.split('-').map(|v| v.parse().ok()).collect::<Option<_>>()?;
+    let tm: Vec<f64> = time.split(':').map(|v| v.parse().ok()).collect::<Option<_>>()?;
+    let (y, m, day) = (*d.first()?, *d.get(1)?, *d.get(2)?);
+    // Days from civil (Howard Hinnant's algorithm).
+    let y2 = if m <= 2 { y - 1 } else { y };
+    let era = if y2 >= 0 { y2 } else { y2 - 399 } / 400;
+    let yoe = y2 - era * 400;
+    let doy = (153 * (m + if m > 2 { -3 } else { 9 }) + 2) / 5 + day - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    let days = era * 146097 + doe - 719468 - 10957;
+    Some(days as f64 * 86400.0 + tm.first()? * 3600.0 + tm.get(1)? * 60.0 + tm.get(2)? - 43200.0)
+}
+
+/// Read a telemetry CSV. A malformed file is an error naming it and the line.
+pub fn read_csv(path: &Path) -> Result<Vec<Row>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().ok_or_else(|| format!("{}: empty file", path.display()))?.split(',').collect();
+    let col = |c: &str| {
+        header.iter().position(|h| h.trim() == c).ok_or_else(|| format!("{}: no column {c:?}", path.display()))
+    };
+    let (io, im, ip, it, ix, iy, ir) = (
+        col("ob_id")?,
+        col("mode")?,
+        col("phase")?,
+        col("time_utc")?,
+        col("dx_arcsec")?,
+        col("dy_arcsec")?,
+        col("drot_mdeg")?,
+    );
+    let mut out = Vec::new();
+    for (n, line) in lines.enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').collect();
+        let bad = |what: &str| format!("{} line {}: {what}", path.display(), n + 2);
+        if f.len() < header.len() {
+            return Err(bad(&format!("{} fields, the header has {} (truncated?)", f.len(), header.len())));
+        }
+        let num = |i: usize| -> Result<f64, String> {
+            let v = f[i].trim();
+            if v.is_empty() {
+                Ok(f64::NAN)
+            } else {
+                v.parse().map_err(|_| bad(&format!("column {}: {v:?} is not a number", header[i])))
+            }
+        };
+        out.push(Row {
+            ob_id: f[io].trim().parse().map_err(|_| bad("ob_id is not an integer"))?,
+            mode: f[im].trim().to_string(),
+            phase: f[ip].trim().to_string(),
+            t_s: iso_seconds(f[it]).ok_or_else(|| bad(&format!("time_utc {:?}", f[it])))?,
+            dx: num(ix)?,
+            dy: num(iy)?,
+            drot: num(ir)?,
+        });
+    }
+    Ok(out)
+}
+
+/// One OB's statistics over its guiding phase.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObStats {
+    /// OB.
+    pub ob_id: u64,
+    /// Mode.
+    pub mode: String,
+    /// Guiding frames with a measurement.
+    pub n_frames: usize,
+    /// Equation 6 (arcsec, arcsec, mdeg).
+    pub rms_x_arcsec: f64,
+    /// See `rms_x_arcsec`.
+    pub rms_y_arcsec: f64,
+    /// Equation 7.
+    pub rms_xy_arcsec: f64,
+    /// Equation 6 for rotation (mdeg).
+    pub rms_rot_mdeg: f64,
+    /// Equation 8 at the end of the OB: X_N, Y_N (arcsec), Theta_N (mdeg).
+    pub cumulative: (f64, f64, f64),
+    /// Equations 9-10: frequencies (Hz) and PSD of x and y on the 10-s grid.
+    pub psd: (Vec<f64>, Vec<f64>, Vec<f64>),
+    /// Acquisition frames and duration (s, first to last acquisition frame).
+    pub acquisition: (usize, f64),
+}
+
+fn rms(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+/// Linear interpolation of (t, v) onto a uniform grid of `step` s from the first sample.
+pub fn regrid(t: &[f64], v: &[f64], step: f64) -> Vec<f64> {
+    if t.len() < 2 {
+        return v.to_vec();
+    }
+    let n = ((t[t.len() - 1] - t[0]) / step).floor() as usize + 1;
+    let mut out = Vec::with_capacity(n);
+    let mut j = 0;
+    for k in 0..n {
+        let x = t[0] + k as f64 * step;
+        while j + 2 < t.len() && t[j + 1] < x {
+            j += 1;
+        }
+        let f = ((x - t[j]) / (t[j + 1] - t[j])).clamp(0.0, 1.0);
+        out.push(v[j] + (v[j + 1] - v[j]) * f);
+    }
+    out
+}
+
+/// |H(f_n)|^2 of the real DFT (equation 9-10), n = 0..N/2.
+pub fn psd(x: &[f64]) -> Vec<f64> {
+    let n = x.len();
+    (0..=n / 2)
+        .map(|k| {
+            let (mut re, mut im) = (0.0, 0.0);
+            for (j, v) in x.iter().enumerate() {
+                let a = -2.0 * std::f64::consts::PI * (k * j % n.max(1)) as f64 / n as f64;
+                re += v * a.cos();
+                im += v * a.sin();
+            }
+            re * re + im * im
+        })
+        .collect()
+}
+
+/// Statistics per OB (rows in any order; OBs sorted by id).
+pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
+    let mut by: BTreeMap<u64, Vec<&Row>> = BTreeMap::new();
+    for r in rows {
+        by.entry(r.ob_id).or_default().push(r);
+    }
+    by.into_iter()
+        .map(|(ob_id, mut rs)| {
+            rs.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+            let g: Vec<&&Row> =
+                rs.iter().filter(|r| r.phase == "guiding" && r.dx.is_finite() && r.dy.is_finite()).collect();
+            let (x, y): (Vec<f64>, Vec<f64>) = g.iter().map(|r| (r.dx, r.dy)).unzip();
+            let rot: Vec<f64> = g.iter().map(|r| r.drot).filter(|v| v.is_finite()).collect();
+            let t: Vec<f64> = g.iter().map(|r| r.t_s).collect();
+            let (gx, gy) = (regrid(&t, &x, 10.0), regrid(&t, &y, 10.0));
+            let nn = gx.len().max(1);
+            let freqs: Vec<f64> = (0..=gx.len() / 2).map(|k| k as f64 / (nn as f64 * 10.0)).collect();
+            let acq: Vec<&&Row> = rs.iter().filter(|r| r.phase == "acquisition").collect();
+            let acq_dur = match (acq.first(), acq.last()) {
+                (Some(a), Some(b)) => b.t_s - a.t_s,
+                _ => f64::NAN,
+            };
+            let (rx, ry) = (rms(&x), rms(&y));
+            ObStats {
+                ob_id,
+                mode: rs.first().map(|r| r.mode.clone()).unwrap_or_default(),
+                n_frames: g.len(),
+                rms_x_arcsec: rx,
+                rms_y_arcsec: ry,
+                rms_xy_arcsec: (rx * rx + ry * ry).sqrt(),
+                rms_rot_mdeg: rms(&rot),
+                cumulative: (x.iter().sum(), y.iter().sum(), rot.iter().sum()),
+                psd: (freqs, psd(&gx), psd(&gy)),
+                acquisition: (acq.len(), acq_dur),
+            }
+        })
+        .collect()
+}
