@@ -17,7 +17,9 @@ use serde::Serialize;
 
 use crate::context::{frame_context, FrameContext};
 use crate::frame::to_image;
-use crate::lifu::{median, pa_rotation_sign, seeing_estimate, AcquisitionResult, GuidingResult, PointingError};
+use crate::lifu::{
+    median, pa_rotation_sign, seeing_estimate, AcquisitionResult, GuidingResult, PointingError, Solution,
+};
 use crate::telemetry::TelemetryRow;
 use ag_astrometry::{Pointing, ARCSEC_PER_RAD};
 
@@ -159,46 +161,9 @@ pub struct FibreMatch {
     pub g_mag: f64,
 }
 
-/// One MOS frame's result (the LIFU solve's fields, matches per fibre).
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct MosSolution {
-    /// "matched", "no_stars" or "error".
-    pub status: &'static str,
-    /// "MOS".
-    pub mode: &'static str,
-    /// Fibres with a star above the SNR threshold.
-    pub n_detected: usize,
-    /// Fibres deployed and not excluded.
-    pub n_reference: usize,
-    /// Stars used in the fit.
-    pub n_matched: usize,
-    /// Transform (plate mm): measured = R(drot) expected + (tx, ty) about the plate origin.
-    pub tx_mm: f64,
-    /// See `tx_mm`.
-    pub ty_mm: f64,
-    /// tx in arcsec.
-    pub dx_arcsec: f64,
-    /// ty in arcsec.
-    pub dy_arcsec: f64,
-    /// Rotation (deg).
-    pub drot_deg: f64,
-    /// Fit rms (arcsec).
-    pub rms_arcsec: f64,
-    /// "fibres" (identification is by construction: each fibre holds its star).
-    pub method: &'static str,
-    /// Processing time (ms).
-    pub elapsed_ms: f64,
-    /// In words.
-    pub message: String,
-    /// Per fibre.
-    pub matches: Vec<FibreMatch>,
-    /// The pointing error on the sky.
-    pub pointing_error: Option<PointingError>,
-    /// Seeing estimate (arcsec).
-    pub fwhm_arcsec: Option<f64>,
-    /// Measured / expected flux.
-    pub transparency: Option<f64>,
-}
+/// One MOS frame's result: the LIFU solve's fields, matches per fibre; `method` is "fibres"
+/// (identification is by construction: each fibre holds its star).
+pub type MosSolution = Solution<FibreMatch>;
 
 /// Solve one MOS frame.
 pub fn solve_mos(
@@ -212,24 +177,8 @@ pub fn solve_mos(
     let t0 = Instant::now();
     let mos = &profile.mos;
     let fail = |status: &'static str, message: String, n_ref: usize| MosSolution {
-        status,
-        mode: "MOS",
-        n_detected: 0,
-        n_reference: n_ref,
-        n_matched: 0,
-        tx_mm: 0.0,
-        ty_mm: 0.0,
-        dx_arcsec: 0.0,
-        dy_arcsec: 0.0,
-        drot_deg: 0.0,
-        rms_arcsec: 0.0,
         method: "fibres",
-        elapsed_ms: t0.elapsed().as_secs_f64() * 1e3,
-        message,
-        matches: Vec::new(),
-        pointing_error: None,
-        fwhm_arcsec: None,
-        transparency: None,
+        ..Solution::failed_in("MOS", status, message, 0, n_ref, t0)
     };
     if (frame.nx, frame.ny) != (mos.nx, mos.ny) {
         return fail(
@@ -364,6 +313,7 @@ pub fn solve_mos(
         transparency,
         matches,
         pointing_error: Some(pe),
+        rotation_vif: Some(fit.rotation_vif),
     }
 }
 

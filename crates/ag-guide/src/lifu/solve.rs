@@ -128,11 +128,13 @@ pub struct PointingError {
 }
 
 /// The result of solving one frame (the contract's JSON, plus the correction for the loop).
+/// LIFU and MOS share it: `M` is the row of a matched star (`MatchRow` for LIFU, a fibre's
+/// `FibreMatch` for MOS).
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Solution {
+pub struct Solution<M = MatchRow> {
     /// "matched", "no_match", "sparse", "ambiguous", "no_stars" or "error".
     pub status: &'static str,
-    /// "LIFU".
+    /// "LIFU" or "MOS".
     pub mode: &'static str,
     /// Stars detected.
     pub n_detected: usize,
@@ -159,7 +161,7 @@ pub struct Solution {
     /// What happened, in words.
     pub message: String,
     /// Matched stars.
-    pub matches: Vec<MatchRow>,
+    pub matches: Vec<M>,
     /// The pointing error on the sky (matched frames only).
     pub pointing_error: Option<PointingError>,
     /// Median FWHM of the matched stars (arcsec).
@@ -167,14 +169,23 @@ pub struct Solution {
     /// Median measured / expected flux of the matched stars.
     pub transparency: Option<f64>,
     /// Rotation variance inflation factor of the fit (large: rotation poorly determined).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub rotation_vif: Option<f64>,
 }
 
-impl Solution {
-    fn failed(status: &'static str, message: String, n_detected: usize, n_reference: usize, t0: Instant) -> Self {
+impl<M> Solution<M> {
+    /// A frame that could not be solved, with the reason.
+    pub fn failed_in(
+        mode: &'static str,
+        status: &'static str,
+        message: String,
+        n_detected: usize,
+        n_reference: usize,
+        t0: Instant,
+    ) -> Self {
         Solution {
             status,
-            mode: "LIFU",
+            mode,
             n_detected,
             n_reference,
             n_matched: 0,
@@ -193,6 +204,12 @@ impl Solution {
             transparency: None,
             rotation_vif: None,
         }
+    }
+}
+
+impl Solution {
+    fn failed(status: &'static str, message: String, n_detected: usize, n_reference: usize, t0: Instant) -> Self {
+        Solution::failed_in("LIFU", status, message, n_detected, n_reference, t0)
     }
 }
 
