@@ -7,6 +7,8 @@ use std::path::Path;
 /// One telemetry row (the columns the statistics need).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Row {
+    /// Which input file (rows of different files never belong to one OB).
+    pub source: usize,
     /// OB.
     pub ob_id: u64,
     /// "LIFU" or "MOS".
@@ -41,8 +43,9 @@ fn iso_seconds(t: &str) -> Option<f64> {
     Some(days as f64 * 86400.0 + tm.first()? * 3600.0 + tm.get(1)? * 60.0 + tm.get(2)? - 43200.0)
 }
 
-/// Read a telemetry CSV. A malformed file is an error naming it and the line.
-pub fn read_csv(path: &Path) -> Result<Vec<Row>, String> {
+/// Read a telemetry CSV (rows tagged with `source`). A malformed file is an error naming it and
+/// the line.
+pub fn read_csv(path: &Path, source: usize) -> Result<Vec<Row>, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().ok_or_else(|| format!("{}: empty file", path.display()))?.split(',').collect();
@@ -77,6 +80,7 @@ pub fn read_csv(path: &Path) -> Result<Vec<Row>, String> {
             }
         };
         out.push(Row {
+            source,
             ob_id: f[io].trim().parse().map_err(|_| bad("ob_id is not an integer"))?,
             mode: f[im].trim().to_string(),
             phase: f[ip].trim().to_string(),
@@ -92,6 +96,8 @@ pub fn read_csv(path: &Path) -> Result<Vec<Row>, String> {
 /// One OB's statistics over its guiding phase.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ObStats {
+    /// Input file.
+    pub source: usize,
     /// OB.
     pub ob_id: u64,
     /// Mode.
@@ -156,21 +162,24 @@ pub fn psd(x: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// Statistics per OB (rows in any order; OBs sorted by id).
+/// Statistics per OB (rows in any order; an OB is its file and its id; sorted by both).
 pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
-    let mut by: BTreeMap<u64, Vec<&Row>> = BTreeMap::new();
+    let mut by: BTreeMap<(usize, u64), Vec<&Row>> = BTreeMap::new();
     for r in rows {
-        by.entry(r.ob_id).or_default().push(r);
+        by.entry((r.source, r.ob_id)).or_default().push(r);
     }
     by.into_iter()
-        .map(|(ob_id, mut rs)| {
+        .map(|((source, ob_id), mut rs)| {
             rs.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
             let g: Vec<&&Row> =
                 rs.iter().filter(|r| r.phase == "guiding" && r.dx.is_finite() && r.dy.is_finite()).collect();
             let (x, y): (Vec<f64>, Vec<f64>) = g.iter().map(|r| (r.dx, r.dy)).unzip();
             let rot: Vec<f64> = g.iter().map(|r| r.drot).filter(|v| v.is_finite()).collect();
             let t: Vec<f64> = g.iter().map(|r| r.t_s).collect();
-            let (gx, gy) = (regrid(&t, &x, 10.0), regrid(&t, &y, 10.0));
+            // An OB lasts hours, not days: a longer span means a malformed file; no PSD then.
+            let span = t.last().copied().unwrap_or(0.0) - t.first().copied().unwrap_or(0.0);
+            let (gx, gy) =
+                if span <= 86400.0 { (regrid(&t, &x, 10.0), regrid(&t, &y, 10.0)) } else { (Vec::new(), Vec::new()) };
             let nn = gx.len().max(1);
             let freqs: Vec<f64> = (0..=gx.len() / 2).map(|k| k as f64 / (nn as f64 * 10.0)).collect();
             let acq: Vec<&&Row> = rs.iter().filter(|r| r.phase == "acquisition").collect();
@@ -180,6 +189,7 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
             };
             let (rx, ry) = (rms(&x), rms(&y));
             ObStats {
+                source,
                 ob_id,
                 mode: rs.first().map(|r| r.mode.clone()).unwrap_or_default(),
                 n_frames: g.len(),

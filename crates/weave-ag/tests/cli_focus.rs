@@ -126,6 +126,16 @@ fn report_numbers_equal_an_independent_recomputation_and_bad_files_are_skipped_b
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(r["skipped"].as_array().unwrap().len(), 1);
+    for f in ["index.html", "rms_boxes.png", "lifu_ensemble.png", "lifu_psd.png", "lifu_cumulative.png"] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    // Two files whose OBs share ids stay two OBs (they were once merged into one, months long).
+    let out2 = dir.join("rep2");
+    let o = run(&["report", csv.to_str().unwrap(), csv.to_str().unwrap(), "--out", out2.to_str().unwrap()]);
+    assert!(o.status.success());
+    let r2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out2.join("report.json")).unwrap()).unwrap();
+    assert_eq!(r2["obs"].as_array().unwrap().len(), 2);
     let ob = &r["obs"][0];
     // Independent recomputation from the CSV.
     let text = std::fs::read_to_string(&csv).unwrap();
