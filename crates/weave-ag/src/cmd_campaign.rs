@@ -49,8 +49,8 @@ fn num(v: &Value, path: &[&str]) -> f64 {
     v.as_f64().unwrap_or(f64::NAN)
 }
 
-/// Run the campaign into `out`: telemetry.csv (all OBs), obs.json (each OB's summary) and
-/// campaign.json (the statistics).
+/// Run the campaign into `out`: telemetry.csv (all OBs), obs.json (each OB's summary),
+/// campaign.json (the statistics) and report/ (`weave-ag report` of the telemetry).
 pub fn run(o: &CampaignOptions, out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let done = AtomicUsize::new(0);
@@ -143,6 +143,9 @@ pub fn run(o: &CampaignOptions, out: &Path) -> Result<()> {
     serde_json::to_writer_pretty(&mut *f.writer(), &stats)?;
     f.writer().flush()?;
     f.commit()?;
+    drop(csv);
+    // The report of the whole campaign, from its telemetry.
+    crate::cmd_report::write_report(&[out.join("telemetry.csv")], &out.join("report"))?;
     crate::output::print_line(&serde_json::to_string_pretty(&stats)?)?;
     Ok(())
 }

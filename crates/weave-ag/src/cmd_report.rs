@@ -29,8 +29,16 @@ fn num(v: f64) -> serde_json::Value {
     }
 }
 
-/// Run it.
+/// Run it: write the report and print its summary.
 pub fn run(inputs: &[PathBuf], out: &Path) -> Result<()> {
+    let report = write_report(inputs, out)?;
+    crate::output::print_line(&serde_json::to_string_pretty(
+        &json!({"summary": report["summary"], "skipped": report["skipped"]}),
+    )?)
+}
+
+/// Write DIR/report.json, the figures and index.html; returns report.json's content.
+pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<serde_json::Value> {
     let mut rows: Vec<Row> = Vec::new();
     let mut skipped = Vec::new();
     for (k, p) in inputs.iter().enumerate() {
@@ -126,10 +134,7 @@ pub fn run(inputs: &[PathBuf], out: &Path) -> Result<()> {
         .as_bytes(),
     )?;
     f.commit()?;
-    crate::output::print_line(&serde_json::to_string_pretty(
-        &json!({"summary": report["summary"], "skipped": report["skipped"]}),
-    )?)?;
-    Ok(())
+    Ok(report)
 }
 
 /// The figures of the report (PNG) and index.html.

@@ -187,3 +187,32 @@ fn report_numbers_equal_an_independent_recomputation_and_bad_files_are_skipped_b
         assert!(rel(got[k].as_f64().unwrap(), want) < 1e-9 || want < 1e-20, "PSD bin {k}: {} vs {want}", got[k]);
     }
 }
+
+#[test]
+fn a_campaign_writes_its_statistics_telemetry_and_report() {
+    let dir = tmpdir("campaign");
+    let o = run(&[
+        "campaign",
+        "--obs",
+        "2",
+        "--seed",
+        "40",
+        "--exposures",
+        "1",
+        "--exposure-time",
+        "30",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let c: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("campaign.json")).unwrap()).unwrap();
+    assert_eq!(c["obs"], 2);
+    assert_eq!(c["acquisition"]["success_rate"], 1.0, "{c}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/report.json")).unwrap()).unwrap();
+    assert_eq!(r["obs"].as_array().unwrap().len(), 2);
+    assert!(dir.join("report/index.html").exists());
+    let o = run(&["campaign", "--mode", "ifu", "--out", dir.to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("expected lifu or mos"));
+}
