@@ -23,6 +23,8 @@ pub struct Row {
     pub dy: f64,
     /// See `dx`.
     pub drot: f64,
+    /// Seeing estimate of the frame (arcsec; NaN if none).
+    pub fwhm: f64,
 }
 
 /// Parse an ISO UTC time (YYYY-MM-DDTHH:MM:SS[.fff][Z]) to seconds since J2000 (UTC, no leap
@@ -61,6 +63,7 @@ pub fn read_csv(path: &Path, source: usize) -> Result<Vec<Row>, String> {
         col("dy_arcsec")?,
         col("drot_mdeg")?,
     );
+    let iw = header.iter().position(|h| h.trim() == "fwhm_arcsec");
     let mut out = Vec::new();
     for (n, line) in lines.enumerate() {
         if line.trim().is_empty() {
@@ -88,6 +91,10 @@ pub fn read_csv(path: &Path, source: usize) -> Result<Vec<Row>, String> {
             dx: num(ix)?,
             dy: num(iy)?,
             drot: num(ir)?,
+            fwhm: match iw {
+                Some(i) => num(i)?,
+                None => f64::NAN,
+            },
         });
     }
     Ok(out)
@@ -118,6 +125,26 @@ pub struct ObStats {
     pub psd: (Vec<f64>, Vec<f64>, Vec<f64>),
     /// Acquisition frames and duration (s, first to last acquisition frame).
     pub acquisition: (usize, f64),
+    /// Median seeing over the guiding frames (arcsec).
+    pub seeing_arcsec: f64,
+}
+
+/// The coefficient of determination of a least-squares line through (x, y) (finite pairs only;
+/// NaN with fewer than three).
+pub fn r_squared(pairs: &[(f64, f64)]) -> f64 {
+    let p: Vec<&(f64, f64)> = pairs.iter().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+    if p.len() < 3 {
+        return f64::NAN;
+    }
+    let n = p.len() as f64;
+    let (mx, my) = (p.iter().map(|q| q.0).sum::<f64>() / n, p.iter().map(|q| q.1).sum::<f64>() / n);
+    let sxy: f64 = p.iter().map(|q| (q.0 - mx) * (q.1 - my)).sum();
+    let sxx: f64 = p.iter().map(|q| (q.0 - mx).powi(2)).sum();
+    let syy: f64 = p.iter().map(|q| (q.1 - my).powi(2)).sum();
+    if sxx <= 0.0 || syy <= 0.0 {
+        return f64::NAN;
+    }
+    sxy * sxy / (sxx * syy)
 }
 
 fn rms(v: &[f64]) -> f64 {
@@ -200,6 +227,15 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
                 cumulative: (x.iter().sum(), y.iter().sum(), rot.iter().sum()),
                 psd: (freqs, psd(&gx), psd(&gy)),
                 acquisition: (acq.len(), acq_dur),
+                seeing_arcsec: {
+                    let mut w: Vec<f64> = g.iter().map(|r| r.fwhm).filter(|v| v.is_finite()).collect();
+                    w.sort_by(f64::total_cmp);
+                    if w.is_empty() {
+                        f64::NAN
+                    } else {
+                        w[w.len() / 2]
+                    }
+                },
             }
         })
         .collect()

@@ -50,3 +50,16 @@ fn offsets_agree_with_an_independent_integration_and_show_the_papers_discrepancy
     assert!((l.p90 - 0.588).abs() < 1.5e-3, "{}", l.p90);
     assert!((captured_fraction(0.7, 2.5, 1.3, 0.33) - 0.582).abs() < 2e-3);
 }
+
+#[test]
+fn r_squared_of_a_line_a_cloud_and_too_few_points() {
+    use ag_report::telemetry::r_squared;
+    let line: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, 3.0 * i as f64 - 1.0)).collect();
+    assert!((r_squared(&line) - 1.0).abs() < 1e-12);
+    // y = x + alternating +-1 over x = 0..9: R^2 = sxy^2 / (sxx syy) by hand.
+    let noisy: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, i as f64 + if i % 2 == 0 { 1.0 } else { -1.0 })).collect();
+    // sxx = 82.5; sxy = 82.5 + sum (x - 4.5) e = 82.5 - 5; syy = 82.5 + 2 (-5) + 10.
+    let (sxx, sxy, syy) = (82.5f64, 77.5f64, 82.5f64);
+    assert!((r_squared(&noisy) - sxy * sxy / (sxx * syy)).abs() < 1e-12, "{}", r_squared(&noisy));
+    assert!(r_squared(&line[..2]).is_nan());
+}

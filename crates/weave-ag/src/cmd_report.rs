@@ -64,6 +64,7 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<serde_json::Value>
                 "cumulative_x_arcsec": s.cumulative.0, "cumulative_y_arcsec": s.cumulative.1,
                 "cumulative_rot_mdeg": s.cumulative.2,
                 "acquisition_frames": s.acquisition.0, "acquisition_duration_s": num(s.acquisition.1),
+                "seeing_arcsec": num(s.seeing_arcsec),
                 "psd": {"frequency_hz": s.psd.0, "x": s.psd.1, "y": s.psd.2},
             })
         })
@@ -86,6 +87,7 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<serde_json::Value>
                 "acquisition_frames_median": quantile(&m.iter().map(|s| s.acquisition.0 as f64).collect::<Vec<_>>(), 0.5),
                 "acquisition_frames_p90": quantile(&m.iter().map(|s| s.acquisition.0 as f64).collect::<Vec<_>>(), 0.9),
                 "acquisition_duration_median_s": quantile(&m.iter().map(|s| s.acquisition.1).collect::<Vec<_>>(), 0.5),
+                "r2_rms_xy_vs_seeing": num(ag_report::telemetry::r_squared(&m.iter().map(|s| (s.seeing_arcsec, s.rms_xy_arcsec)).collect::<Vec<_>>())),
             }),
         );
     }
