@@ -70,6 +70,9 @@ pub fn lamp_positions(
                 vals.push((x, y, frame.data[y * nx + x] - bias));
             }
         }
+        if vals.len() < 9 {
+            bail!("fibre {}: stored position ({:.1}, {:.1}) is off the {nx} x {ny} CCD", c.fibre_id, c.ccd.x, c.ccd.y);
+        }
         let mut levels: Vec<f32> = vals.iter().map(|v| v.2).collect();
         levels.sort_by(f32::total_cmp);
         // The lit level: the median of the brightest third (well inside the disc).

@@ -182,3 +182,11 @@ fn streaks_give_the_fibre_orientations() {
     let o = r.tcs.state().unwrap().offset_arcsec;
     assert!(o.0.abs() < 1e-6 && o.1.abs() < 1e-6, "{o:?}");
 }
+
+#[test]
+fn a_calibration_off_the_ccd_is_an_error_not_a_panic() {
+    let (mut r, mut cal) = miscalibrated();
+    cal[3].ccd.x = 5000.0;
+    let e = ag_guide::mos_calib::lamp_positions(&r.profile, &mut r.camera, &cal, 1.0, 5.0).unwrap_err().to_string();
+    assert!(e.contains("fibre 4") && e.contains("off the"), "{e}");
+}
