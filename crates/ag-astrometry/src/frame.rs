@@ -44,12 +44,14 @@ pub struct FrameAstrometry {
 
 impl FrameAstrometry {
     /// Per-frame set-up from the observing conditions, the pointing and the plate geometry.
+    /// The sky frame comes from [`SkyFrame::cached`] (interpolated slow terms: a frame every
+    /// few seconds costs microseconds, not the 50 us of a fresh ephemeris).
     pub fn new(
         conditions: &ObservingConditions,
         pointing: &Pointing,
         geometry: &PlateGeometry,
     ) -> Result<Self, AstrometryError> {
-        Self::with_sky(SkyFrame::new(conditions)?, pointing, geometry)
+        Self::with_sky(SkyFrame::cached(conditions)?, pointing, geometry)
     }
 
     /// Reuse an existing [`SkyFrame`] (same instant and weather) for another pointing.

@@ -109,6 +109,17 @@ impl SkyFrame {
         Self::from_terms(conditions, tt, &SlowTerms::evaluate(tt, &conditions.utc.to_iso())?)
     }
 
+    /// As [`SkyFrame::new`], with the slow terms interpolated from a per-thread
+    /// [`EphemerisCache`] (the same to a fraction of a micro-arcsecond, a tenth of the cost).
+    /// The result depends only on `conditions`, not on what the thread asked before: the cache's
+    /// nodes sit on a fixed grid.
+    pub fn cached(conditions: &ObservingConditions) -> Result<Self, AstrometryError> {
+        thread_local! {
+            static CACHE: std::cell::RefCell<EphemerisCache> = std::cell::RefCell::new(EphemerisCache::new());
+        }
+        CACHE.with(|c| c.borrow_mut().sky_frame(conditions))
+    }
+
     /// Build from the slowly varying terms (evaluated or interpolated for `tt`).
     fn from_terms(conditions: &ObservingConditions, tt: TtEpoch, terms: &SlowTerms) -> Result<Self, AstrometryError> {
         use sofars::astro::{apcg, apio, refco, IauAstrom};

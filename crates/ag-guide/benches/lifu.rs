@@ -8,7 +8,6 @@ use std::sync::Arc;
 use ag_astrometry::*;
 use ag_devices::{Camera, ExposeRequest, SimulatedClock, Tcs};
 use ag_guide::context::frame_context;
-use ag_guide::frame::to_image;
 use ag_guide::lifu::{reference_stars, FrameView, SolveConfig, Solver};
 use ag_sim::camera::{CameraConfig, Seeing};
 use ag_sim::device::{CameraMode, SimCamera};
@@ -39,7 +38,7 @@ fn bench(c: &mut Criterion) {
             3,
         );
         let frame = cam.expose(&ExposeRequest { exposure_s: 10.0, window: None }).unwrap();
-        let ctx = frame_context(&to_image(&frame).header, &profile, "bench").unwrap();
+        let ctx = frame_context(&ag_guide::frame::header_of(&frame), &profile, "bench").unwrap();
         let fa = FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &profile.lifu.plate_geometry(&profile.optics))
             .unwrap();
         let refs = reference_stars(&profile, &fa, &sky, 20.5, 150.0).unwrap();

@@ -8,7 +8,6 @@ use ag_astrometry::*;
 use ag_catalog::CatalogueSource;
 use ag_devices::{Camera, ExposeRequest, SimulatedClock, Tcs};
 use ag_guide::context::frame_context;
-use ag_guide::frame::to_image;
 use ag_guide::lifu::FrameView;
 use ag_guide::mos::{default_calibration, solve_mos, FibreTarget, MosConfig};
 use ag_sim::camera::{CameraConfig, Seeing};
@@ -48,7 +47,7 @@ fn bench(c: &mut Criterion) {
         3,
     );
     let frame = cam.expose(&ExposeRequest { exposure_s: 5.0, window: None }).unwrap();
-    let ctx = frame_context(&to_image(&frame).header, &profile, "bench").unwrap();
+    let ctx = frame_context(&ag_guide::frame::header_of(&frame), &profile, "bench").unwrap();
     let cal = default_calibration(&profile);
     let config = MosConfig::new(&profile);
     let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: 5.0 };

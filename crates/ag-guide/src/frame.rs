@@ -5,6 +5,11 @@ use ag_imaging::{Header, Image, Value};
 
 /// A camera frame as a FITS image.
 pub fn to_image(frame: &Frame) -> Image {
+    Image { nx: frame.nx, ny: frame.ny, data: frame.data.clone(), header: header_of(frame) }
+}
+
+/// A camera frame's header cards as a FITS header (no copy of the pixels).
+pub fn header_of(frame: &Frame) -> Header {
     let mut header = Header::new();
     for (k, v, c) in &frame.header {
         let v = match v {
@@ -15,5 +20,5 @@ pub fn to_image(frame: &Frame) -> Image {
         };
         header.set(k, v, c);
     }
-    Image { nx: frame.nx, ny: frame.ny, data: frame.data.clone(), header }
+    header
 }

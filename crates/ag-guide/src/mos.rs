@@ -16,7 +16,6 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::context::{frame_context, FrameContext};
-use crate::frame::to_image;
 use crate::lifu::{
     median, pa_rotation_sign, seeing_estimate, AcquisitionResult, GuidingResult, PointingError, Solution,
 };
@@ -389,7 +388,7 @@ impl<'a> MosGuider<'a> {
     fn expose(&mut self, camera: &mut dyn Camera, t: f64) -> Result<(ag_devices::Frame, FrameContext)> {
         let frame = camera.expose(&ExposeRequest { exposure_s: t, window: None }).context("camera")?;
         self.frame += 1;
-        let ctx = frame_context(&to_image(&frame).header, self.profile, &format!("AG frame {}", self.frame))?;
+        let ctx = frame_context(&crate::frame::header_of(&frame), self.profile, &format!("AG frame {}", self.frame))?;
         Ok((frame, ctx))
     }
 

@@ -9,7 +9,6 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::context::frame_context;
-use crate::frame::to_image;
 use crate::lifu::dithered;
 use crate::mos::{FibreCalibration, FibreTarget};
 
@@ -140,12 +139,16 @@ pub fn streak_orientations(
     tcs.set_offset_rate(length_arcsec / exposure_s, 0.0).context("starting the streak")?;
     let frame = camera.expose(&ExposeRequest { exposure_s, window: None });
     let stop = tcs.set_offset_rate(0.0, 0.0);
-    // Back where we were: the rate moved us by the full length.
-    let back = tcs.offset(-half, 0.0);
+    // Back where we were. The rate ran on while the frame was read out, so the distance moved
+    // is the TCS's, not length_arcsec.
+    let back = tcs.state().map_err(anyhow::Error::from).and_then(|now| {
+        let (dx, dy) = (state.offset_arcsec.0 - now.offset_arcsec.0, state.offset_arcsec.1 - now.offset_arcsec.1);
+        tcs.offset(dx, dy).map_err(anyhow::Error::from)
+    });
     let frame = frame.context("streak exposure")?;
     stop.context("stopping the streak")?;
     back.context("offsetting back")?;
-    let _ = frame_context(&to_image(&frame).header, profile, "streak frame")?;
+    let _ = frame_context(&crate::frame::header_of(&frame), profile, "streak frame")?;
     let (nx, ny) = (frame.nx, frame.ny);
     let r = mos.fibre_diameter_px() / 2.0;
     let (bias, noise) = bias_level(&frame.data, nx, ny, calibration, r + 6.0).context("no pixels for the bias")?;

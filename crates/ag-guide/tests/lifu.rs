@@ -84,7 +84,8 @@ fn plan(field: Pointing) -> ObPlan {
         field,
         guide_star: None,
         exposures: 1,
-        exposure_s: 120.0,
+        // 23 guide frames at the 8.5 s cadence (5 s exposures, 3 s camera readout).
+        exposure_s: 200.0,
         readout_s: 0.0,
         dithers: Vec::new(),
         ephemeris: None,

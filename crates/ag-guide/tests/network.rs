@@ -50,7 +50,8 @@ fn the_ag_acquires_through_tcs_and_camera_servers() {
         field,
         guide_star: None,
         exposures: 1,
-        exposure_s: 30.0,
+        // Five guide frames at the 8.5 s cadence.
+        exposure_s: 45.0,
         readout_s: 0.0,
         dithers: Vec::new(),
         ephemeris: None,

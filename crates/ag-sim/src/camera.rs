@@ -25,8 +25,7 @@ use ag_astrometry::{
     AstrometryError, FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, PlateXY, Pointing, PreparedStar,
 };
 use ag_catalog::GaiaStar;
-use rand::rngs::SmallRng;
-use rand::{Rng, SeedableRng};
+use rand::Rng;
 use rayon::prelude::*;
 
 /// Camera and sky settings. Values not given by the paper are ILLUSTRATIVE.
@@ -72,6 +71,10 @@ pub struct CameraConfig {
     /// beam is about 2.8 times faster than the telescope's, so its depth of focus (~25 um,
     /// paper section 3.7.3) is that much shallower.
     pub relay_defocus_factor: f64,
+    /// Readout and transfer of a frame (s): time passes (the telescope moves on) between the
+    /// end of an exposure and the frame reaching the AG. ILLUSTRATIVE: 3 s, so that the AG's
+    /// 5 s guide exposures give a cadence of 8.5 s, within the paper's 8-10 s (Table 2).
+    pub readout_s: f64,
 }
 
 impl Default for CameraConfig {
@@ -95,6 +98,7 @@ impl Default for CameraConfig {
             detector_seed: 0x5EED,
             internal_best_focus_mm: 0.0,
             relay_defocus_factor: 2.8,
+            readout_s: 3.0,
         }
     }
 }
@@ -253,7 +257,9 @@ pub fn render_lifu(
 pub struct LifuCcd {
     nx: usize,
     response: Vec<f32>,
-    dark_e_per_s: Vec<f32>,
+    /// Extra dark signal (pixel index, e- per second): hot pixels and bright columns are few, and
+    /// a sparse list keeps them out of the per-pixel pass.
+    dark_e_per_s: Vec<(u32, f32)>,
 }
 
 impl LifuCcd {
@@ -293,7 +299,8 @@ impl LifuCcd {
                 dark[y * nx + x] = 0.0;
             }
         }
-        LifuCcd { nx, response, dark_e_per_s: dark }
+        let dark_e_per_s = dark.iter().enumerate().filter(|(_, d)| **d != 0.0).map(|(i, d)| (i as u32, *d)).collect();
+        LifuCcd { nx, response, dark_e_per_s }
     }
 }
 
@@ -338,8 +345,17 @@ pub fn render_lifu_on(
             fibre_id: 0,
         });
     }
+    // Dark signal is not multiplied by the response: divide it out here, so that the per-pixel
+    // pass, (electrons + sky) x response, adds it unscaled.
+    let t = exposure.exposure_s as f32;
+    for &(i, rate) in &ccd.dark_e_per_s {
+        let r = ccd.response[i as usize];
+        if r > 0.0 {
+            electrons[i as usize] += rate * t / r;
+        }
+    }
     let sky = (camera.sky_e_per_px_s * exposure.exposure_s) as f32;
-    let data = finish(camera, exposure, electrons, nx, sky, &ccd.response, Some(&ccd.dark_e_per_s));
+    let data = finish(camera, exposure, electrons, nx, sky, &ccd.response);
     Ok((data, truth))
 }
 
@@ -360,7 +376,8 @@ fn hash_unit(h: u64) -> f32 {
 
 /// Electrons to ADU row by row, in place (rows in parallel, each with its own generator seeded
 /// from the frame seed and the row, so the frame does not depend on the number of threads).
-/// Per pixel: `e = (electrons + sky) x response + dark x t`, then gain, bias, noise, saturation.
+/// Per pixel: `e = (electrons + sky) x response` (dark signal is already among the electrons),
+/// then gain, bias, noise, saturation.
 fn finish(
     camera: &CameraConfig,
     exposure: &Exposure,
@@ -368,41 +385,29 @@ fn finish(
     nx: usize,
     sky: f32,
     response: &[f32],
-    dark: Option<&[f32]>,
 ) -> Vec<f32> {
     let rn2 = (camera.read_noise_adu * camera.read_noise_adu) as f32;
     let (bias, inv_gain, sat) = (camera.bias_adu as f32, (1.0 / camera.gain) as f32, camera.saturation_adu as f32);
-    let t = exposure.exposure_s as f32;
     data.par_chunks_mut(nx).enumerate().for_each(|(y, row)| {
-        let resp = &response[y * nx..(y + 1) * nx];
-        // Signal in electrons (a loop the compiler vectorises).
-        match dark {
-            Some(d) => {
-                let d = &d[y * nx..(y + 1) * nx];
-                for ((v, &r), &k) in row.iter_mut().zip(resp).zip(d) {
-                    *v = (*v + sky) * r + k * t;
-                }
-            }
-            None => {
-                for (v, &r) in row.iter_mut().zip(resp) {
-                    *v = (*v + sky) * r;
-                }
-            }
+        let n = row.len();
+        let resp = &response[y * nx..y * nx + n];
+        // Signal in electrons, then ADU with noise, in one pass over the row; indexed over equal
+        // lengths with max/min rather than clamp so that the loops vectorise.
+        let mut z = vec![0f32; if exposure.seed.is_some() { n } else { 0 }];
+        if let Some(seed) = exposure.seed {
+            crate::noise::fill_row(mix(seed ^ mix(y as u64)), &mut z);
         }
-        match exposure.seed {
-            None => {
-                for v in row.iter_mut() {
-                    *v = (bias + *v * inv_gain).clamp(0.0, sat);
-                }
+        let g2 = inv_gain * inv_gain;
+        if z.is_empty() {
+            for i in 0..n {
+                let e = (row[i] + sky) * resp[i];
+                row[i] = (bias + e * inv_gain).max(0.0).min(sat);
             }
-            Some(seed) => {
-                let mut rng = SmallRng::seed_from_u64(mix(seed ^ mix(y as u64)));
-                for v in row.iter_mut() {
-                    let e = *v;
-                    let var = e.max(0.0) * inv_gain * inv_gain + rn2;
-                    let z = crate::noise::standard_normal(&mut rng);
-                    *v = (bias + e * inv_gain + z * var.sqrt()).clamp(0.0, sat);
-                }
+        } else {
+            for i in 0..n {
+                let e = (row[i] + sky) * resp[i];
+                let var = e.max(0.0) * g2 + rn2;
+                row[i] = (bias + e * inv_gain + z[i] * var.sqrt()).max(0.0).min(sat);
             }
         }
     });
@@ -498,7 +503,7 @@ pub fn render_mos(
         }
     }
     let sky = if lamp { camera.lamp_e_per_px_s } else { camera.sky_e_per_px_s } * exposure.exposure_s;
-    let data = finish(camera, exposure, electrons, nx, sky as f32, &mask, None);
+    let data = finish(camera, exposure, electrons, nx, sky as f32, &mask);
     Ok((data, truth))
 }
 
@@ -531,6 +536,9 @@ struct Moffat {
     beta: f64,
     step: f64,
     values: Vec<f64>,
+    /// Sub-samples per pixel side in the core (see [`Moffat::add`]).
+    sub: usize,
+    fwhm_px: f64,
 }
 
 impl Moffat {
@@ -541,18 +549,12 @@ impl Moffat {
         let n = 8192;
         let step = r2_max / (n - 1) as f64;
         let values = (0..n).map(|i| (1.0 + i as f64 * step / alpha2).powf(-beta)).collect();
-        Moffat { alpha2, beta, step, values }
-    }
-
-    #[inline]
-    fn at(&self, r2: f64) -> f64 {
-        let u = r2 / self.step;
-        let i = u as usize;
-        if i + 1 >= self.values.len() {
-            return 0.0;
-        }
-        let f = u - i as f64;
-        self.values[i] * (1.0 - f) + self.values[i + 1] * f
+        // Pixel integration by an n x n midpoint rule errs at the peak by about
+        // (1/24)(1/n^2) |laplacian f| / f = beta / (6 n^2 alpha^2) = 0.55 / (n FWHM)^2: n FWHM >= 12
+        // keeps it below 0.4 % (symmetric, so centroids are untouched). Sharp images get 5 x 5,
+        // 4.5-arcsec seeing one sample.
+        let sub = ((12.0 / fwhm_px).ceil() as usize).clamp(1, 5);
+        Moffat { alpha2, beta, step, values, sub, fwhm_px }
     }
 
     /// Radius (px) beyond which the profile times `norm` stays below `floor`.
@@ -567,8 +569,10 @@ impl Moffat {
         ((i + 1) as f64 * self.step).sqrt()
     }
 
-    /// Add `flux` moving uniformly from `a` to `b` during the exposure: sub-exposures at most
-    /// 0.25 px apart (one if it does not move). `window` = (x0, y0, x1, y1) inclusive limits.
+    /// Add `flux` moving uniformly from `a` to `b` during the exposure: one sub-exposure at the
+    /// middle of each of n equal parts of the track, at most a tenth of the FWHM (and 1 px) long.
+    /// That keeps the centroid exact and misses a variance of (part length)^2 / 12, under 0.2 %
+    /// of the image's: the FWHM is right to 0.1 %. `window` = (x0, y0, x1, y1) inclusive limits.
     #[allow(clippy::too_many_arguments)]
     fn add_streak(
         &self,
@@ -581,17 +585,18 @@ impl Moffat {
         window: Option<(i64, i64, i64, i64)>,
     ) {
         let len = (b.x - a.x).hypot(b.y - a.y);
-        let n = ((len / 0.25).ceil() as usize).clamp(1, 4000);
+        let part = (0.1 * self.fwhm_px).min(1.0);
+        let n = ((len / part).ceil() as usize).clamp(1, 4000);
         let w = window.unwrap_or((0, 0, nx as i64 - 1, ny as i64 - 1));
         for k in 0..n {
-            let t = if n == 1 { 0.5 } else { k as f64 / (n - 1) as f64 };
+            let t = (k as f64 + 0.5) / n as f64;
             let x = a.x + (b.x - a.x) * t;
             let y = a.y + (b.y - a.y) * t;
             self.add(img, nx, x, y, flux / n as f64, w, n == 1);
         }
     }
 
-    /// Add one star: pixel-integrated (5 x 5 sub-samples within 3 px) if `fine`, out to where it
+    /// Add one star: pixel-integrated (up to 5 x 5 sub-samples within 3 px) if `fine`, out to where it
     /// falls below 0.1 e- per pixel (1 % of the sky noise of a typical frame) or to 40 px.
     #[allow(clippy::too_many_arguments)]
     fn add(&self, img: &mut [f32], nx: usize, x: f64, y: f64, flux: f64, w: (i64, i64, i64, i64), fine: bool) {
@@ -603,6 +608,43 @@ impl Moffat {
         let inv_step = 1.0 / self.step;
         let last = self.values.len() - 1;
         let v = &self.values;
+        let lookup = |r2: f64| -> f64 {
+            let u = r2 * inv_step;
+            let i = u as usize;
+            if i >= last {
+                return 0.0;
+            }
+            let f = u - i as f64;
+            v[i] + (v[i + 1] - v[i]) * f
+        };
+        // The pixel-integrated core, 7 x 7 px about the nearest pixel: the squared sub-sample
+        // offsets are tabulated per column and per row, so each sub-sample costs an addition and
+        // a table lookup.
+        let m = if fine { self.sub } else { 1 };
+        let mut core = [[0.0f64; 7]; 7];
+        if m > 1 {
+            let mf = m as f64;
+            let (mut xs, mut ys) = ([0.0f64; 35], [0.0f64; 35]);
+            for c in 0..7 {
+                let (dx, dy) = ((cx - 3 + c as i64) as f64 - x, (cy - 3 + c as i64) as f64 - y);
+                for k in 0..m {
+                    let (ddx, ddy) = (dx - 0.5 + (k as f64 + 0.5) / mf, dy - 0.5 + (k as f64 + 0.5) / mf);
+                    xs[c * m + k] = ddx * ddx;
+                    ys[c * m + k] = ddy * ddy;
+                }
+            }
+            for (r, core_row) in core.iter_mut().enumerate() {
+                for (c, value) in core_row.iter_mut().enumerate() {
+                    let mut s = 0.0;
+                    for &y2 in &ys[r * m..(r + 1) * m] {
+                        for &x2 in &xs[c * m..(c + 1) * m] {
+                            s += lookup(x2 + y2);
+                        }
+                    }
+                    *value = s / (mf * mf);
+                }
+            }
+        }
         for py in (cy - r).max(w.1)..=(cy + r).min(w.3) {
             let dy = py as f64 - y;
             let dy2 = dy * dy;
@@ -613,25 +655,14 @@ impl Moffat {
                 if r2 > r2_max {
                     continue;
                 }
-                let value = if fine && (px - cx).abs() <= 3 && (py - cy).abs() <= 3 {
-                    let mut s = 0.0;
-                    for sy in 0..5 {
-                        for sx in 0..5 {
-                            let ddx = dx - 0.5 + (sx as f64 + 0.5) / 5.0;
-                            let ddy = dy - 0.5 + (sy as f64 + 0.5) / 5.0;
-                            s += self.at(ddx * ddx + ddy * ddy);
-                        }
-                    }
-                    s / 25.0
+                let value = if m > 1 && (px - cx).abs() <= 3 && (py - cy).abs() <= 3 {
+                    core[(py - cy + 3) as usize][(px - cx + 3) as usize]
                 } else {
-                    let u = r2 * inv_step;
-                    let i = u as usize;
-                    if i >= last {
-                        continue;
-                    }
-                    let f = u - i as f64;
-                    v[i] + (v[i + 1] - v[i]) * f
+                    lookup(r2)
                 };
+                if value == 0.0 {
+                    continue;
+                }
                 row[px as usize] += (norm * value) as f32;
             }
         }

@@ -208,6 +208,7 @@ impl SimCamera {
             n("SEEING", seeing, "simulated seeing FWHM (arcsec)"),
             n("GAIN", self.config.gain, "e- per ADU"),
             n("RDNOISE", self.config.read_noise_adu, "read noise (ADU)"),
+            n("READTIME", self.config.readout_s, "readout and transfer (s)"),
             t("LAMP", if self.lamp { "ON" } else { "OFF" }, "calibration lamp"),
             t("AGPLATE", if self.plate == Plate::A { "A" } else { "B" }, "MOS plate in the focal plane"),
             t("ORIGIN", "weave-ag simulator", "simulated frame"),
@@ -328,6 +329,10 @@ impl Camera for SimCamera {
         };
         let header = self.header(&start.to_iso(), t_exp, seeing, tcs_cards, Some((conditions, state.field)));
         let frame = Frame { nx, ny, data, header };
+        // Readout: the frame arrives this much after the shutter closed.
+        if self.config.readout_s > 0.0 {
+            self.tcs.sleep(self.config.readout_s);
+        }
         match request.window {
             None => Ok(frame),
             Some(w) => {

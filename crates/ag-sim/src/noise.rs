@@ -6,7 +6,7 @@
 
 use std::sync::OnceLock;
 
-use rand::{Rng, RngCore};
+use rand::{Rng, RngCore, SeedableRng};
 
 struct Tables {
     k: [u32; 128],
@@ -75,6 +75,46 @@ pub fn standard_normal<G: RngCore>(rng: &mut G) -> f32 {
     }
 }
 
+/// Entries in the table behind [`fill_row`] (4 MiB of f32).
+const TABLE_LEN: usize = 1 << 20;
+
+/// 2^20 standard-normal deviates from the ziggurat, drawn once with a fixed seed and rescaled to
+/// exactly zero mean and unit variance.
+fn normal_table() -> &'static [f32] {
+    static T: OnceLock<Vec<f32>> = OnceLock::new();
+    T.get_or_init(|| {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(0x05EE_D0F7_AB1E);
+        let mut t: Vec<f64> = (0..TABLE_LEN).map(|_| standard_normal(&mut rng) as f64).collect();
+        let n = t.len() as f64;
+        let mean = t.iter().sum::<f64>() / n;
+        let sd = (t.iter().map(|z| (z - mean) * (z - mean)).sum::<f64>() / n).sqrt();
+        t.iter_mut().for_each(|z| *z = (*z - mean) / sd);
+        t.into_iter().map(|z| z as f32).collect()
+    })
+}
+
+/// Fill `out` with standard-normal deviates for one image row, about ten times faster than
+/// drawing each from the ziggurat (the camera's noise was half of a closed-loop simulation).
+///
+/// Each value is `(a[i] + b[i]) / sqrt 2`, where `a` and `b` are runs of the fixed table starting at
+/// two offsets drawn from `seed`: the sum of two independent standard normals over sqrt 2 is an
+/// exact standard normal, and the loop vectorises. A row repeats another row's values only if
+/// both offsets differ by the same shift, less than the row length: for 1000 rows of 1000
+/// pixels, about once in a thousand frames.
+pub fn fill_row(seed: u64, out: &mut [f32]) {
+    let t = normal_table();
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+    let mut done = 0;
+    while done < out.len() {
+        let (a, b) = (rng.gen_range(0..TABLE_LEN), rng.gen_range(0..TABLE_LEN));
+        let n = (out.len() - done).min(TABLE_LEN - a).min(TABLE_LEN - b);
+        for ((o, &x), &y) in out[done..done + n].iter_mut().zip(&t[a..a + n]).zip(&t[b..b + n]) {
+            *o = (x + y) * std::f32::consts::FRAC_1_SQRT_2;
+        }
+        done += n;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -107,5 +147,48 @@ mod tests {
             let expected = p * nf;
             assert!((count as f64 - expected).abs() < 5.0 * expected.sqrt(), "{count} vs {expected}");
         }
+    }
+
+    #[test]
+    fn table_rows_are_gaussian_and_independent_of_each_other() {
+        // Moments and tails over 4000 rows of 1000 (4e6 values, the tolerances above).
+        let (mut s1, mut s2, mut s4, mut t3) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+        let mut row = vec![0f32; 1000];
+        let mut prev = vec![0f32; 1000];
+        let mut lag0 = 0.0f64;
+        for y in 0..4000u64 {
+            fill_row(y.wrapping_mul(0x9E37_79B9_7F4A_7C15), &mut row);
+            for (&z, &p) in row.iter().zip(&prev) {
+                let z = z as f64;
+                s1 += z;
+                s2 += z * z;
+                s4 += z * z * z * z;
+                t3 += (z.abs() > 3.0) as usize;
+                lag0 += z * p as f64;
+            }
+            prev.copy_from_slice(&row);
+        }
+        let nf = 4.0e6;
+        assert!((s1 / nf).abs() < 3e-3, "mean {}", s1 / nf);
+        assert!((s2 / nf - 1.0).abs() < 4e-3, "variance {}", s2 / nf);
+        assert!((s4 / nf - 3.0).abs() < 0.03, "fourth moment {}", s4 / nf);
+        let expected = 2.699_796e-3 * nf;
+        assert!((t3 as f64 - expected).abs() < 5.0 * expected.sqrt(), "{t3} vs {expected}");
+        // Neighbouring rows uncorrelated: standard error 1/sqrt(n) = 5e-4.
+        assert!((lag0 / nf).abs() < 3e-3, "row-to-row correlation {}", lag0 / nf);
+        // Within a row, neighbouring pixels uncorrelated.
+        fill_row(7, &mut row);
+        let lag1: f64 = row.windows(2).map(|w| w[0] as f64 * w[1] as f64).sum::<f64>() / 999.0;
+        assert!(lag1.abs() < 0.13, "pixel-to-pixel correlation {lag1}");
+        // Deterministic per seed; different seeds differ.
+        let mut again = vec![0f32; 1000];
+        fill_row(7, &mut again);
+        assert_eq!(row, again);
+        fill_row(8, &mut again);
+        assert_ne!(row, again);
+        // Rows longer than the table wrap without panicking.
+        let mut long = vec![0f32; TABLE_LEN + 17];
+        fill_row(3, &mut long);
+        assert!(long.iter().all(|z| z.is_finite()));
     }
 }

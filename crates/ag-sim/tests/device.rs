@@ -78,7 +78,11 @@ fn a_lifu_frame_carries_its_header_and_the_clock_runs_the_exposure() {
     );
     let t0 = t.time();
     let f = cam.expose(&ExposeRequest { exposure_s: 5.0, window: None }).unwrap();
-    assert!((t.time().tt().unwrap().years_since(&t0.tt().unwrap()) * 365.25 * 86400.0 - 5.0).abs() < 1e-3);
+    // The exposure, then the readout: the frame arrives 5 + 3 s after the shutter opened.
+    let readout = CameraConfig::default().readout_s;
+    assert_eq!(readout, 3.0);
+    assert!((t.time().tt().unwrap().years_since(&t0.tt().unwrap()) * 365.25 * 86400.0 - 5.0 - readout).abs() < 1e-3);
+    assert_eq!(f.card("READTIME"), Some(&ag_devices::CardValue::Real(3.0)));
     assert_eq!((f.nx, f.ny), (1072, 977));
     assert_eq!(text(&f, "AGMODE"), "LIFU");
     assert_eq!(text(&f, "DATE-OBS"), "2025-09-13T22:00:00.000Z");
@@ -207,7 +211,9 @@ fn offsetting_at_a_rate_draws_a_streak_and_defocus_widens_the_star() {
     };
     let n = row_max(&streak);
     assert!(n > 30, "streak covers {n} px of its row");
-    assert!((t.state().unwrap().offset_arcsec.0 - 10.0).abs() < 1e-6, "the distance moved is kept as an offset");
+    // The rate ran on through the 3 s readout (the AG stops it when the frame arrives).
+    let moved = 10.0 + 1.0 * CameraConfig::ideal().readout_s;
+    assert!((t.state().unwrap().offset_arcsec.0 - moved).abs() < 1e-6, "the distance moved is kept as an offset");
 }
 
 #[test]

@@ -53,9 +53,9 @@ fn separate_processes_share_one_simulated_telescope() {
     assert_eq!((frame.nx, frame.ny), (1072, 977));
     assert_eq!(frame.card("AGMODE"), Some(&CardValue::Text("LIFU".into())));
     assert_eq!(frame.card("FLDRA"), Some(&CardValue::Real(165.0)));
-    // The exposure ran on the TCS's clock: the shared time moved on by 5 s.
+    // The exposure and its 3 s readout ran on the TCS's clock: the shared time moved on by 8 s.
     let dt = tcs.time().tt().unwrap().years_since(&t0.tt().unwrap()) * 365.25 * 86400.0;
-    assert!((dt - 5.0).abs() < 0.01, "{dt}");
+    assert!((dt - 8.0).abs() < 0.01, "{dt}");
     // Stars are there.
     let bright = frame.data.iter().filter(|v| **v > 3000.0).count();
     assert!(bright > 20, "{bright} bright pixels");

@@ -16,7 +16,7 @@ use super::solve::{
     SolveConfig, Solver,
 };
 use crate::context::{frame_context, FrameContext};
-use crate::frame::to_image;
+use crate::frame::header_of;
 use crate::telemetry::TelemetryRow;
 
 /// How guiding measures the error.
@@ -379,8 +379,7 @@ impl<'a> LifuGuider<'a> {
     fn expose(&mut self, camera: &mut dyn Camera, exposure_s: f64) -> Result<(ag_devices::Frame, FrameContext)> {
         let frame = camera.expose(&ExposeRequest { exposure_s, window: None }).context("camera")?;
         self.frame += 1;
-        let image = to_image(&frame);
-        let ctx = frame_context(&image.header, self.profile, &format!("AG frame {}", self.frame))?;
+        let ctx = frame_context(&header_of(&frame), self.profile, &format!("AG frame {}", self.frame))?;
         Ok((frame, ctx))
     }
 
