@@ -213,14 +213,19 @@ pub trait Tcs: Send {
     /// of sidereal tracking: non-sidereal targets, and streaks for the fibre calibration. Zero
     /// rates stop it; the distance moved so far is kept as an offset.
     fn set_offset_rate(&mut self, dx_arcsec_per_s: f64, dy_arcsec_per_s: f64) -> Result<(), DeviceError>;
+    /// Wind speed from the weather station (m/s), if the TCS reports one.
+    fn wind_m_s(&self) -> Option<f64> {
+        None
+    }
     /// The keywords the TCS contributes to the AG frame headers (FLDRA, FLDDEC, SKYPA, ROTANGLE,
-    /// DUT1, XPOLE, YPOLE, AMBTEMP, PRESSURE, HUMIDITY, WAVELEN, ZD, AZ, PARANG, TELFOCUS).
+    /// DUT1, XPOLE, YPOLE, AMBTEMP, PRESSURE, HUMIDITY, WAVELEN, ZD, AZ, PARANG, TELFOCUS, and
+    /// WINDSPD when the wind is known).
     fn header_cards(&self) -> Result<Vec<(String, CardValue, String)>, DeviceError> {
         let s = self.state()?;
         let w = self.weather();
         let e = self.earth_orientation();
         let n = |k: &str, v: f64, c: &str| (k.to_string(), CardValue::Real(v), c.to_string());
-        Ok(vec![
+        let mut cards = vec![
             n("FLDRA", s.field.ra_deg, "field centre RA (ICRS, deg)"),
             n("FLDDEC", s.field.dec_deg, "field centre Dec (ICRS, deg)"),
             n("SKYPA", s.field.sky_pa_deg, "sky position angle (deg)"),
@@ -236,7 +241,11 @@ pub trait Tcs: Send {
             n("AZ", s.az_deg, "azimuth N=0 E=90 (deg)"),
             n("PARANG", s.parallactic_deg, "parallactic angle (deg)"),
             n("TELFOCUS", s.focus_mm, "telescope focus (mm)"),
-        ])
+        ];
+        if let Some(v) = self.wind_m_s().filter(|v| v.is_finite()) {
+            cards.push(n("WINDSPD", v, "wind speed (m/s)"));
+        }
+        Ok(cards)
     }
 }
 

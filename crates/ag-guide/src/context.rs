@@ -3,7 +3,8 @@
 //!
 //! DATE-OBS (UTC, ISO 8601, start of exposure), EXPTIME (s; the context is taken at mid-exposure),
 //! AGMODE ('LIFU' or 'MOS'), FLDRA, FLDDEC (ICRS, deg), SKYPA (deg), DUT1 (s), XPOLE, YPOLE
-//! (arcsec), AMBTEMP (C), PRESSURE (hPa), HUMIDITY (0-1), WAVELEN (um), AGPROF (profile name).
+//! (arcsec), AMBTEMP (C), PRESSURE (hPa), HUMIDITY (0-1), WAVELEN (um), AGPROF (profile name);
+//! optionally ZD, ROTANGLE (deg) and WINDSPD (m/s), which only the telemetry uses.
 
 use ag_astrometry::{EarthOrientation, InstrumentProfile, ObservingConditions, Pointing, UtcTime, Weather};
 use ag_imaging::Header;
@@ -27,6 +28,13 @@ pub struct FrameContext {
     pub conditions: ObservingConditions,
     /// Field centre and sky PA.
     pub pointing: Pointing,
+    /// Zenith distance (ZD), rotator angle (ROTANGLE, deg) and wind speed (WINDSPD, m/s) at the
+    /// start of the exposure, for the telemetry; NaN when the header lacks them.
+    pub zd_deg: f64,
+    /// See `zd_deg`.
+    pub rotator_deg: f64,
+    /// See `zd_deg`.
+    pub wind_m_s: f64,
 }
 
 /// Read the context from a header, checking AGPROF against the profile.
@@ -63,5 +71,13 @@ pub fn frame_context(h: &Header, profile: &InstrumentProfile, origin: &str) -> R
     };
     conditions.validate().with_context(|| format!("{origin}: observing conditions"))?;
     let pointing = Pointing { ra_deg: num("FLDRA")?, dec_deg: num("FLDDEC")?, sky_pa_deg: num("SKYPA")? };
-    Ok(FrameContext { mode, conditions, pointing })
+    let optional = |k: &str| h.get_f64(k).unwrap_or(f64::NAN);
+    Ok(FrameContext {
+        mode,
+        conditions,
+        pointing,
+        zd_deg: optional("ZD"),
+        rotator_deg: optional("ROTANGLE"),
+        wind_m_s: optional("WINDSPD"),
+    })
 }

@@ -43,6 +43,12 @@ pub struct TelemetryRow {
     pub snr: f64,
     /// Frame status ("matched", "guiding", "no_stars", ...).
     pub status: String,
+    /// Conditions from the frame header (NaN when absent): zenith distance (deg).
+    pub zd_deg: f64,
+    /// Rotator mechanical angle (deg).
+    pub rotator_deg: f64,
+    /// Wind speed (m/s).
+    pub wind_m_s: f64,
     /// Simulator truth: displacement of the target from the LIFU fibre (arcsec East; NaN on sky).
     pub true_dx_arcsec: f64,
     /// See `true_dx_arcsec` (North).
@@ -52,7 +58,7 @@ pub struct TelemetryRow {
 }
 
 /// The CSV header, in the column order of [`TelemetryRow`].
-pub const CSV_COLUMNS: [&str; 20] = [
+pub const CSV_COLUMNS: [&str; 23] = [
     "ob_id",
     "exposure",
     "frame",
@@ -70,6 +76,9 @@ pub const CSV_COLUMNS: [&str; 20] = [
     "transparency",
     "snr",
     "status",
+    "zd_deg",
+    "rotator_deg",
+    "wind_m_s",
     "true_dx_arcsec",
     "true_dy_arcsec",
     "true_drot_mdeg",
@@ -81,6 +90,38 @@ fn num(v: f64) -> String {
     } else {
         String::new()
     }
+}
+
+/// The AG log's line for a frame: compact `key=value` words, the same numbers as the telemetry
+/// row (`weave-ag-frame v1 ob=.. frame=.. t=.. phase=.. status=.. n=.. dx=.. dy=.. drot=..
+/// adx=.. ady=.. adrot=.. fwhm=.. transp=.. snr=.. zd=.. rot=.. wind=..`, arcsec, mdeg, deg,
+/// m/s; `-` for none). Together with the OB's replay line it says what each frame saw.
+pub fn log_line(r: &TelemetryRow) -> String {
+    let v = |x: f64, d: usize| if x.is_finite() { format!("{x:.d$}") } else { "-".into() };
+    format!(
+        "weave-ag-frame v1 ob={} exp={} frame={} t={} mode={} phase={} status={} n={} dx={} dy={} drot={} adx={} ady={} \
+         adrot={} fwhm={} transp={} snr={} zd={} rot={} wind={}",
+        r.ob_id,
+        r.exposure,
+        r.frame,
+        r.time_utc,
+        r.mode,
+        r.phase,
+        r.status.replace(char::is_whitespace, "_"),
+        r.n_stars,
+        v(r.dx_arcsec, 4),
+        v(r.dy_arcsec, 4),
+        v(r.drot_mdeg, 3),
+        v(r.applied_dx_arcsec, 4),
+        v(r.applied_dy_arcsec, 4),
+        v(r.applied_drot_mdeg, 3),
+        v(r.fwhm_arcsec, 3),
+        v(r.transparency, 3),
+        v(r.snr, 1),
+        v(r.zd_deg, 3),
+        v(r.rotator_deg, 3),
+        v(r.wind_m_s, 2),
+    )
 }
 
 /// A CSV telemetry writer that flushes every row.
@@ -116,6 +157,9 @@ impl<W: Write> CsvTelemetry<W> {
             num(r.transparency),
             num(r.snr),
             r.status.replace([',', '\n'], ";"),
+            num(r.zd_deg),
+            num(r.rotator_deg),
+            num(r.wind_m_s),
             num(r.true_dx_arcsec),
             num(r.true_dy_arcsec),
             num(r.true_drot_mdeg),
@@ -149,6 +193,9 @@ pub fn fits_table(rows: &[TelemetryRow]) -> Table {
             ("TRANSP".into(), f(|r| r.transparency)),
             ("SNR".into(), f(|r| r.snr)),
             ("STATUS".into(), s(|r| r.status.chars().take(16).collect(), 16)),
+            ("ZD".into(), f(|r| r.zd_deg)),
+            ("ROTANGLE".into(), f(|r| r.rotator_deg)),
+            ("WINDSPD".into(), f(|r| r.wind_m_s)),
         ],
         header: Default::default(),
     }

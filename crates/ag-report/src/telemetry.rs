@@ -25,6 +25,20 @@ pub struct Row {
     pub drot: f64,
     /// Seeing estimate of the frame (arcsec; NaN if none).
     pub fwhm: f64,
+    /// Conditions (optional columns zd_deg, rotator_deg, wind_m_s; NaN when absent).
+    pub zd_deg: f64,
+    /// See `zd_deg`.
+    pub rotator_deg: f64,
+    /// See `zd_deg`.
+    pub wind_m_s: f64,
+    /// Stars used (optional column n_stars; 0 when absent).
+    pub n_stars: usize,
+    /// Frame status (optional column status).
+    pub status: String,
+    /// Simulator truth (optional columns true_dx_arcsec, true_dy_arcsec; NaN when absent).
+    pub true_dx: f64,
+    /// See `true_dx`.
+    pub true_dy: f64,
 }
 
 /// Parse an ISO UTC time (YYYY-MM-DDTHH:MM:SS[.fff][Z]) to seconds since J2000 (UTC, no leap
@@ -63,7 +77,10 @@ pub fn read_csv(path: &Path, source: usize) -> Result<Vec<Row>, String> {
         col("dy_arcsec")?,
         col("drot_mdeg")?,
     );
-    let iw = header.iter().position(|h| h.trim() == "fwhm_arcsec");
+    let opt = |c: &str| header.iter().position(|h| h.trim() == c);
+    let (iw, iz, irot, iwind, ins, ist) =
+        (opt("fwhm_arcsec"), opt("zd_deg"), opt("rotator_deg"), opt("wind_m_s"), opt("n_stars"), opt("status"));
+    let (itx, ity) = (opt("true_dx_arcsec"), opt("true_dy_arcsec"));
     let mut out = Vec::new();
     for (n, line) in lines.enumerate() {
         if line.trim().is_empty() {
@@ -91,10 +108,17 @@ pub fn read_csv(path: &Path, source: usize) -> Result<Vec<Row>, String> {
             dx: num(ix)?,
             dy: num(iy)?,
             drot: num(ir)?,
-            fwhm: match iw {
-                Some(i) => num(i)?,
-                None => f64::NAN,
+            fwhm: iw.map_or(Ok(f64::NAN), num)?,
+            zd_deg: iz.map_or(Ok(f64::NAN), num)?,
+            rotator_deg: irot.map_or(Ok(f64::NAN), num)?,
+            wind_m_s: iwind.map_or(Ok(f64::NAN), num)?,
+            n_stars: match ins {
+                Some(i) => f[i].trim().parse().map_err(|_| bad(&format!("n_stars {:?} is not a count", f[i])))?,
+                None => 0,
             },
+            status: ist.map(|i| f[i].trim().to_string()).unwrap_or_default(),
+            true_dx: itx.map_or(Ok(f64::NAN), num)?,
+            true_dy: ity.map_or(Ok(f64::NAN), num)?,
         });
     }
     Ok(out)
@@ -123,10 +147,27 @@ pub struct ObStats {
     pub cumulative: (f64, f64, f64),
     /// Equations 9-10: frequencies (Hz) and PSD of x and y on the 10-s grid.
     pub psd: (Vec<f64>, Vec<f64>, Vec<f64>),
-    /// Acquisition frames and duration (s, first to last acquisition frame).
+    /// Acquisition frames, and the duration (s) from the first acquisition frame to the first
+    /// guiding frame (mid-exposure times; NaN if the OB never guided).
     pub acquisition: (usize, f64),
+    /// Median interval between guiding frames (s).
+    pub cadence_s: f64,
+    /// Simulator truth: rms of the true displacement over the guiding frames (arcsec; NaN for
+    /// real data).
+    pub true_rms_xy_arcsec: f64,
     /// Median seeing over the guiding frames (arcsec).
     pub seeing_arcsec: f64,
+    /// Medians over the guiding frames: zenith distance (deg), rotator angle (deg), wind (m/s).
+    pub zd_deg: f64,
+    /// See `zd_deg`.
+    pub rotator_deg: f64,
+    /// See `zd_deg`.
+    pub wind_m_s: f64,
+    /// Whether the OB reached guiding (a guiding frame with a measurement).
+    pub guided: bool,
+    /// The last acquisition frame's measured residual (arcsec East, North; mdeg): the error the
+    /// AG handed over with.
+    pub final_acquisition: (f64, f64, f64),
 }
 
 /// The coefficient of determination of a least-squares line through (x, y) (finite pairs only;
@@ -145,6 +186,17 @@ pub fn r_squared(pairs: &[(f64, f64)]) -> f64 {
         return f64::NAN;
     }
     sxy * sxy / (sxx * syy)
+}
+
+/// The median of the finite values (the upper one of an even count); NaN if none.
+fn median(v: impl Iterator<Item = f64>) -> f64 {
+    let mut w: Vec<f64> = v.filter(|x| x.is_finite()).collect();
+    w.sort_by(f64::total_cmp);
+    if w.is_empty() {
+        f64::NAN
+    } else {
+        w[w.len() / 2]
+    }
 }
 
 fn rms(v: &[f64]) -> f64 {
@@ -210,10 +262,15 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
             let nn = gx.len().max(1);
             let freqs: Vec<f64> = (0..=gx.len() / 2).map(|k| k as f64 / (nn as f64 * 10.0)).collect();
             let acq: Vec<&&Row> = rs.iter().filter(|r| r.phase == "acquisition").collect();
-            let acq_dur = match (acq.first(), acq.last()) {
+            let acq_dur = match (acq.first(), g.first()) {
                 (Some(a), Some(b)) => b.t_s - a.t_s,
                 _ => f64::NAN,
             };
+            let truth: Vec<f64> = g
+                .iter()
+                .filter(|r| r.true_dx.is_finite() && r.true_dy.is_finite())
+                .map(|r| r.true_dx.hypot(r.true_dy))
+                .collect();
             let (rx, ry) = (rms(&x), rms(&y));
             ObStats {
                 source,
@@ -227,15 +284,18 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
                 cumulative: (x.iter().sum(), y.iter().sum(), rot.iter().sum()),
                 psd: (freqs, psd(&gx), psd(&gy)),
                 acquisition: (acq.len(), acq_dur),
-                seeing_arcsec: {
-                    let mut w: Vec<f64> = g.iter().map(|r| r.fwhm).filter(|v| v.is_finite()).collect();
-                    w.sort_by(f64::total_cmp);
-                    if w.is_empty() {
-                        f64::NAN
-                    } else {
-                        w[w.len() / 2]
-                    }
-                },
+                cadence_s: median(t.windows(2).map(|w| w[1] - w[0])),
+                true_rms_xy_arcsec: rms(&truth),
+                seeing_arcsec: median(g.iter().map(|r| r.fwhm)),
+                zd_deg: median(g.iter().map(|r| r.zd_deg)),
+                rotator_deg: median(g.iter().map(|r| r.rotator_deg)),
+                wind_m_s: median(g.iter().map(|r| r.wind_m_s)),
+                guided: !g.is_empty(),
+                final_acquisition: acq
+                    .iter()
+                    .rev()
+                    .find(|r| r.dx.is_finite() && r.dy.is_finite())
+                    .map_or((f64::NAN, f64::NAN, f64::NAN), |r| (r.dx, r.dy, r.drot)),
             }
         })
         .collect()

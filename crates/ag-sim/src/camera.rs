@@ -197,11 +197,49 @@ pub fn offset_pointing(actual: &Pointing, dx_arcsec: f64, dy_arcsec: f64) -> Poi
     Pointing { ra_deg: ra.to_degrees().rem_euclid(360.0), dec_deg: dec.to_degrees(), sky_pa_deg: actual.sky_pa_deg }
 }
 
+/// A star list propagated once (SOFA `pmsafe`) and reused for frames within a day of that
+/// epoch: a [`PreparedStar`] carries its space motion linearly, which over a day differs from a
+/// fresh propagation by far less than a micro-arcsecond. A camera keeps one per star list and
+/// clears it when the list changes.
+#[derive(Debug, Clone, Default)]
+pub struct PropagatedStars {
+    /// TT epoch (days since J2000) and, per star, its prepared form (None: no magnitude).
+    at: Option<(f64, Vec<Option<PreparedStar>>)>,
+}
+
+impl PropagatedStars {
+    /// Forget the stars (the list changed).
+    pub fn clear(&mut self) {
+        self.at = None;
+    }
+
+    fn get(
+        &mut self,
+        stars: &[GaiaStar],
+        tt: ag_astrometry::TtEpoch,
+    ) -> Result<&[Option<PreparedStar>], AstrometryError> {
+        let days = (tt.jd1 - 2_451_545.0) + tt.jd2;
+        let stale = match &self.at {
+            Some((epoch, p)) => p.len() != stars.len() || (days - epoch).abs() > 1.0,
+            None => true,
+        };
+        if stale {
+            let p = stars
+                .iter()
+                .map(|s| if s.g_mag.is_finite() { PreparedStar::propagate(&s.star, tt).map(Some) } else { Ok(None) })
+                .collect::<Result<Vec<_>, _>>()?;
+            self.at = Some((days, p));
+        }
+        Ok(self.at.as_ref().map(|a| a.1.as_slice()).unwrap_or(&[]))
+    }
+}
+
 /// Plate positions of `stars` at the start and end of the exposure (None off the sky).
 fn plate_tracks(
     exposure: &Exposure,
     geometry: &ag_astrometry::PlateGeometry,
     stars: &[GaiaStar],
+    cache: Option<&mut PropagatedStars>,
 ) -> Result<Vec<Option<(PlateXY, PlateXY)>>, AstrometryError> {
     let (mx, my) = exposure.motion_arcsec;
     let a =
@@ -217,21 +255,20 @@ fn plate_tracks(
         None
     };
     let tt = a.sky().tt();
-    stars
+    let mut fresh = PropagatedStars::default();
+    let prepared = cache.unwrap_or(&mut fresh).get(stars, tt)?;
+    Ok(prepared
         .iter()
-        .map(|s| {
-            if !s.g_mag.is_finite() {
-                return Ok(None);
-            }
-            let p = PreparedStar::propagate(&s.star, tt)?;
-            let start = a.plate(&p);
+        .map(|p| {
+            let p = p.as_ref()?;
+            let start = a.plate(p);
             let end = match &b {
-                Some(b) => b.plate(&p),
+                Some(b) => b.plate(p),
                 None => start,
             };
-            Ok(start.zip(end))
+            start.zip(end)
         })
-        .collect()
+        .collect())
 }
 
 fn flux_e(camera: &CameraConfig, exposure: &Exposure, g: f64) -> f64 {
@@ -312,6 +349,18 @@ pub fn render_lifu_on(
     exposure: &Exposure,
     stars: &[GaiaStar],
 ) -> Result<(Vec<f32>, Vec<RenderedStar>), AstrometryError> {
+    render_lifu_cached(ccd, profile, camera, exposure, stars, None)
+}
+
+/// [`render_lifu_on`] with the stars' propagation kept in `cache` (for a camera's frames).
+pub fn render_lifu_cached(
+    ccd: &LifuCcd,
+    profile: &InstrumentProfile,
+    camera: &CameraConfig,
+    exposure: &Exposure,
+    stars: &[GaiaStar],
+    cache: Option<&mut PropagatedStars>,
+) -> Result<(Vec<f32>, Vec<RenderedStar>), AstrometryError> {
     let det = &profile.lifu.detector;
     let (nx, ny) = (det.nx, det.ny);
     if ccd.nx != nx || ccd.response.len() != nx * ny {
@@ -321,7 +370,7 @@ pub fn render_lifu_on(
             expected: "the profile's detector size",
         });
     }
-    let tracks = plate_tracks(exposure, &profile.lifu.plate_geometry(&profile.optics), stars)?;
+    let tracks = plate_tracks(exposure, &profile.lifu.plate_geometry(&profile.optics), stars, cache)?;
     let fwhm_px =
         exposure.fwhm_arcsec(profile, camera.focal_ratio, exposure.defocus_mm) / profile.lifu.pixel_scale_arcsec;
     let psf = Moffat::new(fwhm_px, camera.moffat_beta);
@@ -397,21 +446,105 @@ fn finish(
         if let Some(seed) = exposure.seed {
             crate::noise::fill_row(mix(seed ^ mix(y as u64)), &mut z);
         }
-        let g2 = inv_gain * inv_gain;
-        if z.is_empty() {
-            for i in 0..n {
-                let e = (row[i] + sky) * resp[i];
-                row[i] = (bias + e * inv_gain).max(0.0).min(sat);
-            }
-        } else {
-            for i in 0..n {
-                let e = (row[i] + sky) * resp[i];
-                let var = e.max(0.0) * g2 + rn2;
-                row[i] = (bias + e * inv_gain + z[i] * var.sqrt()).max(0.0).min(sat);
-            }
-        }
+        adu_row(row, resp, &z, &RowConstants { sky, bias, inv_gain, rn2, sat });
     });
     data
+}
+
+/// Add a beta = 2.5 Moffat of peak `norm` to a row: pixel k at `x0 + k` px from the centre
+/// (squared row offset `dy2`), inside the squared radius `r2_max` only. AVX2 where the CPU has it
+/// (the same bits either way: see [`adu_row`]).
+fn moffat25_row(row: &mut [f32], x0: f32, dy2: f32, inv_a2: f32, norm: f32, r2_max: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { moffat25_row_avx2(row, x0, dy2, inv_a2, norm, r2_max) };
+        return;
+    }
+    moffat25_row_kernel(row, x0, dy2, inv_a2, norm, r2_max);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn moffat25_row_avx2(row: &mut [f32], x0: f32, dy2: f32, inv_a2: f32, norm: f32, r2_max: f32) {
+    moffat25_row_kernel(row, x0, dy2, inv_a2, norm, r2_max);
+}
+
+#[inline(always)]
+fn moffat25_row_kernel(row: &mut [f32], x0: f32, dy2: f32, inv_a2: f32, norm: f32, r2_max: f32) {
+    // An i32 counter: its conversion to f32 vectorises, a usize's does not.
+    for (k, v) in (0..row.len() as i32).zip(row.iter_mut()) {
+        let dx = x0 + k as f32;
+        let r2 = dx * dx + dy2;
+        let t = 1.0 + r2 * inv_a2;
+        let value = norm / (t * t * t.sqrt());
+        *v += if r2 <= r2_max { value } else { 0.0 };
+    }
+}
+
+/// The per-pixel constants of [`adu_row`].
+pub struct RowConstants {
+    /// Sky (e- per pixel in the exposure).
+    pub sky: f32,
+    /// Bias (ADU).
+    pub bias: f32,
+    /// 1 / gain (ADU per e-).
+    pub inv_gain: f32,
+    /// Read noise squared (ADU^2).
+    pub rn2: f32,
+    /// Saturation (ADU).
+    pub sat: f32,
+}
+
+/// One row from electrons to ADU: `e = (row + sky) x resp`, then `bias + e / gain` plus `z`
+/// standard deviates of the photon and read noise (none if `z` is empty), within 0..sat.
+/// Indexed over equal lengths, with max/min rather than clamp, so that it vectorises; on CPUs
+/// with AVX2 the same code is compiled 8 lanes wide and chosen at run time. Both give the same
+/// bits (IEEE add, multiply and square root, no fused multiply-add): a frame does not depend on
+/// the machine.
+pub fn adu_row(row: &mut [f32], resp: &[f32], z: &[f32], c: &RowConstants) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { adu_row_avx2(row, resp, z, c) };
+        return;
+    }
+    adu_row_portable(row, resp, z, c);
+}
+
+/// [`adu_row`] for any x86-64 (or other) CPU.
+pub fn adu_row_portable(row: &mut [f32], resp: &[f32], z: &[f32], c: &RowConstants) {
+    adu_row_kernel(row, resp, z, c);
+}
+
+/// [`adu_row`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+pub unsafe fn adu_row_avx2(row: &mut [f32], resp: &[f32], z: &[f32], c: &RowConstants) {
+    adu_row_kernel(row, resp, z, c);
+}
+
+#[inline(always)]
+fn adu_row_kernel(row: &mut [f32], resp: &[f32], z: &[f32], c: &RowConstants) {
+    let n = row.len();
+    let resp = &resp[..n];
+    let g2 = c.inv_gain * c.inv_gain;
+    if z.is_empty() {
+        for i in 0..n {
+            let e = (row[i] + c.sky) * resp[i];
+            row[i] = (c.bias + e * c.inv_gain).max(0.0).min(c.sat);
+        }
+    } else {
+        let z = &z[..n];
+        for i in 0..n {
+            let e = (row[i] + c.sky) * resp[i];
+            let var = e.max(0.0) * g2 + c.rn2;
+            row[i] = (c.bias + e * c.inv_gain + z[i] * var.sqrt()).max(0.0).min(c.sat);
+        }
+    }
 }
 
 /// One guide fibre as deployed for an observation: where its plate end sits and where its image
@@ -446,6 +579,19 @@ pub fn render_mos(
     stars: &[GaiaStar],
     lamp: bool,
 ) -> Result<(Vec<f32>, Vec<RenderedStar>), AstrometryError> {
+    render_mos_cached(profile, camera, exposure, fibres, stars, lamp, None)
+}
+
+/// [`render_mos`] with the stars' propagation kept in `cache` (for a camera's frames).
+pub fn render_mos_cached(
+    profile: &InstrumentProfile,
+    camera: &CameraConfig,
+    exposure: &Exposure,
+    fibres: &[FibreSetup],
+    stars: &[GaiaStar],
+    lamp: bool,
+    cache: Option<&mut PropagatedStars>,
+) -> Result<(Vec<f32>, Vec<RenderedStar>), AstrometryError> {
     let mos = &profile.mos;
     let (nx, ny) = (mos.nx, mos.ny);
     let radius_px = mos.fibre_diameter_px() / 2.0;
@@ -454,7 +600,8 @@ pub fn render_mos(
     let mut electrons = vec![0.0f32; nx * ny];
     let mut mask = vec![0.0f32; nx * ny];
     let mut truth = Vec::new();
-    let tracks = if lamp { Vec::new() } else { plate_tracks(exposure, &mos.plate_geometry(&profile.optics), stars)? };
+    let tracks =
+        if lamp { Vec::new() } else { plate_tracks(exposure, &mos.plate_geometry(&profile.optics), stars, cache)? };
     for f in fibres.iter().filter(|f| !f.parked) {
         let map = mos.fibre_mapping(f.plate, f.plate_rotation_deg, f.ccd, f.orientation_deg);
         // The fibre image's mask: core pattern times throughput; zero outside the core.
@@ -596,6 +743,24 @@ impl Moffat {
         }
     }
 
+    /// The profile at squared radius `r2` (px^2), peak 1: closed form for beta = 2.5 (the
+    /// paper's, and the default), else the table.
+    #[inline]
+    fn point(&self, r2: f64) -> f64 {
+        if self.beta == 2.5 {
+            let t = 1.0 + r2 / self.alpha2;
+            1.0 / (t * t * t.sqrt())
+        } else {
+            let u = r2 / self.step;
+            let i = u as usize;
+            if i + 1 >= self.values.len() {
+                return 0.0;
+            }
+            let f = u - i as f64;
+            self.values[i] + (self.values[i + 1] - self.values[i]) * f
+        }
+    }
+
     /// Add one star: pixel-integrated (up to 5 x 5 sub-samples within 3 px) if `fine`, out to where it
     /// falls below 0.1 e- per pixel (1 % of the sky noise of a typical frame) or to 40 px.
     #[allow(clippy::too_many_arguments)]
@@ -605,23 +770,50 @@ impl Moffat {
         let r = rf.ceil() as i64;
         let r2_max = (rf + 0.5) * (rf + 0.5);
         let (cx, cy) = (x.round() as i64, y.round() as i64);
-        let inv_step = 1.0 / self.step;
-        let last = self.values.len() - 1;
-        let v = &self.values;
-        let lookup = |r2: f64| -> f64 {
-            let u = r2 * inv_step;
-            let i = u as usize;
-            if i >= last {
-                return 0.0;
+        // Point samples at the pixel centres, row by row. For beta = 2.5 the closed form in f32
+        // has no table lookups and no branches, so the row loop vectorises.
+        let closed = self.beta == 2.5;
+        let (inv_a2, norm32, r2_max32) = ((1.0 / self.alpha2) as f32, norm as f32, r2_max as f32);
+        let (xa, xb) = ((cx - r).max(w.0), (cx + r).min(w.2));
+        if xa > xb {
+            return;
+        }
+        let x0 = (xa as f64 - x) as f32;
+        // The point sample at (px, py) (its row offset dy), as the row pass computes it.
+        let sample = |px: i64, dy: f64| -> f32 {
+            if closed {
+                let dx = x0 + (px - xa) as f32;
+                let r2 = dx * dx + (dy * dy) as f32;
+                let t = 1.0 + r2 * inv_a2;
+                if r2 <= r2_max32 {
+                    norm32 / (t * t * t.sqrt())
+                } else {
+                    0.0
+                }
+            } else {
+                let dx = px as f64 - x;
+                let r2 = dx * dx + dy * dy;
+                if r2 <= r2_max {
+                    (norm * self.point(r2)) as f32
+                } else {
+                    0.0
+                }
             }
-            let f = u - i as f64;
-            v[i] + (v[i + 1] - v[i]) * f
         };
-        // The pixel-integrated core, 7 x 7 px about the nearest pixel: the squared sub-sample
-        // offsets are tabulated per column and per row, so each sub-sample costs an addition and
-        // a table lookup.
+        for py in (cy - r).max(w.1)..=(cy + r).min(w.3) {
+            let dy = py as f64 - y;
+            let row = &mut img[py as usize * nx + xa as usize..=py as usize * nx + xb as usize];
+            if closed {
+                moffat25_row(row, x0, (dy * dy) as f32, inv_a2, norm32, r2_max32);
+            } else {
+                for (k, v) in row.iter_mut().enumerate() {
+                    *v += sample(xa + k as i64, dy);
+                }
+            }
+        }
+        // The pixel-integrated core, 7 x 7 px about the nearest pixel, replaces those point
+        // samples: m x m sub-samples, their squared offsets tabulated per column and per row.
         let m = if fine { self.sub } else { 1 };
-        let mut core = [[0.0f64; 7]; 7];
         if m > 1 {
             let mf = m as f64;
             let (mut xs, mut ys) = ([0.0f64; 35], [0.0f64; 35]);
@@ -633,37 +825,31 @@ impl Moffat {
                     ys[c * m + k] = ddy * ddy;
                 }
             }
-            for (r, core_row) in core.iter_mut().enumerate() {
-                for (c, value) in core_row.iter_mut().enumerate() {
+            for rr in 0..7usize {
+                let py = cy - 3 + rr as i64;
+                if py < w.1 || py > w.3 {
+                    continue;
+                }
+                let dy = py as f64 - y;
+                for c in 0..7usize {
+                    let px = cx - 3 + c as i64;
+                    if px < xa || px > xb {
+                        continue;
+                    }
+                    // Only where the point pass drew (the stamp's disc).
+                    let added = sample(px, dy);
+                    if added == 0.0 {
+                        continue;
+                    }
                     let mut s = 0.0;
-                    for &y2 in &ys[r * m..(r + 1) * m] {
+                    for &y2 in &ys[rr * m..(rr + 1) * m] {
                         for &x2 in &xs[c * m..(c + 1) * m] {
-                            s += lookup(x2 + y2);
+                            s += self.point(x2 + y2);
                         }
                     }
-                    *value = s / (mf * mf);
+                    let i = py as usize * nx + px as usize;
+                    img[i] += (norm * s / (mf * mf)) as f32 - added;
                 }
-            }
-        }
-        for py in (cy - r).max(w.1)..=(cy + r).min(w.3) {
-            let dy = py as f64 - y;
-            let dy2 = dy * dy;
-            let row = &mut img[py as usize * nx..(py as usize + 1) * nx];
-            for px in (cx - r).max(w.0)..=(cx + r).min(w.2) {
-                let dx = px as f64 - x;
-                let r2 = dx * dx + dy2;
-                if r2 > r2_max {
-                    continue;
-                }
-                let value = if m > 1 && (px - cx).abs() <= 3 && (py - cy).abs() <= 3 {
-                    core[(py - cy + 3) as usize][(px - cx + 3) as usize]
-                } else {
-                    lookup(r2)
-                };
-                if value == 0.0 {
-                    continue;
-                }
-                row[px as usize] += (norm * value) as f32;
             }
         }
     }
@@ -694,4 +880,37 @@ impl Seeing {
 /// and as exposure^(-1/2) beyond the 0.1 s coherence of the tilt. ILLUSTRATIVE amplitude.
 pub fn image_motion_rms_arcsec(seeing_arcsec: f64, exposure_s: f64) -> f64 {
     0.1 * (seeing_arcsec / 0.7).powf(5.0 / 6.0) / exposure_s.max(0.1).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The AVX2 builds of the row kernels give the same bits as the portable ones, so a frame
+    /// (and a replay) does not depend on the machine.
+    #[test]
+    fn vector_kernels_match_the_portable_ones_bit_for_bit() {
+        let n = 1037;
+        let mut state = 7u64;
+        let mut next = || {
+            state = mix(state);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let e: Vec<f32> = (0..n).map(|_| next() * 5e4 - 10.0).collect();
+        let resp: Vec<f32> = (0..n).map(|_| 0.9 + 0.2 * next()).collect();
+        let z: Vec<f32> = (0..n).map(|_| 6.0 * next() - 3.0).collect();
+        let c = RowConstants { sky: 25.0, bias: 1000.0, inv_gain: 0.8, rn2: 25.0, sat: 65535.0 };
+        let mut a = e.clone();
+        adu_row_portable(&mut a, &resp, &z, &c);
+        let mut b = e.clone();
+        adu_row(&mut b, &resp, &z, &c);
+        assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+        let mut m1 = vec![0.5f32; 81];
+        let mut m2 = m1.clone();
+        moffat25_row_kernel(&mut m1, -40.3, 2.7, 0.07, 1234.5, 1600.0);
+        moffat25_row(&mut m2, -40.3, 2.7, 0.07, 1234.5, 1600.0);
+        assert!(m1.iter().zip(&m2).all(|(x, y)| x.to_bits() == y.to_bits()));
+        // Inside the radius the profile was added, outside not.
+        assert!(m1[40] > 700.0 && m1[0] == 0.5, "{} {}", m1[40], m1[0]);
+    }
 }

@@ -15,8 +15,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use crate::camera::{
-    image_motion_rms_arcsec, offset_pointing, render_lifu_on, render_mos, CameraConfig, Exposure, FibreSetup, LifuCcd,
-    RenderedStar, Seeing,
+    image_motion_rms_arcsec, offset_pointing, render_lifu_cached, render_mos_cached, CameraConfig, Exposure,
+    FibreSetup, LifuCcd, PropagatedStars, RenderedStar, Seeing,
 };
 use crate::server::Telescope;
 use crate::sky::SyntheticSky;
@@ -54,6 +54,8 @@ pub struct SimCamera {
     ccd: Option<LifuCcd>,
     /// Stars near the detector or fibres for the pointing they were chosen at.
     near: Option<(Pointing, Vec<GaiaStar>)>,
+    /// Those stars propagated to the epoch of the frames.
+    propagated: PropagatedStars,
     last_truth: Vec<RenderedStar>,
 }
 
@@ -89,6 +91,7 @@ impl SimCamera {
             internal_focus_mm: 0.0,
             follow: None,
             near: None,
+            propagated: PropagatedStars::default(),
             last_truth: Vec::new(),
         }
     }
@@ -182,6 +185,7 @@ impl SimCamera {
                 .copied()
                 .collect();
             self.near = Some((*at, near));
+            self.propagated.clear();
         }
         Ok(self.near.as_ref().map(|n| n.1.as_slice()).unwrap_or(&[]))
     }
@@ -313,13 +317,22 @@ impl Camera for SimCamera {
                 + (self.internal_focus_mm - self.config.internal_best_focus_mm) * self.config.relay_defocus_factor,
             seed: self.noise.then_some(frame_seed),
         };
-        let stars = if self.lamp { Vec::new() } else { self.stars_near(&conditions, &actual)?.to_vec() };
+        if !self.lamp {
+            self.stars_near(&conditions, &actual)?;
+        }
+        let stars = match (&self.near, self.lamp) {
+            (Some((_, s)), false) => s.as_slice(),
+            _ => &[],
+        };
+        let cache = Some(&mut self.propagated);
         let (data, rendered) = match &self.mode {
             CameraMode::Lifu => {
                 let ccd = self.ccd.get_or_insert_with(|| LifuCcd::new(&self.profile, &self.config));
-                render_lifu_on(ccd, &self.profile, &self.config, &exposure, &stars)
+                render_lifu_cached(ccd, &self.profile, &self.config, &exposure, stars, cache)
             }
-            CameraMode::Mos(fibres) => render_mos(&self.profile, &self.config, &exposure, fibres, &stars, self.lamp),
+            CameraMode::Mos(fibres) => {
+                render_mos_cached(&self.profile, &self.config, &exposure, fibres, stars, self.lamp, cache)
+            }
         }
         .map_err(|e| err(e.to_string()))?;
         self.last_truth = rendered;

@@ -108,10 +108,34 @@ pub fn fill_row(seed: u64, out: &mut [f32]) {
     while done < out.len() {
         let (a, b) = (rng.gen_range(0..TABLE_LEN), rng.gen_range(0..TABLE_LEN));
         let n = (out.len() - done).min(TABLE_LEN - a).min(TABLE_LEN - b);
-        for ((o, &x), &y) in out[done..done + n].iter_mut().zip(&t[a..a + n]).zip(&t[b..b + n]) {
-            *o = (x + y) * std::f32::consts::FRAC_1_SQRT_2;
-        }
+        sum_runs(&mut out[done..done + n], &t[a..a + n], &t[b..b + n]);
         done += n;
+    }
+}
+
+/// `out = (a + b) / sqrt 2`, 8 lanes wide where the CPU has AVX2 (the same bits either way).
+fn sum_runs(out: &mut [f32], a: &[f32], b: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { sum_runs_avx2(out, a, b) };
+        return;
+    }
+    sum_runs_kernel(out, a, b);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sum_runs_avx2(out: &mut [f32], a: &[f32], b: &[f32]) {
+    sum_runs_kernel(out, a, b);
+}
+
+#[inline(always)]
+fn sum_runs_kernel(out: &mut [f32], a: &[f32], b: &[f32]) {
+    let n = out.len();
+    let (a, b) = (&a[..n], &b[..n]);
+    for i in 0..n {
+        out[i] = (a[i] + b[i]) * std::f32::consts::FRAC_1_SQRT_2;
     }
 }
 

@@ -407,6 +407,10 @@ impl Tcs for SimTcs {
         Inner::lock(&self.inner).config.weather
     }
 
+    fn wind_m_s(&self) -> Option<f64> {
+        Some(Inner::lock(&self.inner).config.wind_speed_m_s)
+    }
+
     fn earth_orientation(&self) -> EarthOrientation {
         Inner::lock(&self.inner).config.eop
     }

@@ -1,19 +1,21 @@
 //! `weave-ag report INPUT... --out DIR`: the paper's per-OB statistics from telemetry CSV files
-//! (equations 6-10) and their summary per mode, as DIR/report.json. Files that cannot be read
-//! are reported by name and skipped; the rest is analysed. (Plots and the HTML page: to come.)
+//! (equations 6-10), their summary per mode (the paper's Table 2 rebuilt from the data, beside
+//! the paper's own numbers; one column per input and mode), the correlations of the rms with the
+//! conditions (Fig. 13), the flux-loss estimate of section 6.2, the figures and an HTML page.
+//! Files that cannot be read are reported by name and skipped; the rest is analysed.
 
 use std::path::{Path, PathBuf};
 
-use ag_report::telemetry::{ob_stats, read_csv, Row};
+use ag_report::telemetry::{ob_stats, r_squared, read_csv, ObStats, Row};
 use anyhow::{bail, Context, Result};
-use serde_json::json;
+use serde_json::{json, Value};
 
 use crate::output::AtomicFile;
 
-fn quantile(v: &[f64], q: f64) -> serde_json::Value {
+fn quantile(v: &[f64], q: f64) -> Value {
     let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
     if v.is_empty() {
-        return serde_json::Value::Null;
+        return Value::Null;
     }
     v.sort_by(f64::total_cmp);
     let pos = q * (v.len() - 1) as f64;
@@ -21,11 +23,122 @@ fn quantile(v: &[f64], q: f64) -> serde_json::Value {
     json!(v[i] + (v[(i + 1).min(v.len() - 1)] - v[i]) * f)
 }
 
-fn num(v: f64) -> serde_json::Value {
+fn num(v: f64) -> Value {
     if v.is_finite() {
         json!(v)
     } else {
-        serde_json::Value::Null
+        Value::Null
+    }
+}
+
+/// The paper's Table 2 (on-sky, 2024-2025), the numbers a report is compared with.
+pub fn paper_table() -> Value {
+    json!({
+        "LIFU": {
+            "n_obs": 592, "success_rate": 0.96,
+            "acquisition_duration_median_s": 53.0, "acquisition_duration_p90_s": 128.0,
+            "acquisition_frames_median": 2.0, "acquisition_frames_p90": 6.0,
+            "acquisition_error_median_arcsec": 0.19, "acquisition_error_p90_arcsec": 0.44,
+            "acquisition_rotation_median_mdeg": null, "acquisition_rotation_p90_mdeg": null,
+            "cadence_median_s": "8-10",
+            "rms_xy_median_arcsec": 0.24, "rms_xy_p90_arcsec": 0.36,
+            "rms_rot_median_mdeg": null, "rms_rot_p90_mdeg": null,
+            "fraction_rms_xy_below_0.3": 0.75,
+        },
+        "MOS": {
+            "n_obs": 149, "success_rate": 0.72,
+            "acquisition_duration_median_s": 76.0, "acquisition_duration_p90_s": 309.0,
+            "acquisition_frames_median": 7.0, "acquisition_frames_p90": 13.0,
+            "acquisition_error_median_arcsec": 0.16, "acquisition_error_p90_arcsec": 0.31,
+            "acquisition_rotation_median_mdeg": 0.53, "acquisition_rotation_p90_mdeg": 1.55,
+            "cadence_median_s": "8-10",
+            "rms_xy_median_arcsec": 0.21, "rms_xy_p90_arcsec": 0.28,
+            "rms_rot_median_mdeg": 0.77, "rms_rot_p90_mdeg": 1.71,
+            "fraction_rms_xy_below_0.3": 0.96,
+        },
+    })
+}
+
+/// The Table 2 statistics of one mode's OBs. Acquisition figures are over the OBs that reached
+/// guiding; the errors at hand-over are the AG's own last acquisition measurement (as the paper's).
+fn mode_summary(m: &[&ObStats]) -> Value {
+    let guided: Vec<&&ObStats> = m.iter().filter(|s| s.guided).collect();
+    let col = |f: &dyn Fn(&ObStats) -> f64| guided.iter().map(|s| f(s)).collect::<Vec<f64>>();
+    let frames = col(&|s| s.acquisition.0 as f64);
+    let dur = col(&|s| s.acquisition.1);
+    let err = col(&|s| s.final_acquisition.0.hypot(s.final_acquisition.1));
+    let rot = col(&|s| s.final_acquisition.2.abs());
+    let xy = col(&|s| s.rms_xy_arcsec);
+    let rrot = col(&|s| s.rms_rot_mdeg);
+    let truth = col(&|s| s.true_rms_xy_arcsec);
+    let r2 = |f: &dyn Fn(&ObStats) -> f64| {
+        num(r_squared(&guided.iter().map(|s| (f(s), s.rms_xy_arcsec)).collect::<Vec<_>>()))
+    };
+    // Section 6.2: offsets Rayleigh-distributed with the median rms as sigma, 0.7-arcsec seeing,
+    // Moffat beta 2.5, 1.3-arcsec fibres.
+    let flux = quantile(&xy, 0.5).as_f64().map(|sigma| {
+        let f = ag_report::flux_loss(sigma, 0.7, 1.3, 2.5);
+        json!({"sigma_arcsec": sigma, "seeing_arcsec": 0.7, "fibre_arcsec": 1.3, "beta": 2.5,
+               "centred": f.centred, "median_offset_arcsec": f.median_offset_arcsec, "median": f.median,
+               "p90_offset_arcsec": f.p90_offset_arcsec, "p90": f.p90})
+    });
+    json!({
+        "n_obs": m.len(),
+        "success_rate": guided.len() as f64 / m.len().max(1) as f64,
+        "acquisition_duration_median_s": quantile(&dur, 0.5),
+        "acquisition_duration_p90_s": quantile(&dur, 0.9),
+        "acquisition_frames_median": quantile(&frames, 0.5),
+        "acquisition_frames_p90": quantile(&frames, 0.9),
+        "acquisition_error_median_arcsec": quantile(&err, 0.5),
+        "acquisition_error_p90_arcsec": quantile(&err, 0.9),
+        "acquisition_rotation_median_mdeg": quantile(&rot, 0.5),
+        "acquisition_rotation_p90_mdeg": quantile(&rot, 0.9),
+        "cadence_median_s": quantile(&col(&|s| s.cadence_s), 0.5),
+        "rms_xy_median_arcsec": quantile(&xy, 0.5),
+        "rms_xy_p90_arcsec": quantile(&xy, 0.9),
+        "rms_rot_median_mdeg": quantile(&rrot, 0.5),
+        "rms_rot_p90_mdeg": quantile(&rrot, 0.9),
+        "fraction_rms_xy_below_0.3": fraction_below(&xy, 0.3),
+        "true_rms_xy_median_arcsec": quantile(&truth, 0.5),
+        "true_rms_xy_p90_arcsec": quantile(&truth, 0.9),
+        "fraction_true_rms_xy_below_0.3": fraction_below(&truth, 0.3),
+        "r2_rms_xy_vs_seeing": r2(&|s| s.seeing_arcsec),
+        "r2_rms_xy_vs_wind": r2(&|s| s.wind_m_s),
+        "r2_rms_xy_vs_zd": r2(&|s| s.zd_deg),
+        "r2_rms_xy_vs_airmass": r2(&|s| 1.0 / s.zd_deg.to_radians().cos()),
+        "r2_rms_xy_vs_rotator": r2(&|s| s.rotator_deg),
+        "flux_loss": flux,
+    })
+}
+
+/// The fraction of the finite values at or below `limit` (null if none).
+fn fraction_below(v: &[f64], limit: f64) -> Value {
+    let f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if f.is_empty() {
+        Value::Null
+    } else {
+        json!(f.iter().filter(|x| **x <= limit).count() as f64 / f.len() as f64)
+    }
+}
+
+fn summaries(stats: &[ObStats], source: Option<usize>) -> serde_json::Map<String, Value> {
+    let mut out = serde_json::Map::new();
+    for mode in ["LIFU", "MOS"] {
+        let m: Vec<&ObStats> =
+            stats.iter().filter(|s| s.mode == mode && source.is_none_or(|k| s.source == k)).collect();
+        if !m.is_empty() {
+            out.insert(mode.to_string(), mode_summary(&m));
+        }
+    }
+    out
+}
+
+/// A short name for an input: its directory for `.../NAME/telemetry.csv`, else its file stem.
+fn label_of(p: &Path) -> String {
+    let stem = p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+    match p.parent().and_then(|d| d.file_name()) {
+        Some(d) if stem == "telemetry" => d.to_string_lossy().to_string(),
+        _ => stem,
     }
 }
 
@@ -33,17 +146,21 @@ fn num(v: f64) -> serde_json::Value {
 pub fn run(inputs: &[PathBuf], out: &Path) -> Result<()> {
     let report = write_report(inputs, out)?;
     crate::output::print_line(&serde_json::to_string_pretty(
-        &json!({"summary": report["summary"], "skipped": report["skipped"]}),
+        &json!({"summary": report["summary"], "summary_by_input": report["summary_by_input"], "skipped": report["skipped"]}),
     )?)
 }
 
 /// Write DIR/report.json, the figures and index.html; returns report.json's content.
-pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<serde_json::Value> {
+pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<Value> {
     let mut rows: Vec<Row> = Vec::new();
     let mut skipped = Vec::new();
+    let mut read = Vec::new();
     for (k, p) in inputs.iter().enumerate() {
         match read_csv(p, k) {
-            Ok(mut r) => rows.append(&mut r),
+            Ok(mut r) => {
+                rows.append(&mut r);
+                read.push(k);
+            }
             Err(e) => {
                 eprintln!("weave-ag: warning: skipping {e}");
                 skipped.push(e);
@@ -54,7 +171,7 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<serde_json::Value>
         bail!("no telemetry to analyse ({} file(s) skipped)", skipped.len());
     }
     let stats = ob_stats(&rows);
-    let obs: Vec<serde_json::Value> = stats
+    let obs: Vec<Value> = stats
         .iter()
         .map(|s| {
             json!({
@@ -63,80 +180,179 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<serde_json::Value>
                 "rms_xy_arcsec": num(s.rms_xy_arcsec), "rms_rot_mdeg": num(s.rms_rot_mdeg),
                 "cumulative_x_arcsec": s.cumulative.0, "cumulative_y_arcsec": s.cumulative.1,
                 "cumulative_rot_mdeg": s.cumulative.2,
+                "guided": s.guided,
                 "acquisition_frames": s.acquisition.0, "acquisition_duration_s": num(s.acquisition.1),
-                "seeing_arcsec": num(s.seeing_arcsec),
+                "acquisition_error_arcsec": num(s.final_acquisition.0.hypot(s.final_acquisition.1)),
+                "acquisition_rotation_mdeg": num(s.final_acquisition.2),
+                "cadence_s": num(s.cadence_s),
+                "seeing_arcsec": num(s.seeing_arcsec), "wind_m_s": num(s.wind_m_s),
+                "zd_deg": num(s.zd_deg), "rotator_deg": num(s.rotator_deg),
+                "true_rms_xy_arcsec": num(s.true_rms_xy_arcsec),
                 "psd": {"frequency_hz": s.psd.0, "x": s.psd.1, "y": s.psd.2},
             })
         })
         .collect();
-    let mut summary = serde_json::Map::new();
-    for mode in ["LIFU", "MOS"] {
-        let m: Vec<_> = stats.iter().filter(|s| s.mode == mode).collect();
-        if m.is_empty() {
-            continue;
-        }
-        let xy: Vec<f64> = m.iter().map(|s| s.rms_xy_arcsec).collect();
-        let fin: Vec<f64> = xy.iter().copied().filter(|v| v.is_finite()).collect();
-        summary.insert(
-            mode.to_string(),
-            json!({
-                "n_obs": m.len(),
-                "rms_xy_median_arcsec": quantile(&xy, 0.5),
-                "rms_xy_p90_arcsec": quantile(&xy, 0.9),
-                "fraction_rms_xy_below_0.3": if fin.is_empty() { serde_json::Value::Null } else { json!(fin.iter().filter(|v| **v <= 0.3).count() as f64 / fin.len() as f64) },
-                "acquisition_frames_median": quantile(&m.iter().map(|s| s.acquisition.0 as f64).collect::<Vec<_>>(), 0.5),
-                "acquisition_frames_p90": quantile(&m.iter().map(|s| s.acquisition.0 as f64).collect::<Vec<_>>(), 0.9),
-                "acquisition_duration_median_s": quantile(&m.iter().map(|s| s.acquisition.1).collect::<Vec<_>>(), 0.5),
-                "r2_rms_xy_vs_seeing": num(ag_report::telemetry::r_squared(&m.iter().map(|s| (s.seeing_arcsec, s.rms_xy_arcsec)).collect::<Vec<_>>())),
-            }),
-        );
-    }
+    let summary = summaries(&stats, None);
+    let by_input: Vec<Value> = read
+        .iter()
+        .map(|&k| json!({"input": inputs[k].display().to_string(), "label": label_of(&inputs[k]), "summary": summaries(&stats, Some(k))}))
+        .collect();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let report = json!({"summary": summary, "obs": obs, "skipped": skipped, "inputs": inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>()});
+    let report = json!({
+        "summary": summary,
+        "summary_by_input": by_input,
+        "paper": paper_table(),
+        "obs": obs,
+        "skipped": skipped,
+        "inputs": inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+    });
     let mut f = AtomicFile::create(&out.join("report.json"))?;
     serde_json::to_writer_pretty(&mut *f.writer(), &report)?;
     f.commit()?;
     // The figures and the page.
-    let mut imgs = vec!["rms_boxes.png".to_string()];
+    let mut imgs = vec![("rms_boxes.png".to_string(), "Fig. 9: rms per OB".to_string())];
     figures::boxes(&out.join("rms_boxes.png"), &stats)?;
+    figures::conditions(&out.join("rms_conditions.png"), &stats)?;
+    imgs.push(("rms_conditions.png".into(), "Fig. 13: rms against the conditions".into()));
     for mode in ["LIFU", "MOS"] {
         if stats.iter().any(|s| s.mode == mode && s.n_frames > 0) {
             let m = mode.to_ascii_lowercase();
             figures::ensemble(&out.join(format!("{m}_ensemble.png")), &rows, mode)?;
             figures::psds(&out.join(format!("{m}_psd.png")), &stats, mode)?;
             figures::cumulative(&out.join(format!("{m}_cumulative.png")), &rows, mode)?;
-            imgs.extend([format!("{m}_ensemble.png"), format!("{m}_psd.png"), format!("{m}_cumulative.png")]);
+            imgs.extend([
+                (format!("{m}_ensemble.png"), format!("Fig. 8: {mode} residuals against time")),
+                (format!("{m}_psd.png"), format!("Fig. 10: {mode} power spectra")),
+                (format!("{m}_cumulative.png"), format!("Fig. 11: {mode} cumulative corrections")),
+            ]);
         }
     }
-    let table: String = summary
-        .iter()
-        .map(|(mode, v)| {
-            format!(
-                "<tr><td>{mode}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-                v["n_obs"],
-                v["acquisition_frames_median"],
-                v["acquisition_frames_p90"],
-                v["acquisition_duration_median_s"],
-                v["rms_xy_median_arcsec"],
-                v["fraction_rms_xy_below_0.3"]
-            )
-        })
-        .collect();
     let mut f = AtomicFile::create(&out.join("index.html"))?;
-    std::io::Write::write_all(
-        f.writer(),
-        format!(
-            "<!doctype html><html><head><meta charset=\"utf-8\"><title>weave-ag report</title></head><body>\
-             <h1>AG performance</h1><table border=\"1\"><tr><th>mode</th><th>OBs</th><th>acq. frames median</th>\
-             <th>acq. frames 90th</th><th>acq. span median (s)</th><th>rms xy median (arcsec)</th><th>rms xy &le; 0.3</th></tr>{table}</table>\
-             {}<p><a href=\"report.json\">report.json</a>; skipped: {}</p></body></html>",
-            imgs.iter().map(|i| format!("<p><img src=\"{i}\"></p>")).collect::<String>(),
-            skipped.len()
-        )
-        .as_bytes(),
-    )?;
+    std::io::Write::write_all(f.writer(), html(&report, &imgs).as_bytes())?;
     f.commit()?;
     Ok(report)
+}
+
+/// Table 2 as HTML: one row per metric, the paper's columns, then one per input and mode.
+fn table2(report: &Value) -> String {
+    let fmt = |v: &Value, digits: usize, pct: bool| -> String {
+        match v {
+            Value::Null => "n/a".into(),
+            Value::String(s) => s.clone(),
+            v => v.as_f64().map_or("n/a".into(), |x| {
+                if pct {
+                    format!("{:.0} %", 100.0 * x)
+                } else {
+                    format!("{x:.digits$}")
+                }
+            }),
+        }
+    };
+    let pair = |s: &Value, a: &str, b: &str, d: usize| format!("{} ({})", fmt(&s[a], d, false), fmt(&s[b], d, false));
+    type Cell<'a> = Box<dyn Fn(&Value) -> String + 'a>;
+    let rows: Vec<(&str, Cell)> = vec![
+        ("OBs", Box::new(|s: &Value| fmt(&s["n_obs"], 0, false))),
+        ("Acquisition success rate", Box::new(|s: &Value| fmt(&s["success_rate"], 0, true))),
+        (
+            "Acquisition duration, median (90th) s",
+            Box::new(move |s: &Value| pair(s, "acquisition_duration_median_s", "acquisition_duration_p90_s", 0)),
+        ),
+        (
+            "Iterations, median (90th)",
+            Box::new(move |s: &Value| pair(s, "acquisition_frames_median", "acquisition_frames_p90", 0)),
+        ),
+        (
+            "Translational error at hand-over, median (90th) arcsec",
+            Box::new(move |s: &Value| pair(s, "acquisition_error_median_arcsec", "acquisition_error_p90_arcsec", 2)),
+        ),
+        (
+            "Rotation error at hand-over, median (90th) mdeg",
+            Box::new(move |s: &Value| pair(s, "acquisition_rotation_median_mdeg", "acquisition_rotation_p90_mdeg", 2)),
+        ),
+        ("Guiding cadence, median s", Box::new(|s: &Value| fmt(&s["cadence_median_s"], 1, false))),
+        (
+            "Guiding rms xy (AG-measured), median (90th) arcsec",
+            Box::new(move |s: &Value| pair(s, "rms_xy_median_arcsec", "rms_xy_p90_arcsec", 3)),
+        ),
+        (
+            "Guiding rms rotation, median (90th) mdeg",
+            Box::new(move |s: &Value| pair(s, "rms_rot_median_mdeg", "rms_rot_p90_mdeg", 2)),
+        ),
+        ("Requirement (0.3 arcsec rms) met", Box::new(|s: &Value| fmt(&s["fraction_rms_xy_below_0.3"], 0, true))),
+        (
+            "True rms xy (simulator), median (90th) arcsec",
+            Box::new(move |s: &Value| pair(s, "true_rms_xy_median_arcsec", "true_rms_xy_p90_arcsec", 3)),
+        ),
+        ("True rms below 0.3 arcsec", Box::new(|s: &Value| fmt(&s["fraction_true_rms_xy_below_0.3"], 0, true))),
+        (
+            "R^2 rms vs seeing / wind / ZD / rotator",
+            Box::new(|s: &Value| {
+                format!(
+                    "{} / {} / {} / {}",
+                    fmt(&s["r2_rms_xy_vs_seeing"], 2, false),
+                    fmt(&s["r2_rms_xy_vs_wind"], 2, false),
+                    fmt(&s["r2_rms_xy_vs_zd"], 2, false),
+                    fmt(&s["r2_rms_xy_vs_rotator"], 2, false)
+                )
+            }),
+        ),
+        (
+            "Flux in a 1.3-arcsec fibre: centred / median / 90th offset",
+            Box::new(|s: &Value| {
+                let f = &s["flux_loss"];
+                if f.is_null() {
+                    "n/a".into()
+                } else {
+                    format!(
+                        "{} / {} / {}",
+                        fmt(&f["centred"], 3, false),
+                        fmt(&f["median"], 3, false),
+                        fmt(&f["p90"], 3, false)
+                    )
+                }
+            }),
+        ),
+    ];
+    let mut cols: Vec<(String, Value)> = Vec::new();
+    for mode in ["LIFU", "MOS"] {
+        cols.push((format!("paper {mode}"), report["paper"][mode].clone()));
+    }
+    for inp in report["summary_by_input"].as_array().into_iter().flatten() {
+        for mode in ["LIFU", "MOS"] {
+            if let Some(s) = inp["summary"].get(mode) {
+                cols.push((format!("{} {mode}", inp["label"].as_str().unwrap_or("?")), s.clone()));
+            }
+        }
+    }
+    let esc = |t: &str| t.replace('&', "&amp;").replace('<', "&lt;");
+    let mut h = String::from("<table border=\"1\" cellpadding=\"4\"><tr><th>metric</th>");
+    for (name, _) in &cols {
+        h += &format!("<th>{}</th>", esc(name));
+    }
+    h += "</tr>";
+    for (name, f) in &rows {
+        h += &format!("<tr><td>{}</td>", esc(name));
+        for (_, s) in &cols {
+            h += &format!("<td>{}</td>", esc(&f(s)));
+        }
+        h += "</tr>";
+    }
+    h + "</table>"
+}
+
+fn html(report: &Value, imgs: &[(String, String)]) -> String {
+    format!(
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>weave-ag report</title></head><body>\
+         <h1>AG performance</h1><h2>Table 2, rebuilt from the telemetry</h2>{}\
+         <p>Paper: on-sky 2024-2025 (its Table 2; the MOS acquisition without FPI). Acquisition figures are over \
+         the OBs that reached guiding; the hand-over errors are the AG's own last acquisition measurement. \
+         Rows marked simulator exist only for simulated telemetry. Flux fractions follow section 6.2 with the \
+         median rms as the Rayleigh sigma.</p>{}\
+         <p><a href=\"report.json\">report.json</a> has every number; skipped inputs: {}</p></body></html>",
+        table2(report),
+        imgs.iter().map(|(i, c)| format!("<h3>{c}</h3><p><img src=\"{i}\"></p>")).collect::<String>(),
+        report["skipped"].as_array().map_or(0, |v| v.len())
+    )
 }
 
 /// The figures of the report (PNG) and index.html.
@@ -325,6 +541,61 @@ pub mod figures {
                     env.iter().filter(|e| e.1[k] > 0.0).map(|e| (e.0, e.1[k].clamp(1e-4, 1e3))),
                     colour.stroke_width(2),
                 ))?;
+            }
+            root.present()?;
+        }
+        save(&tmp, path)
+    }
+
+    /// Fig. 13: the rms of each OB against its seeing, wind, zenith distance and rotator angle
+    /// (LIFU black, MOS red), with the R^2 of a straight line in each panel's title.
+    pub fn conditions(path: &Path, stats: &[ObStats]) -> Result<()> {
+        init_fonts();
+        let tmp = path.with_extension("partial.png");
+        {
+            let root = BitMapBackend::new(&tmp, (1000, 800)).into_drawing_area();
+            root.fill(&WHITE)?;
+            let ymax = stats.iter().map(|s| s.rms_xy_arcsec).filter(|v| v.is_finite()).fold(0.3, f64::max) * 1.1;
+            type Get = fn(&ObStats) -> f64;
+            let panels: [(&str, Get, (f64, f64)); 4] = [
+                ("seeing (arcsec)", |s| s.seeing_arcsec, (0.0, 5.0)),
+                ("wind (m/s)", |s| s.wind_m_s, (0.0, 20.0)),
+                ("zenith distance (deg)", |s| s.zd_deg, (0.0, 70.0)),
+                ("rotator angle (deg)", |s| s.rotator_deg, (-360.0, 360.0)),
+            ];
+            for (area, (name, get, range)) in root.split_evenly((2, 2)).iter().zip(panels) {
+                let pts = |mode: &str| -> Vec<(f64, f64)> {
+                    stats
+                        .iter()
+                        .filter(|s| s.mode == mode && s.guided)
+                        .map(|s| (get(s), s.rms_xy_arcsec))
+                        .filter(|p| p.0.is_finite() && p.1.is_finite())
+                        .collect()
+                };
+                let all: Vec<(f64, f64)> = [pts("LIFU"), pts("MOS")].concat();
+                // The axis spans the data (within the physical range), with a margin.
+                let (lo, hi) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| (a.0.min(p.0), a.1.max(p.0)));
+                let (lo, hi) = if lo.is_finite() { (lo.max(range.0), hi.min(range.1)) } else { range };
+                let pad = ((hi - lo) * 0.05).max(0.5);
+                let r2 = |mode: &str| {
+                    let v = ag_report::telemetry::r_squared(&pts(mode));
+                    if v.is_finite() {
+                        format!("{v:.2}")
+                    } else {
+                        "n/a".into()
+                    }
+                };
+                let mut c = ChartBuilder::on(area)
+                    .caption(format!("rms vs {name}: R^2 LIFU {}, MOS {}", r2("LIFU"), r2("MOS")), (FONT_FAMILY, 15))
+                    .margin(8)
+                    .x_label_area_size(35)
+                    .y_label_area_size(50)
+                    .build_cartesian_2d((lo - pad)..(hi + pad), 0.0..ymax)?;
+                c.configure_mesh().x_desc(name).y_desc("rms xy (arcsec)").label_style((FONT_FAMILY, 12)).draw()?;
+                for (mode, colour) in [("LIFU", BLACK), ("MOS", RED)] {
+                    c.draw_series(pts(mode).into_iter().map(|p| Circle::new(p, 3, colour.mix(0.6).filled())))?;
+                }
+                c.draw_series(LineSeries::new([(lo - pad, 0.3), (hi + pad, 0.3)], BLUE.mix(0.5)))?;
             }
             root.present()?;
         }

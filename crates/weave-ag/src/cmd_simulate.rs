@@ -5,6 +5,7 @@
 //! Every drawn quantity of the observation is a field of [`Scenario`], written to
 //! `DIR/replay.txt` as one line; `--replay LINE` runs the same observation again.
 
+use std::io::Write;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -171,9 +172,32 @@ impl Scenario {
     }
 }
 
+/// How conditions are drawn.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Conditions {
+    /// Good conditions: seeing 0.5-1.5 arcsec, altitude above 35 deg, the AG's own guide star.
+    #[default]
+    Nominal,
+    /// Spread like the paper's dataset (section 5.1): seeing 0.35-4.5 arcsec (log-normal about
+    /// the WHT's 0.69-arcsec median, sigma 0.45 in ln), airmass 1.0-2.1 for the whole OB
+    /// (altitude above 28.6 deg), guide stars G 14.5-20 (LIFU) or 14.5-18 (MOS fibres).
+    Paper,
+}
+
+/// `--conditions nominal|paper`.
+pub fn parse_conditions(s: &str) -> Result<Conditions> {
+    match s.to_ascii_lowercase().as_str() {
+        "nominal" => Ok(Conditions::Nominal),
+        "paper" => Ok(Conditions::Paper),
+        other => bail!("--conditions {other:?}: expected nominal or paper"),
+    }
+}
+
 /// Command-line choices; `None` = drawn from the seed.
 #[derive(Debug, Clone, Default)]
 pub struct SimulateOptions {
+    /// How the conditions the options leave open are drawn.
+    pub conditions: Conditions,
     /// Seed.
     pub seed: u64,
     /// Field RA,DEC.
@@ -224,16 +248,28 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         }
     };
     let lst = lst_deg(&start, InstrumentProfile::weave().site().longitude_rad.to_degrees());
+    let paper = o.conditions == Conditions::Paper;
+    let altitude = |ha: f64, dec: f64| {
+        let (lat, h, d) = (28.76f64.to_radians(), ha.to_radians(), dec.to_radians());
+        (lat.sin() * d.sin() + lat.cos() * d.cos() * h.cos()).asin().to_degrees()
+    };
     let (ra, dec) = match o.field {
         Some(f) => f,
         None => loop {
-            // Up for the whole OB: hour angle -3..+1 h, declination -20..75; |b| >= 10.
-            let ha: f64 = rng.gen_range(-45.0..15.0);
-            let dec: f64 = rng.gen_range(-20.0..75.0);
+            // Up for the whole OB: hour angle -3..+1 h, declination -20..75; |b| >= 10. The
+            // paper's spread: airmass below 2.09 (altitude 28.6 deg) from start to end (1 h).
+            let (ha, dec): (f64, f64) = if paper {
+                (rng.gen_range(-75.0..45.0), rng.gen_range(-30.0..80.0))
+            } else {
+                (rng.gen_range(-45.0..15.0), rng.gen_range(-20.0..75.0))
+            };
             let ra = (lst - ha).rem_euclid(360.0);
-            let (lat, h) = (28.76f64.to_radians(), ha.to_radians());
-            let alt = (lat.sin() * dec.to_radians().sin() + lat.cos() * dec.to_radians().cos() * h.cos()).asin();
-            if alt.to_degrees() > 35.0 && galactic_latitude_deg(ra, dec).abs() >= 10.0 {
+            let up = if paper {
+                altitude(ha, dec) > 28.6 && altitude(ha + 15.0, dec) > 28.6
+            } else {
+                altitude(ha, dec) > 35.0
+            };
+            if up && galactic_latitude_deg(ra, dec).abs() >= 10.0 {
                 break (ra, dec);
             }
         },
@@ -250,11 +286,29 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         o.rotation_error.unwrap_or_else(|| if o.mos { rng.gen_range(-0.03..0.03) } else { rng.gen_range(-0.3..0.3) });
     let drift = rng.gen_range(10.0..40.0);
     let ddir = rng.gen_range(0.0..std::f64::consts::TAU);
+    let seeing = if let Some(s) = o.seeing {
+        s
+    } else if paper {
+        let ln = rand_distr::Normal::new(0.69f64.ln(), 0.45).map_err(|e| anyhow::anyhow!("{e}"))?;
+        loop {
+            let s = rand_distr::Distribution::sample(&ln, &mut rng).exp();
+            if (0.35..=4.5).contains(&s) {
+                break s;
+            }
+        }
+    } else {
+        rng.gen_range(0.5..1.5)
+    };
+    let guide_mag = match o.guide_mag {
+        Some(g) => g,
+        None if paper => rng.gen_range(14.5..if o.mos { 18.0 } else { 20.0 }),
+        None => 0.0,
+    };
     Ok(Scenario {
         seed: o.seed,
         start: start.to_iso(),
         field: (ra, dec, pa),
-        seeing: o.seeing.unwrap_or_else(|| rng.gen_range(0.5..1.5)),
+        seeing,
         pointing_error: (size * dir.cos(), size * dir.sin()),
         rotation_error: rot,
         drift: (drift * ddir.cos(), drift * ddir.sin()),
@@ -262,7 +316,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         wind: rng.gen_range(0.0..12.0),
         transparency: 1.0,
         weather: (rng.gen_range(0.0..15.0), rng.gen_range(765.0..780.0), rng.gen_range(0.1..0.8)),
-        guide_mag: o.guide_mag.unwrap_or(0.0),
+        guide_mag,
         exposures: (o.exposures, o.exposure_time),
         baseline: o.baseline,
         dither: o.dither,
@@ -575,10 +629,12 @@ fn run_mos(
         eop: c.eop,
         weather: c.weather,
     };
-    let mut guides = ag_sim::setup::allocate_guide_fibres(&profile, &planned, &field, &catalogue, (13.0, 17.0), 0.9)?;
+    // Guide stars of G 13-17, or within a magnitude of the scenario's guide_mag.
+    let range = if sc.guide_mag > 0.0 { (sc.guide_mag - 1.0, sc.guide_mag + 1.0) } else { (13.0, 17.0) };
+    let mut guides = ag_sim::setup::allocate_guide_fibres(&profile, &planned, &field, &catalogue, range, 0.9)?;
     guides.truncate(sc.fibres.clamp(1, 8) as usize);
     if guides.is_empty() {
-        bail!("no guide star with 13 <= G <= 17 in the field");
+        bail!("no guide star with {} <= G <= {} in the field", range.0, range.1);
     }
     let fibres = crate::cmd_sim::fibre_targets(&guides, &catalogue);
     let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 1.05, None)?;
@@ -709,6 +765,38 @@ fn finding_chart(
     })
 }
 
+/// The AG log's line for a whole OB, from its summary: `weave-ag-ob v1 ob=.. mode=.. strategy=..
+/// seed=.. acquired=.. iterations=.. acq_s=.. final_error=.. guide_frames=.. lost=.. rms_xy=..
+/// true_rms_xy=.. failure=..` (`-` for none).
+pub fn ob_line(ob_id: u64, s: &serde_json::Value) -> String {
+    let v = |x: &serde_json::Value| match x {
+        serde_json::Value::Null => "-".to_string(),
+        serde_json::Value::String(t) => t.replace(char::is_whitespace, "_"),
+        serde_json::Value::Number(n) => match n.as_f64() {
+            Some(f) if f.fract() != 0.0 => format!("{f:.4}"),
+            _ => n.to_string(),
+        },
+        other => other.to_string(),
+    };
+    let (a, g) = (&s["acquisition"], &s["guiding"]);
+    format!(
+        "weave-ag-ob v1 ob={ob_id} mode={} strategy={} seed={} acquired={} iterations={} acq_s={} final_error={} \
+         guide_frames={} lost={} rms_xy={} true_rms_xy={} failure={}",
+        v(&s["mode"]),
+        v(&s["strategy"]),
+        v(&s["seed"]),
+        v(&a["success"]),
+        v(&a["iterations"]),
+        v(&a["duration_s"]),
+        v(&a["final_error_arcsec"]),
+        v(&g["n_frames"]),
+        v(&g["n_lost"]),
+        v(&g["rms_xy_arcsec"]),
+        v(&g["true_rms_xy_arcsec"]),
+        if a["success"] == json!(true) { v(&g["failure"]) } else { v(&a["failure"]) },
+    )
+}
+
 /// Run `simulate` into `out`; `survey` is the hips2fits service for the chart background
 /// (`None`: render it from the catalogue).
 pub fn run(scenario: &Scenario, out: &Path, survey: Option<&str>) -> Result<()> {
@@ -718,8 +806,17 @@ pub fn run(scenario: &Scenario, out: &Path, survey: Option<&str>) -> Result<()> 
     let path = out.join("telemetry.csv");
     let file = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
     let mut csv = CsvTelemetry::new(std::io::BufWriter::new(file))?;
+    // The AG log: the OB's replay line, a line per frame (flushed as it comes), the OB's result.
+    let log_path = out.join("ag.log");
+    let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
+    writeln!(log, "{}", scenario.to_line())?;
     let wall = std::time::Instant::now();
-    let outcome = run_scenario(scenario, 1, &mut |row| Ok(csv.write(row)?))?;
+    let outcome = run_scenario(scenario, 1, &mut |row| {
+        csv.write(row)?;
+        writeln!(log, "{}", ag_guide::telemetry::log_line(row))?;
+        Ok(())
+    })?;
+    writeln!(log, "{}", ob_line(1, &outcome.summary))?;
     let mut summary = outcome.summary;
     summary["wall_s"] = json!(wall.elapsed().as_secs_f64());
     summary["finding_chart"] = finding_chart(&summary, outcome.first.as_ref(), survey, out)?;

@@ -137,9 +137,14 @@ enum Command {
     /// DIR/telemetry.csv (one row per AG frame, flushed as it goes), DIR/telemetry.fits (the
     /// same as a binary table) and DIR/replay.txt (one line that replays the OB with --replay).
     Simulate {
-        /// lifu (mos comes with the MOS AG).
+        /// lifu or mos.
         #[arg(long, default_value = "lifu")]
         mode: String,
+        /// How the conditions not given are drawn: nominal (seeing 0.5-1.5 arcsec, altitude
+        /// above 35 deg) or paper (spread like the paper's dataset: seeing 0.35-4.5 arcsec,
+        /// airmass to 2.1, guide stars G 14.5-20).
+        #[arg(long, default_value = "nominal")]
+        conditions: String,
         /// Seed: chooses everything not given.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -180,7 +185,8 @@ enum Command {
         /// shared central guide fibre, two field-specific ones each, blind slews between them).
         #[arg(long)]
         wtl: bool,
-        /// Replay the OB described by this line (DIR/replay.txt of an earlier run).
+        /// Replay the OB described by this line (DIR/replay.txt of an earlier run, or a
+        /// campaign's obs.json "replay").
         #[arg(long)]
         replay: Option<String>,
         /// hips2fits service for the finding chart's background ("none": render it from the
@@ -214,6 +220,16 @@ enum Command {
         /// Science exposure time (s).
         #[arg(long, default_value_t = 1020.0)]
         exposure_time: f64,
+        /// How conditions are drawn: paper (spread like the paper's dataset) or nominal.
+        #[arg(long, default_value = "paper")]
+        conditions: String,
+        /// Run the same OBs with the improved and the baseline algorithms (DIR/improved,
+        /// DIR/baseline) and report them side by side with the paper (DIR/report).
+        #[arg(long, conflicts_with = "baseline")]
+        compare: bool,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
@@ -556,17 +572,33 @@ fn main() -> ExitCode {
                 output: output.as_deref(),
             })
         }
-        Command::Campaign { mode, obs, seed, baseline, exposures, exposure_time, out } => {
-            match mode.to_ascii_lowercase().as_str() {
-                m @ ("lifu" | "mos") => cmd_campaign::run(
-                    &cmd_campaign::CampaignOptions { obs, seed, baseline, exposures, exposure_time, mos: m == "mos" },
-                    &out,
-                ),
-                other => Err(anyhow::anyhow!("--mode {other:?}: expected lifu or mos")),
-            }
+        Command::Campaign { mode, obs, seed, baseline, exposures, exposure_time, conditions, compare, quiet, out } => {
+            (|| {
+                let mos = match mode.to_ascii_lowercase().as_str() {
+                    "lifu" => false,
+                    "mos" => true,
+                    other => anyhow::bail!("--mode {other:?}: expected lifu or mos"),
+                };
+                let o = cmd_campaign::CampaignOptions {
+                    obs,
+                    seed,
+                    baseline,
+                    exposures,
+                    exposure_time,
+                    mos,
+                    conditions: cmd_simulate::parse_conditions(&conditions)?,
+                    progress: !quiet,
+                };
+                if compare {
+                    cmd_campaign::compare(&o, &out)
+                } else {
+                    cmd_campaign::run(&o, &out).map(|_| ())
+                }
+            })()
         }
         Command::Simulate {
             mode,
+            conditions,
             seed,
             field,
             start,
@@ -595,6 +627,7 @@ fn main() -> ExitCode {
             let scenario = match replay {
                 Some(line) => cmd_simulate::Scenario::from_line(&line)?,
                 None => cmd_simulate::draw(&cmd_simulate::SimulateOptions {
+                    conditions: cmd_simulate::parse_conditions(&conditions)?,
                     seed,
                     field: field.as_deref().map(cmd_sim::parse_field).transpose()?,
                     start,
