@@ -60,9 +60,13 @@ fn iso_seconds(t: &str) -> Option<f64> {
 }
 
 /// Read a telemetry CSV (rows tagged with `source`). A malformed file is an error naming it and
-/// the line.
-pub fn read_csv(path: &Path, source: usize) -> Result<Vec<Row>, String> {
+/// the line. A last line cut short (no newline, too few fields: the writer was interrupted) is
+/// left out with a warning, and the rows before it are kept.
+pub fn read_csv(path: &Path, source: usize) -> Result<(Vec<Row>, Vec<String>), String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut warnings = Vec::new();
+    let complete = text.ends_with('\n');
+    let n_lines = text.lines().count();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().ok_or_else(|| format!("{}: empty file", path.display()))?.split(',').collect();
     let col = |c: &str| {
@@ -89,6 +93,14 @@ pub fn read_csv(path: &Path, source: usize) -> Result<Vec<Row>, String> {
         let f: Vec<&str> = line.split(',').collect();
         let bad = |what: &str| format!("{} line {}: {what}", path.display(), n + 2);
         if f.len() < header.len() {
+            if !complete && n + 2 == n_lines {
+                warnings.push(bad(&format!(
+                    "{} fields of {}: the last line was cut short; left out",
+                    f.len(),
+                    header.len()
+                )));
+                break;
+            }
             return Err(bad(&format!("{} fields, the header has {} (truncated?)", f.len(), header.len())));
         }
         let num = |i: usize| -> Result<f64, String> {
@@ -121,7 +133,7 @@ pub fn read_csv(path: &Path, source: usize) -> Result<Vec<Row>, String> {
             true_dy: ity.map_or(Ok(f64::NAN), num)?,
         });
     }
-    Ok(out)
+    Ok((out, warnings))
 }
 
 /// One OB's statistics over its guiding phase.

@@ -157,7 +157,10 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<Value> {
     let mut read = Vec::new();
     for (k, p) in inputs.iter().enumerate() {
         match read_csv(p, k) {
-            Ok(mut r) => {
+            Ok((mut r, warnings)) => {
+                for w in &warnings {
+                    eprintln!("weave-ag: warning: {w}");
+                }
                 rows.append(&mut r);
                 read.push(k);
             }
