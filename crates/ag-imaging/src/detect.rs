@@ -890,9 +890,11 @@ pub struct FibreMeasurement {
     pub sky: Level,
 }
 
-/// MOS: bias from the pixels outside all fibres, then per fibre: crop, sky (sigma-clipped median
-/// with the brightest region masked), and the star (window centroid, flux, FWHM, SNR) if its
-/// filtered peak exceeds `threshold_sigma`. Returns the bias and one measurement per fibre.
+/// MOS fibres (and LIFU regions of interest): the level outside all regions (bias; for LIFU,
+/// bias and sky), then per region: crop, sky (sigma-clipped median with 1.5 FWHM about the
+/// brightest point masked; the outside level when under a quarter of the region, or fewer than
+/// 20 pixels, is left), and the star (window centroid, flux, FWHM, SNR) if its filtered peak
+/// exceeds `threshold_sigma`. Returns the outside level and one measurement per region.
 pub fn measure_fibres(
     raw: &[f32],
     nx: usize,
@@ -977,7 +979,10 @@ pub fn measure_fibres(
             .filter(|&i| !bad[i] && ((i % w) as f64 - bx).powi(2) + ((i / w) as f64 - by).powi(2) > mask_r * mask_r)
             .map(|i| crop[i])
             .collect();
-        let sky = match sigma_clipped_stats(&mut skyv, 3.0) {
+        // Too few pixels beyond the star (a region hardly larger than the image) measure the
+        // star's wings, not the sky: then the level outside all regions stands for it.
+        let enough = skyv.len() >= 20 && skyv.len() * 4 >= bad.iter().filter(|b| !**b).count();
+        let sky = match sigma_clipped_stats(&mut skyv, 3.0).filter(|_| enough) {
             Some((l, s)) => Level { level: l, sigma: s },
             None => Level { level: 0.0, sigma: bias.sigma },
         };

@@ -12,8 +12,8 @@ use serde::Serialize;
 
 use super::solve::Solution;
 use super::solve::{
-    median, pa_rotation_sign, pointing_error_at_target, reference_stars, seeing_estimate, usable, FrameView, RefStar,
-    SolveConfig, Solver,
+    blend_shift_px, centroid_sigma_px, median, pa_rotation_sign, pointing_error_at_target, reference_stars,
+    seeing_estimate, usable, FrameView, RefStar, SolveConfig, Solver,
 };
 use crate::context::{frame_context, FrameContext};
 use crate::frame::header_of;
@@ -691,7 +691,12 @@ impl<'a> LifuGuider<'a> {
         let mut last_sent_rot = 0.0f64; // plate rad
         let mut last_time = tcs.time();
         let mut failure = String::new();
-        let c = self.config.clone();
+        let mut c = self.config.clone();
+        // The seeing as the acquisition measured it. (Not followed frame by frame: the FWHM
+        // measured in a region depends on the filter it was measured with, and feeding it back
+        // ran away in testing.)
+        let fwhm_px = self.solver.fwhm_px();
+        c.solve.set_fwhm_px(fwhm_px);
         let (strategy, gain) = (c.strategy, c.tcs_gain);
         'exposures: for exposure in 1..=plan.exposures {
             // A dither: guiding is suspended, the field coordinates change, guiding resumes on
@@ -746,7 +751,11 @@ impl<'a> LifuGuider<'a> {
                 // reads its boxes: no full-frame detection. A star with a catalogue neighbour
                 // closer than the search radius is a blend and is not used (its centroid is not
                 // the catalogue position), nor is a measurement claimed by two stars.
-                let search_px = c.guide_search_arcsec / profile.lifu.pixel_scale_arcsec;
+                // The region of interest: the search radius, and in bad seeing at least 1.5 FWHM
+                // (a profile cut by its box pulls the centroid towards the box centre). A
+                // catalogue neighbour inside it makes a blend.
+                let search_px = (c.guide_search_arcsec / profile.lifu.pixel_scale_arcsec).max(1.5 * fwhm_px);
+                let blend_px = search_px;
                 let (x_lo, x_hi) = valid_columns(profile);
                 let mut on: Vec<(usize, PlateXY, PixelXY)> = refs
                     .iter()
@@ -770,7 +779,7 @@ impl<'a> LifuGuider<'a> {
                             return i == prepared.guide;
                         }
                         let blended = on.iter().any(|&(j, _, f)| {
-                            j != i && (f.x - e.x).hypot(f.y - e.y) < search_px && refs[j].g_mag < refs[i].g_mag + 3.0
+                            j != i && (f.x - e.x).hypot(f.y - e.y) < blend_px && refs[j].g_mag < refs[i].g_mag + 3.0
                         });
                         i == prepared.guide || !blended
                     })
@@ -784,13 +793,15 @@ impl<'a> LifuGuider<'a> {
                 let measured = measure_fibres(&frame.data, frame.nx, frame.ny, &regions, &c.solve.detect);
                 // (ref index, expected plate, measured plate, sigma mm, snr, fwhm px, expected px, flux)
                 let mut pairs = Vec::new();
+                let neighbours: Vec<(PixelXY, f64)> = on.iter().map(|&(j, _, f)| (f, refs[j].g_mag)).collect();
                 if let Some((_, ms)) = &measured {
                     for (&(i, plate, e), m) in chosen.iter().zip(ms) {
                         let Some(s) = m.source.as_ref().filter(|s| usable(s)) else { continue };
                         let m = det.plate(PixelXY { x: s.x, y: s.y });
-                        // A floor of 0.02 px for what the centroid error does not know (PSF
-                        // asymmetry, flat field, image motion across the field).
-                        let sigma = (s.x_err.hypot(s.y_err) / std::f64::consts::SQRT_2).max(0.02) * px_mm;
+                        // The centroid error with its floor, and the pull of catalogue
+                        // neighbours, which grows with the seeing.
+                        let blend = blend_shift_px(e, refs[i].g_mag, &neighbours, fwhm_px);
+                        let sigma = centroid_sigma_px(s, fwhm_px).hypot(blend) * px_mm;
                         pairs.push((i, plate, m, sigma, s.snr, s.fwhm, e, s.flux));
                     }
                 }

@@ -49,6 +49,11 @@ pub struct SolveConfig {
     pub zero_point_g: f64,
     /// Gain (e-/ADU) of the camera.
     pub gain: f64,
+    /// The edge margin (px) for sharp images; it grows to 1.5 FWHM (see `set_fwhm_px`).
+    pub base_edge_px: f64,
+    /// Re-detect with the measured FWHM when it differs from the expected one by more than
+    /// this fraction (0 disables): the AG follows the seeing instead of being told it.
+    pub adapt_fwhm: f64,
 }
 
 impl SolveConfig {
@@ -71,6 +76,8 @@ impl SolveConfig {
             margin_px: 20.0,
             zero_point_g: 25.0,
             gain: 1.0,
+            base_edge_px: DetectConfig::default().edge_px,
+            adapt_fwhm: 0.3,
         }
     }
 }
@@ -79,7 +86,16 @@ impl SolveConfig {
     /// Match the detection filter to the expected seeing.
     pub fn set_fwhm_arcsec(&mut self, seeing_arcsec: f64, profile: &InstrumentProfile) {
         if seeing_arcsec.is_finite() && seeing_arcsec > 0.1 {
-            self.detect.fwhm_px = seeing_arcsec / profile.lifu.pixel_scale_arcsec;
+            self.set_fwhm_px(seeing_arcsec / profile.lifu.pixel_scale_arcsec);
+        }
+    }
+
+    /// The expected FWHM in pixels; the edge margin grows with it (a star within 1.5 FWHM of
+    /// the edge loses part of its profile, and its centroid moves inwards).
+    pub fn set_fwhm_px(&mut self, fwhm_px: f64) {
+        if fwhm_px.is_finite() && fwhm_px > 1.0 && fwhm_px < 40.0 {
+            self.detect.fwhm_px = fwhm_px;
+            self.detect.edge_px = self.base_edge_px.max(1.5 * fwhm_px);
         }
     }
 }
@@ -332,12 +348,17 @@ impl Solver {
         Solver { config, detector }
     }
 
-    /// Set the expected FWHM (px) of the matched filter.
+    /// Set the expected FWHM (px) of the matched filter (and the edge margin with it).
     pub fn set_fwhm_px(&mut self, fwhm: f64) {
         if fwhm.is_finite() && fwhm > 1.0 && fwhm < 40.0 {
-            self.config.detect.fwhm_px = fwhm;
+            self.config.set_fwhm_px(fwhm);
             self.detector = Detector::new(self.config.detect.clone());
         }
+    }
+
+    /// The FWHM (px) the detection filter now expects.
+    pub fn fwhm_px(&self) -> f64 {
+        self.config.detect.fwhm_px
     }
 
     /// Detect the stars of a frame.
@@ -370,7 +391,19 @@ impl Solver {
             Ok(fa) => fa,
             Err(e) => return Solution::failed("error", format!("astrometry: {e}"), 0, 0, t0),
         };
-        let detection = self.detect(data, nx, ny);
+        let mut detection = self.detect(data, nx, ny);
+        // Follow the seeing: a filter much narrower or wider than the stars finds them worse,
+        // and the edge margin must grow with the images.
+        if self.config.adapt_fwhm > 0.0 {
+            let measured = median(
+                detection.sources.iter().filter(|s| usable(s) && s.snr >= 10.0 && s.flags & 2 == 0).map(|s| s.fwhm),
+            );
+            if let Some(m) = measured.filter(|m| (m / self.config.detect.fwhm_px - 1.0).abs() > self.config.adapt_fwhm)
+            {
+                self.set_fwhm_px(m);
+                detection = self.detect(data, nx, ny);
+            }
+        }
         let expected = expected_positions(profile, &fa, refs, &self.config);
         let n_ref = expected.iter().filter(|e| det.contains(e.pixel)).count();
         if let Some(reason) = detection.empty {
@@ -430,12 +463,16 @@ impl Solver {
             // of 0.02 px for what the centroid error does not know, and 3-sigma clipping.
             (MatchStatus::Matched, Some(f)) => {
                 let px_arcsec = profile.lifu.pixel_scale_arcsec;
+                let fwhm = self.config.detect.fwhm_px;
+                let all: Vec<(PixelXY, f64)> = expected.iter().map(|e| (e.pixel, refs[e.index].g_mag)).collect();
                 let pairs: Vec<PointPair> = result
                     .pairs
                     .iter()
                     .map(|&(mi, ri)| {
                         let s = sources[mi];
-                        let sig = (s.x_err.hypot(s.y_err) / std::f64::consts::SQRT_2).max(0.02) * px_arcsec;
+                        let e = &expected[ri];
+                        let blend = blend_shift_px(e.pixel, refs[e.index].g_mag, &all, fwhm);
+                        let sig = centroid_sigma_px(s, fwhm).hypot(blend) * px_arcsec;
                         let w = 1.0 / (sig * sig);
                         PointPair {
                             rx: reference[ri].x,
@@ -520,6 +557,37 @@ impl Solver {
             rotation_vif: Some(fit.rotation_vif),
         }
     }
+}
+
+/// The centroid error to weigh a star by (px): its measured error, with a floor for what that
+/// does not know (PSF asymmetry, flat field, undetected neighbours) that grows with the image
+/// size, 0.02 px or 1 % of the FWHM.
+pub fn centroid_sigma_px(s: &Source, fwhm_px: f64) -> f64 {
+    (s.x_err.hypot(s.y_err) / std::f64::consts::SQRT_2).max(0.02).max(0.01 * fwhm_px)
+}
+
+/// How far catalogue neighbours are expected to pull a star's centroid (px): for each neighbour
+/// of flux ratio f = 10^(-0.4 (g_j - g)) at distance d, f d w / (1 + f w) with w = exp(-d^2 /
+/// (4 s^2)) (a centroid weighted by a Gaussian of the PSF's sigma s over two Gaussian images),
+/// summed in quadrature. In bad seeing a G = 18 neighbour 1.4 arcsec from a G = 16.5 star moves
+/// it by a pixel; weighing the pair by its photon noise alone let one such star set a field's
+/// rotation 0.05 deg wrong. `others` may include the star itself (distance 0 adds nothing).
+pub fn blend_shift_px(at: PixelXY, g: f64, others: &[(PixelXY, f64)], fwhm_px: f64) -> f64 {
+    let s2 = (fwhm_px / 2.354_820_045).powi(2);
+    let reach = 4.0 * fwhm_px;
+    others
+        .iter()
+        .filter_map(|&(p, gj)| {
+            let d = (p.x - at.x).hypot(p.y - at.y);
+            (d > 1e-6 && d < reach).then(|| {
+                let f = 10f64.powf(-0.4 * (gj - g));
+                let w = (-d * d / (4.0 * s2)).exp();
+                f * d * w / (1.0 + f * w)
+            })
+        })
+        .map(|v| v * v)
+        .sum::<f64>()
+        .sqrt()
 }
 
 /// The pointing error implied by a plate transform (rotation `rot_rad` about the plate origin,
