@@ -550,6 +550,10 @@ fn run_wtl(
     );
     camera.follow_sky(sky);
     let mut config = MosConfig::new(&profile);
+    // The MOS AG's filter starts from the site monitor's (DIMM) seeing at the start of the OB,
+    // which the simulator knows as the scenario's median seeing. (Measuring it from the first
+    // frames was tried: with the stars outside their fibres, a wide filter takes a star's wing
+    // light at a fibre edge for a broad star near the centre.)
     config.detect.fwhm_px = sc.seeing * profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * profile.mos.px_per_mm();
     let truth_tcs = tcs.clone();
     let mut rows: Vec<TelemetryRow> = Vec::new();
@@ -648,6 +652,10 @@ fn run_mos(
         sc.seed,
     );
     let mut config = MosConfig::new(&profile);
+    // The MOS AG's filter starts from the site monitor's (DIMM) seeing at the start of the OB,
+    // which the simulator knows as the scenario's median seeing. (Measuring it from the first
+    // frames was tried: with the stars outside their fibres, a wide filter takes a star's wing
+    // light at a fibre edge for a broad star near the centre.)
     config.detect.fwhm_px = sc.seeing * profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * profile.mos.px_per_mm();
     if sc.baseline {
         // The paper's MOS loop: every measured error sent as it is, the TCS integrating at 0.3.

@@ -795,14 +795,35 @@ impl<'a> LifuGuider<'a> {
                 let mut pairs = Vec::new();
                 let neighbours: Vec<(PixelXY, f64)> = on.iter().map(|&(j, _, f)| (f, refs[j].g_mag)).collect();
                 if let Some((_, ms)) = &measured {
-                    for (&(i, plate, e), m) in chosen.iter().zip(ms) {
+                    for ((&(i, plate, e), m), region) in chosen.iter().zip(ms).zip(&regions) {
                         let Some(s) = m.source.as_ref().filter(|s| usable(s)) else { continue };
+                        // A centroid at the region's rim is another star's wing coming in, not
+                        // the star looked for.
+                        if (s.x - region.x).hypot(s.y - region.y) > region.radius - 0.5 * fwhm_px {
+                            continue;
+                        }
                         let m = det.plate(PixelXY { x: s.x, y: s.y });
                         // The centroid error with its floor, and the pull of catalogue
                         // neighbours, which grows with the seeing.
                         let blend = blend_shift_px(e, refs[i].g_mag, &neighbours, fwhm_px);
                         let sigma = centroid_sigma_px(s, fwhm_px).hypot(blend) * px_mm;
                         pairs.push((i, plate, m, sigma, s.snr, s.fwhm, e, s.flux));
+                    }
+                }
+                // A star far brighter or fainter than its catalogue magnitude says (against the
+                // frame's median ratio) is not the star looked for: a brighter neighbour, or a
+                // fainter one in place of a missing star. Seen in testing: a G = 20 star
+                // "measured" at SNR 50 in a corner set the field's rotation 0.23 deg wrong.
+                let zp = c.solve.zero_point_g;
+                let ratio = |p: &(usize, PlateXY, PlateXY, f64, f64, f64, PixelXY, f64)| {
+                    p.7 / 10f64.powf(-0.4 * (refs[p.0].g_mag - zp))
+                };
+                if pairs.len() >= 5 {
+                    if let Some(m) = median(pairs.iter().map(ratio)) {
+                        pairs.retain(|p| {
+                            let r = ratio(p) / m;
+                            (0.25..=4.0).contains(&r) || p.0 == prepared.guide
+                        });
                     }
                 }
                 // One star, one measurement: two regions that found the same star drop both.
