@@ -37,16 +37,7 @@ pub struct CampaignOptions {
     pub progress: bool,
 }
 
-fn quantile(v: &[f64], q: f64) -> Value {
-    let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return Value::Null;
-    }
-    v.sort_by(f64::total_cmp);
-    let pos = q * (v.len() - 1) as f64;
-    let (i, f) = (pos.floor() as usize, pos - pos.floor());
-    json!(v[i] + (v[(i + 1).min(v.len() - 1)] - v[i]) * f)
-}
+use crate::cmd_report::{fraction_below, quantile};
 
 fn num(v: &Value, path: &[&str]) -> f64 {
     let mut v = v;
@@ -159,14 +150,6 @@ fn run_quiet(o: &CampaignOptions, out: &Path) -> Result<Value> {
     let duration: Vec<f64> = acq_ok.iter().map(|s| num(s, &["acquisition", "duration_s"])).collect();
     let true_rms: Vec<f64> = acq_ok.iter().map(|s| num(s, &["guiding", "true_rms_xy_arcsec"])).collect();
     let ag_rms: Vec<f64> = acq_ok.iter().map(|s| num(s, &["guiding", "rms_xy_arcsec"])).collect();
-    let below = |v: &[f64], t: f64| {
-        let f: Vec<&f64> = v.iter().filter(|x| x.is_finite()).collect();
-        if f.is_empty() {
-            Value::Null
-        } else {
-            json!(f.iter().filter(|x| ***x < t).count() as f64 / f.len() as f64)
-        }
-    };
     let failures: Vec<Value> = summaries
         .iter()
         .filter(|s| s["acquisition"]["success"] != json!(true))
@@ -193,7 +176,7 @@ fn run_quiet(o: &CampaignOptions, out: &Path) -> Result<Value> {
         "guiding": {
             "true_rms_xy_median_arcsec": quantile(&true_rms, 0.5),
             "true_rms_xy_p90_arcsec": quantile(&true_rms, 0.9),
-            "fraction_true_rms_below_0.3": below(&true_rms, 0.3),
+            "fraction_true_rms_below_0.3": fraction_below(&true_rms, 0.3),
             "ag_rms_xy_median_arcsec": quantile(&ag_rms, 0.5),
         },
         "wall_s": wall.elapsed().as_secs_f64(),

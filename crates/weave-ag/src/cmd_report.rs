@@ -12,7 +12,8 @@ use serde_json::{json, Value};
 
 use crate::output::AtomicFile;
 
-fn quantile(v: &[f64], q: f64) -> Value {
+/// The `q` quantile of the finite values (linear between order statistics; null if none).
+pub fn quantile(v: &[f64], q: f64) -> Value {
     let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
     if v.is_empty() {
         return Value::Null;
@@ -112,7 +113,7 @@ fn mode_summary(m: &[&ObStats]) -> Value {
 }
 
 /// The fraction of the finite values at or below `limit` (null if none).
-fn fraction_below(v: &[f64], limit: f64) -> Value {
+pub fn fraction_below(v: &[f64], limit: f64) -> Value {
     let f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
     if f.is_empty() {
         Value::Null

@@ -806,7 +806,7 @@ impl<'a> LifuGuider<'a> {
                         // The centroid error with its floor, and the pull of catalogue
                         // neighbours, which grows with the seeing.
                         let blend = blend_shift_px(e, refs[i].g_mag, &neighbours, fwhm_px);
-                        let sigma = centroid_sigma_px(s, fwhm_px).hypot(blend) * px_mm;
+                        let sigma = centroid_sigma_px(s).hypot(blend) * px_mm;
                         pairs.push((i, plate, m, sigma, s.snr, s.fwhm, e, s.flux));
                     }
                 }
@@ -972,7 +972,8 @@ impl<'a> LifuGuider<'a> {
                 last_sent_rot = if rot_enabled { sign * correction.drot_deg.to_radians() } else { 0.0 };
                 row.dx_arcsec = pe.east_arcsec;
                 row.dy_arcsec = pe.north_arcsec;
-                row.drot_mdeg = pe.pa_deg * 1e3;
+                // The baseline measures no rotation (one star): none is reported, not zero.
+                row.drot_mdeg = if strategy == Strategy::Baseline { f64::NAN } else { pe.pa_deg * 1e3 };
                 if wild {
                     row.status = "refused_wild".into();
                     n_lost += 1;

@@ -472,7 +472,7 @@ impl Solver {
                         let s = sources[mi];
                         let e = &expected[ri];
                         let blend = blend_shift_px(e.pixel, refs[e.index].g_mag, &all, fwhm);
-                        let sig = centroid_sigma_px(s, fwhm).hypot(blend) * px_arcsec;
+                        let sig = centroid_sigma_px(s).hypot(blend) * px_arcsec;
                         let w = 1.0 / (sig * sig);
                         PointPair {
                             rx: reference[ri].x,
@@ -559,11 +559,12 @@ impl Solver {
     }
 }
 
-/// The centroid error to weigh a star by (px): its measured error, with a floor for what that
-/// does not know (PSF asymmetry, flat field, undetected neighbours) that grows with the image
-/// size, 0.02 px or 1 % of the FWHM.
-pub fn centroid_sigma_px(s: &Source, fwhm_px: f64) -> f64 {
-    (s.x_err.hypot(s.y_err) / std::f64::consts::SQRT_2).max(0.02).max(0.01 * fwhm_px)
+/// The centroid error to weigh a star by (px): its measured error, with a floor of 0.02 px for
+/// what that does not know (PSF asymmetry, flat field). A floor growing with the FWHM (1 %) was
+/// tried: it moved weight from bright stars to faint ones, whose unresolved neighbours then set
+/// the rotation (one nominal OB went from 0.06 to 0.35 arcsec rms).
+pub fn centroid_sigma_px(s: &Source) -> f64 {
+    (s.x_err.hypot(s.y_err) / std::f64::consts::SQRT_2).max(0.02)
 }
 
 /// How far catalogue neighbours are expected to pull a star's centroid (px): for each neighbour
