@@ -256,7 +256,7 @@ fn table2(report: &Value) -> String {
     type Cell<'a> = Box<dyn Fn(&Value) -> String + 'a>;
     let rows: Vec<(&str, Cell)> = vec![
         ("OBs", Box::new(|s: &Value| fmt(&s["n_obs"], 0, false))),
-        ("Acquisition success rate", Box::new(|s: &Value| fmt(&s["success_rate"], 0, true))),
+        ("Acquisition success (reached guiding)", Box::new(|s: &Value| fmt(&s["success_rate"], 0, true))),
         (
             "Acquisition duration, median (90th) s",
             Box::new(move |s: &Value| pair(s, "acquisition_duration_median_s", "acquisition_duration_p90_s", 0)),
