@@ -203,8 +203,9 @@ pub fn offset_pointing(actual: &Pointing, dx_arcsec: f64, dy_arcsec: f64) -> Poi
 /// clears it when the list changes.
 #[derive(Debug, Clone, Default)]
 pub struct PropagatedStars {
-    /// TT epoch (days since J2000) and, per star, its prepared form (None: no magnitude).
-    at: Option<(f64, Vec<Option<PreparedStar>>)>,
+    /// TT epoch (days since J2000), a fingerprint of the star list (its source ids) and, per
+    /// star, its prepared form (None: no magnitude).
+    at: Option<(f64, u64, Vec<Option<PreparedStar>>)>,
 }
 
 impl PropagatedStars {
@@ -219,8 +220,10 @@ impl PropagatedStars {
         tt: ag_astrometry::TtEpoch,
     ) -> Result<&[Option<PreparedStar>], AstrometryError> {
         let days = (tt.jd1 - 2_451_545.0) + tt.jd2;
+        // A list that is not the one cached (a caller that forgot to clear) is propagated anew.
+        let print = stars.iter().fold(stars.len() as u64, |h, s| mix(h ^ s.source_id as u64));
         let stale = match &self.at {
-            Some((epoch, p)) => p.len() != stars.len() || (days - epoch).abs() > 1.0,
+            Some((epoch, fp, _)) => *fp != print || (days - epoch).abs() > 1.0,
             None => true,
         };
         if stale {
@@ -228,9 +231,9 @@ impl PropagatedStars {
                 .iter()
                 .map(|s| if s.g_mag.is_finite() { PreparedStar::propagate(&s.star, tt).map(Some) } else { Ok(None) })
                 .collect::<Result<Vec<_>, _>>()?;
-            self.at = Some((days, p));
+            self.at = Some((days, print, p));
         }
-        Ok(self.at.as_ref().map(|a| a.1.as_slice()).unwrap_or(&[]))
+        Ok(self.at.as_ref().map(|a| a.2.as_slice()).unwrap_or(&[]))
     }
 }
 
