@@ -331,6 +331,9 @@ pub struct MosPlan {
     pub exposure_s: f64,
     /// Readout gap (s).
     pub readout_s: f64,
+    /// The site monitor's (DIMM) seeing at the start of the OB (arcsec): the measuring filter's
+    /// starting width. None: the configuration's.
+    pub seeing_arcsec: Option<f64>,
 }
 
 /// The MOS autoguider.
@@ -458,6 +461,10 @@ impl<'a> MosGuider<'a> {
         plan: &MosPlan,
         record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
     ) -> AcquisitionResult {
+        if let Some(seeing) = plan.seeing_arcsec.filter(|s| s.is_finite() && *s > 0.1 && *s < 10.0) {
+            self.config.detect.fwhm_px =
+                seeing * self.profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * self.profile.mos.px_per_mm();
+        }
         let t_start = tcs.time();
         let c = self.config.clone();
         let mut warnings = Vec::new();

@@ -53,7 +53,7 @@ fn rig(config: SimTcsConfig) -> Rig {
         Seeing::Fixed(0.8),
         17,
     );
-    let plan = MosPlan { ob_id: 2, field, fibres, exposures: 1, exposure_s: 90.0, readout_s: 0.0 };
+    let plan = MosPlan { ob_id: 2, field, fibres, exposures: 1, exposure_s: 90.0, readout_s: 0.0, seeing_arcsec: None };
     Rig { tcs, camera, clock, plan, profile }
 }
 

@@ -549,12 +549,7 @@ fn run_wtl(
         sc.seed,
     );
     camera.follow_sky(sky);
-    let mut config = MosConfig::new(&profile);
-    // The MOS AG's filter starts from the site monitor's (DIMM) seeing at the start of the OB,
-    // which the simulator knows as the scenario's median seeing. (Measuring it from the first
-    // frames was tried: with the stars outside their fibres, a wide filter takes a star's wing
-    // light at a fibre edge for a broad star near the centre.)
-    config.detect.fwhm_px = sc.seeing * profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * profile.mos.px_per_mm();
+    let config = MosConfig::new(&profile);
     let truth_tcs = tcs.clone();
     let mut rows: Vec<TelemetryRow> = Vec::new();
     let mut per_field = Vec::new();
@@ -574,6 +569,7 @@ fn run_wtl(
             exposures: 1,
             exposure_s: sc.exposures.1,
             readout_s: 0.0,
+            seeing_arcsec: Some(sc.seeing),
         };
         let mut sink_error = None;
         let mut record = |mut row: TelemetryRow, t: &dyn Tcs| {
@@ -652,17 +648,24 @@ fn run_mos(
         sc.seed,
     );
     let mut config = MosConfig::new(&profile);
-    // The MOS AG's filter starts from the site monitor's (DIMM) seeing at the start of the OB,
-    // which the simulator knows as the scenario's median seeing. (Measuring it from the first
-    // frames was tried: with the stars outside their fibres, a wide filter takes a star's wing
-    // light at a fibre edge for a broad star near the centre.)
-    config.detect.fwhm_px = sc.seeing * profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * profile.mos.px_per_mm();
     if sc.baseline {
         // The paper's MOS loop: every measured error sent as it is, the TCS integrating at 0.3.
         config.drift_gain = 0.0;
     }
     let mut guider = MosGuider::new(&profile, config);
-    let plan = MosPlan { ob_id, field, fibres, exposures: sc.exposures.0, exposure_s: sc.exposures.1, readout_s: 60.0 };
+    // The MOS AG's filter starts from the site monitor's (DIMM) seeing, which the simulator knows
+    // as the scenario's median seeing. (Measuring it from the first frames was tried: with the
+    // stars outside their fibres, a wide filter takes a star's wing light at a fibre edge for a
+    // broad star near the centre.)
+    let plan = MosPlan {
+        ob_id,
+        field,
+        fibres,
+        exposures: sc.exposures.0,
+        exposure_s: sc.exposures.1,
+        readout_s: 60.0,
+        seeing_arcsec: Some(sc.seeing),
+    };
     let truth_tcs = tcs.clone();
     let mut rows: Vec<TelemetryRow> = Vec::new();
     let mut sink_error = None;
