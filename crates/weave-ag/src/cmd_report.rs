@@ -216,7 +216,8 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<Value> {
     // The figures and the page.
     let mut imgs = vec![("rms_boxes.png".to_string(), "Fig. 9: rms per OB".to_string())];
     figures::boxes(&out.join("rms_boxes.png"), &stats)?;
-    figures::conditions(&out.join("rms_conditions.png"), &stats)?;
+    let labels: Vec<String> = inputs.iter().map(|p| label_of(p)).collect();
+    figures::conditions(&out.join("rms_conditions.png"), &stats, &labels)?;
     imgs.push(("rms_conditions.png".into(), "Fig. 13: rms against the conditions".into()));
     for mode in ["LIFU", "MOS"] {
         if stats.iter().any(|s| s.mode == mode && s.n_frames > 0) {
@@ -551,15 +552,24 @@ pub mod figures {
         save(&tmp, path)
     }
 
-    /// Fig. 13: the rms of each OB against its seeing, wind, zenith distance and rotator angle
-    /// (LIFU black, MOS red), with the R^2 of a straight line in each panel's title.
-    pub fn conditions(path: &Path, stats: &[ObStats]) -> Result<()> {
+    /// Fig. 13: the rms of each OB against its seeing, wind, zenith distance and rotator angle,
+    /// one colour per input and mode (`labels[source]`), each with the R^2 of a straight line
+    /// in the legend.
+    pub fn conditions(path: &Path, stats: &[ObStats], labels: &[String]) -> Result<()> {
         init_fonts();
         let tmp = path.with_extension("partial.png");
         {
-            let root = BitMapBackend::new(&tmp, (1000, 800)).into_drawing_area();
+            let root = BitMapBackend::new(&tmp, (1100, 850)).into_drawing_area();
             root.fill(&WHITE)?;
             let ymax = stats.iter().map(|s| s.rms_xy_arcsec).filter(|v| v.is_finite()).fold(0.3, f64::max) * 1.1;
+            // The series: (input, mode) pairs that have guided OBs.
+            let mut series: Vec<(usize, &str)> = Vec::new();
+            for s in stats.iter().filter(|s| s.guided) {
+                if !series.contains(&(s.source, s.mode.as_str())) {
+                    series.push((s.source, s.mode.as_str()));
+                }
+            }
+            series.sort();
             type Get = fn(&ObStats) -> f64;
             let panels: [(&str, Get, (f64, f64)); 4] = [
                 ("seeing (arcsec)", |s| s.seeing_arcsec, (0.0, 5.0)),
@@ -568,38 +578,47 @@ pub mod figures {
                 ("rotator angle (deg)", |s| s.rotator_deg, (-360.0, 360.0)),
             ];
             for (area, (name, get, range)) in root.split_evenly((2, 2)).iter().zip(panels) {
-                let pts = |mode: &str| -> Vec<(f64, f64)> {
+                let pts = |(source, mode): (usize, &str)| -> Vec<(f64, f64)> {
                     stats
                         .iter()
-                        .filter(|s| s.mode == mode && s.guided)
+                        .filter(|s| s.source == source && s.mode == mode && s.guided)
                         .map(|s| (get(s), s.rms_xy_arcsec))
                         .filter(|p| p.0.is_finite() && p.1.is_finite())
                         .collect()
                 };
-                let all: Vec<(f64, f64)> = [pts("LIFU"), pts("MOS")].concat();
+                let all: Vec<(f64, f64)> = series.iter().flat_map(|&k| pts(k)).collect();
                 // The axis spans the data (within the physical range), with a margin.
                 let (lo, hi) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| (a.0.min(p.0), a.1.max(p.0)));
                 let (lo, hi) = if lo.is_finite() { (lo.max(range.0), hi.min(range.1)) } else { range };
                 let pad = ((hi - lo) * 0.05).max(0.5);
-                let r2 = |mode: &str| {
-                    let v = ag_report::telemetry::r_squared(&pts(mode));
-                    if v.is_finite() {
-                        format!("{v:.2}")
-                    } else {
-                        "n/a".into()
-                    }
-                };
                 let mut c = ChartBuilder::on(area)
-                    .caption(format!("rms vs {name}: R^2 LIFU {}, MOS {}", r2("LIFU"), r2("MOS")), (FONT_FAMILY, 15))
+                    .caption(format!("rms vs {name}"), (FONT_FAMILY, 15))
                     .margin(8)
                     .x_label_area_size(35)
                     .y_label_area_size(50)
                     .build_cartesian_2d((lo - pad)..(hi + pad), 0.0..ymax)?;
                 c.configure_mesh().x_desc(name).y_desc("rms xy (arcsec)").label_style((FONT_FAMILY, 12)).draw()?;
-                for (mode, colour) in [("LIFU", BLACK), ("MOS", RED)] {
-                    c.draw_series(pts(mode).into_iter().map(|p| Circle::new(p, 3, colour.mix(0.6).filled())))?;
+                for (k, &key) in series.iter().enumerate() {
+                    let colour = Palette99::pick(k).mix(0.65);
+                    let p = pts(key);
+                    let r2 = ag_report::telemetry::r_squared(&p);
+                    let label = format!(
+                        "{} {}: R^2 {}",
+                        labels.get(key.0).map(String::as_str).unwrap_or("?"),
+                        key.1,
+                        if r2.is_finite() { format!("{r2:.2}") } else { "n/a".into() }
+                    );
+                    c.draw_series(p.into_iter().map(|q| Circle::new(q, 3, colour.filled())))?
+                        .label(label)
+                        .legend(move |(x, y)| Circle::new((x + 5, y), 4, colour.filled()));
                 }
                 c.draw_series(LineSeries::new([(lo - pad, 0.3), (hi + pad, 0.3)], BLUE.mix(0.5)))?;
+                c.configure_series_labels()
+                    .background_style(WHITE.mix(0.85))
+                    .border_style(BLACK.mix(0.3))
+                    .label_font((FONT_FAMILY, 11))
+                    .position(SeriesLabelPosition::UpperRight)
+                    .draw()?;
             }
             root.present()?;
         }
