@@ -73,11 +73,8 @@ pub fn render(o: &RenderOptions) -> Result<()> {
     let pointing = Pointing { ra_deg: o.field.0, dec_deg: o.field.1, sky_pa_deg: o.pa };
     tcs.slew(pointing).context("slewing the simulated telescope")?;
     let sky = SyntheticSky::default();
-    let (radius, mos) = match o.mode.to_ascii_lowercase().as_str() {
-        "lifu" => (0.6, false),
-        "mos" => (1.05, true),
-        other => bail!("--mode {other:?}: expected lifu or mos"),
-    };
+    let mos = crate::cmd_simulate::parse_mos_mode(o.mode)?;
+    let radius = if mos { 1.05 } else { 0.6 };
     let (truth_stars, catalogue): (Vec<GaiaStar>, Vec<GaiaStar>) = match o.catalog {
         Some(path) => {
             let stars = GaiaCsv::from_path(path)?.cone(o.field.0, o.field.1, radius, None)?;

@@ -184,6 +184,15 @@ pub enum Conditions {
     Paper,
 }
 
+/// `--mode lifu|mos`: true for MOS.
+pub fn parse_mos_mode(s: &str) -> Result<bool> {
+    match s.to_ascii_lowercase().as_str() {
+        "lifu" => Ok(false),
+        "mos" => Ok(true),
+        other => bail!("--mode {other:?}: expected lifu or mos"),
+    }
+}
+
 /// `--conditions nominal|paper`.
 pub fn parse_conditions(s: &str) -> Result<Conditions> {
     match s.to_ascii_lowercase().as_str() {

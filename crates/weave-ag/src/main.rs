@@ -574,11 +574,10 @@ fn main() -> ExitCode {
         }
         Command::Campaign { mode, obs, seed, baseline, exposures, exposure_time, conditions, compare, quiet, out } => {
             (|| {
-                let mos = match mode.to_ascii_lowercase().as_str() {
-                    "lifu" => false,
-                    "mos" => true,
-                    other => anyhow::bail!("--mode {other:?}: expected lifu or mos"),
-                };
+                let mos = cmd_simulate::parse_mos_mode(&mode)?;
+                if obs == 0 {
+                    anyhow::bail!("--obs 0: a campaign needs at least one OB");
+                }
                 let o = cmd_campaign::CampaignOptions {
                     obs,
                     seed,
@@ -616,11 +615,7 @@ fn main() -> ExitCode {
             survey,
             out,
         } => (|| {
-            let mos = match mode.to_ascii_lowercase().as_str() {
-                "lifu" => false,
-                "mos" => true,
-                other => anyhow::bail!("--mode {other:?}: expected lifu or mos"),
-            };
+            let mos = cmd_simulate::parse_mos_mode(&mode)?;
             if wtl && !mos {
                 anyhow::bail!("--wtl is a MOS mode: add --mode mos");
             }

@@ -174,6 +174,8 @@ fn a_campaign_writes_its_statistics_telemetry_and_report() {
     assert_eq!(first, replayed, "the replay logs the same frames");
     let o = run(&["campaign", "--mode", "ifu", "--out", dir.to_str().unwrap()]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("expected lifu or mos"));
+    let o = run(&["campaign", "--obs", "0", "--out", dir.to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--obs 0"));
 }
 
 #[test]
