@@ -562,7 +562,7 @@ impl Solver {
 /// The centroid error to weigh a star by (px): its measured error, with a floor of 0.02 px for
 /// what that does not know (PSF asymmetry, flat field). A floor growing with the FWHM (1 %) was
 /// tried: it moved weight from bright stars to faint ones, whose unresolved neighbours then set
-/// the rotation (one nominal OB went from 0.06 to 0.35 arcsec rms).
+/// the rotation (nominal OB 5060: 0.35 arcsec true rms with it, 0.094 without).
 pub fn centroid_sigma_px(s: &Source) -> f64 {
     (s.x_err.hypot(s.y_err) / std::f64::consts::SQRT_2).max(0.02)
 }
