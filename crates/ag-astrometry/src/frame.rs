@@ -25,6 +25,17 @@ pub struct Pointing {
 }
 
 impl Pointing {
+    /// This pointing moved by (`dx_arcsec`, `dy_arcsec`) East and North in its tangent plane
+    /// (gnomonic de-projection), the sky PA unchanged: a dither, a telescope offset, image motion.
+    pub fn offset_by(&self, dx_arcsec: f64, dy_arcsec: f64) -> Pointing {
+        let (xi, eta) = (dx_arcsec / crate::ARCSEC_PER_RAD, dy_arcsec / crate::ARCSEC_PER_RAD);
+        let (a0, d0) = (self.ra_deg.to_radians(), self.dec_deg.to_radians());
+        let den = d0.cos() - eta * d0.sin();
+        let ra = a0 + xi.atan2(den);
+        let dec = (d0.sin() + eta * d0.cos()).atan2((xi * xi + den * den).sqrt());
+        Pointing { ra_deg: ra.to_degrees().rem_euclid(360.0), dec_deg: dec.to_degrees(), sky_pa_deg: self.sky_pa_deg }
+    }
+
     fn validate(&self) -> Result<(), AstrometryError> {
         crate::observer::check("field RA (deg)", self.ra_deg, -360.0, 720.0, "-360..720 deg")?;
         crate::observer::check("field Dec (deg)", self.dec_deg, -90.0, 90.0, "-90..90 deg")?;

@@ -174,6 +174,12 @@ impl UtcTime {
         Ok(UtcTime { jd1: u1, jd2: u2 })
     }
 
+    /// SI seconds from `earlier` to `self` (negative if `self` is earlier), through TT so that
+    /// leap seconds count. The one way the project measures an interval between two instants.
+    pub fn seconds_since(&self, earlier: &UtcTime) -> Result<f64, AstrometryError> {
+        Ok(self.tt()?.years_since(&earlier.tt()?) * 365.25 * 86400.0)
+    }
+
     /// ISO 8601 text with millisecond precision and a trailing Z.
     pub fn to_iso(&self) -> String {
         match sofars::ts::d2dtf("UTC", 3, self.jd1, self.jd2) {

@@ -8,22 +8,15 @@
 
 use ag_astrometry::{EarthOrientation, InstrumentProfile, ObservingConditions, Pointing, UtcTime, Weather};
 use ag_imaging::Header;
-use anyhow::{bail, Context, Result};
+pub use ag_telemetry::Mode;
 
-/// The AG mode of a frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum AgMode {
-    /// The LIFU imaging guider.
-    Lifu,
-    /// The MOS/mIFU guide fibres.
-    Mos,
-}
+use crate::error::{GuideError, Result};
 
 /// Everything the astrometry needs for a frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameContext {
     /// Mode.
-    pub mode: AgMode,
+    pub mode: Mode,
     /// Conditions at mid-exposure.
     pub conditions: ObservingConditions,
     /// Field centre and sky PA.
@@ -39,25 +32,25 @@ pub struct FrameContext {
 
 /// Read the context from a header, checking AGPROF against the profile.
 pub fn frame_context(h: &Header, profile: &InstrumentProfile, origin: &str) -> Result<FrameContext> {
-    let num = |k: &str| h.require_f64(k).with_context(|| format!("{origin}: header keyword {k}"));
-    let text = |k: &str| {
-        h.require_str(k).map(|s| s.trim().to_string()).with_context(|| format!("{origin}: header keyword {k}"))
-    };
+    let bad = |key: &str, reason: String| GuideError::Header { origin: origin.to_string(), key: key.into(), reason };
+    let num = |k: &str| h.require_f64(k).map_err(|e| bad(k, e.to_string()));
+    let text = |k: &str| h.require_str(k).map(|s| s.trim().to_string()).map_err(|e| bad(k, e.to_string()));
+    let frame_err = |reason: String| GuideError::Frame { origin: origin.to_string(), reason };
     let mode = match text("AGMODE")?.to_ascii_uppercase().as_str() {
-        "LIFU" => AgMode::Lifu,
-        "MOS" => AgMode::Mos,
-        other => bail!("{origin}: AGMODE = {other:?}; expected 'LIFU' or 'MOS'"),
+        "LIFU" => Mode::Lifu,
+        "MOS" => Mode::Mos,
+        other => return Err(frame_err(format!("AGMODE = {other:?}; expected 'LIFU' or 'MOS'"))),
     };
     let prof = text("AGPROF")?;
     if !prof.eq_ignore_ascii_case(&profile.name) {
-        bail!("{origin}: AGPROF = {prof:?} but the profile in use is {:?}", profile.name);
+        return Err(frame_err(format!("AGPROF = {prof:?} but the profile in use is {:?}", profile.name)));
     }
-    let start = UtcTime::parse_iso(&text("DATE-OBS")?).with_context(|| format!("{origin}: header keyword DATE-OBS"))?;
+    let start = UtcTime::parse_iso(&text("DATE-OBS")?).map_err(|e| bad("DATE-OBS", e.to_string()))?;
     let exptime = num("EXPTIME")?;
     if !(0.0..=86400.0).contains(&exptime) {
-        bail!("{origin}: EXPTIME = {exptime} s is not a plausible exposure time");
+        return Err(frame_err(format!("EXPTIME = {exptime} s is not a plausible exposure time")));
     }
-    let utc = start.plus_seconds(exptime / 2.0).with_context(|| format!("{origin}: mid-exposure time"))?;
+    let utc = start.plus_seconds(exptime / 2.0).map_err(|e| frame_err(format!("mid-exposure time: {e}")))?;
     let conditions = ObservingConditions {
         utc,
         site: profile.site(),
@@ -69,7 +62,7 @@ pub fn frame_context(h: &Header, profile: &InstrumentProfile, origin: &str) -> R
             wavelength_um: num("WAVELEN")?,
         },
     };
-    conditions.validate().with_context(|| format!("{origin}: observing conditions"))?;
+    conditions.validate().map_err(|e| frame_err(format!("observing conditions: {e}")))?;
     let pointing = Pointing { ra_deg: num("FLDRA")?, dec_deg: num("FLDDEC")?, sky_pa_deg: num("SKYPA")? };
     let optional = |k: &str| h.get_f64(k).unwrap_or(f64::NAN);
     Ok(FrameContext {

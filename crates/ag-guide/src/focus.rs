@@ -5,10 +5,10 @@
 //! the telescope focus (MOS or LIFU images) and the AG relay's internal focus; only the element
 //! moved and the image source differ.
 
+use crate::error::{bail, Context, Result};
 use ag_astrometry::{InstrumentProfile, PixelXY};
 use ag_devices::{Camera, ExposeRequest, Tcs};
 use ag_imaging::{measure_fibres, DetectConfig, Detector, FibreRegion};
-use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::mos::{FibreCalibration, FibreTarget};

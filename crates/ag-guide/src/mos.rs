@@ -8,11 +8,11 @@
 
 use std::time::Instant;
 
+use crate::error::{bail, Context, Result};
 use ag_astrometry::{CatalogueStar, FrameAstrometry, InstrumentProfile, PixelXY, PlateXY, PreparedStar};
 use ag_devices::{Camera, Clock, ExposeRequest, GuideCorrection, Tcs};
 use ag_imaging::{measure_fibres, DetectConfig, FibreRegion};
 use ag_match::{fit_rigid, PointPair, RigidConfig};
-use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::context::{frame_context, FrameContext};
@@ -409,8 +409,8 @@ impl<'a> MosGuider<'a> {
             exposure,
             frame: self.frame,
             time_utc: ctx.conditions.utc.to_iso(),
-            mode: "MOS",
-            phase,
+            mode: ag_telemetry::Mode::Mos,
+            phase: if phase == "acquisition" { ag_telemetry::Phase::Acquisition } else { ag_telemetry::Phase::Guiding },
             dx_arcsec: pe.map(|p| p.east_arcsec).unwrap_or(f64::NAN),
             dy_arcsec: pe.map(|p| p.north_arcsec).unwrap_or(f64::NAN),
             drot_mdeg: pe.map(|p| p.pa_deg * 1e3).unwrap_or(f64::NAN),
@@ -421,7 +421,7 @@ impl<'a> MosGuider<'a> {
             fwhm_arcsec: sol.fwhm_arcsec.unwrap_or(f64::NAN),
             transparency: sol.transparency.unwrap_or(f64::NAN),
             snr: median(sol.matches.iter().map(|m| m.snr)).unwrap_or(f64::NAN),
-            status: sol.status.to_string(),
+            status: sol.status.parse().unwrap_or_default(),
             zd_deg: ctx.zd_deg,
             rotator_deg: ctx.rotator_deg,
             wind_m_s: ctx.wind_m_s,
@@ -681,14 +681,14 @@ impl<'a> MosGuider<'a> {
                     corr.drot_deg += c.drift_gain * integral.2;
                 }
                 if wild {
-                    row.status = "refused_wild".into();
+                    row.status = ag_telemetry::FrameStatus::RefusedWild;
                     n_lost += 1;
                 } else {
                     tcs.guide(corr).context("sending the guide correction")?;
                     row.applied_dx_arcsec = corr.dx_arcsec;
                     row.applied_dy_arcsec = corr.dy_arcsec;
                     row.applied_drot_mdeg = corr.drot_deg * 1e3;
-                    row.status = "guiding".into();
+                    row.status = ag_telemetry::FrameStatus::Guiding;
                 }
                 record(row, tcs);
             }
@@ -802,7 +802,7 @@ fn rows(path: &std::path::Path, columns: &[&str]) -> Result<Vec<Vec<f64>>> {
             let v: f64 = if text.is_empty() && matches!(*c, "pmra" | "pmdec" | "parallax" | "radial_velocity") {
                 0.0
             } else {
-                text.parse().with_context(|| {
+                text.parse().ok().with_context(|| {
                     format!("{} line {}, column {c}: {text:?} is not a number", path.display(), n + 2)
                 })?
             };
@@ -835,7 +835,7 @@ pub fn read_fibres(path: &std::path::Path) -> Result<Vec<FibreTarget>> {
                     return Ok(d);
                 }
             }
-            let v: f64 = t.parse().with_context(|| {
+            let v: f64 = t.parse().ok().with_context(|| {
                 format!("{} line {line}, column {}: {t:?} is not a number", path.display(), FIBRE_COLUMNS[k])
             })?;
             if !v.is_finite() {
@@ -850,6 +850,7 @@ pub fn read_fibres(path: &std::path::Path) -> Result<Vec<FibreTarget>> {
         let id_text = field(5);
         let source_id: i64 = id_text
             .parse()
+            .ok()
             .with_context(|| format!("{} line {line}, column source_id: {id_text:?}", path.display()))?;
         let rot = num(4, Some(0.0))?;
         if rot != 0.0 {

@@ -2,10 +2,10 @@
 //! lamp flat; which way it is turned, from streaks of stars driven across the fibres. Both
 //! return proposals; the caller writes them only when accepted.
 
+use crate::error::{bail, Context, Result};
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, PreparedStar};
 use ag_devices::{Camera, ExposeRequest, Tcs};
 use ag_imaging::stats::sigma_clipped_stats;
-use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::context::frame_context;
@@ -141,9 +141,9 @@ pub fn streak_orientations(
     let stop = tcs.set_offset_rate(0.0, 0.0);
     // Back where we were. The rate ran on while the frame was read out, so the distance moved
     // is the TCS's, not length_arcsec.
-    let back = tcs.state().map_err(anyhow::Error::from).and_then(|now| {
+    let back = tcs.state().map_err(crate::GuideError::from).and_then(|now| {
         let (dx, dy) = (state.offset_arcsec.0 - now.offset_arcsec.0, state.offset_arcsec.1 - now.offset_arcsec.1);
-        tcs.offset(dx, dy).map_err(anyhow::Error::from)
+        tcs.offset(dx, dy).map_err(crate::GuideError::from)
     });
     let frame = frame.context("streak exposure")?;
     stop.context("stopping the streak")?;

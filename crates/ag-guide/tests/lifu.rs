@@ -121,7 +121,10 @@ fn acquisition_converges_and_guiding_holds_the_target() {
         if strategy == Strategy::Improved {
             assert!(drot.abs() < 0.01, "rotation held: {drot} deg");
         }
-        assert!(rows.iter().any(|r| r.phase == "acquisition") && rows.iter().any(|r| r.phase == "guiding"));
+        assert!(
+            rows.iter().any(|r| r.phase == ag_guide::telemetry::Phase::Acquisition)
+                && rows.iter().any(|r| r.phase == ag_guide::telemetry::Phase::Guiding)
+        );
         assert!(rows.windows(2).all(|w| w[1].frame == w[0].frame + 1), "frames numbered in order");
     }
 }

@@ -71,8 +71,11 @@ fn stars_near_the_fibre_edge_are_pulled_in_and_guiding_holds() {
     assert!(g.n_frames >= 10 && g.n_lost == 0, "{g:?}");
     let (dx, dy, dr) = r.tcs.pointing_error().unwrap();
     assert!(dx.hypot(dy) < 0.3 && dr.abs() < 0.01, "true error ({dx:.3}, {dy:.3}) arcsec, {dr:.4} deg");
-    assert!(rows.iter().all(|r| r.mode == "MOS"));
-    assert!(rows.iter().filter(|r| r.phase == "guiding").all(|r| r.n_stars >= 6), "most fibres used while guiding");
+    assert!(rows.iter().all(|r| r.mode == ag_guide::telemetry::Mode::Mos));
+    assert!(
+        rows.iter().filter(|r| r.phase == ag_guide::telemetry::Phase::Guiding).all(|r| r.n_stars >= 6),
+        "most fibres used while guiding"
+    );
 }
 
 #[test]

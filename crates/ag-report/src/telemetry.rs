@@ -4,6 +4,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
+pub use ag_telemetry::{FrameStatus, Mode, Phase};
+
 /// One telemetry row (the columns the statistics need).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Row {
@@ -11,10 +13,10 @@ pub struct Row {
     pub source: usize,
     /// OB.
     pub ob_id: u64,
-    /// "LIFU" or "MOS".
-    pub mode: String,
-    /// "acquisition" or "guiding".
-    pub phase: String,
+    /// LIFU or MOS.
+    pub mode: Mode,
+    /// Acquisition or guiding.
+    pub phase: Phase,
     /// Seconds since 2000-01-01T12:00 UTC (from time_utc).
     pub t_s: f64,
     /// Measured residuals (arcsec, arcsec, mdeg); NaN when the frame had none.
@@ -34,7 +36,7 @@ pub struct Row {
     /// Stars used (optional column n_stars; 0 when absent).
     pub n_stars: usize,
     /// Frame status (optional column status).
-    pub status: String,
+    pub status: FrameStatus,
     /// Simulator truth (optional columns true_dx_arcsec, true_dy_arcsec; NaN when absent).
     pub true_dx: f64,
     /// See `true_dx`.
@@ -59,81 +61,35 @@ fn iso_seconds(t: &str) -> Option<f64> {
     Some(days as f64 * 86400.0 + tm.first()? * 3600.0 + tm.get(1)? * 60.0 + tm.get(2)? - 43200.0)
 }
 
-/// Read a telemetry CSV (rows tagged with `source`). A malformed file is an error naming it and
-/// the line. A last line cut short (no newline, too few fields: the writer was interrupted) is
-/// left out with a warning, and the rows before it are kept.
+/// Read a telemetry CSV (rows tagged with `source`) through the telemetry schema
+/// ([`ag_telemetry::read_csv`]). A malformed file is an error naming it and the line. A last
+/// line cut short (the writer was interrupted) is left out with a warning.
 pub fn read_csv(path: &Path, source: usize) -> Result<(Vec<Row>, Vec<String>), String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut warnings = Vec::new();
-    let complete = text.ends_with('\n');
-    let n_lines = text.lines().count();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().ok_or_else(|| format!("{}: empty file", path.display()))?.split(',').collect();
-    let col = |c: &str| {
-        header.iter().position(|h| h.trim() == c).ok_or_else(|| format!("{}: no column {c:?}", path.display()))
-    };
-    let (io, im, ip, it, ix, iy, ir) = (
-        col("ob_id")?,
-        col("mode")?,
-        col("phase")?,
-        col("time_utc")?,
-        col("dx_arcsec")?,
-        col("dy_arcsec")?,
-        col("drot_mdeg")?,
-    );
-    let opt = |c: &str| header.iter().position(|h| h.trim() == c);
-    let (iw, iz, irot, iwind, ins, ist) =
-        (opt("fwhm_arcsec"), opt("zd_deg"), opt("rotator_deg"), opt("wind_m_s"), opt("n_stars"), opt("status"));
-    let (itx, ity) = (opt("true_dx_arcsec"), opt("true_dy_arcsec"));
-    let mut out = Vec::new();
-    for (n, line) in lines.enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let f: Vec<&str> = line.split(',').collect();
-        let bad = |what: &str| format!("{} line {}: {what}", path.display(), n + 2);
-        if f.len() < header.len() {
-            if !complete && n + 2 == n_lines {
-                warnings.push(bad(&format!(
-                    "{} fields of {}: the last line was cut short; left out",
-                    f.len(),
-                    header.len()
-                )));
-                break;
-            }
-            return Err(bad(&format!("{} fields, the header has {} (truncated?)", f.len(), header.len())));
-        }
-        let num = |i: usize| -> Result<f64, String> {
-            let v = f[i].trim();
-            if v.is_empty() {
-                Ok(f64::NAN)
-            } else {
-                v.parse().map_err(|_| bad(&format!("column {}: {v:?} is not a number", header[i])))
-            }
-        };
+    let outcome = ag_telemetry::read_csv(path).map_err(|e| e.to_string())?;
+    let mut out = Vec::with_capacity(outcome.rows.len());
+    for (line, r) in outcome.rows {
+        let t_s = iso_seconds(&r.time_utc)
+            .ok_or_else(|| format!("{} line {line}: time_utc {:?} is not an ISO time", path.display(), r.time_utc))?;
         out.push(Row {
             source,
-            ob_id: f[io].trim().parse().map_err(|_| bad("ob_id is not an integer"))?,
-            mode: f[im].trim().to_string(),
-            phase: f[ip].trim().to_string(),
-            t_s: iso_seconds(f[it]).ok_or_else(|| bad(&format!("time_utc {:?}", f[it])))?,
-            dx: num(ix)?,
-            dy: num(iy)?,
-            drot: num(ir)?,
-            fwhm: iw.map_or(Ok(f64::NAN), num)?,
-            zd_deg: iz.map_or(Ok(f64::NAN), num)?,
-            rotator_deg: irot.map_or(Ok(f64::NAN), num)?,
-            wind_m_s: iwind.map_or(Ok(f64::NAN), num)?,
-            n_stars: match ins {
-                Some(i) => f[i].trim().parse().map_err(|_| bad(&format!("n_stars {:?} is not a count", f[i])))?,
-                None => 0,
-            },
-            status: ist.map(|i| f[i].trim().to_string()).unwrap_or_default(),
-            true_dx: itx.map_or(Ok(f64::NAN), num)?,
-            true_dy: ity.map_or(Ok(f64::NAN), num)?,
+            ob_id: r.ob_id,
+            mode: r.mode,
+            phase: r.phase,
+            t_s,
+            dx: r.dx_arcsec,
+            dy: r.dy_arcsec,
+            drot: r.drot_mdeg,
+            fwhm: r.fwhm_arcsec,
+            zd_deg: r.zd_deg,
+            rotator_deg: r.rotator_deg,
+            wind_m_s: r.wind_m_s,
+            n_stars: r.n_stars,
+            status: r.status,
+            true_dx: r.true_dx_arcsec,
+            true_dy: r.true_dy_arcsec,
         });
     }
-    Ok((out, warnings))
+    Ok((out, outcome.warnings))
 }
 
 /// One OB's statistics over its guiding phase.
@@ -144,7 +100,7 @@ pub struct ObStats {
     /// OB.
     pub ob_id: u64,
     /// Mode.
-    pub mode: String,
+    pub mode: Mode,
     /// Guiding frames with a measurement.
     pub n_frames: usize,
     /// Equation 6 (arcsec, arcsec, mdeg).
@@ -263,7 +219,7 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
         .map(|((source, ob_id), mut rs)| {
             rs.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
             let g: Vec<&&Row> =
-                rs.iter().filter(|r| r.phase == "guiding" && r.dx.is_finite() && r.dy.is_finite()).collect();
+                rs.iter().filter(|r| r.phase == Phase::Guiding && r.dx.is_finite() && r.dy.is_finite()).collect();
             let (x, y): (Vec<f64>, Vec<f64>) = g.iter().map(|r| (r.dx, r.dy)).unzip();
             let rot: Vec<f64> = g.iter().map(|r| r.drot).filter(|v| v.is_finite()).collect();
             let t: Vec<f64> = g.iter().map(|r| r.t_s).collect();
@@ -273,7 +229,7 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
                 if span <= 86400.0 { (regrid(&t, &x, 10.0), regrid(&t, &y, 10.0)) } else { (Vec::new(), Vec::new()) };
             let nn = gx.len().max(1);
             let freqs: Vec<f64> = (0..=gx.len() / 2).map(|k| k as f64 / (nn as f64 * 10.0)).collect();
-            let acq: Vec<&&Row> = rs.iter().filter(|r| r.phase == "acquisition").collect();
+            let acq: Vec<&&Row> = rs.iter().filter(|r| r.phase == Phase::Acquisition).collect();
             let acq_dur = match (acq.first(), g.first()) {
                 (Some(a), Some(b)) => b.t_s - a.t_s,
                 _ => f64::NAN,
@@ -287,7 +243,7 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
             ObStats {
                 source,
                 ob_id,
-                mode: rs.first().map(|r| r.mode.clone()).unwrap_or_default(),
+                mode: rs.first().map_or(Mode::Lifu, |r| r.mode),
                 n_frames: g.len(),
                 rms_x_arcsec: rx,
                 rms_y_arcsec: ry,

@@ -187,16 +187,6 @@ pub struct RenderedStar {
     pub fibre_id: u32,
 }
 
-/// `actual` moved by (dx, dy) arcsec in its tangent plane.
-pub fn offset_pointing(actual: &Pointing, dx_arcsec: f64, dy_arcsec: f64) -> Pointing {
-    let (xi, eta) = (dx_arcsec / ag_astrometry::ARCSEC_PER_RAD, dy_arcsec / ag_astrometry::ARCSEC_PER_RAD);
-    let (a0, d0) = (actual.ra_deg.to_radians(), actual.dec_deg.to_radians());
-    let den = d0.cos() - eta * d0.sin();
-    let ra = a0 + xi.atan2(den);
-    let dec = (d0.sin() + eta * d0.cos()).atan2((xi * xi + den * den).sqrt());
-    Pointing { ra_deg: ra.to_degrees().rem_euclid(360.0), dec_deg: dec.to_degrees(), sky_pa_deg: actual.sky_pa_deg }
-}
-
 /// A star list propagated once (SOFA `pmsafe`) and reused for frames within a day of that
 /// epoch: a [`PreparedStar`] carries its space motion linearly, which over a day differs from a
 /// fresh propagation by far less than a micro-arcsecond. A camera keeps one per star list and
@@ -245,15 +235,10 @@ fn plate_tracks(
     cache: Option<&mut PropagatedStars>,
 ) -> Result<Vec<Option<(PlateXY, PlateXY)>>, AstrometryError> {
     let (mx, my) = exposure.motion_arcsec;
-    let a =
-        FrameAstrometry::new(&exposure.conditions, &offset_pointing(&exposure.actual, -mx / 2.0, -my / 2.0), geometry)?;
+    let a = FrameAstrometry::new(&exposure.conditions, &exposure.actual.offset_by(-mx / 2.0, -my / 2.0), geometry)?;
     let moving = mx != 0.0 || my != 0.0;
     let b = if moving {
-        Some(FrameAstrometry::new(
-            &exposure.conditions,
-            &offset_pointing(&exposure.actual, mx / 2.0, my / 2.0),
-            geometry,
-        )?)
+        Some(FrameAstrometry::new(&exposure.conditions, &exposure.actual.offset_by(mx / 2.0, my / 2.0), geometry)?)
     } else {
         None
     };

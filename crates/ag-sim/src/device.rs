@@ -15,8 +15,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use crate::camera::{
-    image_motion_rms_arcsec, offset_pointing, render_lifu_cached, render_mos_cached, CameraConfig, Exposure,
-    FibreSetup, LifuCcd, PropagatedStars, RenderedStar, Seeing,
+    image_motion_rms_arcsec, render_lifu_cached, render_mos_cached, CameraConfig, Exposure, FibreSetup, LifuCcd,
+    PropagatedStars, RenderedStar, Seeing,
 };
 use crate::server::Telescope;
 use crate::sky::SyntheticSky;
@@ -302,7 +302,7 @@ impl Camera for SimCamera {
         if self.image_motion && !self.lamp {
             let s = image_motion_rms_arcsec(seeing, t_exp);
             let g = Normal::new(0.0, s).map_err(|e| err(e.to_string()))?;
-            actual = offset_pointing(&actual, g.sample(&mut rng), g.sample(&mut rng));
+            actual = actual.offset_by(g.sample(&mut rng), g.sample(&mut rng));
         }
         let conditions = ObservingConditions { utc: mid, site, eop, weather: self.tcs.weather()? };
         let exposure = Exposure {

@@ -25,9 +25,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use ag_astrometry::{
-    EarthOrientation, ObservingConditions, Pointing, PreparedStar, Site, UtcTime, Weather, ARCSEC_PER_RAD,
-};
+use ag_astrometry::{EarthOrientation, ObservingConditions, Pointing, PreparedStar, Site, UtcTime, Weather};
 use ag_devices::{Clock, DeviceError, GuideCorrection, Tcs, TcsState};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -236,21 +234,13 @@ fn finite(name: &str, v: f64) -> Result<(), DeviceError> {
 }
 
 fn seconds_between(a: &UtcTime, b: &UtcTime) -> Option<f64> {
-    Some(a.tt().ok()?.years_since(&b.tt().ok()?) * 365.25 * 86400.0)
+    a.seconds_since(b).ok()
 }
 
-/// Gnomonic de-projection of (xi, eta) arcsec about `field`, sky PA turned by `drot` deg.
+/// `field` moved by (dx, dy) arcsec in its tangent plane, the sky PA turned by `drot` deg.
 fn deproject(field: &Pointing, dx: f64, dy: f64, drot: f64) -> Pointing {
-    let (xi, eta) = (dx / ARCSEC_PER_RAD, dy / ARCSEC_PER_RAD);
-    let (a0, d0) = (field.ra_deg.to_radians(), field.dec_deg.to_radians());
-    let den = d0.cos() - eta * d0.sin();
-    let ra = a0 + xi.atan2(den);
-    let dec = (d0.sin() + eta * d0.cos()).atan2((xi * xi + den * den).sqrt());
-    Pointing {
-        ra_deg: ra.to_degrees().rem_euclid(360.0),
-        dec_deg: dec.to_degrees(),
-        sky_pa_deg: field.sky_pa_deg + drot,
-    }
+    let moved = field.offset_by(dx, dy);
+    Pointing { sky_pa_deg: field.sky_pa_deg + drot, ..moved }
 }
 
 impl Inner {

@@ -14,7 +14,7 @@ use serde_json::{json, Value};
 
 use crate::cmd_simulate::{draw, run_scenario, Conditions, SimulateOptions};
 use crate::output::AtomicFile;
-use ag_guide::telemetry::CsvTelemetry;
+use ag_guide::telemetry::CsvWriter;
 
 /// Options of a campaign.
 #[derive(Debug, Clone, Copy)]
@@ -118,7 +118,7 @@ fn run_quiet(o: &CampaignOptions, out: &Path) -> Result<Value> {
     }
     let file = std::fs::File::create(out.join("telemetry.csv"))
         .with_context(|| format!("creating {}", out.join("telemetry.csv").display()))?;
-    let mut csv = CsvTelemetry::new(std::io::BufWriter::new(file))?;
+    let mut csv = CsvWriter::new(std::io::BufWriter::new(file))?;
     // The AG log of every OB in order: its replay line, a line per frame, its result.
     let log_path = out.join("ag.log");
     let mut log = std::io::BufWriter::new(

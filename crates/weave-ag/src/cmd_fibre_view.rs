@@ -12,7 +12,7 @@
 use std::path::Path;
 
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, PixelXY, Standard, ARCSEC_PER_RAD};
-use ag_guide::context::{frame_context, AgMode};
+use ag_guide::context::{frame_context, Mode};
 use ag_guide::lifu::FrameView;
 use ag_guide::mos::{default_calibration, read_calibration, read_fibres, solve_mos, MosConfig};
 use ag_imaging::stats::sigma_clipped_stats;
@@ -54,7 +54,7 @@ pub fn run(
     let image = ag_imaging::read_image(&bytes).with_context(|| format!("{}", frame.display()))?;
     let origin = frame.display().to_string();
     let ctx = frame_context(&image.header, &profile, &origin)?;
-    if ctx.mode != AgMode::Mos {
+    if ctx.mode != Mode::Mos {
         bail!("{origin}: AGMODE = 'LIFU': fibre views are for MOS frames");
     }
     let targets = read_fibres(fibres)?;

@@ -7,7 +7,7 @@ use ag_catalog::{CatalogueSource, GaiaCsv};
 use anyhow::{Context, Result};
 
 use crate::output::AtomicFile;
-use ag_guide::context::{frame_context, AgMode};
+use ag_guide::context::{frame_context, Mode};
 
 /// The CSV columns, in order.
 pub const COLUMNS: [&str; 6] = ["source_id", "plate_x_mm", "plate_y_mm", "x_px", "y_px", "on_detector"];
@@ -21,8 +21,8 @@ pub fn run(frame: &Path, catalog: &Path, output: &Path) -> Result<()> {
     let profile = InstrumentProfile::weave();
     let ctx = frame_context(&image.header, &profile, &frame.display().to_string())?;
     let geometry = match ctx.mode {
-        AgMode::Lifu => profile.lifu.plate_geometry(&profile.optics),
-        AgMode::Mos => profile.mos.plate_geometry(&profile.optics),
+        Mode::Lifu => profile.lifu.plate_geometry(&profile.optics),
+        Mode::Mos => profile.mos.plate_geometry(&profile.optics),
     };
     let fa = FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &geometry)
         .with_context(|| format!("{}: astrometry", frame.display()))?;
@@ -37,11 +37,11 @@ pub fn run(frame: &Path, catalog: &Path, output: &Path) -> Result<()> {
                 PreparedStar::propagate(&s.star, fa.sky().tt()).with_context(|| format!("star {}", s.source_id))?;
             let Some(plate) = fa.plate(&prepared) else { continue };
             let (x, y, on) = match ctx.mode {
-                AgMode::Lifu => {
+                Mode::Lifu => {
                     let px = profile.lifu.detector.pixel(plate);
                     (format!("{:.4}", px.x), format!("{:.4}", px.y), profile.lifu.detector.contains(px))
                 }
-                AgMode::Mos => (String::new(), String::new(), false),
+                Mode::Mos => (String::new(), String::new(), false),
             };
             w.write_record([
                 s.source_id.to_string(),

@@ -126,7 +126,7 @@ fn summaries(stats: &[ObStats], source: Option<usize>) -> serde_json::Map<String
     let mut out = serde_json::Map::new();
     for mode in ["LIFU", "MOS"] {
         let m: Vec<&ObStats> =
-            stats.iter().filter(|s| s.mode == mode && source.is_none_or(|k| s.source == k)).collect();
+            stats.iter().filter(|s| s.mode.as_str() == mode && source.is_none_or(|k| s.source == k)).collect();
         if !m.is_empty() {
             out.insert(mode.to_string(), mode_summary(&m));
         }
@@ -220,7 +220,7 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<Value> {
     figures::conditions(&out.join("rms_conditions.png"), &stats, &labels)?;
     imgs.push(("rms_conditions.png".into(), "Fig. 13: rms against the conditions".into()));
     for mode in ["LIFU", "MOS"] {
-        if stats.iter().any(|s| s.mode == mode && s.n_frames > 0) {
+        if stats.iter().any(|s| s.mode.as_str() == mode && s.n_frames > 0) {
             let m = mode.to_ascii_lowercase();
             figures::ensemble(&out.join(format!("{m}_ensemble.png")), &rows, mode)?;
             figures::psds(&out.join(format!("{m}_psd.png")), &stats, mode)?;
@@ -394,7 +394,10 @@ pub mod figures {
     /// Series per OB: (time since the first guiding frame s, dx, dy) of the guiding phase.
     fn series(rows: &[Row], mode: &str) -> Vec<Vec<(f64, f64, f64)>> {
         let mut by: std::collections::BTreeMap<(usize, u64), Vec<&Row>> = Default::default();
-        for r in rows.iter().filter(|r| r.mode == mode && r.phase == "guiding" && r.dx.is_finite()) {
+        for r in rows
+            .iter()
+            .filter(|r| r.mode.as_str() == mode && r.phase == ag_telemetry::Phase::Guiding && r.dx.is_finite())
+        {
             by.entry((r.source, r.ob_id)).or_default().push(r);
         }
         by.into_values()
@@ -481,7 +484,7 @@ pub mod figures {
                 for (name, get) in [("x", 0usize), ("y", 1), ("xy", 2)] {
                     let v: Vec<f64> = stats
                         .iter()
-                        .filter(|s| s.mode == mode)
+                        .filter(|s| s.mode.as_str() == mode)
                         .map(|s| [s.rms_x_arcsec, s.rms_y_arcsec, s.rms_xy_arcsec][get])
                         .collect();
                     if let Some(q) = quantiles(v, &[0.05, 0.25, 0.5, 0.75, 0.95]) {
@@ -509,7 +512,7 @@ pub mod figures {
     /// Fig. 10: PSD of x against period, median and 16/84 % envelopes over the OBs of a mode.
     pub fn psds(path: &Path, stats: &[ObStats], mode: &str) -> Result<()> {
         init_fonts();
-        let m: Vec<&ObStats> = stats.iter().filter(|s| s.mode == mode && s.psd.1.len() > 2).collect();
+        let m: Vec<&ObStats> = stats.iter().filter(|s| s.mode.as_str() == mode && s.psd.1.len() > 2).collect();
         let tmp = path.with_extension("partial.png");
         {
             let root = BitMapBackend::new(&tmp, (900, 500)).into_drawing_area();
@@ -581,7 +584,7 @@ pub mod figures {
                 let pts = |(source, mode): (usize, &str)| -> Vec<(f64, f64)> {
                     stats
                         .iter()
-                        .filter(|s| s.source == source && s.mode == mode && s.guided)
+                        .filter(|s| s.source == source && s.mode.as_str() == mode && s.guided)
                         .map(|s| (get(s), s.rms_xy_arcsec))
                         .filter(|p| p.0.is_finite() && p.1.is_finite())
                         .collect()

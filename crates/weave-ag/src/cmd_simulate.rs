@@ -12,7 +12,7 @@ use std::sync::Arc;
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, Pointing, PreparedStar, UtcTime, Weather};
 use ag_devices::{Clock, SimulatedClock, Tcs};
 use ag_guide::lifu::{LifuConfig, LifuGuider, ObPlan, Strategy};
-use ag_guide::telemetry::{fits_table, CsvTelemetry, TelemetryRow};
+use ag_guide::telemetry::{fits_table, CsvWriter, TelemetryRow};
 use ag_imaging::{write_fits, Image, Storage};
 use ag_sim::camera::{CameraConfig, Seeing};
 use ag_sim::device::{CameraMode, SimCamera};
@@ -714,9 +714,12 @@ fn summarise(
     rows: &[TelemetryRow],
     simulated_s: f64,
 ) -> serde_json::Value {
-    let final_truth =
-        rows.iter().rfind(|r| r.phase == "acquisition").map(|r| (r.true_dx_arcsec, r.true_dy_arcsec, r.true_drot_mdeg));
-    let g: Vec<&TelemetryRow> = rows.iter().filter(|r| r.phase == "guiding" && r.dx_arcsec.is_finite()).collect();
+    let final_truth = rows
+        .iter()
+        .rfind(|r| r.phase == ag_telemetry::Phase::Acquisition)
+        .map(|r| (r.true_dx_arcsec, r.true_dy_arcsec, r.true_drot_mdeg));
+    let g: Vec<&TelemetryRow> =
+        rows.iter().filter(|r| r.phase == ag_telemetry::Phase::Guiding && r.dx_arcsec.is_finite()).collect();
     let (rx, ry) = (rms(g.iter().map(|r| r.dx_arcsec)), rms(g.iter().map(|r| r.dy_arcsec)));
     let true_rms = rms(g.iter().map(|r| r.true_dx_arcsec.hypot(r.true_dy_arcsec)));
     json!({
@@ -825,7 +828,7 @@ pub fn run(scenario: &Scenario, out: &Path, survey: Option<&str>) -> Result<()> 
         .with_context(|| format!("writing {}", out.join("replay.txt").display()))?;
     let path = out.join("telemetry.csv");
     let file = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-    let mut csv = CsvTelemetry::new(std::io::BufWriter::new(file))?;
+    let mut csv = CsvWriter::new(std::io::BufWriter::new(file))?;
     // The AG log: the OB's replay line, a line per frame (flushed as it comes), the OB's result.
     let log_path = out.join("ag.log");
     let mut log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;

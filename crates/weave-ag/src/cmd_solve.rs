@@ -5,7 +5,7 @@ use std::path::Path;
 
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, PixelXY};
 use ag_catalog::GaiaCsv;
-use ag_guide::context::{frame_context, AgMode};
+use ag_guide::context::{frame_context, Mode};
 use ag_guide::lifu::{reference_stars, FrameView, SolveConfig, Solver};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
@@ -47,7 +47,7 @@ pub fn run(o: &SolveOptions) -> Result<()> {
     let origin = o.frame.display().to_string();
     let ctx = frame_context(&image.header, &profile, &origin)?;
     let exptime = image.header.require_f64("EXPTIME").with_context(|| format!("{origin}: EXPTIME"))?;
-    if ctx.mode == AgMode::Mos {
+    if ctx.mode == Mode::Mos {
         let Some(fibres) = o.fibres else { bail!("{origin}: AGMODE = 'MOS': give the fibre set-up with --fibres") };
         let targets = ag_guide::mos::read_fibres(fibres)?;
         let cal = match o.calibration {

@@ -2,22 +2,19 @@
 //! guide stars on their guide pixels, with rotation from all stars through a Kalman filter and a
 //! conditioning monitor), against the device traits only.
 
-use ag_astrometry::{FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, PlateXY, Pointing};
-use ag_catalog::CatalogueSource;
-use ag_devices::{Camera, Clock, ExposeRequest, GuideCorrection, Tcs};
-use ag_imaging::{measure_fibres, FibreRegion};
-use ag_match::{fit_rigid, PointPair, RigidConfig};
-use anyhow::{anyhow, bail, Context, Result};
+use ag_astrometry::{FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, Pointing};
+use ag_catalog::{CatalogueSource, GaiaStar};
+use ag_devices::{Camera, Clock, Tcs};
 use serde::Serialize;
 
-use super::solve::Solution;
 use super::solve::{
-    blend_shift_px, centroid_sigma_px, median, pa_rotation_sign, pointing_error_at_target, reference_stars,
-    seeing_estimate, usable, FrameView, RefStar, SolveConfig, Solver,
+    median, prepare_reference_stars, reference_cone, FrameView, RefStar, Solution, SolveConfig, Solver,
 };
 use crate::context::{frame_context, FrameContext};
+use crate::engine::{drive, AcqInput, AcqStep, ConeQuery, Engine, GuideFrame, GuidePlan, ModeLogic};
+use crate::error::{bail, invalid, Context, Result};
 use crate::frame::header_of;
-use crate::telemetry::TelemetryRow;
+use crate::telemetry::{Mode, Phase, TelemetryRow};
 
 /// How guiding measures the error.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -85,6 +82,45 @@ pub struct LifuConfig {
     pub max_guide_stars: usize,
     /// Faintest guide star (G).
     pub guide_mag_limit: f64,
+    /// A guide star (and a star counted on the detector) is at least this far from its edges (px).
+    pub guide_star_margin_px: f64,
+    /// The AG's own choice of guide star: the brightest fainter than the first limit (brighter
+    /// ones saturate in good seeing); failing that, fainter than the second (G).
+    pub guide_bright_limits: (f64, f64),
+    /// ... with no neighbour within this (arcsec) brighter than itself + 2.5 mag.
+    pub guide_isolation_arcsec: f64,
+    /// From this acquisition frame on, an error within `hold_factor` times the convergence
+    /// limits is close enough for guiding (tracking drift can hold it at the limit).
+    pub hold_after_frames: usize,
+    /// See `hold_after_frames`.
+    pub hold_factor: f64,
+    /// Within this many times the convergence limits, the next acquisition frame is longer
+    /// (`final_exposure_factor`).
+    pub close_factor: f64,
+    /// Grid step of the sparse-field search (arcsec).
+    pub sparse_grid_arcsec: f64,
+    /// Largest rotation the drift integral may add (deg).
+    pub drift_integral_limit_rot_deg: f64,
+    /// Correction gate: a measured error beyond `gate_search_factor` x `guide_search_arcsec` is
+    /// not sent (a misidentification or a jump)...
+    pub gate_search_factor: f64,
+    /// ... nor a rotation beyond this (deg).
+    pub gate_rot_deg: f64,
+    /// Rotation is measured from this many stars on.
+    pub rotation_min_stars: usize,
+    /// Sigma clipping of the per-frame rigid fit.
+    pub rotation_clip_sigma: f64,
+    /// A guide region is at least this many FWHM in radius (a cut profile pulls the centroid).
+    pub roi_min_fwhm: f64,
+    /// A catalogue neighbour inside a star's region brighter than its magnitude + this blends it.
+    pub blend_delta_mag: f64,
+    /// A centroid within this many FWHM of its region's rim is a neighbour's wing: not used.
+    pub rim_fwhm: f64,
+    /// With this many stars or more, a star whose flux ratio to its catalogue magnitude is out
+    /// of `flux_ratio_range` times the frame's median is not the star looked for.
+    pub flux_check_min_stars: usize,
+    /// See `flux_check_min_stars`.
+    pub flux_ratio_range: (f64, f64),
 }
 
 impl LifuConfig {
@@ -116,6 +152,23 @@ impl LifuConfig {
             sparse_search_arcsec: 180.0,
             max_guide_stars: 40,
             guide_mag_limit: 20.0,
+            guide_star_margin_px: 40.0,
+            guide_bright_limits: (12.5, 11.0),
+            guide_isolation_arcsec: 5.0,
+            hold_after_frames: 4,
+            hold_factor: 2.0,
+            close_factor: 4.0,
+            sparse_grid_arcsec: 20.0,
+            drift_integral_limit_rot_deg: 0.05,
+            gate_search_factor: 4.0,
+            gate_rot_deg: 0.2,
+            rotation_min_stars: 3,
+            rotation_clip_sigma: 3.0,
+            roi_min_fwhm: 1.5,
+            blend_delta_mag: 3.0,
+            rim_fwhm: 0.5,
+            flux_check_min_stars: 5,
+            flux_ratio_range: (0.25, 4.0),
         }
     }
 }
@@ -242,43 +295,75 @@ pub struct GuidingResult {
 }
 
 /// Everything the guider prepared for an OB.
-struct Prepared {
-    refs: Vec<RefStar>,
-    guide: usize,
+#[derive(Debug, Clone, Default)]
+pub(super) struct Prepared {
+    pub(super) refs: Vec<RefStar>,
+    pub(super) guide: usize,
 }
 
-/// The LIFU autoguider.
+/// What acquisition waits for after asking the telescope to move.
+#[derive(Debug, Clone, Default)]
+enum AcqWait {
+    #[default]
+    Nothing,
+    /// The offset to a richer field of a sparse one: (dx, dy, stars here, stars there).
+    Sparse(f64, f64, usize, usize),
+    /// A correction, with the frame's row (recorded once the move is done) and its verdict.
+    Correction { row: Box<TelemetryRow>, pe: (f64, f64, f64), converged: bool },
+    /// The blind offset back from the sparse-field offset.
+    Back,
+}
+
+/// Acquisition's state between frames.
+#[derive(Debug, Clone, Default)]
+struct Acquisition {
+    t_start: Option<ag_astrometry::UtcTime>,
+    exposure: f64,
+    warnings: Vec<String>,
+    sparse: (f64, f64),
+    last: Option<(f64, f64, f64)>,
+    ambiguous: usize,
+    first: Option<(FrameContext, Solution)>,
+    close: bool,
+    iteration: usize,
+    t_exp: f64,
+    wait: AcqWait,
+}
+
+/// The LIFU autoguider. It implements [`ModeLogic`], so an [`Engine`] runs its OBs; `run_ob`
+/// does so to the end against devices.
 pub struct LifuGuider<'a> {
-    profile: &'a InstrumentProfile,
+    pub(super) profile: &'a InstrumentProfile,
     /// Settings.
     pub config: LifuConfig,
-    solver: Solver,
-    frame: u32,
-}
-
-fn seconds(a: &ag_astrometry::UtcTime, b: &ag_astrometry::UtcTime) -> f64 {
-    match (a.tt(), b.tt()) {
-        (Ok(x), Ok(y)) => x.years_since(&y) * 365.25 * 86400.0,
-        _ => 0.0,
-    }
-}
-
-/// The rotation Kalman filter (state: plate rotation error, rad).
-#[derive(Debug, Clone, Copy)]
-struct RotationFilter {
-    x: f64,
-    p: f64,
-    initialised: bool,
+    pub(super) solver: Solver,
+    pub(super) frame: u32,
+    pub(super) plan: Option<ObPlan>,
+    pub(super) prepared: Prepared,
+    acq: Acquisition,
+    /// The field's astrometry when the catalogue was asked for.
+    query_fa: Option<FrameAstrometry>,
+    pub(super) guide: Option<super::guide::GuideState>,
 }
 
 impl<'a> LifuGuider<'a> {
     /// A guider for the profile's LIFU.
     pub fn new(profile: &'a InstrumentProfile, config: LifuConfig) -> Self {
         let solver = Solver::new(config.solve.clone());
-        LifuGuider { profile, config, solver, frame: 0 }
+        LifuGuider {
+            profile,
+            config,
+            solver,
+            frame: 0,
+            plan: None,
+            prepared: Prepared::default(),
+            acq: Acquisition::default(),
+            query_fa: None,
+            guide: None,
+        }
     }
 
-    fn conditions(&self, tcs: &dyn Tcs) -> Result<(ObservingConditions, Pointing)> {
+    pub(super) fn conditions(&self, tcs: &dyn Tcs) -> Result<(ObservingConditions, Pointing)> {
         let s = tcs.state().context("reading the TCS state")?;
         let c = ObservingConditions {
             utc: s.utc,
@@ -289,25 +374,30 @@ impl<'a> LifuGuider<'a> {
         Ok((c, s.field))
     }
 
-    /// Catalogue stars around the detector, prepared for tonight, and the guide star.
-    fn prepare(&self, tcs: &dyn Tcs, catalogue: &dyn CatalogueSource, plan: &ObPlan) -> Result<Prepared> {
+    /// The field's expected astrometry now and the catalogue query that covers the detector.
+    fn catalogue_query(&self, tcs: &dyn Tcs) -> Result<(FrameAstrometry, ConeQuery)> {
         let (cond, field) = self.conditions(tcs)?;
         let geometry = self.profile.lifu.plate_geometry(&self.profile.optics);
         let fa = FrameAstrometry::new(&cond, &field, &geometry).context("astrometry of the field")?;
-        let refs = reference_stars(
+        let q = reference_cone(
             self.profile,
             &fa,
-            catalogue,
             self.config.solve.mag_range.1,
             self.config.max_offset_arcsec + self.config.sparse_search_arcsec,
-        )?;
-        let guide = match plan.guide_star {
+        );
+        Ok((fa, q))
+    }
+
+    /// Catalogue stars around the detector, prepared for tonight, and the guide star.
+    fn prepare_from(&self, fa: &FrameAstrometry, stars: &[GaiaStar], guide_star: Option<i64>) -> Result<Prepared> {
+        let refs = prepare_reference_stars(fa, stars);
+        let guide = match guide_star {
             Some(id) => refs
                 .iter()
                 .position(|r| r.source_id == id)
-                .ok_or_else(|| anyhow!("guide star {id} is not in the catalogue around the AG detector"))?,
-            None => self.choose_guide_star(&fa, &refs).ok_or_else(|| {
-                anyhow!(
+                .ok_or_else(|| invalid!("guide star {id} is not in the catalogue around the AG detector"))?,
+            None => self.choose_guide_star(fa, &refs).ok_or_else(|| {
+                invalid!(
                     "no guide star: no catalogue star with G <= {} falls on the AG detector",
                     self.config.guide_mag_limit
                 )
@@ -316,11 +406,19 @@ impl<'a> LifuGuider<'a> {
         Ok(Prepared { refs, guide })
     }
 
-    /// The brightest star on the detector (40 px from the edges) fainter than G = 12.5 (brighter
-    /// ones saturate in good seeing), without a neighbour within 5 arcsec brighter than itself +
-    /// 2.5 mag; failing that, the same down from G = 11.
+    fn on_detector(&self, p: PixelXY) -> bool {
+        let det = &self.profile.lifu.detector;
+        let m = self.config.guide_star_margin_px;
+        p.x > m && p.y > m && p.x < det.nx as f64 - m && p.y < det.ny as f64 - m
+    }
+
+    /// The brightest star on the detector (`guide_star_margin_px` from the edges) fainter than
+    /// `guide_bright_limits.0` (brighter ones saturate in good seeing), without a neighbour
+    /// within `guide_isolation_arcsec` brighter than itself + 2.5 mag; failing that, the same
+    /// down from `guide_bright_limits.1`.
     fn choose_guide_star(&self, fa: &FrameAstrometry, refs: &[RefStar]) -> Option<usize> {
-        self.choose_guide_star_from(fa, refs, 12.5).or_else(|| self.choose_guide_star_from(fa, refs, 11.0))
+        let (a, b) = self.config.guide_bright_limits;
+        self.choose_guide_star_from(fa, refs, a).or_else(|| self.choose_guide_star_from(fa, refs, b))
     }
 
     fn choose_guide_star_from(&self, fa: &FrameAstrometry, refs: &[RefStar], g_min: f64) -> Option<usize> {
@@ -328,19 +426,17 @@ impl<'a> LifuGuider<'a> {
         let placed: Vec<(usize, PixelXY)> =
             refs.iter().enumerate().filter_map(|(i, r)| Some((i, det.pixel(fa.plate(&r.prepared)?)))).collect();
         let scale = self.profile.lifu.pixel_scale_arcsec;
+        let iso = self.config.guide_isolation_arcsec;
         placed
             .iter()
             .filter(|(i, p)| {
                 let g = refs[*i].g_mag;
                 g >= g_min
                     && g <= self.config.guide_mag_limit
-                    && p.x > 40.0
-                    && p.y > 40.0
-                    && p.x < det.nx as f64 - 40.0
-                    && p.y < det.ny as f64 - 40.0
+                    && self.on_detector(*p)
                     && !placed
                         .iter()
-                        .any(|(j, q)| j != i && refs[*j].g_mag < g + 2.5 && (q.x - p.x).hypot(q.y - p.y) * scale < 5.0)
+                        .any(|(j, q)| j != i && refs[*j].g_mag < g + 2.5 && (q.x - p.x).hypot(q.y - p.y) * scale < iso)
             })
             .min_by(|a, b| refs[a.0].g_mag.total_cmp(&refs[b.0].g_mag))
             .map(|(i, _)| *i)
@@ -349,232 +445,272 @@ impl<'a> LifuGuider<'a> {
     /// The catalogue star on the detector closest to magnitude `g` (for choosing a guide star
     /// of a given brightness), or `None` if none is within 1 mag.
     pub fn star_near_magnitude(&self, tcs: &dyn Tcs, catalogue: &dyn CatalogueSource, g: f64) -> Result<Option<i64>> {
-        let plan = ObPlan {
-            ob_id: 0,
-            field: tcs.state()?.field,
-            guide_star: None,
-            exposures: 0,
-            exposure_s: 0.0,
-            readout_s: 0.0,
-            dithers: Vec::new(),
-            ephemeris: None,
-        };
-        let prepared = self.prepare(tcs, catalogue, &plan)?;
+        let (fa, q) = self.catalogue_query(tcs)?;
+        let stars = catalogue
+            .cone(q.ra_deg, q.dec_deg, q.radius_deg, Some(q.g_max))
+            .with_context(|| format!("catalogue {}", catalogue.name()))?;
+        let prepared = self.prepare_from(&fa, &stars, None)?;
         let (cond, field) = self.conditions(tcs)?;
         let fa = FrameAstrometry::new(&cond, &field, &self.profile.lifu.plate_geometry(&self.profile.optics))?;
         let det = &self.profile.lifu.detector;
         Ok(prepared
             .refs
             .iter()
-            .filter(|r| {
-                fa.plate(&r.prepared).map(|p| det.pixel(p)).is_some_and(|p| {
-                    p.x > 40.0 && p.y > 40.0 && p.x < det.nx as f64 - 40.0 && p.y < det.ny as f64 - 40.0
-                })
-            })
+            .filter(|r| fa.plate(&r.prepared).map(|p| det.pixel(p)).is_some_and(|p| self.on_detector(p)))
             .filter(|r| (r.g_mag - g).abs() < 1.0)
             .min_by(|a, b| (a.g_mag - g).abs().total_cmp(&(b.g_mag - g).abs()))
             .map(|r| r.source_id))
     }
 
-    fn expose(&mut self, camera: &mut dyn Camera, exposure_s: f64) -> Result<(ag_devices::Frame, FrameContext)> {
-        let frame = camera.expose(&ExposeRequest { exposure_s, window: None }).context("camera")?;
+    /// The frame's observing context from its header (and the frame counter moved on).
+    pub(super) fn context_of(&mut self, frame: &ag_devices::Frame) -> Result<FrameContext> {
         self.frame += 1;
-        let ctx = frame_context(&header_of(&frame), self.profile, &format!("AG frame {}", self.frame))?;
-        Ok((frame, ctx))
+        frame_context(&header_of(frame), self.profile, &format!("AG frame {}", self.frame))
     }
 
-    /// Acquire: returns the result and calls `record` for every frame.
-    pub fn acquire(
+    fn plan(&self) -> &ObPlan {
+        self.plan.as_ref().expect("an OB is loaded (LifuGuider::engine)")
+    }
+
+    /// An engine for this OB (guiding starts by itself once acquired when `auto_guide`).
+    pub fn engine(&mut self, plan: &ObPlan, auto_guide: bool) -> Engine<&mut Self> {
+        self.plan = Some(plan.clone());
+        self.prepared = Prepared::default();
+        self.acq = Acquisition::default();
+        self.guide = None;
+        let guide_plan = GuidePlan {
+            field: plan.field,
+            exposures: plan.exposures,
+            exposure_s: plan.exposure_s,
+            readout_s: plan.readout_s,
+            dithers: plan.dithers.clone(),
+        };
+        Engine::new(self, guide_plan, auto_guide)
+    }
+
+    /// Run a whole OB: prepare, acquire, guide through the exposures. `record` receives every
+    /// telemetry row (with the TCS, so a simulator can add its truth).
+    pub fn run_ob(
         &mut self,
         tcs: &mut dyn Tcs,
         camera: &mut dyn Camera,
-        refs: &[RefStar],
-        guide: Option<usize>,
+        clock: &dyn Clock,
+        catalogue: &dyn CatalogueSource,
         plan: &ObPlan,
         record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
-    ) -> AcquisitionResult {
-        let t_start = tcs.time();
-        let mut exposure = self.config.acq_exposure_s;
-        let mut warnings = Vec::new();
-        // Sparse field: acquire at a nearby offset with more stars, then return blind.
-        let mut sparse = (0.0, 0.0);
-        match self.sparse_offset(tcs, refs, guide) {
-            Ok(Some((dx, dy, n0, n1))) => match tcs.offset(dx, dy) {
-                Ok(()) => {
-                    sparse = (dx, dy);
-                    warnings.push(format!(
-                        "sparse field: {n0} catalogue stars expected on the detector; acquiring at an offset of \
-                         ({dx:+.0}, {dy:+.0}) arcsec where {n1} are, then returning blind"
-                    ));
-                }
-                Err(e) => warnings.push(format!("sparse field: the offset to a richer field was refused: {e}")),
-            },
-            Ok(None) => {}
-            Err(e) => warnings.push(format!("sparse-field check failed: {e:#}")),
-        }
-        let mut last = None;
-        let mut ambiguous = 0;
-        let mut first: Option<(FrameContext, Solution)> = None;
-        let fail = |iterations, failure: String, warnings, last, t_end, first| AcquisitionResult {
-            success: false,
+    ) -> Result<(AcquisitionResult, Option<GuidingResult>)> {
+        let mut engine = self.engine(plan, true);
+        let out = drive(&mut engine, tcs, camera, clock, Some(catalogue), record)?;
+        Ok((out.acquisition, out.guiding))
+    }
+
+    fn acq_result(&mut self, success: bool, iterations: usize, failure: String, tcs: &dyn Tcs) -> AcquisitionResult {
+        let t_start = self.acq.t_start.unwrap_or_else(|| tcs.time());
+        AcquisitionResult {
+            success,
             iterations,
-            duration_s: seconds(&t_end, &t_start),
+            duration_s: tcs.time().seconds_since(&t_start).unwrap_or(0.0),
             failure,
-            warnings,
-            last_error: last,
-            first,
+            warnings: std::mem::take(&mut self.acq.warnings),
+            last_error: self.acq.last,
+            first: self.acq.first.take(),
+        }
+    }
+
+    fn fail(&mut self, failure: String, tcs: &dyn Tcs) -> AcqStep {
+        let it = self.acq.iteration;
+        AcqStep::Finished(self.acq_result(false, it, failure, tcs))
+    }
+
+    /// Acquisition begins: the sparse-field check (and its offset), then the first frame.
+    fn acquisition_start(&mut self, tcs: &dyn Tcs) -> AcqStep {
+        self.acq =
+            Acquisition { t_start: Some(tcs.time()), exposure: self.config.acq_exposure_s, ..Acquisition::default() };
+        // Sparse field: acquire at a nearby offset with more stars, then return blind.
+        match self.sparse_offset(tcs, &self.prepared.refs, Some(self.prepared.guide)) {
+            Ok(Some((dx, dy, n0, n1))) => {
+                self.acq.wait = AcqWait::Sparse(dx, dy, n0, n1);
+                return AcqStep::Move { dx_arcsec: dx, dy_arcsec: dy, drot_deg: 0.0 };
+            }
+            Ok(None) => {}
+            Err(e) => self.acq.warnings.push(format!("sparse-field check failed: {e:#}")),
+        }
+        self.next_acquisition_exposure(tcs)
+    }
+
+    fn next_acquisition_exposure(&mut self, tcs: &dyn Tcs) -> AcqStep {
+        if self.acq.iteration >= self.config.max_iterations {
+            self.acq.iteration = self.config.max_iterations;
+            return self.fail(format!("not converged after {} frames", self.config.max_iterations), tcs);
+        }
+        self.acq.iteration += 1;
+        // Close to the target, a longer exposure averages down the atmospheric image motion
+        // that sets the floor of a single measurement.
+        let exposure = self.acq.exposure;
+        self.acq.t_exp = if self.acq.close {
+            (exposure * self.config.final_exposure_factor).min(self.config.max_acq_exposure_s)
+        } else {
+            exposure
         };
-        let mut close = false;
-        for iteration in 1..=self.config.max_iterations {
-            // Close to the target, a longer exposure averages down the atmospheric image motion
-            // that sets the floor of a single measurement.
-            let t_exp = if close {
-                (exposure * self.config.final_exposure_factor).min(self.config.max_acq_exposure_s)
-            } else {
-                exposure
+        AcqStep::Expose { exposure_s: self.acq.t_exp }
+    }
+
+    /// An acquisition frame: solve; retry, fail, or move.
+    fn acquisition_frame(&mut self, frame: ag_devices::Frame, tcs: &dyn Tcs) -> (Vec<TelemetryRow>, AcqStep) {
+        let mut ctx = match self.context_of(&frame) {
+            Ok(c) => c,
+            Err(e) => return (Vec::new(), self.fail(format!("{e:#}"), tcs)),
+        };
+        let t_exp = self.acq.t_exp;
+        let sparse = self.acq.sparse;
+        if sparse != (0.0, 0.0) {
+            // Where the telescope is meant to point now: the field plus the sparse offset.
+            ctx.pointing = dithered(&ctx.pointing, sparse.0, sparse.1);
+        }
+        let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t_exp };
+        let sol = self.solver.solve(self.profile, view, &ctx, &self.prepared.refs);
+        if self.acq.first.is_none() {
+            self.acq.first = Some((ctx.clone(), sol.clone()));
+        }
+        let mut row = self.row(0, Phase::Acquisition, &ctx, sol.status);
+        row.n_stars = sol.n_matched;
+        row.fwhm_arcsec = sol.fwhm_arcsec.unwrap_or(f64::NAN);
+        row.transparency = sol.transparency.unwrap_or(f64::NAN);
+        row.snr = median(sol.matches.iter().map(|m| m.snr)).unwrap_or(f64::NAN);
+        let Some(pe) = sol.pointing_error.filter(|_| sol.status == "matched") else {
+            let exposure = self.acq.exposure;
+            let max = self.config.max_acq_exposure_s;
+            let step = match sol.status {
+                "no_stars" | "no_match" | "sparse" if exposure < max => {
+                    self.acq.warnings.push(format!(
+                        "frame {}: {} ({}); lengthening the exposure to {:.0} s",
+                        self.frame,
+                        sol.status,
+                        sol.message,
+                        (exposure * 2.0).min(max)
+                    ));
+                    self.acq.exposure = (exposure * 2.0).min(max);
+                    self.next_acquisition_exposure(tcs)
+                }
+                "ambiguous" if self.acq.ambiguous == 0 => {
+                    self.acq.ambiguous += 1;
+                    self.next_acquisition_exposure(tcs)
+                }
+                _ => {
+                    let why = match sol.status {
+                        "sparse" => format!("sparse field: {}", sol.message),
+                        "no_stars" => format!("no stars even in {exposure:.0} s exposures (cloud?): {}", sol.message),
+                        _ => format!("{}: {}", sol.status, sol.message),
+                    };
+                    self.fail(why, tcs)
+                }
             };
-            let (frame, mut ctx) = match self.expose(camera, t_exp) {
-                Ok(f) => f,
-                Err(e) => return fail(iteration, format!("{e:#}"), warnings, last, tcs.time(), first),
-            };
-            if sparse != (0.0, 0.0) {
-                // Where the telescope is meant to point now: the field plus the sparse offset.
-                ctx.pointing = dithered(&ctx.pointing, sparse.0, sparse.1);
-            }
-            let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t_exp };
-            let sol = self.solver.solve(self.profile, view, &ctx, refs);
-            if first.is_none() {
-                first = Some((ctx.clone(), sol.clone()));
-            }
-            let mut row = self.row(plan, 0, "acquisition", &ctx, sol.status);
-            row.n_stars = sol.n_matched;
-            row.fwhm_arcsec = sol.fwhm_arcsec.unwrap_or(f64::NAN);
-            row.transparency = sol.transparency.unwrap_or(f64::NAN);
-            row.snr = median(sol.matches.iter().map(|m| m.snr)).unwrap_or(f64::NAN);
-            let Some(pe) = sol.pointing_error.filter(|_| sol.status == "matched") else {
-                record(row, tcs);
-                match sol.status {
-                    "no_stars" | "no_match" | "sparse" if exposure < self.config.max_acq_exposure_s => {
-                        warnings.push(format!(
-                            "frame {}: {} ({}); lengthening the exposure to {:.0} s",
-                            self.frame,
-                            sol.status,
-                            sol.message,
-                            (exposure * 2.0).min(self.config.max_acq_exposure_s)
+            return (vec![row], step);
+        };
+        self.acq.last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
+        row.dx_arcsec = pe.east_arcsec;
+        row.dy_arcsec = pe.north_arcsec;
+        row.drot_mdeg = pe.pa_deg * 1e3;
+        let size = pe.east_arcsec.hypot(pe.north_arcsec);
+        let c = &self.config;
+        if size > c.max_offset_arcsec || !size.is_finite() {
+            let why = format!(
+                "solution asks for a {size:.0} arcsec offset, beyond the {:.0} arcsec limit: refused",
+                c.max_offset_arcsec
+            );
+            return (vec![row], self.fail(why, tcs));
+        }
+        if pe.pa_deg.abs() > c.encoder_fault_deg {
+            self.acq.warnings.push(format!(
+                "frame {}: rotation correction of {:.2} deg exceeds {:.1} deg: possible rotator-encoder fault",
+                self.frame, pe.pa_deg, c.encoder_fault_deg
+            ));
+        }
+        let mut converged = size < c.converge_arcsec && pe.pa_deg.abs() < c.converge_rot_deg;
+        // Tracking drift during the exposures can hold the error at the limit; from frame
+        // `hold_after_frames`, `hold_factor` times the limit is close enough for guiding.
+        if !converged
+            && self.acq.iteration >= c.hold_after_frames
+            && size < c.hold_factor * c.converge_arcsec
+            && pe.pa_deg.abs() < c.hold_factor * c.converge_rot_deg
+        {
+            converged = true;
+            self.acq.warnings.push(format!(
+                "frame {}: error {size:.2} arcsec holds near the {:.2} arcsec limit (drift?); guiding takes over",
+                self.frame, c.converge_arcsec
+            ));
+        }
+        let f = c.close_factor;
+        self.acq.close = size < f * c.converge_arcsec && pe.pa_deg.abs() < f * c.converge_rot_deg;
+        // Apply the correction (the last, small one too: it costs nothing).
+        let drot_deg = if pe.pa_deg.abs() > 1e-5 { -pe.pa_deg } else { 0.0 };
+        self.acq.wait =
+            AcqWait::Correction { row: Box::new(row), pe: (pe.east_arcsec, pe.north_arcsec, pe.pa_deg), converged };
+        (Vec::new(), AcqStep::Move { dx_arcsec: -pe.east_arcsec, dy_arcsec: -pe.north_arcsec, drot_deg })
+    }
+
+    /// The telescope moved (or refused to).
+    fn acquisition_moved(
+        &mut self,
+        result: std::result::Result<(), ag_devices::DeviceError>,
+        tcs: &dyn Tcs,
+    ) -> (Vec<TelemetryRow>, AcqStep) {
+        match std::mem::take(&mut self.acq.wait) {
+            AcqWait::Sparse(dx, dy, n0, n1) => {
+                match result {
+                    Ok(()) => {
+                        self.acq.sparse = (dx, dy);
+                        self.acq.warnings.push(format!(
+                            "sparse field: {n0} catalogue stars expected on the detector; acquiring at an offset \
+                             of ({dx:+.0}, {dy:+.0}) arcsec where {n1} are, then returning blind"
                         ));
-                        exposure = (exposure * 2.0).min(self.config.max_acq_exposure_s);
-                        continue;
                     }
-                    "ambiguous" if ambiguous == 0 => {
-                        ambiguous += 1;
-                        continue;
-                    }
-                    _ => {
-                        let why = match sol.status {
-                            "sparse" => format!("sparse field: {}", sol.message),
-                            "no_stars" => {
-                                format!("no stars even in {exposure:.0} s exposures (cloud?): {}", sol.message)
-                            }
-                            _ => format!("{}: {}", sol.status, sol.message),
-                        };
-                        return fail(iteration, why, warnings, last, tcs.time(), first);
+                    Err(e) => {
+                        self.acq.warnings.push(format!("sparse field: the offset to a richer field was refused: {e}"))
                     }
                 }
-            };
-            last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
-            row.dx_arcsec = pe.east_arcsec;
-            row.dy_arcsec = pe.north_arcsec;
-            row.drot_mdeg = pe.pa_deg * 1e3;
-            let size = pe.east_arcsec.hypot(pe.north_arcsec);
-            if size > self.config.max_offset_arcsec || !size.is_finite() {
-                record(row, tcs);
-                return fail(
-                    iteration,
-                    format!(
-                        "solution asks for a {size:.0} arcsec offset, beyond the {:.0} arcsec limit: refused",
-                        self.config.max_offset_arcsec
-                    ),
-                    warnings,
-                    last,
-                    tcs.time(),
-                    first,
-                );
+                (Vec::new(), self.next_acquisition_exposure(tcs))
             }
-            if pe.pa_deg.abs() > self.config.encoder_fault_deg {
-                warnings.push(format!(
-                    "frame {}: rotation correction of {:.2} deg exceeds {:.1} deg: possible rotator-encoder fault",
-                    self.frame, pe.pa_deg, self.config.encoder_fault_deg
-                ));
-            }
-            let mut converged = size < self.config.converge_arcsec && pe.pa_deg.abs() < self.config.converge_rot_deg;
-            // Tracking drift during the exposures can hold the error at the limit; from the
-            // fourth frame, twice the limit is close enough for guiding to take over.
-            if !converged
-                && iteration >= 4
-                && size < 2.0 * self.config.converge_arcsec
-                && pe.pa_deg.abs() < 2.0 * self.config.converge_rot_deg
-            {
-                converged = true;
-                warnings.push(format!(
-                    "frame {}: error {size:.2} arcsec holds near the {:.2} arcsec limit (drift?); guiding takes over",
-                    self.frame, self.config.converge_arcsec
-                ));
-            }
-            close = size < 4.0 * self.config.converge_arcsec && pe.pa_deg.abs() < 4.0 * self.config.converge_rot_deg;
-            // Apply the correction (the last, small one too: it costs nothing).
-            let applied = tcs.offset(-pe.east_arcsec, -pe.north_arcsec).and_then(|_| {
-                if pe.pa_deg.abs() > 1e-5 {
-                    tcs.rotator_offset(-pe.pa_deg)
+            AcqWait::Correction { mut row, pe, converged } => {
+                if let Err(e) = result {
+                    return (vec![*row], self.fail(format!("TCS refused the offset: {e}"), tcs));
+                }
+                row.applied_dx_arcsec = -pe.0;
+                row.applied_dy_arcsec = -pe.1;
+                row.applied_drot_mdeg = -pe.2 * 1e3;
+                let sparse = self.acq.sparse;
+                let step = if converged && sparse != (0.0, 0.0) {
+                    self.acq.wait = AcqWait::Back;
+                    AcqStep::Move { dx_arcsec: -sparse.0, dy_arcsec: -sparse.1, drot_deg: 0.0 }
+                } else if converged {
+                    let it = self.acq.iteration;
+                    AcqStep::Finished(self.acq_result(true, it, String::new(), tcs))
                 } else {
-                    Ok(())
-                }
-            });
-            if let Err(e) = applied {
-                record(row, tcs);
-                return fail(iteration, format!("TCS refused the offset: {e}"), warnings, last, tcs.time(), first);
-            }
-            row.applied_dx_arcsec = -pe.east_arcsec;
-            row.applied_dy_arcsec = -pe.north_arcsec;
-            row.applied_drot_mdeg = -pe.pa_deg * 1e3;
-            record(row, tcs);
-            if converged && sparse != (0.0, 0.0) {
-                if let Err(e) = tcs.offset(-sparse.0, -sparse.1) {
-                    return fail(
-                        iteration,
-                        format!("acquired at the sparse-field offset, but the TCS refused the offset back: {e}"),
-                        warnings,
-                        last,
-                        tcs.time(),
-                        first,
-                    );
-                }
-            }
-            if converged {
-                return AcquisitionResult {
-                    success: true,
-                    iterations: iteration,
-                    duration_s: seconds(&tcs.time(), &t_start),
-                    failure: String::new(),
-                    warnings,
-                    last_error: last,
-                    first,
+                    self.next_acquisition_exposure(tcs)
                 };
+                (vec![*row], step)
+            }
+            AcqWait::Back => match result {
+                Ok(()) => {
+                    let it = self.acq.iteration;
+                    (Vec::new(), AcqStep::Finished(self.acq_result(true, it, String::new(), tcs)))
+                }
+                Err(e) => {
+                    let why = format!("acquired at the sparse-field offset, but the TCS refused the offset back: {e}");
+                    (Vec::new(), self.fail(why, tcs))
+                }
+            },
+            AcqWait::Nothing => {
+                (Vec::new(), self.fail("the telescope answered a move the AG did not ask for".into(), tcs))
             }
         }
-        fail(
-            self.config.max_iterations,
-            format!("not converged after {} frames", self.config.max_iterations),
-            warnings,
-            last,
-            tcs.time(),
-            first,
-        )
     }
 
     /// Whether the field is sparse (fewer than `sparse_min_stars` catalogue stars expected on the
-    /// detector) and, if so, the telescope offset within `sparse_search_arcsec` (a 20-arcsec grid)
-    /// that puts the most stars there while the guide star stays on the detector: (dx, dy, stars
-    /// now, stars there). `None` when the field is not sparse or no offset does better.
+    /// detector) and, if so, the telescope offset within `sparse_search_arcsec` (a grid of
+    /// `sparse_grid_arcsec`) that puts the most stars there while the guide star stays on the
+    /// detector: (dx, dy, stars now, stars there). `None` when the field is not sparse or no
+    /// offset does better.
     fn sparse_offset(
         &self,
         tcs: &dyn Tcs,
@@ -586,11 +722,7 @@ impl<'a> LifuGuider<'a> {
         let det = &self.profile.lifu.detector;
         let lim = self.config.sparse_mag_limit;
         let count = |fa: &FrameAstrometry| -> (usize, bool) {
-            let on = |r: &RefStar| {
-                fa.plate(&r.prepared).map(|p| det.pixel(p)).is_some_and(|p| {
-                    p.x > 40.0 && p.y > 40.0 && p.x < det.nx as f64 - 40.0 && p.y < det.ny as f64 - 40.0
-                })
-            };
+            let on = |r: &RefStar| fa.plate(&r.prepared).map(|p| det.pixel(p)).is_some_and(|p| self.on_detector(p));
             (refs.iter().filter(|r| r.g_mag <= lim && on(r)).count(), guide.is_none_or(|g| on(&refs[g])))
         };
         let fa0 = FrameAstrometry::new(&cond, &field, &geometry)?;
@@ -598,7 +730,7 @@ impl<'a> LifuGuider<'a> {
         if n0 >= self.config.sparse_min_stars {
             return Ok(None);
         }
-        let step = 20.0;
+        let step = self.config.sparse_grid_arcsec;
         let k = (self.config.sparse_search_arcsec / step).floor() as i32;
         let mut best: Option<(f64, f64, usize)> = None;
         for i in -k..=k {
@@ -618,397 +750,134 @@ impl<'a> LifuGuider<'a> {
         Ok(best.map(|(dx, dy, n)| (dx, dy, n0, n)))
     }
 
-    fn row(&self, plan: &ObPlan, exposure: u32, phase: &'static str, ctx: &FrameContext, status: &str) -> TelemetryRow {
-        TelemetryRow {
-            ob_id: plan.ob_id,
-            exposure,
-            frame: self.frame,
-            time_utc: ctx.conditions.utc.to_iso(),
-            mode: "LIFU",
-            phase,
-            dx_arcsec: f64::NAN,
-            dy_arcsec: f64::NAN,
-            drot_mdeg: f64::NAN,
-            applied_dx_arcsec: 0.0,
-            applied_dy_arcsec: 0.0,
-            applied_drot_mdeg: 0.0,
-            n_stars: 0,
-            fwhm_arcsec: f64::NAN,
-            transparency: f64::NAN,
-            snr: f64::NAN,
-            status: status.to_string(),
-            zd_deg: ctx.zd_deg,
-            rotator_deg: ctx.rotator_deg,
-            wind_m_s: ctx.wind_m_s,
-            true_dx_arcsec: f64::NAN,
-            true_dy_arcsec: f64::NAN,
-            true_drot_mdeg: f64::NAN,
-        }
-    }
-
-    /// Run a whole OB: prepare, acquire, guide through the exposures. `record` receives every
-    /// telemetry row (with the TCS, so a simulator can add its truth).
-    pub fn run_ob(
-        &mut self,
-        tcs: &mut dyn Tcs,
-        camera: &mut dyn Camera,
-        clock: &dyn Clock,
-        catalogue: &dyn CatalogueSource,
-        plan: &ObPlan,
-        record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
-    ) -> Result<(AcquisitionResult, Option<GuidingResult>)> {
-        let prepared = self.prepare(tcs, catalogue, plan)?;
-        let acq = self.acquire(tcs, camera, &prepared.refs, Some(prepared.guide), plan, record);
-        if !acq.success {
-            return Ok((acq, None));
-        }
-        let guiding = self.guide(tcs, camera, clock, &prepared, plan, record)?;
-        Ok((acq, Some(guiding)))
-    }
-
-    fn guide(
-        &mut self,
-        tcs: &mut dyn Tcs,
-        camera: &mut dyn Camera,
-        clock: &dyn Clock,
-        prepared: &Prepared,
-        plan: &ObPlan,
-        record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
-    ) -> Result<GuidingResult> {
-        let refs = &prepared.refs;
-        let profile = self.profile;
-        let det = &profile.lifu.detector;
-        let geometry = profile.lifu.plate_geometry(&profile.optics);
-        let px_mm = det_px_mm(profile);
-        tcs.set_guiding(true).context("closing the guide loop")?;
-        let mut filter = RotationFilter { x: 0.0, p: 0.0, initialised: false };
-        let mut rejected = 0;
-        let mut integral = (0.0f64, 0.0f64, 0.0f64);
-        let mut n_frames = 0;
-        let mut n_lost = 0;
-        let mut lost_run = 0;
-        let mut shift_px = (0.0, 0.0);
-        let mut last_sent_rot = 0.0f64; // plate rad
-        let mut last_time = tcs.time();
-        let mut failure = String::new();
-        let mut c = self.config.clone();
-        // The seeing as the acquisition measured it. (Not followed frame by frame: the FWHM
-        // measured in a region depends on the filter it was measured with, and feeding it back
-        // ran away in testing.)
-        let fwhm_px = self.solver.fwhm_px();
-        c.solve.set_fwhm_px(fwhm_px);
-        let (strategy, gain) = (c.strategy, c.tcs_gain);
-        'exposures: for exposure in 1..=plan.exposures {
-            // A dither: guiding is suspended, the field coordinates change, guiding resumes on
-            // the new expected positions (they follow from FLDRA/FLDDEC in every frame header).
-            if let Some(&(dx, dy)) = plan.dithers.get(exposure as usize - 1) {
-                let target = dithered(&plan.field, dx, dy);
-                let now_field = tcs.state().context("reading the TCS state")?.field;
-                if (target.ra_deg - now_field.ra_deg).abs() > 1e-12
-                    || (target.dec_deg - now_field.dec_deg).abs() > 1e-12
-                {
-                    tcs.set_guiding(false).context("suspending guiding for a dither")?;
-                    tcs.move_field(target).context("dithering")?;
-                    tcs.set_guiding(true).context("resuming guiding after a dither")?;
-                    shift_px = (0.0, 0.0);
-                    last_sent_rot = 0.0;
-                    integral = (0.0, 0.0, 0.0);
-                }
-            }
-            let start = tcs.time();
-            // Baseline: guide positions fixed for the exposure, from its start.
-            let mut fixed: Option<FrameAstrometry> = None;
-            if strategy == Strategy::Baseline {
-                let (cond, field) = self.conditions(tcs)?;
-                let cond = ObservingConditions { utc: cond.utc.plus_seconds(c.guide_exposure_s / 2.0)?, ..cond };
-                fixed = Some(FrameAstrometry::new(&cond, &field, &geometry)?);
-            }
-            let span = plan.exposure_s + if exposure < plan.exposures { plan.readout_s } else { 0.0 };
-            while seconds(&tcs.time(), &start) + c.guide_exposure_s <= span + 1e-9 {
-                // A moving target: FLDRA/FLDDEC follow the ephemeris at the coming frame's
-                // mid-exposure; the TCS moves with them (it tracks the target, not the sky).
-                if let Some(eph) = &plan.ephemeris {
-                    let t_mid = tcs.time().plus_seconds(c.guide_exposure_s / 2.0)?;
-                    if let Some((ra, dec)) = eph.at(&t_mid) {
-                        let here = tcs.state().context("reading the TCS state")?.field;
-                        tcs.move_field(Pointing { ra_deg: ra, dec_deg: dec, sky_pa_deg: here.sky_pa_deg })
-                            .context("following the ephemeris")?;
-                    }
-                }
-                let (frame, ctx) = self.expose(camera, c.guide_exposure_s)?;
-                clock.sleep(c.frame_overhead_s);
-                n_frames += 1;
-                let fa_now;
-                let fa = match &fixed {
-                    Some(f) => f,
-                    None => {
-                        fa_now = FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &geometry)?;
-                        &fa_now
-                    }
-                };
-                // Identify: each expected star is measured in a region of interest of the search
-                // radius about its expected place (plus the last measured shift), as a guider
-                // reads its boxes: no full-frame detection. A star with a catalogue neighbour
-                // closer than the search radius is a blend and is not used (its centroid is not
-                // the catalogue position), nor is a measurement claimed by two stars.
-                // The region of interest: the search radius, and in bad seeing at least 1.5 FWHM
-                // (a profile cut by its box pulls the centroid towards the box centre). A
-                // catalogue neighbour inside it makes a blend.
-                let search_px = (c.guide_search_arcsec / profile.lifu.pixel_scale_arcsec).max(1.5 * fwhm_px);
-                let blend_px = search_px;
-                let (x_lo, x_hi) = valid_columns(profile);
-                let mut on: Vec<(usize, PlateXY, PixelXY)> = refs
-                    .iter()
-                    .enumerate()
-                    .filter_map(|(i, r)| {
-                        let plate = fa.plate(&r.prepared)?;
-                        let e = det.pixel(plate);
-                        let (ex, ey) = (e.x + shift_px.0, e.y + shift_px.1);
-                        let inside = ex - search_px >= x_lo
-                            && ex + search_px <= x_hi
-                            && ey - search_px >= 0.0
-                            && ey + search_px <= det.ny as f64 - 1.0;
-                        inside.then_some((i, plate, e))
-                    })
-                    .collect();
-                on.sort_by(|a, b| refs[a.0].g_mag.total_cmp(&refs[b.0].g_mag));
-                let chosen: Vec<(usize, PlateXY, PixelXY)> = on
-                    .iter()
-                    .filter(|&&(i, _, e)| {
-                        if strategy == Strategy::Baseline {
-                            return i == prepared.guide;
-                        }
-                        let blended = on.iter().any(|&(j, _, f)| {
-                            j != i && (f.x - e.x).hypot(f.y - e.y) < blend_px && refs[j].g_mag < refs[i].g_mag + 3.0
-                        });
-                        i == prepared.guide || !blended
-                    })
-                    .take(c.max_guide_stars)
-                    .copied()
-                    .collect();
-                let regions: Vec<FibreRegion> = chosen
-                    .iter()
-                    .map(|&(_, _, e)| FibreRegion { x: e.x + shift_px.0, y: e.y + shift_px.1, radius: search_px })
-                    .collect();
-                let measured = measure_fibres(&frame.data, frame.nx, frame.ny, &regions, &c.solve.detect);
-                // (ref index, expected plate, measured plate, sigma mm, snr, fwhm px, expected px, flux)
-                let mut pairs = Vec::new();
-                let neighbours: Vec<(PixelXY, f64)> = on.iter().map(|&(j, _, f)| (f, refs[j].g_mag)).collect();
-                if let Some((_, ms)) = &measured {
-                    for ((&(i, plate, e), m), region) in chosen.iter().zip(ms).zip(&regions) {
-                        let Some(s) = m.source.as_ref().filter(|s| usable(s)) else { continue };
-                        // A centroid at the region's rim is another star's wing coming in, not
-                        // the star looked for.
-                        if (s.x - region.x).hypot(s.y - region.y) > region.radius - 0.5 * fwhm_px {
-                            continue;
-                        }
-                        let m = det.plate(PixelXY { x: s.x, y: s.y });
-                        // The centroid error with its floor, and the pull of catalogue
-                        // neighbours, which grows with the seeing.
-                        let blend = blend_shift_px(e, refs[i].g_mag, &neighbours, fwhm_px);
-                        let sigma = centroid_sigma_px(s).hypot(blend) * px_mm;
-                        pairs.push((i, plate, m, sigma, s.snr, s.fwhm, e, s.flux));
-                    }
-                }
-                // A star far brighter or fainter than its catalogue magnitude says (against the
-                // frame's median ratio) is not the star looked for: a brighter neighbour, or a
-                // fainter one in place of a missing star. Seen in testing: a G = 20 star
-                // "measured" at SNR 50 in a corner set the field's rotation 0.23 deg wrong.
-                let zp = c.solve.zero_point_g;
-                let ratio = |p: &(usize, PlateXY, PlateXY, f64, f64, f64, PixelXY, f64)| {
-                    p.7 / 10f64.powf(-0.4 * (refs[p.0].g_mag - zp))
-                };
-                if pairs.len() >= 5 {
-                    if let Some(m) = median(pairs.iter().map(ratio)) {
-                        pairs.retain(|p| {
-                            let r = ratio(p) / m;
-                            (0.25..=4.0).contains(&r) || p.0 == prepared.guide
-                        });
-                    }
-                }
-                // One star, one measurement: two regions that found the same star drop both.
-                let same = |a: &PlateXY, b: &PlateXY| (a.x_mm - b.x_mm).hypot(a.y_mm - b.y_mm) < px_mm;
-                let shared: Vec<bool> =
-                    pairs.iter().map(|p| pairs.iter().filter(|q| same(&p.2, &q.2)).count() > 1).collect();
-                let mut k = 0;
-                pairs.retain(|p| {
-                    k += 1;
-                    !shared[k - 1] || p.0 == prepared.guide
-                });
-                let mut row = self.row(plan, exposure, "guiding", &ctx, "guiding");
-                row.n_stars = pairs.len();
-                row.fwhm_arcsec = seeing_estimate(pairs.iter().map(|p| (p.4, p.5 * profile.lifu.pixel_scale_arcsec)))
-                    .unwrap_or(f64::NAN);
-                let zp = c.solve.zero_point_g;
-                row.transparency =
-                    median(pairs.iter().map(|p| {
-                        p.7 * c.solve.gain / (10f64.powf(-0.4 * (refs[p.0].g_mag - zp)) * c.guide_exposure_s)
-                    }))
-                    .unwrap_or(f64::NAN);
-                row.snr = pairs.iter().find(|p| p.0 == prepared.guide).map(|p| p.4).unwrap_or(f64::NAN);
-                let guide_seen = pairs.iter().any(|p| p.0 == prepared.guide);
-                if pairs.is_empty() || (strategy == Strategy::Baseline && !guide_seen) {
-                    n_lost += 1;
-                    lost_run += 1;
-                    row.status = if measured.is_none() { "no_stars".into() } else { "lost".into() };
-                    record(row, tcs);
-                    if lost_run >= c.max_lost_frames {
-                        failure = format!("guide star lost for {lost_run} consecutive frames");
-                        break 'exposures;
-                    }
-                    continue;
-                }
-                lost_run = 0;
-                // Shift for the next frame's search.
-                let n = pairs.len() as f64;
-                shift_px = (
-                    pairs.iter().map(|p| det.pixel(p.2).x - p.6.x).sum::<f64>() / n,
-                    pairs.iter().map(|p| det.pixel(p.2).y - p.6.y).sum::<f64>() / n,
-                );
-                let now = ctx.conditions.utc;
-                let dt = seconds(&now, &last_time).max(0.0);
-                last_time = now;
-                let sign = pa_rotation_sign(fa, &ctx.pointing, &geometry);
-                let (rot, t_mm, status) = match strategy {
-                    Strategy::Baseline => {
-                        let p = pairs.iter().find(|p| p.0 == prepared.guide).unwrap_or(&pairs[0]);
-                        (0.0, (p.2.x_mm - p.1.x_mm, p.2.y_mm - p.1.y_mm), "guiding")
-                    }
-                    Strategy::Improved => {
-                        // Predict: the TCS removed gain x what was sent last time.
-                        if filter.initialised {
-                            filter.x -= gain * last_sent_rot;
-                            filter.p += c.rotation_process_deg2_per_s.to_radians().to_radians() * dt;
-                        }
-                        let mut status = "guiding";
-                        if pairs.len() >= 3 {
-                            let pp: Vec<PointPair> = pairs
-                                .iter()
-                                .map(|p| PointPair {
-                                    rx: p.1.x_mm,
-                                    ry: p.1.y_mm,
-                                    mx: p.2.x_mm,
-                                    my: p.2.y_mm,
-                                    wx: 1.0 / (p.3 * p.3),
-                                    wy: 1.0 / (p.3 * p.3),
-                                })
-                                .collect();
-                            let centre =
-                                det.plate(PixelXY { x: (det.nx as f64 - 1.0) / 2.0, y: (det.ny as f64 - 1.0) / 2.0 });
-                            let rc = RigidConfig {
-                                centre: (centre.x_mm, centre.y_mm),
-                                // Relative weights: the covariance is scaled by the reduced
-                                // chi-square, so an optimistic centroid error does not make
-                                // the filter overconfident.
-                                weights_are_inverse_variances: false,
-                                clip_sigma: Some(3.0),
-                                ..RigidConfig::default()
-                            };
-                            if let Ok(fit) = fit_rigid(&pp, &rc) {
-                                let var = fit.covariance[0][0];
-                                let good = fit.rotation_solved
-                                    && var.is_finite()
-                                    && var.sqrt().to_degrees() < c.rotation_max_sigma_deg;
-                                if good {
-                                    let nu = fit.rotation_rad - filter.x;
-                                    let gate = 16.0 * (filter.p + var);
-                                    if filter.initialised && nu * nu > gate && rejected < 3 {
-                                        // An outlier (a misidentified or blended star, a cosmic
-                                        // ray): more than 4 sigma from the prediction. Three in a
-                                        // row are believed: the rotator really moved.
-                                        rejected += 1;
-                                        status = "rot_outlier";
-                                    } else if filter.initialised && rejected < 3 {
-                                        let k = filter.p / (filter.p + var);
-                                        filter.x += k * nu;
-                                        filter.p *= 1.0 - k;
-                                        rejected = 0;
-                                    } else {
-                                        filter = RotationFilter { x: fit.rotation_rad, p: var, initialised: true };
-                                        rejected = 0;
-                                    }
-                                } else {
-                                    status = "rot_degenerate";
-                                }
-                            }
-                        } else {
-                            status = "rot_off";
-                        }
-                        let rot = if filter.initialised { filter.x } else { 0.0 };
-                        // Translation with the rotation fixed at the filtered value (weighted mean).
-                        let (sn, cs) = rot.sin_cos();
-                        let (mut sx, mut sy, mut sw) = (0.0, 0.0, 0.0);
-                        for p in &pairs {
-                            let w = 1.0 / (p.3 * p.3);
-                            sx += w * (p.2.x_mm - (cs * p.1.x_mm - sn * p.1.y_mm));
-                            sy += w * (p.2.y_mm - (sn * p.1.x_mm + cs * p.1.y_mm));
-                            sw += w;
-                        }
-                        (rot, (sx / sw, sy / sw), status)
-                    }
-                };
-                let pe = pointing_error_at_target(profile, fa, rot, t_mm, sign, filter.p);
-                // Rotation is corrected only once the filter knows it well (conditioning monitor).
-                let rot_enabled = strategy == Strategy::Improved
-                    && filter.initialised
-                    && filter.p.sqrt().to_degrees() < c.rotation_enable_sigma_deg;
-                let drot_deg = if rot_enabled { pe.pa_deg } else { 0.0 };
-                let wild = pe.east_arcsec.hypot(pe.north_arcsec) > c.guide_search_arcsec * 4.0 || drot_deg.abs() > 0.2;
-                // Improved: a slow integral of the measured error on top of it, so that a steady
-                // drift leaves no lag (the TCS's fixed-gain integrator alone trails a ramp by the
-                // drift per frame over its gain: 0.1-0.2 arcsec for the drifts of Fig. 11).
-                let mut correction =
-                    GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg };
-                if strategy == Strategy::Improved && !wild && c.drift_gain > 0.0 {
-                    let lim = c.drift_integral_limit_arcsec / c.drift_gain;
-                    integral.0 = (integral.0 + pe.east_arcsec).clamp(-lim, lim);
-                    integral.1 = (integral.1 + pe.north_arcsec).clamp(-lim, lim);
-                    integral.2 = (integral.2 + drot_deg).clamp(-0.05 / c.drift_gain, 0.05 / c.drift_gain);
-                    correction.dx_arcsec += c.drift_gain * integral.0;
-                    correction.dy_arcsec += c.drift_gain * integral.1;
-                    correction.drot_deg += c.drift_gain * integral.2;
-                }
-                // What the TCS will remove of the rotation, in plate radians (the filter's prediction).
-                last_sent_rot = if rot_enabled { sign * correction.drot_deg.to_radians() } else { 0.0 };
-                row.dx_arcsec = pe.east_arcsec;
-                row.dy_arcsec = pe.north_arcsec;
-                // The baseline measures no rotation (one star): none is reported, not zero.
-                row.drot_mdeg = if strategy == Strategy::Baseline { f64::NAN } else { pe.pa_deg * 1e3 };
-                if wild {
-                    row.status = "refused_wild".into();
-                    n_lost += 1;
-                    last_sent_rot = 0.0;
-                } else {
-                    tcs.guide(correction).context("sending the guide correction")?;
-                    row.applied_dx_arcsec = correction.dx_arcsec;
-                    row.applied_dy_arcsec = correction.dy_arcsec;
-                    row.applied_drot_mdeg = correction.drot_deg * 1e3;
-                    row.status = status.into();
-                }
-                record(row, tcs);
-            }
-        }
-        tcs.set_guiding(false).ok();
-        if n_frames == 0 {
-            bail!("no guide frame fits in the exposures");
-        }
-        Ok(GuidingResult { n_frames, n_lost, failure, guide_star: refs[prepared.guide].source_id })
+    pub(super) fn row(&self, exposure: u32, phase: Phase, ctx: &FrameContext, status: &str) -> TelemetryRow {
+        let mut r = TelemetryRow::blank(self.plan().ob_id, Mode::Lifu, phase);
+        r.exposure = exposure;
+        r.frame = self.frame;
+        r.time_utc = ctx.conditions.utc.to_iso();
+        r.status = status.parse().unwrap_or_default();
+        r.zd_deg = ctx.zd_deg;
+        r.rotator_deg = ctx.rotator_deg;
+        r.wind_m_s = ctx.wind_m_s;
+        r
     }
 }
 
-/// The columns that can hold stars (the overscan excluded), as a closed range of centres.
-fn valid_columns(profile: &InstrumentProfile) -> (f64, f64) {
-    let d = &profile.lifu.detector;
-    let os = &profile.lifu.overscan_columns;
-    let lo = os.iter().filter(|r| r[0] == 0).map(|r| r[1]).max().unwrap_or(0);
-    let hi = os.iter().filter(|r| r[1] == d.nx).map(|r| r[0]).min().unwrap_or(d.nx);
-    (lo as f64, hi as f64 - 1.0)
-}
+impl ModeLogic for LifuGuider<'_> {
+    fn prepare(&mut self, tcs: &dyn Tcs) -> Result<Option<ConeQuery>> {
+        let (fa, q) = self.catalogue_query(tcs)?;
+        self.query_fa = Some(fa);
+        Ok(Some(q))
+    }
 
-/// Pixel size on the plate (mm).
-fn det_px_mm(profile: &InstrumentProfile) -> f64 {
-    let d = &profile.lifu.detector;
-    let a = d.plate(PixelXY { x: 0.0, y: 0.0 });
-    let b = d.plate(PixelXY { x: 1.0, y: 0.0 });
-    (b.x_mm - a.x_mm).hypot(b.y_mm - a.y_mm)
+    fn catalogue(&mut self, stars: Vec<GaiaStar>, _tcs: &dyn Tcs) -> Result<()> {
+        // The stars are prepared for the epoch of the field as it was when they were asked for.
+        let fa = self.query_fa.take().ok_or_else(|| invalid!("a catalogue answer came before the query"))?;
+        let guide_star = self.plan().guide_star;
+        self.prepared = self.prepare_from(&fa, &stars, guide_star)?;
+        Ok(())
+    }
+
+    fn acquisition(&mut self, input: AcqInput, tcs: &dyn Tcs) -> (Vec<TelemetryRow>, AcqStep) {
+        match input {
+            AcqInput::Start => (Vec::new(), self.acquisition_start(tcs)),
+            AcqInput::Frame(Ok(f)) => self.acquisition_frame(f, tcs),
+            AcqInput::Frame(Err(e)) => (Vec::new(), self.fail(format!("camera: {e}"), tcs)),
+            AcqInput::Moved(r) => self.acquisition_moved(r, tcs),
+            AcqInput::Cancelled(why) => {
+                let rows = match std::mem::take(&mut self.acq.wait) {
+                    AcqWait::Correction { row, .. } => vec![*row],
+                    _ => Vec::new(),
+                };
+                (rows, self.fail(why, tcs))
+            }
+        }
+    }
+
+    fn guide_start(&mut self, tcs: &dyn Tcs) -> Result<()> {
+        self.start_guiding(tcs);
+        Ok(())
+    }
+
+    fn exposure_start(&mut self, tcs: &dyn Tcs) -> Result<()> {
+        self.start_exposure(tcs)
+    }
+
+    fn field_for_next_frame(&mut self, tcs: &dyn Tcs, exposure_s: f64) -> Result<Option<Pointing>> {
+        // A moving target: FLDRA/FLDDEC follow the ephemeris at the coming frame's
+        // mid-exposure; the TCS moves with them (it tracks the target, not the sky).
+        let Some(eph) = &self.plan().ephemeris else { return Ok(None) };
+        let t_mid = tcs.time().plus_seconds(exposure_s / 2.0)?;
+        let Some((ra, dec)) = eph.at(&t_mid) else { return Ok(None) };
+        let here = tcs.state().context("reading the TCS state")?.field;
+        Ok(Some(Pointing { ra_deg: ra, dec_deg: dec, sky_pa_deg: here.sky_pa_deg }))
+    }
+
+    fn guide_frame(&mut self, frame: ag_devices::Frame, exposure: u32) -> Result<GuideFrame> {
+        self.measure_guide_frame(frame, exposure)
+    }
+
+    fn dithered(&mut self) {
+        if let Some(g) = self.guide.as_mut() {
+            g.dithered();
+        }
+    }
+
+    fn guide_exposure_s(&self) -> f64 {
+        self.guide.as_ref().map_or(self.config.guide_exposure_s, |g| g.c.guide_exposure_s)
+    }
+
+    fn set_exposure(&mut self, phase: Phase, seconds: f64) {
+        match phase {
+            Phase::Acquisition => {
+                self.config.acq_exposure_s = seconds;
+                self.acq.exposure = seconds;
+            }
+            Phase::Guiding => {
+                self.config.guide_exposure_s = seconds;
+                if let Some(g) = self.guide.as_mut() {
+                    g.c.guide_exposure_s = seconds;
+                }
+            }
+        }
+    }
+
+    fn frame_overhead_s(&self) -> f64 {
+        self.config.frame_overhead_s
+    }
+
+    fn max_lost_frames(&self) -> usize {
+        self.config.max_lost_frames
+    }
+
+    fn lost_message(&self, n: usize) -> String {
+        format!("guide star lost for {n} consecutive frames")
+    }
+
+    fn guide_star_id(&self) -> i64 {
+        self.prepared.refs.get(self.prepared.guide).map_or(0, |r| r.source_id)
+    }
+
+    fn set_guide_star(&mut self, source_id: i64) -> std::result::Result<(), String> {
+        if self.prepared.refs.is_empty() {
+            return match self.plan.as_mut() {
+                Some(p) => {
+                    p.guide_star = Some(source_id);
+                    Ok(())
+                }
+                None => Err("no OB loaded".into()),
+            };
+        }
+        match self.prepared.refs.iter().position(|r| r.source_id == source_id) {
+            Some(i) => {
+                self.prepared.guide = i;
+                Ok(())
+            }
+            None => Err(format!("star {source_id} is not in the catalogue around the AG detector")),
+        }
+    }
+
+    fn exclude_fibres(&mut self, _fibres: &[u32]) -> std::result::Result<(), String> {
+        Err("the LIFU AG has no fibres".into())
+    }
 }

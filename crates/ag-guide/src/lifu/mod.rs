@@ -1,11 +1,13 @@
 //! The LIFU AG (paper section 2): an off-axis imaging guider 94 mm from the LIFU, blind
 //! acquisition by pattern matching against the catalogue, guiding on computed guide pixels.
 
+mod guide;
 mod guider;
 mod solve;
 
 pub use guider::{dithered, AcquisitionResult, Ephemeris, GuidingResult, LifuConfig, LifuGuider, ObPlan, Strategy};
 pub use solve::{
-    expected_positions, median, pa_rotation_sign, pointing_error_at_target, reference_stars, seeing_estimate,
-    transparency, usable, Expected, FrameView, MatchRow, PointingError, RefStar, Solution, SolveConfig, Solver,
+    expected_positions, median, pa_rotation_sign, pointing_error_at_target, prepare_reference_stars, reference_cone,
+    reference_stars, seeing_estimate, transparency, usable, Expected, FrameView, MatchRow, PointingError, RefStar,
+    Solution, SolveConfig, Solver,
 };

@@ -278,27 +278,27 @@ pub fn expected_positions(
     out
 }
 
-/// Catalogue stars that can fall on the LIFU AG detector: a cone about the detector's sky
-/// position (expected astrometry `fa`) reaching `margin_arcsec` beyond its corners, brighter than
-/// `g_max`, prepared (space motion) for the epoch of `fa`.
-pub fn reference_stars(
+/// The cone that holds the catalogue stars that can fall on the LIFU AG detector: about the
+/// detector's sky position (expected astrometry `fa`) reaching `margin_arcsec` beyond its
+/// corners, brighter than `g_max`.
+pub fn reference_cone(
     profile: &InstrumentProfile,
     fa: &FrameAstrometry,
-    catalogue: &dyn CatalogueSource,
     g_max: f64,
     margin_arcsec: f64,
-) -> anyhow::Result<Vec<RefStar>> {
-    use anyhow::Context;
+) -> crate::engine::ConeQuery {
     let det = &profile.lifu.detector;
     let centre = det.plate(PixelXY { x: (det.nx as f64 - 1.0) / 2.0, y: (det.ny as f64 - 1.0) / 2.0 });
     let (ra, dec) = fa.icrs_of_plate(&centre);
     let half_diag = (det.nx as f64).hypot(det.ny as f64) / 2.0 * profile.lifu.pixel_scale_arcsec;
     let radius = (half_diag + margin_arcsec) / 3600.0;
-    let stars = catalogue
-        .cone(ra.to_degrees(), dec.to_degrees(), radius, Some(g_max))
-        .with_context(|| format!("catalogue {}", catalogue.name()))?;
+    crate::engine::ConeQuery { ra_deg: ra.to_degrees(), dec_deg: dec.to_degrees(), radius_deg: radius, g_max }
+}
+
+/// Catalogue stars prepared (space motion) for the epoch of `fa`.
+pub fn prepare_reference_stars(fa: &FrameAstrometry, stars: &[ag_catalog::GaiaStar]) -> Vec<RefStar> {
     let tt = fa.sky().tt();
-    Ok(stars
+    stars
         .iter()
         .filter_map(|s| {
             Some(RefStar {
@@ -307,7 +307,24 @@ pub fn reference_stars(
                 prepared: PreparedStar::propagate(&s.star, tt).ok()?,
             })
         })
-        .collect())
+        .collect()
+}
+
+/// Catalogue stars that can fall on the LIFU AG detector ([`reference_cone`]), prepared for
+/// the epoch of `fa`.
+pub fn reference_stars(
+    profile: &InstrumentProfile,
+    fa: &FrameAstrometry,
+    catalogue: &dyn CatalogueSource,
+    g_max: f64,
+    margin_arcsec: f64,
+) -> crate::Result<Vec<RefStar>> {
+    use crate::error::Context;
+    let q = reference_cone(profile, fa, g_max, margin_arcsec);
+    let stars = catalogue
+        .cone(q.ra_deg, q.dec_deg, q.radius_deg, Some(q.g_max))
+        .with_context(|| format!("catalogue {}", catalogue.name()))?;
+    Ok(prepare_reference_stars(fa, &stars))
 }
 
 /// The sign s with which a sky-PA change of +d turns the plate image by s x d (counter-clockwise

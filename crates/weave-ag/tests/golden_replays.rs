@@ -1,0 +1,55 @@
+//! Regression: replay lines recorded on the main branch before the engine redesign (issue 14)
+//! must reproduce their telemetry bit for bit. `tests/data/golden_replays.tsv` holds, per line,
+//! a name, the FNV-1a-64 digest of `telemetry.csv` as that main wrote it, its line count and the
+//! replay line. The set covers LIFU (plain, paper baseline, blended, dithers, ephemeris,
+//! rotator-encoder fault, cloud, a failed acquisition) and MOS (plain, baseline, blended,
+//! WEAVE-Tumble-Less, few fibres, rotation, cloud with a spiral search).
+//!
+//! A digest that changes means the AG now does something else on the same frames: either a
+//! bug, or a deliberate change whose telemetry difference must be explained and the file
+//! re-recorded in the same commit.
+
+mod common;
+
+fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+#[test]
+fn fnv_matches_published_vectors() {
+    // Test vectors from the FNV reference (Fowler, Noll, Vo; draft-eastlake-fnv).
+    assert_eq!(fnv1a64(b""), 0xcbf2_9ce4_8422_2325);
+    assert_eq!(fnv1a64(b"a"), 0xaf63_dc4c_8601_ec8c);
+    assert_eq!(fnv1a64(b"foobar"), 0x8594_4171_f739_67e8);
+}
+
+#[test]
+fn recorded_replays_reproduce_their_telemetry_bit_for_bit() {
+    let table = include_str!("data/golden_replays.tsv");
+    let dir = common::tmpdir("golden");
+    let mut failures = Vec::new();
+    let mut n = 0;
+    for line in table.lines().filter(|l| !l.trim().is_empty()) {
+        let mut parts = line.splitn(4, '\t');
+        let (name, digest, count, replay) =
+            (parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap());
+        let out = dir.join(name);
+        let o = common::run(&["simulate", "--replay", replay, "--survey", "none", "--out", out.to_str().unwrap()]);
+        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+        let csv = std::fs::read(out.join("telemetry.csv")).unwrap();
+        let got = format!("{:016x}", fnv1a64(&csv));
+        let lines = csv.iter().filter(|&&b| b == b'\n').count();
+        if got != digest || lines.to_string() != count {
+            failures.push(format!("{name}: digest {got} (recorded {digest}), {lines} lines (recorded {count})"));
+        }
+        n += 1;
+    }
+    assert_eq!(n, 20, "the table holds 20 recorded replays");
+    assert!(failures.is_empty(), "telemetry differs from the recording:\n{}", failures.join("\n"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
