@@ -756,7 +756,11 @@ impl<M: ModeLogic> Engine<M> {
         out.push(Output::Telemetry(Box::new(g.row)));
         match g.kind {
             GuideFrameKind::Guided => self.guiding.lost_run = 0,
-            GuideFrameKind::Refused => self.guiding.n_lost += 1,
+            GuideFrameKind::Refused => {
+                // Measured, only not sent: the star is there, so the lost run ends.
+                self.guiding.n_lost += 1;
+                self.guiding.lost_run = 0;
+            }
             GuideFrameKind::Lost => {
                 self.guiding.n_lost += 1;
                 self.guiding.lost_run += 1;

@@ -618,7 +618,20 @@ pub fn pointing_error_at_target(
     pa_sign: f64,
     rot_variance: f64,
 ) -> PointingError {
-    let a = profile.lifu.central_fibre_plate;
+    pointing_error_at(fa, profile.lifu.central_fibre_plate, rot_rad, t_mm, pa_sign, rot_variance)
+}
+
+/// The pointing error implied by a plate transform (rotation `rot_rad` about the plate origin,
+/// translation `t_mm`) at the plate point `a` (the LIFU target, the MOS optical axis): the
+/// point appears displaced on the sky by the transform, the axis is displaced the other way.
+pub fn pointing_error_at(
+    fa: &FrameAstrometry,
+    a: PlateXY,
+    rot_rad: f64,
+    t_mm: (f64, f64),
+    pa_sign: f64,
+    rot_variance: f64,
+) -> PointingError {
     let (sn, cs) = rot_rad.sin_cos();
     let moved = PlateXY { x_mm: cs * a.x_mm - sn * a.y_mm + t_mm.0, y_mm: sn * a.x_mm + cs * a.y_mm + t_mm.1 };
     let s = fa.standard_of_plate(&moved);

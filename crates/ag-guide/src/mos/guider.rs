@@ -1,0 +1,451 @@
+//! The MOS autoguider on the engine: acquisition with the spiral search, guiding on every
+//! fibre that shows its star.
+
+use ag_astrometry::UtcTime;
+use ag_catalog::GaiaStar;
+use ag_devices::{Camera, Clock, DeviceError, Frame, GuideCorrection, Tcs};
+
+use super::{solve_mos, spiral, FibreCalibration, MosConfig, MosPlan, MosSolution};
+use crate::algorithms::{CorrectionGate, DriftIntegral};
+use crate::context::{frame_context, FrameContext};
+use crate::engine::{drive, AcqInput, AcqStep, ConeQuery, Engine, GuideFrame, GuideFrameKind, GuidePlan, ModeLogic};
+use crate::error::{invalid, Result};
+use crate::lifu::{median, AcquisitionResult, GuidingResult};
+use crate::telemetry::{FrameStatus, Mode, Phase, TelemetryRow};
+use ag_astrometry::InstrumentProfile;
+
+/// What acquisition waits for after asking the telescope to move.
+#[derive(Debug, Clone, Default)]
+enum AcqWait {
+    #[default]
+    Nothing,
+    /// A step of the spiral search, to this place (arcsec).
+    Spiral((f64, f64)),
+    /// A correction, with the frame's row (recorded once the move is done).
+    Correction { row: Box<TelemetryRow>, pe: (f64, f64, f64), converged: bool },
+}
+
+/// Acquisition's state between frames.
+#[derive(Debug, Clone, Default)]
+struct Acquisition {
+    t_start: Option<UtcTime>,
+    warnings: Vec<String>,
+    last: Option<(f64, f64, f64)>,
+    frames: usize,
+    iteration: usize,
+    path: std::vec::IntoIter<(f64, f64)>,
+    spiral_at: (f64, f64),
+    solved: usize,
+    lone: usize,
+    wait: AcqWait,
+}
+
+/// The MOS autoguider. It implements [`ModeLogic`], so an [`Engine`] runs its OBs; `run_ob`
+/// does so to the end against devices.
+pub struct MosGuider<'a> {
+    profile: &'a InstrumentProfile,
+    /// Settings.
+    pub config: MosConfig,
+    /// The fibre calibration in use.
+    pub calibration: Vec<FibreCalibration>,
+    frame: u32,
+    plan: Option<MosPlan>,
+    acq: Acquisition,
+    /// Guiding: the settings of this OB, the drift integral, the gate.
+    guide: Option<(MosConfig, DriftIntegral, CorrectionGate)>,
+}
+
+impl<'a> MosGuider<'a> {
+    /// A guider with the profile's default calibration.
+    pub fn new(profile: &'a InstrumentProfile, config: MosConfig) -> Self {
+        MosGuider {
+            profile,
+            config,
+            calibration: super::default_calibration(profile),
+            frame: 0,
+            plan: None,
+            acq: Acquisition::default(),
+            guide: None,
+        }
+    }
+
+    fn plan(&self) -> &MosPlan {
+        self.plan.as_ref().expect("an OB is loaded (MosGuider::engine)")
+    }
+
+    /// An engine for this OB (guiding starts by itself once acquired when `auto_guide`).
+    pub fn engine(&mut self, plan: &MosPlan, auto_guide: bool) -> Engine<&mut Self> {
+        self.plan = Some(plan.clone());
+        self.acq = Acquisition::default();
+        self.guide = None;
+        let guide_plan = GuidePlan {
+            field: plan.field,
+            exposures: plan.exposures,
+            exposure_s: plan.exposure_s,
+            readout_s: plan.readout_s,
+            dithers: Vec::new(),
+        };
+        Engine::new(self, guide_plan, auto_guide)
+    }
+
+    /// Acquire, then guide through the exposures.
+    pub fn run_ob(
+        &mut self,
+        tcs: &mut dyn Tcs,
+        camera: &mut dyn Camera,
+        clock: &dyn Clock,
+        plan: &MosPlan,
+        record: &mut dyn FnMut(TelemetryRow, &dyn Tcs),
+    ) -> Result<(AcquisitionResult, Option<GuidingResult>)> {
+        let mut engine = self.engine(plan, true);
+        let out = drive(&mut engine, tcs, camera, clock, None, record)?;
+        Ok((out.acquisition, out.guiding))
+    }
+
+    fn context_of(&mut self, frame: &Frame) -> Result<FrameContext> {
+        self.frame += 1;
+        frame_context(&crate::frame::header_of(frame), self.profile, &format!("AG frame {}", self.frame))
+    }
+
+    fn row(&self, exposure: u32, phase: Phase, ctx: &FrameContext, sol: &MosSolution) -> TelemetryRow {
+        let pe = sol.pointing_error;
+        let mut r = TelemetryRow::blank(self.plan().ob_id, Mode::Mos, phase);
+        r.exposure = exposure;
+        r.frame = self.frame;
+        r.time_utc = ctx.conditions.utc.to_iso();
+        r.dx_arcsec = pe.map(|p| p.east_arcsec).unwrap_or(f64::NAN);
+        r.dy_arcsec = pe.map(|p| p.north_arcsec).unwrap_or(f64::NAN);
+        r.drot_mdeg = pe.map(|p| p.pa_deg * 1e3).unwrap_or(f64::NAN);
+        r.n_stars = sol.n_matched;
+        r.fwhm_arcsec = sol.fwhm_arcsec.unwrap_or(f64::NAN);
+        r.transparency = sol.transparency.unwrap_or(f64::NAN);
+        r.snr = median(sol.matches.iter().map(|m| m.snr)).unwrap_or(f64::NAN);
+        r.status = sol.status.parse().unwrap_or_default();
+        r.zd_deg = ctx.zd_deg;
+        r.rotator_deg = ctx.rotator_deg;
+        r.wind_m_s = ctx.wind_m_s;
+        r
+    }
+
+    fn solve(&self, frame: &Frame, ctx: &FrameContext, t: f64, config: &MosConfig) -> MosSolution {
+        let view = crate::lifu::FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t };
+        solve_mos(self.profile, view, ctx, &self.plan().fibres, &self.calibration, config)
+    }
+
+    fn result(&mut self, success: bool, iterations: usize, failure: String, tcs: &dyn Tcs) -> AcqStep {
+        let t_start = self.acq.t_start.unwrap_or_else(|| tcs.time());
+        AcqStep::Finished(AcquisitionResult {
+            success,
+            iterations,
+            duration_s: tcs.time().seconds_since(&t_start).unwrap_or(0.0),
+            failure,
+            warnings: std::mem::take(&mut self.acq.warnings),
+            last_error: self.acq.last,
+            first: None,
+        })
+    }
+
+    fn fail(&mut self, failure: String, tcs: &dyn Tcs) -> AcqStep {
+        let it = self.acq.iteration;
+        self.result(false, it, failure, tcs)
+    }
+
+    fn acquisition_start(&mut self, tcs: &dyn Tcs) -> AcqStep {
+        if let Some(seeing) = self.plan().seeing_arcsec.filter(|s| s.is_finite() && *s > 0.1 && *s < 10.0) {
+            self.config.detect.fwhm_px =
+                seeing * self.profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * self.profile.mos.px_per_mm();
+        }
+        let c = &self.config;
+        let path =
+            if c.spiral_step_arcsec > 0.0 { spiral(c.spiral_step_arcsec, c.spiral_max_arcsec) } else { Vec::new() };
+        self.acq = Acquisition {
+            t_start: Some(tcs.time()),
+            frames: c.max_iterations.max(1) + path.len() + 1,
+            path: path.into_iter(),
+            ..Acquisition::default()
+        };
+        self.next_exposure(tcs)
+    }
+
+    fn next_exposure(&mut self, tcs: &dyn Tcs) -> AcqStep {
+        if self.acq.iteration >= self.acq.frames {
+            let it = self.config.max_iterations;
+            return self.result(false, it, "acquisition frame limit reached".into(), tcs);
+        }
+        self.acq.iteration += 1;
+        AcqStep::Expose { exposure_s: self.config.acq_exposure_s }
+    }
+
+    fn acquisition_frame(&mut self, frame: Frame, tcs: &dyn Tcs) -> (Vec<TelemetryRow>, AcqStep) {
+        let ctx = match self.context_of(&frame) {
+            Ok(c) => c,
+            Err(e) => return (Vec::new(), self.fail(format!("{e:#}"), tcs)),
+        };
+        let c = self.config.clone();
+        let sol = self.solve(&frame, &ctx, c.acq_exposure_s, &c);
+        let row = self.row(0, Phase::Acquisition, &ctx, &sol);
+        // During the spiral search one star is not enough to hand over: a field star that
+        // strays into one fibre would lead the telescope astray; at the right place every
+        // fibre shows its star at once.
+        let searching = self.acq.spiral_at != (0.0, 0.0) || self.acq.lone >= 2;
+        let enough = !searching || sol.n_detected >= 2.min(sol.n_reference);
+        let Some(pe) = sol.pointing_error.filter(|_| sol.status == "matched" && enough) else {
+            return (vec![row], self.search_on(&sol, tcs));
+        };
+        if searching {
+            self.acq.lone = 0;
+        }
+        if self.acq.spiral_at != (0.0, 0.0) {
+            let at = self.acq.spiral_at;
+            self.acq
+                .warnings
+                .push(format!("spiral search: a star appeared at ({:+.0}, {:+.0}) arcsec; handing over", at.0, at.1));
+            self.acq.spiral_at = (0.0, 0.0);
+            self.acq.path = Vec::new().into_iter();
+        }
+        self.acq.last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
+        let size = pe.east_arcsec.hypot(pe.north_arcsec);
+        if size > c.max_offset_arcsec || !size.is_finite() {
+            let why = format!(
+                "solution asks for a {size:.0} arcsec offset, beyond the {:.0} arcsec limit: refused",
+                c.max_offset_arcsec
+            );
+            return (vec![row], self.fail(why, tcs));
+        }
+        if pe.pa_deg.abs() > c.encoder_fault_deg {
+            self.acq.warnings.push(format!(
+                "frame {}: rotation correction of {:.2} deg: possible rotator-encoder fault",
+                self.frame, pe.pa_deg
+            ));
+        }
+        let converged = size < c.converge_arcsec
+            && pe.pa_deg.abs() < c.converge_rot_deg
+            && sol.rms_arcsec < c.converge_rms_arcsec
+            && sol.n_detected >= 2.min(sol.n_reference);
+        // One star centred, yet no other fibre lights up although `lone_min_fibres` or more
+        // are deployed: it is a field star in a fibre, not a guide star. Search on.
+        if sol.n_detected == 1 && sol.n_reference >= c.lone_min_fibres && size < c.converge_arcsec {
+            self.acq.lone += 1;
+            if self.acq.lone == 2 {
+                self.acq.warnings.push(format!(
+                    "frame {}: one fibre's star is centred but no other fibre shows one: probably a field star; spiral search",
+                    self.frame
+                ));
+            }
+        } else if sol.n_detected >= 2 {
+            self.acq.lone = 0;
+        }
+        let rot = if sol.n_detected >= 2 { pe.pa_deg } else { 0.0 };
+        self.acq.wait =
+            AcqWait::Correction { row: Box::new(row), pe: (pe.east_arcsec, pe.north_arcsec, rot), converged };
+        let drot_deg = if rot.abs() > 1e-5 { -rot } else { 0.0 };
+        (Vec::new(), AcqStep::Move { dx_arcsec: -pe.east_arcsec, dy_arcsec: -pe.north_arcsec, drot_deg })
+    }
+
+    /// No usable solution on this frame: walk the spiral, or give up.
+    fn search_on(&mut self, sol: &MosSolution, tcs: &dyn Tcs) -> AcqStep {
+        if sol.status == "error" {
+            return self.fail(sol.message.clone(), tcs);
+        }
+        if sol.status == "matched" {
+            self.acq.warnings.push(format!(
+                "spiral search: frame {} shows only {} star(s); searching on",
+                self.frame, sol.n_detected
+            ));
+        }
+        // No star in any fibre: warn at once, then walk the spiral.
+        if self.acq.iteration == 1 {
+            self.acq.warnings.push(format!("no signal in any fibre: {}", sol.message));
+        }
+        if self.config.spiral_step_arcsec <= 0.0 {
+            return self.fail(format!("no stars in the fibres: {}", sol.message), tcs);
+        }
+        match self.acq.path.next() {
+            Some(p) => {
+                let at = self.acq.spiral_at;
+                self.acq.wait = AcqWait::Spiral(p);
+                AcqStep::Move { dx_arcsec: p.0 - at.0, dy_arcsec: p.1 - at.1, drot_deg: 0.0 }
+            }
+            None => {
+                let why = format!(
+                    "no star in any fibre within the {:.0} arcsec spiral search",
+                    self.config.spiral_max_arcsec
+                );
+                self.fail(why, tcs)
+            }
+        }
+    }
+
+    fn acquisition_moved(
+        &mut self,
+        result: std::result::Result<(), DeviceError>,
+        tcs: &dyn Tcs,
+    ) -> (Vec<TelemetryRow>, AcqStep) {
+        match std::mem::take(&mut self.acq.wait) {
+            AcqWait::Spiral(p) => match result {
+                Ok(()) => {
+                    self.acq.spiral_at = p;
+                    (Vec::new(), self.next_exposure(tcs))
+                }
+                Err(e) => (Vec::new(), self.fail(format!("spiral search: TCS refused: {e}"), tcs)),
+            },
+            AcqWait::Correction { mut row, pe, converged } => {
+                if let Err(e) = result {
+                    return (vec![*row], self.fail(format!("TCS refused the offset: {e}"), tcs));
+                }
+                row.applied_dx_arcsec = -pe.0;
+                row.applied_dy_arcsec = -pe.1;
+                row.applied_drot_mdeg = -pe.2 * 1e3;
+                if converged {
+                    let it = self.acq.iteration;
+                    return (vec![*row], self.result(true, it, String::new(), tcs));
+                }
+                self.acq.solved += 1;
+                if self.acq.solved >= self.config.max_iterations {
+                    let why = format!("not converged after {} solved frames", self.acq.solved);
+                    return (vec![*row], self.fail(why, tcs));
+                }
+                (vec![*row], self.next_exposure(tcs))
+            }
+            AcqWait::Nothing => {
+                (Vec::new(), self.fail("the telescope answered a move the AG did not ask for".into(), tcs))
+            }
+        }
+    }
+
+    fn measure_guide_frame(&mut self, frame: Frame, exposure: u32) -> Result<GuideFrame> {
+        let ctx = self.context_of(&frame)?;
+        let Some((c, mut integral, gate)) = self.guide.take() else {
+            return Err(invalid!("a guide frame came before guiding began"));
+        };
+        let sol = self.solve(&frame, &ctx, c.guide_exposure_s, &c);
+        let mut row = self.row(exposure, Phase::Guiding, &ctx, &sol);
+        let out = match sol.pointing_error.filter(|_| sol.status == "matched") {
+            None => GuideFrame { row, correction: None, kind: GuideFrameKind::Lost },
+            Some(pe) => {
+                let rot = if sol.n_detected >= 2 { pe.pa_deg } else { 0.0 };
+                let mut corr = GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg: rot };
+                if gate.refuses(pe.east_arcsec, pe.north_arcsec, rot) {
+                    row.status = FrameStatus::RefusedWild;
+                    GuideFrame { row, correction: None, kind: GuideFrameKind::Refused }
+                } else {
+                    // As for LIFU: a slow integral removes the fixed-gain loop's lag behind drifts.
+                    integral.apply(pe.east_arcsec, pe.north_arcsec, rot, &mut corr);
+                    row.applied_dx_arcsec = corr.dx_arcsec;
+                    row.applied_dy_arcsec = corr.dy_arcsec;
+                    row.applied_drot_mdeg = corr.drot_deg * 1e3;
+                    row.status = FrameStatus::Guiding;
+                    GuideFrame { row, correction: Some(corr), kind: GuideFrameKind::Guided }
+                }
+            }
+        };
+        self.guide = Some((c, integral, gate));
+        Ok(out)
+    }
+}
+
+impl ModeLogic for MosGuider<'_> {
+    fn prepare(&mut self, _tcs: &dyn Tcs) -> Result<Option<ConeQuery>> {
+        // The fibre set-up carries the guide stars' astrometry: nothing to look up.
+        Ok(None)
+    }
+
+    fn catalogue(&mut self, _stars: Vec<GaiaStar>, _tcs: &dyn Tcs) -> Result<()> {
+        Err(invalid!("the MOS AG asked for no catalogue"))
+    }
+
+    fn acquisition(&mut self, input: AcqInput, tcs: &dyn Tcs) -> (Vec<TelemetryRow>, AcqStep) {
+        match input {
+            AcqInput::Start => (Vec::new(), self.acquisition_start(tcs)),
+            AcqInput::Frame(Ok(f)) => self.acquisition_frame(f, tcs),
+            AcqInput::Frame(Err(e)) => (Vec::new(), self.fail(format!("camera: {e}"), tcs)),
+            AcqInput::Moved(r) => self.acquisition_moved(r, tcs),
+            AcqInput::Cancelled(why) => {
+                let rows = match std::mem::take(&mut self.acq.wait) {
+                    AcqWait::Correction { row, .. } => vec![*row],
+                    _ => Vec::new(),
+                };
+                (rows, self.fail(why, tcs))
+            }
+        }
+    }
+
+    fn guide_start(&mut self, _tcs: &dyn Tcs) -> Result<()> {
+        let c = self.config.clone();
+        let integral = DriftIntegral::new(c.drift_gain, c.drift_integral_limit_arcsec, c.drift_integral_limit_rot_deg);
+        let gate = CorrectionGate { max_arcsec: c.gate_arcsec, max_rot_deg: c.gate_rot_deg };
+        self.guide = Some((c, integral, gate));
+        Ok(())
+    }
+
+    fn exposure_start(&mut self, _tcs: &dyn Tcs) -> Result<()> {
+        Ok(())
+    }
+
+    fn field_for_next_frame(&mut self, _tcs: &dyn Tcs, _exposure_s: f64) -> Result<Option<ag_astrometry::Pointing>> {
+        Ok(None)
+    }
+
+    fn guide_frame(&mut self, frame: Frame, exposure: u32) -> Result<GuideFrame> {
+        self.measure_guide_frame(frame, exposure)
+    }
+
+    fn dithered(&mut self) {
+        if let Some((_, integral, _)) = self.guide.as_mut() {
+            integral.reset();
+        }
+    }
+
+    fn guide_exposure_s(&self) -> f64 {
+        self.guide.as_ref().map_or(self.config.guide_exposure_s, |g| g.0.guide_exposure_s)
+    }
+
+    fn set_exposure(&mut self, phase: Phase, seconds: f64) {
+        match phase {
+            Phase::Acquisition => self.config.acq_exposure_s = seconds,
+            Phase::Guiding => {
+                self.config.guide_exposure_s = seconds;
+                if let Some(g) = self.guide.as_mut() {
+                    g.0.guide_exposure_s = seconds;
+                }
+            }
+        }
+    }
+
+    fn frame_overhead_s(&self) -> f64 {
+        self.config.frame_overhead_s
+    }
+
+    fn max_lost_frames(&self) -> usize {
+        self.config.max_lost_frames
+    }
+
+    fn lost_message(&self, n: usize) -> String {
+        format!("no star in the fibres for {n} consecutive frames")
+    }
+
+    fn guide_star_id(&self) -> i64 {
+        self.plan.as_ref().and_then(|p| p.fibres.first()).map(|f| f.source_id).unwrap_or(0)
+    }
+
+    fn set_guide_star(&mut self, _source_id: i64) -> std::result::Result<(), String> {
+        Err("the MOS AG guides on every fibre's star; exclude fibres instead".into())
+    }
+
+    fn exclude_fibres(&mut self, fibres: &[u32]) -> std::result::Result<(), String> {
+        let Some(plan) = self.plan.as_ref() else { return Err("no OB loaded".into()) };
+        let unknown: Vec<u32> =
+            fibres.iter().copied().filter(|f| !plan.fibres.iter().any(|t| t.fibre_id == *f)).collect();
+        if !unknown.is_empty() {
+            return Err(format!("fibres {unknown:?} are not deployed in this OB"));
+        }
+        if plan.fibres.iter().all(|t| fibres.contains(&t.fibre_id)) {
+            return Err("that would exclude every deployed fibre".into());
+        }
+        self.config.exclude = fibres.to_vec();
+        if let Some(g) = self.guide.as_mut() {
+            g.0.exclude = fibres.to_vec();
+        }
+        Ok(())
+    }
+}
