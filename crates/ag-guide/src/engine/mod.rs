@@ -325,6 +325,8 @@ pub trait ModeLogic {
     fn dithered(&mut self);
     /// Guide exposure (s).
     fn guide_exposure_s(&self) -> f64;
+    /// The coming acquisition exposure (s) (after a pause, or a `SetExposure`).
+    fn acquisition_exposure_s(&self) -> f64;
     /// Set the exposure time of the phase's following frames.
     fn set_exposure(&mut self, phase: Phase, seconds: f64);
     /// Readout and processing between guide frames (s).
@@ -378,7 +380,7 @@ enum Pending {
 /// Where a paused engine continues.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Held {
-    AcqExpose(f64),
+    AcqExpose,
     NextGuideFrame,
 }
 
@@ -520,7 +522,7 @@ impl<M: ModeLogic> Engine<M> {
         match step {
             AcqStep::Expose { exposure_s } => {
                 if self.state == AgState::Paused {
-                    self.held = Some(Held::AcqExpose(exposure_s));
+                    self.held = Some(Held::AcqExpose);
                 } else {
                     self.request(Pending::AcqExpose, Request::Expose { exposure_s }, out);
                 }
@@ -878,7 +880,8 @@ impl<M: ModeLogic> Engine<M> {
                 out.push(Output::Notice(Notice::CommandAccepted { command: name }));
                 self.set_state(self.before_pause, "resumed by command", out);
                 match self.held.take() {
-                    Some(Held::AcqExpose(exposure_s)) => {
+                    Some(Held::AcqExpose) => {
+                        let exposure_s = self.mode.acquisition_exposure_s();
                         self.request(Pending::AcqExpose, Request::Expose { exposure_s }, out)
                     }
                     Some(Held::NextGuideFrame) => self.next_guide_frame(tcs, out),
@@ -1010,6 +1013,9 @@ impl<T: ModeLogic + ?Sized> ModeLogic for &mut T {
     }
     fn guide_exposure_s(&self) -> f64 {
         (**self).guide_exposure_s()
+    }
+    fn acquisition_exposure_s(&self) -> f64 {
+        (**self).acquisition_exposure_s()
     }
     fn set_exposure(&mut self, phase: Phase, seconds: f64) {
         (**self).set_exposure(phase, seconds)

@@ -830,8 +830,10 @@ impl ModeLogic for LifuGuider<'_> {
     fn set_exposure(&mut self, phase: Phase, seconds: f64) {
         match phase {
             Phase::Acquisition => {
+                // The operator's choice holds for the coming frame too.
                 self.config.acq_exposure_s = seconds;
                 self.acq.exposure = seconds;
+                self.acq.t_exp = seconds;
             }
             Phase::Guiding => {
                 self.config.guide_exposure_s = seconds;
@@ -840,6 +842,10 @@ impl ModeLogic for LifuGuider<'_> {
                 }
             }
         }
+    }
+
+    fn acquisition_exposure_s(&self) -> f64 {
+        self.acq.t_exp
     }
 
     fn frame_overhead_s(&self) -> f64 {

@@ -412,6 +412,10 @@ impl ModeLogic for MosGuider<'_> {
         }
     }
 
+    fn acquisition_exposure_s(&self) -> f64 {
+        self.config.acq_exposure_s
+    }
+
     fn frame_overhead_s(&self) -> f64 {
         self.config.frame_overhead_s
     }
