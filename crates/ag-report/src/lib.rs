@@ -13,6 +13,7 @@
 //! offset of about 0.33 arcsec (tested against an independent Cartesian integration).
 #![deny(missing_docs)]
 
+pub mod table2;
 pub mod telemetry;
 
 /// Gauss-Legendre nodes and weights on [-1, 1] (n = 48), computed by Newton iteration.

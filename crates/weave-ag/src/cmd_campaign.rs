@@ -37,7 +37,7 @@ pub struct CampaignOptions {
     pub progress: bool,
 }
 
-use crate::cmd_report::{fraction_below, quantile};
+use ag_report::table2::{fraction_below, quantile};
 
 fn num(v: &Value, path: &[&str]) -> f64 {
     let mut v = v;

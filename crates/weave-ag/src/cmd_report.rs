@@ -6,23 +6,12 @@
 
 use std::path::{Path, PathBuf};
 
-use ag_report::telemetry::{ob_stats, r_squared, read_csv, ObStats, Row};
+use ag_report::table2::{paper_table, summaries, Table2};
+use ag_report::telemetry::{ob_stats, read_csv, Row};
 use anyhow::{bail, Context, Result};
 use serde_json::{json, Value};
 
 use crate::output::AtomicFile;
-
-/// The `q` quantile of the finite values (linear between order statistics; null if none).
-pub fn quantile(v: &[f64], q: f64) -> Value {
-    let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return Value::Null;
-    }
-    v.sort_by(f64::total_cmp);
-    let pos = q * (v.len() - 1) as f64;
-    let (i, f) = (pos.floor() as usize, pos - pos.floor());
-    json!(v[i] + (v[(i + 1).min(v.len() - 1)] - v[i]) * f)
-}
 
 fn num(v: f64) -> Value {
     if v.is_finite() {
@@ -32,106 +21,9 @@ fn num(v: f64) -> Value {
     }
 }
 
-/// The paper's Table 2 (on-sky, 2024-2025), the numbers a report is compared with.
-pub fn paper_table() -> Value {
-    json!({
-        "LIFU": {
-            "n_obs": 592, "success_rate": 0.96,
-            "acquisition_duration_median_s": 53.0, "acquisition_duration_p90_s": 128.0,
-            "acquisition_frames_median": 2.0, "acquisition_frames_p90": 6.0,
-            "acquisition_error_median_arcsec": 0.19, "acquisition_error_p90_arcsec": 0.44,
-            "acquisition_rotation_median_mdeg": null, "acquisition_rotation_p90_mdeg": null,
-            "cadence_median_s": "8-10",
-            "rms_xy_median_arcsec": 0.24, "rms_xy_p90_arcsec": 0.36,
-            "rms_rot_median_mdeg": null, "rms_rot_p90_mdeg": null,
-            "fraction_rms_xy_below_0.3": 0.75,
-        },
-        "MOS": {
-            "n_obs": 149, "success_rate": 0.72,
-            "acquisition_duration_median_s": 76.0, "acquisition_duration_p90_s": 309.0,
-            "acquisition_frames_median": 7.0, "acquisition_frames_p90": 13.0,
-            "acquisition_error_median_arcsec": 0.16, "acquisition_error_p90_arcsec": 0.31,
-            "acquisition_rotation_median_mdeg": 0.53, "acquisition_rotation_p90_mdeg": 1.55,
-            "cadence_median_s": "8-10",
-            "rms_xy_median_arcsec": 0.21, "rms_xy_p90_arcsec": 0.28,
-            "rms_rot_median_mdeg": 0.77, "rms_rot_p90_mdeg": 1.71,
-            "fraction_rms_xy_below_0.3": 0.96,
-        },
-    })
-}
-
-/// The Table 2 statistics of one mode's OBs. Acquisition figures are over the OBs that reached
-/// guiding; the errors at hand-over are the AG's own last acquisition measurement (as the paper's).
-fn mode_summary(m: &[&ObStats]) -> Value {
-    let guided: Vec<&&ObStats> = m.iter().filter(|s| s.guided).collect();
-    let col = |f: &dyn Fn(&ObStats) -> f64| guided.iter().map(|s| f(s)).collect::<Vec<f64>>();
-    let frames = col(&|s| s.acquisition.0 as f64);
-    let dur = col(&|s| s.acquisition.1);
-    let err = col(&|s| s.final_acquisition.0.hypot(s.final_acquisition.1));
-    let rot = col(&|s| s.final_acquisition.2.abs());
-    let xy = col(&|s| s.rms_xy_arcsec);
-    let rrot = col(&|s| s.rms_rot_mdeg);
-    let truth = col(&|s| s.true_rms_xy_arcsec);
-    let r2 = |f: &dyn Fn(&ObStats) -> f64| {
-        num(r_squared(&guided.iter().map(|s| (f(s), s.rms_xy_arcsec)).collect::<Vec<_>>()))
-    };
-    // Section 6.2: offsets Rayleigh-distributed with the median rms as sigma, 0.7-arcsec seeing,
-    // Moffat beta 2.5, 1.3-arcsec fibres.
-    let flux = quantile(&xy, 0.5).as_f64().map(|sigma| {
-        let f = ag_report::flux_loss(sigma, 0.7, 1.3, 2.5);
-        json!({"sigma_arcsec": sigma, "seeing_arcsec": 0.7, "fibre_arcsec": 1.3, "beta": 2.5,
-               "centred": f.centred, "median_offset_arcsec": f.median_offset_arcsec, "median": f.median,
-               "p90_offset_arcsec": f.p90_offset_arcsec, "p90": f.p90})
-    });
-    json!({
-        "n_obs": m.len(),
-        "success_rate": guided.len() as f64 / m.len().max(1) as f64,
-        "acquisition_duration_median_s": quantile(&dur, 0.5),
-        "acquisition_duration_p90_s": quantile(&dur, 0.9),
-        "acquisition_frames_median": quantile(&frames, 0.5),
-        "acquisition_frames_p90": quantile(&frames, 0.9),
-        "acquisition_error_median_arcsec": quantile(&err, 0.5),
-        "acquisition_error_p90_arcsec": quantile(&err, 0.9),
-        "acquisition_rotation_median_mdeg": quantile(&rot, 0.5),
-        "acquisition_rotation_p90_mdeg": quantile(&rot, 0.9),
-        "cadence_median_s": quantile(&col(&|s| s.cadence_s), 0.5),
-        "rms_xy_median_arcsec": quantile(&xy, 0.5),
-        "rms_xy_p90_arcsec": quantile(&xy, 0.9),
-        "rms_rot_median_mdeg": quantile(&rrot, 0.5),
-        "rms_rot_p90_mdeg": quantile(&rrot, 0.9),
-        "fraction_rms_xy_below_0.3": fraction_below(&xy, 0.3),
-        "true_rms_xy_median_arcsec": quantile(&truth, 0.5),
-        "true_rms_xy_p90_arcsec": quantile(&truth, 0.9),
-        "fraction_true_rms_xy_below_0.3": fraction_below(&truth, 0.3),
-        "r2_rms_xy_vs_seeing": r2(&|s| s.seeing_arcsec),
-        "r2_rms_xy_vs_wind": r2(&|s| s.wind_m_s),
-        "r2_rms_xy_vs_zd": r2(&|s| s.zd_deg),
-        "r2_rms_xy_vs_airmass": r2(&|s| 1.0 / s.zd_deg.to_radians().cos()),
-        "r2_rms_xy_vs_rotator": r2(&|s| s.rotator_deg),
-        "flux_loss": flux,
-    })
-}
-
-/// The fraction of the finite values at or below `limit` (null if none).
-pub fn fraction_below(v: &[f64], limit: f64) -> Value {
-    let f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if f.is_empty() {
-        Value::Null
-    } else {
-        json!(f.iter().filter(|x| **x <= limit).count() as f64 / f.len() as f64)
-    }
-}
-
-fn summaries(stats: &[ObStats], source: Option<usize>) -> serde_json::Map<String, Value> {
-    let mut out = serde_json::Map::new();
-    for mode in ["LIFU", "MOS"] {
-        let m: Vec<&ObStats> =
-            stats.iter().filter(|s| s.mode.as_str() == mode && source.is_none_or(|k| s.source == k)).collect();
-        if !m.is_empty() {
-            out.insert(mode.to_string(), mode_summary(&m));
-        }
-    }
-    out
+/// Table 2 columns by mode, as report.json carries them.
+fn by_mode(columns: Vec<(&'static str, Table2)>) -> Result<serde_json::Map<String, Value>> {
+    columns.into_iter().map(|(m, t)| Ok((m.to_string(), serde_json::to_value(t)?))).collect()
 }
 
 /// A short name for an input: its directory for `.../NAME/telemetry.csv`, else its file stem.
@@ -196,16 +88,19 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<Value> {
             })
         })
         .collect();
-    let summary = summaries(&stats, None);
+    let summary = by_mode(summaries(&stats, None))?;
     let by_input: Vec<Value> = read
         .iter()
-        .map(|&k| json!({"input": inputs[k].display().to_string(), "label": label_of(&inputs[k]), "summary": summaries(&stats, Some(k))}))
-        .collect();
+        .map(|&k| -> Result<Value> {
+            Ok(json!({"input": inputs[k].display().to_string(), "label": label_of(&inputs[k]),
+                      "summary": by_mode(summaries(&stats, Some(k)))?}))
+        })
+        .collect::<Result<_>>()?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let report = json!({
         "summary": summary,
         "summary_by_input": by_input,
-        "paper": paper_table(),
+        "paper": by_mode(paper_table())?,
         "obs": obs,
         "skipped": skipped,
         "inputs": inputs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),

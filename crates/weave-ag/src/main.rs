@@ -23,6 +23,16 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+/// A seed: a non-negative integer (a negative one is refused by name, not as an unknown flag).
+fn parse_seed(s: &str) -> Result<u64, String> {
+    match s.parse::<i128>() {
+        Ok(v) if v < 0 => Err(format!("{v} is negative: a seed is an integer from 0 to {}", u64::MAX)),
+        Ok(v) if v > u64::MAX as i128 => Err(format!("{v} is too large: a seed is at most {}", u64::MAX)),
+        Ok(v) => Ok(v as u64),
+        Err(_) => Err(format!("{s:?} is not an integer seed")),
+    }
+}
+
 /// Acquisition and guiding for fibre-fed survey spectrographs (reference design: WEAVE at the WHT).
 #[derive(Debug, Parser)]
 #[command(name = "weave-ag", version, about = "Acquisition and guiding for fibre-fed survey spectrographs (reference design: the WEAVE AG at the WHT)", long_about = None)]
@@ -54,10 +64,10 @@ enum Command {
         #[arg(long)]
         output: PathBuf,
         /// Effective wavelength (um).
-        #[arg(long, default_value_t = 0.55)]
+        #[arg(long, default_value_t = 0.55, allow_negative_numbers = true)]
         wavelength: f64,
         /// Field radius (deg).
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
         radius: f64,
     },
     /// Detect and measure stars on AG frames (FITS), many frames in one call (CSV out).
@@ -75,10 +85,10 @@ enum Command {
         #[arg(long)]
         mask: Option<PathBuf>,
         /// Detection threshold (sigma of the filtered background).
-        #[arg(long, default_value_t = 5.0)]
+        #[arg(long, default_value_t = 5.0, allow_negative_numbers = true)]
         threshold: f64,
         /// Expected PSF FWHM (px) for the matched filter.
-        #[arg(long, default_value_t = 3.5)]
+        #[arg(long, default_value_t = 3.5, allow_negative_numbers = true)]
         fwhm: f64,
         /// Output CSV.
         #[arg(long)]
@@ -100,13 +110,13 @@ enum Command {
         #[arg(long, default_value = "auto")]
         method: String,
         /// Match radius.
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
         tolerance: f64,
         /// Largest displacement of the field (the pointing prior).
-        #[arg(long, default_value_t = 30.0)]
+        #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
         max_shift: f64,
         /// Largest rotation (deg).
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
         max_rotation: f64,
         /// Output JSON (default: standard output).
         #[arg(long)]
@@ -146,37 +156,37 @@ enum Command {
         #[arg(long, default_value = "nominal")]
         conditions: String,
         /// Seed: chooses everything not given.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
         seed: u64,
         /// Field centre RA,DEC (deg).
-        #[arg(long)]
+        #[arg(long, allow_hyphen_values = true)]
         field: Option<String>,
         /// UTC start (ISO 8601).
         #[arg(long)]
         start: Option<String>,
         /// Median seeing (arcsec).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         seeing: Option<f64>,
         /// Guide star magnitude (the AG picks the star nearest to it).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         guide_mag: Option<f64>,
         /// Initial pointing error (arcsec, random direction).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         pointing_error: Option<f64>,
         /// Initial rotator error (deg).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         rotation_error: Option<f64>,
         /// Science exposures.
         #[arg(long, default_value_t = 3)]
         exposures: u32,
         /// Science exposure time (s).
-        #[arg(long, default_value_t = 1020.0)]
+        #[arg(long, default_value_t = 1020.0, allow_negative_numbers = true)]
         exposure_time: f64,
         /// The paper's algorithm (one star, x/y only, guide pixel per exposure).
         #[arg(long)]
         baseline: bool,
         /// Dither between exposures by this step (arcsec): centre, East, North, West, South.
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
         dither: f64,
         /// MOS: deployed guide fibres (1-8).
         #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=8))]
@@ -209,7 +219,7 @@ enum Command {
         #[arg(long, default_value_t = 20)]
         obs: usize,
         /// First seed.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
         seed: u64,
         /// The paper's algorithm.
         #[arg(long)]
@@ -218,7 +228,7 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         exposures: u32,
         /// Science exposure time (s).
-        #[arg(long, default_value_t = 1020.0)]
+        #[arg(long, default_value_t = 1020.0, allow_negative_numbers = true)]
         exposure_time: f64,
         /// How conditions are drawn: paper (spread like the paper's dataset) or nominal.
         #[arg(long, default_value = "paper")]
@@ -265,7 +275,7 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         exclude: Vec<u32>,
         /// Report this guide star's expected and measured pixel.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         guide_star: Option<i64>,
         /// Instrument profile (TOML; default: the embedded WEAVE profile).
         #[arg(long)]
@@ -284,7 +294,7 @@ enum Command {
         #[arg(long)]
         simulate: bool,
         /// Seed (the simulated fibres' true displacement).
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
         seed: u64,
         /// The new calibration (CSV: fibre_id, ccd_x_px, ccd_y_px, orientation_deg, diameter_px).
         #[arg(long)]
@@ -324,22 +334,22 @@ enum Command {
         #[arg(long, default_value = "mos")]
         mode: String,
         /// Seed.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
         seed: u64,
         /// Seeing FWHM (arcsec).
-        #[arg(long, default_value_t = 0.8)]
+        #[arg(long, default_value_t = 0.8, allow_negative_numbers = true)]
         seeing: f64,
         /// The simulator's true best focus (mm; drawn within +-0.1 if not given).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         true_focus: Option<f64>,
         /// The simulator's true focal-plane tilt (deg; drawn within 0.01-0.03 if not given).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         true_tilt: Option<f64>,
         /// Focus positions.
         #[arg(long, default_value_t = 9)]
         steps: usize,
         /// Step between positions (mm).
-        #[arg(long, default_value_t = 0.05)]
+        #[arg(long, default_value_t = 0.05, allow_negative_numbers = true)]
         step: f64,
         /// Output directory.
         #[arg(long)]
@@ -351,16 +361,16 @@ enum Command {
     /// p90_offset_arcsec, p90}.
     FluxLoss {
         /// Guiding rms (arcsec).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         sigma: f64,
         /// Seeing FWHM (arcsec).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         seeing: f64,
         /// Fibre diameter (arcsec).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         fibre: f64,
         /// Moffat beta.
-        #[arg(long, default_value_t = 2.5)]
+        #[arg(long, default_value_t = 2.5, allow_negative_numbers = true)]
         beta: f64,
     },
     /// The paper's per-OB statistics from telemetry CSV files (equations 6-10: rms in x, y, xy
@@ -395,22 +405,22 @@ enum SimCommand {
         #[arg(long)]
         mode: String,
         /// Field centre RA,DEC (ICRS, deg).
-        #[arg(long)]
+        #[arg(long, allow_hyphen_values = true)]
         field: String,
         /// UTC at the start of the exposure (ISO 8601).
         #[arg(long)]
         time: String,
         /// Sky position angle (deg).
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
         pa: f64,
         /// Seeing FWHM (arcsec).
-        #[arg(long, default_value_t = 0.8)]
+        #[arg(long, default_value_t = 0.8, allow_negative_numbers = true)]
         seeing: f64,
         /// Exposure time (s).
-        #[arg(long, default_value_t = 5.0)]
+        #[arg(long, default_value_t = 5.0, allow_negative_numbers = true)]
         exposure: f64,
         /// Noise seed.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
         seed: u64,
         /// Render without noise and image motion (float pixels).
         #[arg(long)]
@@ -446,16 +456,16 @@ enum SimCommand {
         start: String,
         /// Simulated time runs this many times faster than real time (default: as fast as
         /// sleeps ask).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         speed: Option<f64>,
         /// Pointing error after a slew (arcsec, East,North).
-        #[arg(long, default_value = "0,0")]
+        #[arg(long, default_value = "0,0", allow_hyphen_values = true)]
         pointing_error: String,
         /// Rotator error after a slew (deg).
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
         rotation_error: f64,
         /// Seed (windshake, glitches).
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
         seed: u64,
         /// Also receive guide packets on an emulated serial line (a pty).
         #[arg(long)]
@@ -471,22 +481,22 @@ enum SimCommand {
         #[arg(long)]
         tcs: String,
         /// Seeing FWHM (arcsec).
-        #[arg(long, default_value_t = 0.8)]
+        #[arg(long, default_value_t = 0.8, allow_negative_numbers = true)]
         seeing: f64,
         /// Noise seed.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
         seed: u64,
     },
     /// Export the synthetic sky's catalogue (what the AG sees) as Gaia CSV.
     Catalog {
         /// Field centre RA,DEC (ICRS, deg).
-        #[arg(long)]
+        #[arg(long, allow_hyphen_values = true)]
         field: String,
         /// Cone radius (deg, at most 5).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         radius: f64,
         /// Faintest G.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         mag_limit: Option<f64>,
         /// Output CSV.
         #[arg(long)]
