@@ -59,7 +59,7 @@ pub fn run(what: &str, seed: u64, output: &Path) -> Result<()> {
     );
     camera.set_image_motion(false);
     let stored = default_calibration(&profile);
-    let targets = crate::cmd_sim::fibre_targets(&guides, &catalogue);
+    let targets = ag_harness::run::fibre_targets(&guides, &catalogue);
     // Orientation streaks need positions right first (the fibre images are found there).
     let mut cal: Vec<FibreCalibration> = stored.clone();
     if !positions {

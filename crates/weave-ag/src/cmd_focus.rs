@@ -87,7 +87,7 @@ pub fn run(o: &FocusOptions) -> Result<()> {
                 s.focus_offset_mm = -true_tilt.to_radians().tan() * (s.plate.x_mm * cd + s.plate.y_mm * sd);
             }
         }
-        let targets = crate::cmd_sim::fibre_targets(&guides, &catalogue);
+        let targets = ag_harness::run::fibre_targets(&guides, &catalogue);
         let mut camera = SimCamera::new(
             tcs.clone(),
             profile.clone(),

@@ -73,7 +73,7 @@ pub fn render(o: &RenderOptions) -> Result<()> {
     let pointing = Pointing { ra_deg: o.field.0, dec_deg: o.field.1, sky_pa_deg: o.pa };
     tcs.slew(pointing).context("slewing the simulated telescope")?;
     let sky = SyntheticSky::default();
-    let mos = crate::cmd_simulate::parse_mos_mode(o.mode)?;
+    let mos = crate::parse_mos_mode(o.mode)?;
     let radius = if mos { 1.05 } else { 0.6 };
     let (truth_stars, catalogue): (Vec<GaiaStar>, Vec<GaiaStar>) = match o.catalog {
         Some(path) => {
@@ -94,7 +94,7 @@ pub fn render(o: &RenderOptions) -> Result<()> {
             bail!("no guide star with 13 <= G <= 17.5 in the field: nothing for the MOS fibres to see");
         }
         if let Some(path) = o.fibres {
-            let targets = crate::cmd_sim::fibre_targets(&guides, &catalogue);
+            let targets = ag_harness::run::fibre_targets(&guides, &catalogue);
             let mut out = AtomicFile::create(path)?;
             ag_guide::mos::write_fibres(&profile, &targets, out.writer())?;
             out.commit()?;
@@ -210,22 +210,4 @@ pub fn serve_camera(listen: &str, tcs_addr: &str, seeing: f64, seed: u64) -> Res
     std::io::Write::flush(&mut std::io::stdout())?;
     ag_sim::server::serve_camera(listener, cam);
     Ok(())
-}
-
-/// The AG's view of a simulated fibre set-up: each allocated fibre with its guide star's
-/// catalogue astrometry (what the instrument's configuration would hand the AG).
-pub fn fibre_targets(guides: &[ag_sim::setup::GuideFibre], catalogue: &[GaiaStar]) -> Vec<ag_guide::mos::FibreTarget> {
-    guides
-        .iter()
-        .filter_map(|g| {
-            let s = catalogue.iter().find(|s| s.source_id == g.source_id)?;
-            Some(ag_guide::mos::FibreTarget {
-                fibre_id: g.fibre_id,
-                source_id: g.source_id,
-                star: s.star,
-                g_mag: s.g_mag,
-                plate: g.plate,
-            })
-        })
-        .collect()
 }

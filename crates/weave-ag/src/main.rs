@@ -23,6 +23,12 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+/// `--mode lifu|mos`: true for MOS.
+pub fn parse_mos_mode(s: &str) -> anyhow::Result<bool> {
+    let mode: ag_telemetry::Mode = s.parse().map_err(|e: String| anyhow::anyhow!("--mode: {e}"))?;
+    Ok(mode == ag_telemetry::Mode::Mos)
+}
+
 /// A seed: a non-negative integer (a negative one is refused by name, not as an unknown flag).
 fn parse_seed(s: &str) -> Result<u64, String> {
     match s.parse::<i128>() {
@@ -584,24 +590,23 @@ fn main() -> ExitCode {
         }
         Command::Campaign { mode, obs, seed, baseline, exposures, exposure_time, conditions, compare, quiet, out } => {
             (|| {
-                let mos = cmd_simulate::parse_mos_mode(&mode)?;
+                let mos = parse_mos_mode(&mode)?;
                 if obs == 0 {
                     anyhow::bail!("--obs 0: a campaign needs at least one OB");
                 }
-                let o = cmd_campaign::CampaignOptions {
+                let o = ag_harness::campaign::CampaignOptions {
                     obs,
                     seed,
                     baseline,
                     exposures,
                     exposure_time,
                     mos,
-                    conditions: cmd_simulate::parse_conditions(&conditions)?,
-                    progress: !quiet,
+                    conditions: conditions.parse::<ag_harness::Conditions>()?,
                 };
                 if compare {
-                    cmd_campaign::compare(&o, &out)
+                    cmd_campaign::compare(&o, !quiet, &out)
                 } else {
-                    cmd_campaign::run(&o, &out).map(|_| ())
+                    cmd_campaign::run(&o, !quiet, &out).map(|_| ())
                 }
             })()
         }
@@ -625,14 +630,14 @@ fn main() -> ExitCode {
             survey,
             out,
         } => (|| {
-            let mos = cmd_simulate::parse_mos_mode(&mode)?;
+            let mos = parse_mos_mode(&mode)?;
             if wtl && !mos {
                 anyhow::bail!("--wtl is a MOS mode: add --mode mos");
             }
             let scenario = match replay {
-                Some(line) => cmd_simulate::Scenario::from_line(&line)?,
-                None => cmd_simulate::draw(&cmd_simulate::SimulateOptions {
-                    conditions: cmd_simulate::parse_conditions(&conditions)?,
+                Some(line) => ag_harness::Scenario::from_line(&line)?,
+                None => ag_harness::draw(&ag_harness::SimulateOptions {
+                    conditions: conditions.parse::<ag_harness::Conditions>()?,
                     seed,
                     field: field.as_deref().map(cmd_sim::parse_field).transpose()?,
                     start,

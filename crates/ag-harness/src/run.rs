@@ -1,0 +1,257 @@
+//! One simulated OB end to end: the simulated TCS and camera set up from the scenario, the AG
+//! run unmodified (through its engine), the simulator's truth added to every telemetry row.
+
+use std::sync::Arc;
+
+use ag_astrometry::{FrameAstrometry, InstrumentProfile, Pointing, PreparedStar, UtcTime, Weather};
+use ag_catalog::GaiaStar;
+use ag_devices::{Clock, SimulatedClock, Tcs};
+use ag_guide::lifu::{LifuConfig, LifuGuider, ObPlan, Strategy};
+use ag_guide::mos::FibreTarget;
+use ag_sim::camera::{CameraConfig, Seeing};
+use ag_sim::device::{CameraMode, SimCamera};
+use ag_sim::sky::SyntheticSky;
+use ag_sim::tcs::{SimTcs, SimTcsConfig};
+use ag_telemetry::{Mode, TelemetryRow};
+
+use crate::{bail, dither_pattern, Context, HarnessError, ObSummary, Result, Scenario};
+
+/// What one simulated OB gave.
+pub struct Outcome {
+    /// The summary.
+    pub summary: ObSummary,
+    /// Every telemetry row.
+    pub rows: Vec<TelemetryRow>,
+    /// The first acquisition frame's context and solution (LIFU: for the finding chart).
+    pub first: Option<(ag_guide::context::FrameContext, ag_guide::lifu::Solution)>,
+}
+
+/// Run one OB of `scenario`, streaming telemetry rows to `sink`.
+pub fn run_scenario(
+    sc: &Scenario,
+    ob_id: u64,
+    sink: &mut dyn FnMut(&TelemetryRow) -> std::result::Result<(), String>,
+) -> Result<Outcome> {
+    let profile = InstrumentProfile::weave();
+    let start = UtcTime::parse_iso(&sc.start).with_context(|| format!("start {:?}", sc.start))?;
+    let clock: Arc<SimulatedClock> = Arc::new(SimulatedClock::new(start, None)?);
+    let weather = Weather {
+        temperature_c: sc.weather.0,
+        pressure_hpa: sc.weather.1,
+        relative_humidity: sc.weather.2,
+        wavelength_um: profile.optics.wavelength_um,
+    };
+    let config = SimTcsConfig {
+        weather,
+        wind_speed_m_s: sc.wind,
+        pointing_error_arcsec: sc.pointing_error,
+        rotator_error_deg: sc.rotation_error,
+        drift_arcsec_per_hour: sc.drift,
+        rotator_drift_deg_per_hour: sc.rotator_drift,
+        seed: sc.seed,
+        ..SimTcsConfig::default()
+    };
+    let mut tcs = SimTcs::new(config, clock.clone());
+    let field = Pointing { ra_deg: sc.field.0, dec_deg: sc.field.1, sky_pa_deg: sc.field.2 };
+    tcs.slew(field).context("slewing")?;
+    let sky = SyntheticSky::default();
+    let camera_config = CameraConfig { transparency: sc.transparency, ..CameraConfig::default() };
+    let seeing = Seeing::Range(sc.seeing * 0.9, sc.seeing * 1.1);
+    if sc.mos && sc.wtl {
+        return crate::wtl::run_wtl(sc, ob_id, sink, tcs, clock, camera_config, seeing);
+    }
+    if sc.mos {
+        return run_mos(sc, ob_id, sink, tcs, clock, camera_config, seeing);
+    }
+    let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 0.65, None)?;
+    let mut camera =
+        SimCamera::new(tcs.clone(), profile.clone(), camera_config, CameraMode::Lifu, truth, seeing, sc.seed);
+    let mut config = LifuConfig::new(&profile);
+    config.strategy = if sc.baseline { Strategy::Baseline } else { Strategy::Improved };
+    // The AG is not told the seeing: its solver measures it on the first frame and follows it.
+    let mut guider = LifuGuider::new(&profile, config);
+    let guide_star = if sc.guide_mag > 0.0 { guider.star_near_magnitude(&tcs, &sky, sc.guide_mag)? } else { None };
+    let plan = ObPlan {
+        ob_id,
+        field,
+        guide_star,
+        exposures: sc.exposures.0,
+        exposure_s: sc.exposures.1,
+        readout_s: 60.0,
+        dithers: dither_pattern(sc.dither, sc.exposures.0),
+        ephemeris: None,
+    };
+    let truth = LifuTruth { tcs: tcs.clone(), profile: profile.clone() };
+    let mut rows: Vec<TelemetryRow> = Vec::new();
+    let mut sink_error = None;
+    let mut record = |mut row: TelemetryRow, t: &dyn Tcs| {
+        if let Some((x, y, r)) = truth.target_error(&t.time()) {
+            // Sign: the truth is the displacement of the axis (same convention as dx, dy).
+            row.true_dx_arcsec = x;
+            row.true_dy_arcsec = y;
+            row.true_drot_mdeg = r * 1e3;
+        }
+        if let Err(e) = sink(&row) {
+            sink_error.get_or_insert(e);
+        }
+        rows.push(row);
+    };
+    let t0 = clock.now();
+    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &sky, &plan, &mut record)?;
+    if let Some(e) = sink_error {
+        return Err(HarnessError::Sink(e));
+    }
+    let summary = ObSummary::new(
+        sc,
+        Mode::Lifu,
+        &acq,
+        guiding.as_ref(),
+        &rows,
+        clock.now().seconds_since(&t0).unwrap_or(f64::NAN),
+    );
+    Ok(Outcome { summary, rows, first: acq.first })
+}
+
+/// A MOS OB: guide fibres allocated for the planned time, the MOS AG against the simulated
+/// MOS camera; the truth is the telescope's own pointing error.
+fn run_mos(
+    sc: &Scenario,
+    ob_id: u64,
+    sink: &mut dyn FnMut(&TelemetryRow) -> std::result::Result<(), String>,
+    mut tcs: SimTcs,
+    clock: Arc<SimulatedClock>,
+    camera_config: CameraConfig,
+    seeing: Seeing,
+) -> Result<Outcome> {
+    use ag_catalog::CatalogueSource;
+    use ag_guide::mos::{MosConfig, MosGuider, MosPlan};
+    let profile = InstrumentProfile::weave();
+    let field = Pointing { ra_deg: sc.field.0, dec_deg: sc.field.1, sky_pa_deg: sc.field.2 };
+    let sky = SyntheticSky::default();
+    let catalogue = sky.cone(field.ra_deg, field.dec_deg, 1.0, None)?;
+    let c = tcs.config();
+    let start = clock.now();
+    let planned = ag_astrometry::ObservingConditions {
+        utc: start.plus_seconds(600.0)?,
+        site: c.site,
+        eop: c.eop,
+        weather: c.weather,
+    };
+    // Guide stars of G 13-17, or within a magnitude of the scenario's guide_mag.
+    let range = if sc.guide_mag > 0.0 { (sc.guide_mag - 1.0, sc.guide_mag + 1.0) } else { (13.0, 17.0) };
+    let mut guides = ag_sim::setup::allocate_guide_fibres(&profile, &planned, &field, &catalogue, range, 0.9)?;
+    guides.truncate(sc.fibres.clamp(1, 8) as usize);
+    if guides.is_empty() {
+        bail!("no guide star with {} <= G <= {} in the field", range.0, range.1);
+    }
+    let fibres = fibre_targets(&guides, &catalogue);
+    let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 1.05, None)?;
+    let mut camera = SimCamera::new(
+        tcs.clone(),
+        profile.clone(),
+        camera_config,
+        CameraMode::Mos(ag_sim::setup::fibre_setups(&profile, &guides)),
+        truth,
+        seeing,
+        sc.seed,
+    );
+    let mut config = MosConfig::new(&profile);
+    if sc.baseline {
+        // The paper's MOS loop: every measured error sent as it is, the TCS integrating at 0.3.
+        config.drift_gain = 0.0;
+    }
+    let mut guider = MosGuider::new(&profile, config);
+    // The MOS AG's filter starts from the site monitor's (DIMM) seeing, which the simulator knows
+    // as the scenario's median seeing. (Measuring it from the first frames was tried: with the
+    // stars outside their fibres, a wide filter takes a star's wing light at a fibre edge for a
+    // broad star near the centre.)
+    let plan = MosPlan {
+        ob_id,
+        field,
+        fibres,
+        exposures: sc.exposures.0,
+        exposure_s: sc.exposures.1,
+        readout_s: 60.0,
+        seeing_arcsec: Some(sc.seeing),
+    };
+    let truth_tcs = tcs.clone();
+    let mut rows: Vec<TelemetryRow> = Vec::new();
+    let mut sink_error = None;
+    let mut record = |mut row: TelemetryRow, t: &dyn Tcs| {
+        if let Some((x, y, r)) = truth_tcs.pointing_error_at(&t.time()) {
+            row.true_dx_arcsec = x;
+            row.true_dy_arcsec = y;
+            row.true_drot_mdeg = r * 1e3;
+        }
+        if let Err(e) = sink(&row) {
+            sink_error.get_or_insert(e);
+        }
+        rows.push(row);
+    };
+    let t0 = clock.now();
+    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut record)?;
+    if let Some(e) = sink_error {
+        return Err(HarnessError::Sink(e));
+    }
+    let summary = ObSummary::new(
+        sc,
+        Mode::Mos,
+        &acq,
+        guiding.as_ref(),
+        &rows,
+        clock.now().seconds_since(&t0).unwrap_or(f64::NAN),
+    );
+    Ok(Outcome { summary, rows, first: None })
+}
+
+/// The simulator's truth for a LIFU OB: where the target falls relative to the central LIFU
+/// fibre, in the AG's East/North convention, at a moment (just after a frame's correction).
+struct LifuTruth {
+    tcs: SimTcs,
+    profile: InstrumentProfile,
+}
+
+impl LifuTruth {
+    /// (East arcsec, North arcsec, rotation deg); `None` when the simulator cannot say.
+    fn target_error(&self, now: &UtcTime) -> Option<(f64, f64, f64)> {
+        let (truth_tcs, profile) = (&self.tcs, &self.profile);
+        let geometry = profile.lifu.plate_geometry(&profile.optics);
+        let actual = truth_tcs.actual_pointing_at(now)?;
+        let st = truth_tcs.state().ok()?;
+        let c = ag_astrometry::ObservingConditions {
+            utc: *now,
+            site: profile.site(),
+            eop: truth_tcs.earth_orientation(),
+            weather: truth_tcs.weather(),
+        };
+        let fa = FrameAstrometry::new(&c, &actual, &geometry).ok()?;
+        // The target of the moment: FLDRA/FLDDEC as the TCS now has them (dithers move it).
+        let target = PreparedStar::fixed(st.field.ra_deg.to_radians(), st.field.dec_deg.to_radians(), fa.sky().tt());
+        let p = fa.plate(&target)?;
+        let a = profile.lifu.central_fibre_plate;
+        // Express the plate displacement on the sky with the demanded frame's axes.
+        let demanded = FrameAstrometry::new(&c, &st.field, &geometry).ok()?;
+        let s = demanded.standard_of_plate(&p);
+        let s0 = demanded.standard_of_plate(&a);
+        let (_, _, drot) = truth_tcs.pointing_error_at(now)?;
+        Some((-(s.xi - s0.xi) * ag_astrometry::ARCSEC_PER_RAD, -(s.eta - s0.eta) * ag_astrometry::ARCSEC_PER_RAD, drot))
+    }
+}
+
+/// The AG's view of a simulated fibre set-up: each allocated fibre with its guide star's
+/// astrometry from the catalogue.
+pub fn fibre_targets(guides: &[ag_sim::setup::GuideFibre], catalogue: &[GaiaStar]) -> Vec<FibreTarget> {
+    guides
+        .iter()
+        .filter_map(|g| {
+            let s = catalogue.iter().find(|s| s.source_id == g.source_id)?;
+            Some(FibreTarget {
+                fibre_id: g.fibre_id,
+                source_id: g.source_id,
+                star: s.star,
+                g_mag: s.g_mag,
+                plate: g.plate,
+            })
+        })
+        .collect()
+}

@@ -1,0 +1,371 @@
+//! What defines a simulated OB: a [`Scenario`], drawn from a seed ([`draw`]) or replayed from
+//! its one-line form ([`Scenario::from_line`]).
+
+use ag_astrometry::{InstrumentProfile, UtcTime};
+use ag_sim::sky::galactic_latitude_deg;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::{bail, Context, HarnessError, Result};
+
+/// Everything that defines a simulated OB.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenario {
+    /// Seed (noise, windshake, the sky's realisation is fixed).
+    pub seed: u64,
+    /// Start (UTC).
+    pub start: String,
+    /// Field centre (deg) and sky PA (deg).
+    pub field: (f64, f64, f64),
+    /// Median seeing (arcsec).
+    pub seeing: f64,
+    /// Initial pointing error (arcsec East, North).
+    pub pointing_error: (f64, f64),
+    /// Initial rotator error (deg).
+    pub rotation_error: f64,
+    /// Tracking drift (arcsec/h East, North).
+    pub drift: (f64, f64),
+    /// Rotator drift (deg/h).
+    pub rotator_drift: f64,
+    /// Wind speed (m/s).
+    pub wind: f64,
+    /// Transparency (1 = clear).
+    pub transparency: f64,
+    /// Weather.
+    pub weather: (f64, f64, f64),
+    /// Guide star magnitude wanted (0 = the AG's choice).
+    pub guide_mag: f64,
+    /// Science exposures and their length (s).
+    pub exposures: (u32, f64),
+    /// The paper's algorithm.
+    pub baseline: bool,
+    /// Dither step (arcsec; 0: none).
+    pub dither: f64,
+    /// MOS (guide fibres) instead of LIFU.
+    pub mos: bool,
+    /// MOS: deployed guide fibres (1-8).
+    pub fibres: u32,
+    /// MOS: a WEAVE-Tumble-Less OB (three fields, blind offsets between them).
+    pub wtl: bool,
+}
+
+/// The dither pattern of `n` exposures with step `d`: centre, East, North, West, South, ...
+pub fn dither_pattern(d: f64, n: u32) -> Vec<(f64, f64)> {
+    if d == 0.0 {
+        return Vec::new();
+    }
+    let steps = [(0.0, 0.0), (d, 0.0), (0.0, d), (-d, 0.0), (0.0, -d)];
+    (0..n as usize).map(|k| steps[k % steps.len()]).collect()
+}
+
+impl Scenario {
+    /// The one-line form (key=value pairs; numbers in their shortest exact form, so that a
+    /// replay is bit-identical).
+    pub fn to_line(&self) -> String {
+        format!(
+            "weave-ag-replay v1 mode={} seed={} start={} field={},{},{} seeing={} pointing_error={},{} \
+             rotation_error={} drift={},{} rotator_drift={} wind={} transparency={} weather={},{},{} \
+             guide_mag={} exposures={},{} baseline={} dither={} fibres={} wtl={}",
+            if self.mos { "mos" } else { "lifu" },
+            self.seed,
+            self.start,
+            self.field.0,
+            self.field.1,
+            self.field.2,
+            self.seeing,
+            self.pointing_error.0,
+            self.pointing_error.1,
+            self.rotation_error,
+            self.drift.0,
+            self.drift.1,
+            self.rotator_drift,
+            self.wind,
+            self.transparency,
+            self.weather.0,
+            self.weather.1,
+            self.weather.2,
+            self.guide_mag,
+            self.exposures.0,
+            self.exposures.1,
+            self.baseline,
+            self.dither,
+            self.fibres,
+            self.wtl
+        )
+    }
+
+    /// Refuse a scenario the simulator cannot honestly run, naming the value at fault.
+    pub fn validate(&self) -> Result<()> {
+        let check = |name: &str, v: f64, lo: f64, hi: f64, unit: &str| -> Result<()> {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                bail!("{name} {v} is not in {lo}..{hi} {unit}");
+            }
+            Ok(())
+        };
+        UtcTime::parse_iso(&self.start).with_context(|| format!("start {:?}", self.start))?;
+        check("field RA", self.field.0, -360.0, 720.0, "deg")?;
+        check("field Dec", self.field.1, -90.0, 90.0, "deg")?;
+        check("sky PA", self.field.2, -720.0, 720.0, "deg")?;
+        check("seeing", self.seeing, 0.1, 10.0, "arcsec")?;
+        check("pointing error East", self.pointing_error.0, -3600.0, 3600.0, "arcsec")?;
+        check("pointing error North", self.pointing_error.1, -3600.0, 3600.0, "arcsec")?;
+        check("rotation error", self.rotation_error, -10.0, 10.0, "deg")?;
+        check("drift East", self.drift.0, -3600.0, 3600.0, "arcsec/h")?;
+        check("drift North", self.drift.1, -3600.0, 3600.0, "arcsec/h")?;
+        check("rotator drift", self.rotator_drift, -10.0, 10.0, "deg/h")?;
+        check("wind", self.wind, 0.0, 50.0, "m/s")?;
+        check("transparency", self.transparency, 1e-4, 1.0, "")?;
+        check("temperature", self.weather.0, -40.0, 50.0, "C")?;
+        check("pressure", self.weather.1, 400.0, 1100.0, "hPa")?;
+        check("relative humidity", self.weather.2, 0.0, 1.0, "")?;
+        if self.guide_mag != 0.0 {
+            check("guide star magnitude", self.guide_mag, 5.0, 22.0, "(G; 0 for the AG's choice)")?;
+        }
+        if !(1..=1000).contains(&self.exposures.0) {
+            bail!("exposures {} is not in 1..1000", self.exposures.0);
+        }
+        check("exposure time", self.exposures.1, 1.0, 36000.0, "s")?;
+        check("dither step", self.dither, -600.0, 600.0, "arcsec")?;
+        if !(1..=8).contains(&self.fibres) {
+            bail!("fibres {} is not in 1..8", self.fibres);
+        }
+        Ok(())
+    }
+
+    /// Parse [`Self::to_line`]'s output (and validate it).
+    pub fn from_line(line: &str) -> Result<Self> {
+        let sc = Self::parse_line(line)?;
+        sc.validate().context("--replay")?;
+        Ok(sc)
+    }
+
+    fn parse_line(line: &str) -> Result<Self> {
+        let mut words = line.split_whitespace();
+        if words.next() != Some("weave-ag-replay") || words.next() != Some("v1") {
+            bail!("--replay: the line must start with 'weave-ag-replay v1' (as DIR/replay.txt does)");
+        }
+        let mut map = std::collections::HashMap::new();
+        for w in words {
+            let (k, v) = w.split_once('=').with_context(|| format!("--replay: {w:?} is not key=value"))?;
+            map.insert(k, v);
+        }
+        let get = |k: &str| map.get(k).copied().with_context(|| format!("--replay: no {k}="));
+        let nums = |k: &str, n: usize| -> Result<Vec<f64>> {
+            let v: Vec<f64> = get(k)?
+                .split(',')
+                .map(|x| x.parse::<f64>().ok().with_context(|| format!("--replay: {k}={x:?} is not a number")))
+                .collect::<Result<_>>()?;
+            if v.len() != n {
+                bail!("--replay: {k} needs {n} values");
+            }
+            Ok(v)
+        };
+        let mos = match get("mode")? {
+            "lifu" => false,
+            "mos" => true,
+            other => bail!("--replay: mode={other:?}; expected lifu or mos"),
+        };
+        let f = nums("field", 3)?;
+        let pe = nums("pointing_error", 2)?;
+        let d = nums("drift", 2)?;
+        let w = nums("weather", 3)?;
+        let e = nums("exposures", 2)?;
+        Ok(Scenario {
+            seed: get("seed")?.parse().ok().context("--replay: seed is not a non-negative integer")?,
+            start: get("start")?.to_string(),
+            field: (f[0], f[1], f[2]),
+            seeing: nums("seeing", 1)?[0],
+            pointing_error: (pe[0], pe[1]),
+            rotation_error: nums("rotation_error", 1)?[0],
+            drift: (d[0], d[1]),
+            rotator_drift: nums("rotator_drift", 1)?[0],
+            wind: nums("wind", 1)?[0],
+            transparency: nums("transparency", 1)?[0],
+            weather: (w[0], w[1], w[2]),
+            guide_mag: nums("guide_mag", 1)?[0],
+            exposures: (e[0] as u32, e[1]),
+            baseline: get("baseline")? == "true",
+            mos,
+            wtl: map.get("wtl") == Some(&"true"),
+            fibres: match map.get("fibres") {
+                Some(v) => v.parse().ok().with_context(|| format!("--replay: fibres={v:?} is not a count"))?,
+                None => 8,
+            },
+            dither: match map.get("dither") {
+                Some(v) => v.parse().ok().with_context(|| format!("--replay: dither={v:?} is not a number"))?,
+                None => 0.0,
+            },
+        })
+    }
+}
+
+/// How conditions are drawn.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Conditions {
+    /// Good conditions: seeing 0.5-1.5 arcsec, altitude above 35 deg, the AG's own guide star.
+    #[default]
+    Nominal,
+    /// Spread like the paper's dataset (section 5.1): seeing 0.35-4.5 arcsec (log-normal about
+    /// the WHT's 0.69-arcsec median, sigma 0.45 in ln), airmass 1.0-2.1 for the whole OB
+    /// (altitude above 28.6 deg), guide stars G 14.5-20 (LIFU) or 14.5-18 (MOS fibres).
+    Paper,
+}
+
+impl std::str::FromStr for Conditions {
+    type Err = HarnessError;
+    /// `nominal` or `paper`.
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "nominal" => Ok(Conditions::Nominal),
+            "paper" => Ok(Conditions::Paper),
+            other => bail!("--conditions {other:?}: expected nominal or paper"),
+        }
+    }
+}
+
+impl Conditions {
+    /// The word for it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Conditions::Nominal => "nominal",
+            Conditions::Paper => "paper",
+        }
+    }
+}
+
+/// Command-line choices; `None` = drawn from the seed.
+#[derive(Debug, Clone, Default)]
+pub struct SimulateOptions {
+    /// How the conditions the options leave open are drawn.
+    pub conditions: Conditions,
+    /// Seed.
+    pub seed: u64,
+    /// Field RA,DEC.
+    pub field: Option<(f64, f64)>,
+    /// Start.
+    pub start: Option<String>,
+    /// Seeing.
+    pub seeing: Option<f64>,
+    /// Guide star magnitude.
+    pub guide_mag: Option<f64>,
+    /// Pointing error size (arcsec).
+    pub pointing_error: Option<f64>,
+    /// Rotator error (deg).
+    pub rotation_error: Option<f64>,
+    /// Exposures.
+    pub exposures: u32,
+    /// Exposure time.
+    pub exposure_time: f64,
+    /// Baseline algorithm.
+    pub baseline: bool,
+    /// Dither step (arcsec).
+    pub dither: f64,
+    /// MOS instead of LIFU.
+    pub mos: bool,
+    /// MOS: deployed guide fibres.
+    pub fibres: u32,
+    /// MOS: WEAVE-Tumble-Less.
+    pub wtl: bool,
+}
+
+/// Local sidereal time (deg) at La Palma, from the GMST polynomial (good to a second: only used
+/// to choose fields that are up).
+fn lst_deg(utc: &UtcTime, lon_deg: f64) -> f64 {
+    let (a, b) = utc.jd();
+    let d = a + b - 2_451_545.0;
+    (280.460_618_37 + 360.985_647_366_29 * d + lon_deg).rem_euclid(360.0)
+}
+
+/// Draw a scenario (what the options leave open comes from the seed).
+pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
+    let mut rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0x0B5E_55ED);
+    let start = match &o.start {
+        Some(s) => UtcTime::parse_iso(s).with_context(|| format!("--start {s:?}"))?,
+        None => {
+            let day = rng.gen_range(0..365);
+            let hours = 21.5 + rng.gen_range(0.0..7.0);
+            UtcTime::parse_iso("2026-01-01T00:00:00Z")?.plus_seconds(day as f64 * 86400.0 + hours * 3600.0)?
+        }
+    };
+    let site = InstrumentProfile::weave().site();
+    let lst = lst_deg(&start, site.longitude_rad.to_degrees());
+    let lat = site.latitude_rad;
+    let paper = o.conditions == Conditions::Paper;
+    let altitude = |ha: f64, dec: f64| {
+        let (h, d) = (ha.to_radians(), dec.to_radians());
+        (lat.sin() * d.sin() + lat.cos() * d.cos() * h.cos()).asin().to_degrees()
+    };
+    let (ra, dec) = match o.field {
+        Some(f) => f,
+        None => loop {
+            // Up for the whole OB: hour angle -3..+1 h, declination -20..75; |b| >= 10. The
+            // paper's spread: airmass below 2.09 (altitude 28.6 deg) from start to end (1 h).
+            let (ha, dec): (f64, f64) = if paper {
+                (rng.gen_range(-75.0..45.0), rng.gen_range(-30.0..80.0))
+            } else {
+                (rng.gen_range(-45.0..15.0), rng.gen_range(-20.0..75.0))
+            };
+            let ra = (lst - ha).rem_euclid(360.0);
+            let up = if paper {
+                altitude(ha, dec) > 28.6 && altitude(ha + 15.0, dec) > 28.6
+            } else {
+                altitude(ha, dec) > 35.0
+            };
+            if up && galactic_latitude_deg(ra, dec).abs() >= 10.0 {
+                break (ra, dec);
+            }
+        },
+    };
+    let pa = rng.gen_range(0.0..360.0);
+    // LIFU acquisition is blind over tens of arcsec; MOS fibres see 4.8 arcsec, after a pointing
+    // model good to a few arcsec.
+    let size =
+        o.pointing_error.unwrap_or_else(|| if o.mos { rng.gen_range(0.5..5.0) } else { rng.gen_range(2.0..30.0) });
+    let dir = rng.gen_range(0.0..std::f64::consts::TAU);
+    // The rotator after a slew: within 0.3 deg for the LIFU's blind acquisition, 0.03 deg for
+    // MOS (issue 7's range: the stars then sit partly or wholly outside their fibres).
+    let rot =
+        o.rotation_error.unwrap_or_else(|| if o.mos { rng.gen_range(-0.03..0.03) } else { rng.gen_range(-0.3..0.3) });
+    let drift = rng.gen_range(10.0..40.0);
+    let ddir = rng.gen_range(0.0..std::f64::consts::TAU);
+    let seeing = if let Some(s) = o.seeing {
+        s
+    } else if paper {
+        let ln = rand_distr::Normal::new(0.69f64.ln(), 0.45).map_err(|e| HarnessError::Invalid(e.to_string()))?;
+        loop {
+            let s = rand_distr::Distribution::sample(&ln, &mut rng).exp();
+            if (0.35..=4.5).contains(&s) {
+                break s;
+            }
+        }
+    } else {
+        rng.gen_range(0.5..1.5)
+    };
+    let guide_mag = match o.guide_mag {
+        Some(g) => g,
+        None if paper => rng.gen_range(14.5..if o.mos { 18.0 } else { 20.0 }),
+        None => 0.0,
+    };
+    let sc = Scenario {
+        seed: o.seed,
+        start: start.to_iso(),
+        field: (ra, dec, pa),
+        seeing,
+        pointing_error: (size * dir.cos(), size * dir.sin()),
+        rotation_error: rot,
+        drift: (drift * ddir.cos(), drift * ddir.sin()),
+        rotator_drift: rng.gen_range(-0.05..0.05),
+        wind: rng.gen_range(0.0..12.0),
+        transparency: 1.0,
+        weather: (rng.gen_range(0.0..15.0), rng.gen_range(765.0..780.0), rng.gen_range(0.1..0.8)),
+        guide_mag,
+        exposures: (o.exposures, o.exposure_time),
+        baseline: o.baseline,
+        dither: o.dither,
+        mos: o.mos,
+        fibres: if o.fibres == 0 { 8 } else { o.fibres },
+        wtl: o.wtl,
+    };
+    sc.validate()?;
+    Ok(sc)
+}
