@@ -203,11 +203,12 @@ impl Scenario {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum Conditions {
     /// Good conditions: seeing 0.5-1.5 arcsec, altitude above 35 deg, the AG's own guide star.
-    #[default]
     Nominal,
     /// Spread like the paper's dataset (section 5.1): seeing 0.35-4.5 arcsec (log-normal about
     /// the WHT's 0.69-arcsec median, sigma 0.45 in ln), airmass 1.0-2.1 for the whole OB
-    /// (altitude above 28.6 deg), guide stars G 14.5-20 (LIFU) or 14.5-18 (MOS fibres).
+    /// (altitude above 28.6 deg), guide stars G 14.5-20 (LIFU) or 14.5-18 (MOS fibres). The
+    /// default of `simulate` and `campaign`.
+    #[default]
     Paper,
 }
 
@@ -368,4 +369,15 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
     };
     sc.validate()?;
     Ok(sc)
+}
+
+/// The start of a simulated focus run.
+pub const FOCUS_START: &str = "2026-03-10T22:30:00Z";
+
+/// The field of a simulated focus run of seed `seed` (started at [`FOCUS_START`]): Dec +30,
+/// RA 150-197 deg by the seed, at zenith distances of 19-59 deg at La Palma then. Seeds that
+/// differ by 48 share a field (the noise and the true focus still differ). Until this was
+/// bounded, RA ran to 249 deg and seeds 974-999 (mod 100) pointed below the 80-deg limit.
+pub fn focus_field(seed: u64) -> ag_astrometry::Pointing {
+    ag_astrometry::Pointing { ra_deg: 150.0 + (seed % 48) as f64, dec_deg: 30.0, sky_pa_deg: 20.0 }
 }

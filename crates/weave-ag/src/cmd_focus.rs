@@ -6,7 +6,7 @@ use std::io::Write;
 use std::path::Path;
 use std::sync::Arc;
 
-use ag_astrometry::{InstrumentProfile, ObservingConditions, Pointing, UtcTime};
+use ag_astrometry::{InstrumentProfile, ObservingConditions, UtcTime};
 use ag_catalog::CatalogueSource;
 use ag_devices::{SimulatedClock, Tcs};
 use ag_guide::focus::{sweep_lifu, sweep_mos, FocusConfig, FocusElement, FocusResult};
@@ -62,8 +62,8 @@ pub fn run(o: &FocusOptions) -> Result<()> {
     let true_tilt = o.true_tilt.unwrap_or_else(|| rng.gen_range(0.01..0.03));
     let tilt_dir: f64 = rng.gen_range(0.0..360.0);
     let profile = InstrumentProfile::weave();
-    let field = Pointing { ra_deg: 150.0 + (o.seed % 100) as f64, dec_deg: 30.0, sky_pa_deg: 20.0 };
-    let start = UtcTime::parse_iso("2026-03-10T22:30:00Z")?;
+    let field = ag_harness::scenario::focus_field(o.seed);
+    let start = UtcTime::parse_iso(ag_harness::scenario::FOCUS_START)?;
     let clock = Arc::new(SimulatedClock::new(start, None)?);
     let tcs_best = if element == FocusElement::Telescope { true_focus } else { 0.0 };
     let mut tcs = SimTcs::new(SimTcsConfig { best_focus_mm: tcs_best, seed: o.seed, ..SimTcsConfig::default() }, clock);

@@ -156,10 +156,11 @@ enum Command {
         /// lifu or mos.
         #[arg(long, default_value = "lifu")]
         mode: String,
-        /// How the conditions not given are drawn: nominal (seeing 0.5-1.5 arcsec, altitude
-        /// above 35 deg) or paper (spread like the paper's dataset: seeing 0.35-4.5 arcsec,
-        /// airmass to 2.1, guide stars G 14.5-20).
-        #[arg(long, default_value = "nominal")]
+        /// How the conditions not given are drawn: paper (spread like the paper's dataset:
+        /// seeing 0.35-4.5 arcsec, airmass to 2.1, guide stars G 14.5-20) or nominal (seeing
+        /// 0.5-1.5 arcsec, altitude above 35 deg). The same default as `campaign`, so a seed is
+        /// the same OB in both.
+        #[arg(long, default_value = "paper")]
         conditions: String,
         /// Seed: chooses everything not given.
         #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
@@ -236,7 +237,8 @@ enum Command {
         /// Science exposure time (s).
         #[arg(long, default_value_t = 1020.0, allow_negative_numbers = true)]
         exposure_time: f64,
-        /// How conditions are drawn: paper (spread like the paper's dataset) or nominal.
+        /// How conditions are drawn: paper (spread like the paper's dataset) or nominal; the
+        /// same default as `simulate`.
         #[arg(long, default_value = "paper")]
         conditions: String,
         /// Run the same OBs with the improved and the baseline algorithms (DIR/improved,

@@ -288,3 +288,46 @@ fn calibrations_and_fibre_views_from_the_command_line() {
     assert!(r.nx > 8 * 25, "eight tiles side by side: {} px", r.nx);
     assert!(std::fs::read(dir.join("r.png")).unwrap().starts_with(b"\x89PNG"));
 }
+
+#[test]
+fn negative_option_values_are_values_and_a_negative_seed_is_refused_by_name() {
+    let dir = tmpdir("negative");
+    let d = dir.to_str().unwrap();
+    let o = run(&["focus", "--simulate", "--mode", "internal", "--seed", "2", "--true-focus", "-0.05", "--out", d]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&["simulate", "--seed", "-1", "--out", d]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("--seed") && e.contains("negative"), "{e}");
+    let o = run(&["simulate", "--seeing", "-1", "--out", d]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("seeing -1"), "{e}");
+}
+
+#[test]
+fn a_seed_is_the_same_ob_in_simulate_and_campaign() {
+    let dir = tmpdir("same-ob");
+    let (s, c) = (dir.join("s"), dir.join("c"));
+    let o =
+        run(&["simulate", "--seed", "7", "--exposures", "1", "--exposure-time", "60", "--out", s.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&[
+        "campaign",
+        "--obs",
+        "1",
+        "--seed",
+        "7",
+        "--exposures",
+        "1",
+        "--exposure-time",
+        "60",
+        "--quiet",
+        "--out",
+        c.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let replay = std::fs::read_to_string(s.join("replay.txt")).unwrap();
+    let obs: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(c.join("obs.json")).unwrap()).unwrap();
+    assert_eq!(obs[0]["replay"].as_str().unwrap(), replay.trim());
+}
