@@ -41,6 +41,13 @@ pub struct Row {
     pub true_dx: f64,
     /// See `true_dx`.
     pub true_dy: f64,
+    /// What was sent for the frame (`applied_*`: during guiding the correction sent to the TCS
+    /// loop; arcsec, arcsec, mdeg; NaN when the column is absent).
+    pub sent_dx: f64,
+    /// See `sent_dx`.
+    pub sent_dy: f64,
+    /// See `sent_dx`.
+    pub sent_drot: f64,
 }
 
 /// Parse an ISO UTC time (YYYY-MM-DDTHH:MM:SS[.fff][Z]) to seconds since J2000 (UTC, no leap
@@ -87,6 +94,9 @@ pub fn read_csv(path: &Path, source: usize) -> Result<(Vec<Row>, Vec<String>), S
             status: r.status,
             true_dx: r.true_dx_arcsec,
             true_dy: r.true_dy_arcsec,
+            sent_dx: r.applied_dx_arcsec,
+            sent_dy: r.applied_dy_arcsec,
+            sent_drot: r.applied_drot_mdeg,
         });
     }
     Ok((out, outcome.warnings))
@@ -111,9 +121,17 @@ pub struct ObStats {
     pub rms_xy_arcsec: f64,
     /// Equation 6 for rotation (mdeg).
     pub rms_rot_mdeg: f64,
-    /// Equation 8 at the end of the OB: X_N, Y_N (arcsec), Theta_N (mdeg).
+    /// Equation 8 at the end of the OB: X_N, Y_N (arcsec), Theta_N (mdeg), the sums of the
+    /// measured offsets x_i. In WEAVE the measured offset is what is sent, so this is also the
+    /// sum of the corrections sent; not so for an AG that adds its own integral.
     pub cumulative: (f64, f64, f64),
-    /// Equations 9-10: frequencies (Hz) and PSD of x and y on the 10-s grid.
+    /// The sums of the corrections actually sent to the TCS loop (`applied_*`) over the guiding
+    /// frames (arcsec, arcsec, mdeg): what the paper's Fig. 11 means by the total corrections
+    /// (the TCS applies its gain, 0.3 at the WHT, to each).
+    pub cumulative_sent: (f64, f64, f64),
+    /// Equations 9-10: frequencies (Hz) and PSD of x and y on the 10-s grid, one-sided and
+    /// normalised so that its integral over frequency is the mean square (arcsec^2/Hz; see
+    /// [`psd`]).
     pub psd: (Vec<f64>, Vec<f64>, Vec<f64>),
     /// Acquisition frames, and the duration (s) from the first acquisition frame to the first
     /// guiding frame (mid-exposure times; NaN if the OB never guided).
@@ -193,8 +211,13 @@ pub fn regrid(t: &[f64], v: &[f64], step: f64) -> Vec<f64> {
     out
 }
 
-/// |H(f_n)|^2 of the real DFT (equation 9-10), n = 0..N/2.
-pub fn psd(x: &[f64]) -> Vec<f64> {
+/// The power spectral density of a series sampled every `dt` s (equations 9-10: |H(f_n)|^2 of
+/// the real DFT), one-sided at f_n = n / (N dt), n = 0..N/2, and normalised to a density:
+/// `P_n = c_n dt / N |H(f_n)|^2` with c_n = 2 except at n = 0 and (N even) n = N/2, where
+/// c_n = 1. By Parseval, `sum_n P_n / (N dt)` (the integral over frequency) is the mean square
+/// of the series, its variance about zero: the units are arcsec^2/Hz and a spectrum no longer
+/// grows with the length of the OB, as the paper's bare |H|^2 does.
+pub fn psd(x: &[f64], dt: f64) -> Vec<f64> {
     let n = x.len();
     (0..=n / 2)
         .map(|k| {
@@ -204,7 +227,8 @@ pub fn psd(x: &[f64]) -> Vec<f64> {
                 re += v * a.cos();
                 im += v * a.sin();
             }
-            re * re + im * im
+            let c = if k == 0 || 2 * k == n { 1.0 } else { 2.0 };
+            c * dt / n as f64 * (re * re + im * im)
         })
         .collect()
 }
@@ -250,7 +274,12 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
                 rms_xy_arcsec: (rx * rx + ry * ry).sqrt(),
                 rms_rot_mdeg: rms(&rot),
                 cumulative: (x.iter().sum(), y.iter().sum(), rot.iter().sum()),
-                psd: (freqs, psd(&gx), psd(&gy)),
+                cumulative_sent: (
+                    g.iter().map(|r| r.sent_dx).filter(|v| v.is_finite()).sum(),
+                    g.iter().map(|r| r.sent_dy).filter(|v| v.is_finite()).sum(),
+                    g.iter().map(|r| r.sent_drot).filter(|v| v.is_finite()).sum(),
+                ),
+                psd: (freqs, psd(&gx, 10.0), psd(&gy, 10.0)),
                 acquisition: (acq.len(), acq_dur),
                 cadence_s: median(t.windows(2).map(|w| w[1] - w[0])),
                 true_rms_xy_arcsec: rms(&truth),
@@ -267,4 +296,34 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::psd;
+
+    #[test]
+    fn the_psd_integrates_to_the_mean_square_parseval() {
+        // Odd and even lengths, a sine, a drift and noise from a fixed LCG.
+        for n in [7usize, 64, 361] {
+            let mut state = 12345u64;
+            let x: Vec<f64> = (0..n)
+                .map(|k| {
+                    state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    let u = (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5;
+                    0.3 * (k as f64 * 0.7).sin() + 0.002 * k as f64 + 0.1 * u
+                })
+                .collect();
+            let dt = 10.0;
+            let p = psd(&x, dt);
+            let integral: f64 = p.iter().sum::<f64>() / (n as f64 * dt);
+            let mean_square = x.iter().map(|v| v * v).sum::<f64>() / n as f64;
+            assert!((integral - mean_square).abs() < 1e-12 * mean_square, "n {n}: {integral} vs {mean_square}");
+        }
+        // A pure tone at bin 5 of 64 puts all its power there: amplitude^2 / 2 over one bin.
+        let x: Vec<f64> = (0..64).map(|k| (2.0 * std::f64::consts::PI * 5.0 * k as f64 / 64.0).cos()).collect();
+        let p = psd(&x, 1.0);
+        assert!((p[5] / 64.0 - 0.5).abs() < 1e-12);
+        assert!(p.iter().enumerate().all(|(k, v)| k == 5 || *v < 1e-20));
+    }
 }

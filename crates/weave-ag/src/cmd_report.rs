@@ -76,6 +76,8 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<Value> {
                 "rms_xy_arcsec": num(s.rms_xy_arcsec), "rms_rot_mdeg": num(s.rms_rot_mdeg),
                 "cumulative_x_arcsec": s.cumulative.0, "cumulative_y_arcsec": s.cumulative.1,
                 "cumulative_rot_mdeg": s.cumulative.2,
+                "cumulative_sent_x_arcsec": s.cumulative_sent.0, "cumulative_sent_y_arcsec": s.cumulative_sent.1,
+                "cumulative_sent_rot_mdeg": s.cumulative_sent.2,
                 "guided": s.guided,
                 "acquisition_frames": s.acquisition.0, "acquisition_duration_s": num(s.acquisition.1),
                 "acquisition_error_arcsec": num(s.final_acquisition.0.hypot(s.final_acquisition.1)),
@@ -84,7 +86,8 @@ pub fn write_report(inputs: &[PathBuf], out: &Path) -> Result<Value> {
                 "seeing_arcsec": num(s.seeing_arcsec), "wind_m_s": num(s.wind_m_s),
                 "zd_deg": num(s.zd_deg), "rotator_deg": num(s.rotator_deg),
                 "true_rms_xy_arcsec": num(s.true_rms_xy_arcsec),
-                "psd": {"frequency_hz": s.psd.0, "x": s.psd.1, "y": s.psd.2},
+                "psd": {"frequency_hz": s.psd.0, "x": s.psd.1, "y": s.psd.2,
+                        "units": "arcsec^2/Hz, one-sided; its integral over frequency is the mean square"},
             })
         })
         .collect();
@@ -344,11 +347,23 @@ pub mod figures {
                     env.push(((b as f64 + 0.5) * 120.0, q));
                 }
             }
-            for (k, colour) in
-                [(0usize, BLUE.mix(0.5)), (1, RED.mix(0.8)), (2, RED.mix(1.0)), (3, RED.mix(0.8)), (4, BLUE.mix(0.5))]
-            {
-                c.draw_series(LineSeries::new(env.iter().map(|e| (e.0, e.1[k])), colour.stroke_width(2)))?;
+            let lines = [
+                (0usize, BLUE.mix(0.5), Some("2 sigma (2.3 / 97.7 %)")),
+                (1, RED.mix(0.8), Some("1 sigma (15.9 / 84.1 %)")),
+                (2, RED.mix(1.0), Some("median")),
+                (3, RED.mix(0.8), None),
+                (4, BLUE.mix(0.5), None),
+            ];
+            for (k, colour, label) in lines {
+                let series =
+                    c.draw_series(LineSeries::new(env.iter().map(|e| (e.0, e.1[k])), colour.stroke_width(2)))?;
+                if let Some(l) = label {
+                    series
+                        .label(l)
+                        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour.stroke_width(2)));
+                }
             }
+            c.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
             root.present()?;
         }
         save(&tmp, path)
@@ -398,7 +413,20 @@ pub mod figures {
                 }
                 x += 0.5;
             }
-            c.draw_series(LineSeries::new([(0.0, 0.3), (7.0, 0.3)], BLUE.mix(0.5)))?;
+            c.draw_series(LineSeries::new([(0.0, 0.3), (7.0, 0.3)], BLUE.mix(0.5)))?
+                .label("0.3 arcsec requirement")
+                .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE.mix(0.5)));
+            c.draw_series([Rectangle::new([(0.0, 0.0), (0.0, 0.0)], BLACK.stroke_width(2))])?
+                .label("LIFU")
+                .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], BLACK.stroke_width(2)));
+            c.draw_series([Rectangle::new([(0.0, 0.0), (0.0, 0.0)], RED.stroke_width(2))])?
+                .label("MOS")
+                .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], RED.stroke_width(2)));
+            c.configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()?;
             root.present()?;
         }
         save(&tmp, path)
@@ -413,12 +441,16 @@ pub mod figures {
             let root = BitMapBackend::new(&tmp, (900, 500)).into_drawing_area();
             root.fill(&WHITE)?;
             let mut c = ChartBuilder::on(&root)
-                .caption(format!("{mode}: PSD of x against period (median, 16/84 %)"), (FONT_FAMILY, 18))
+                .caption(format!("{mode}: PSD of x against period ({} OBs)", m.len()), (FONT_FAMILY, 18))
                 .margin(10)
                 .x_label_area_size(40)
                 .y_label_area_size(60)
-                .build_cartesian_2d((20.0f64..5000.0).log_scale(), (1e-4f64..1e3).log_scale())?;
-            c.configure_mesh().x_desc("period (s)").y_desc("PSD (arcsec^2)").label_style((FONT_FAMILY, 13)).draw()?;
+                .build_cartesian_2d((20.0f64..5000.0).log_scale(), (1e-5f64..1e3).log_scale())?;
+            c.configure_mesh()
+                .x_desc("period (s)")
+                .y_desc("PSD (arcsec^2/Hz, one-sided)")
+                .label_style((FONT_FAMILY, 13))
+                .draw()?;
             // Common period bins (log-spaced).
             let edges: Vec<f64> = (0..=30).map(|k| 20.0 * 250f64.powf(k as f64 / 30.0)).collect();
             let mut env = Vec::new();
@@ -439,12 +471,22 @@ pub mod figures {
                     env.push(((w[0] * w[1]).sqrt(), q));
                 }
             }
-            for (k, colour) in [(0usize, BLUE.mix(0.6)), (1, RED.mix(1.0)), (2, BLUE.mix(0.6))] {
-                c.draw_series(LineSeries::new(
-                    env.iter().filter(|e| e.1[k] > 0.0).map(|e| (e.0, e.1[k].clamp(1e-4, 1e3))),
+            for (k, colour, label) in [
+                (0usize, BLUE.mix(0.6), Some("16 / 84 % of the OBs")),
+                (1, RED.mix(1.0), Some("median")),
+                (2, BLUE.mix(0.6), None),
+            ] {
+                let series = c.draw_series(LineSeries::new(
+                    env.iter().filter(|e| e.1[k] > 0.0).map(|e| (e.0, e.1[k].clamp(1e-5, 1e3))),
                     colour.stroke_width(2),
                 ))?;
+                if let Some(l) = label {
+                    series
+                        .label(l)
+                        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour.stroke_width(2)));
+                }
             }
+            c.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
             root.present()?;
         }
         save(&tmp, path)
@@ -526,39 +568,66 @@ pub mod figures {
     /// Fig. 11: cumulative x corrections (equation 8) against time for every OB of a mode.
     pub fn cumulative(path: &Path, rows: &[Row], mode: &str) -> Result<()> {
         init_fonts();
-        let s = series(rows, mode);
-        let cums: Vec<Vec<(f64, f64)>> = s
+        // Per OB: (t, sum of the corrections sent, sum of the measured offsets), x only.
+        let mut by: std::collections::BTreeMap<(usize, u64), Vec<&Row>> = Default::default();
+        for r in rows
             .iter()
-            .map(|v| {
-                let mut acc = 0.0;
+            .filter(|r| r.mode.as_str() == mode && r.phase == ag_telemetry::Phase::Guiding && r.dx.is_finite())
+        {
+            by.entry((r.source, r.ob_id)).or_default().push(r);
+        }
+        let cums: Vec<Vec<(f64, f64, f64)>> = by
+            .into_values()
+            .map(|mut v| {
+                v.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+                let t0 = v[0].t_s;
+                let (mut sent, mut measured) = (0.0, 0.0);
                 v.iter()
-                    .map(|p| {
-                        acc += p.1;
-                        (p.0, acc)
+                    .map(|r| {
+                        sent += if r.sent_dx.is_finite() { r.sent_dx } else { 0.0 };
+                        measured += r.dx;
+                        (r.t_s - t0, sent, measured)
                     })
                     .collect()
             })
             .collect();
-        let tmax = s.iter().flat_map(|v| v.last().map(|p| p.0)).fold(120.0, f64::max);
-        let ymax = cums.iter().flatten().map(|p| p.1.abs()).fold(1.0, f64::max);
+        let tmax = cums.iter().flat_map(|v| v.last().map(|p| p.0)).fold(120.0, f64::max);
+        let ymax = cums.iter().flatten().map(|p| p.1.abs().max(p.2.abs())).fold(1.0, f64::max);
         let tmp = path.with_extension("partial.png");
         {
             let root = BitMapBackend::new(&tmp, (900, 500)).into_drawing_area();
             root.fill(&WHITE)?;
             let mut c = ChartBuilder::on(&root)
-                .caption(format!("{mode}: cumulative x corrections per OB"), (FONT_FAMILY, 18))
+                .caption(format!("{mode}: cumulative x corrections per OB (eq. 8)"), (FONT_FAMILY, 18))
                 .margin(10)
                 .x_label_area_size(40)
                 .y_label_area_size(55)
                 .build_cartesian_2d(0.0..tmax, -ymax..ymax)?;
             c.configure_mesh()
                 .x_desc("time since guiding started (s)")
-                .y_desc("sum of dx (arcsec)")
+                .y_desc("cumulative x (arcsec)")
                 .label_style((FONT_FAMILY, 13))
                 .draw()?;
             for (k, v) in cums.iter().enumerate() {
-                c.draw_series(LineSeries::new(v.iter().copied(), Palette99::pick(k).mix(0.6)))?;
+                let colour = Palette99::pick(k).mix(0.7);
+                let sent = c.draw_series(LineSeries::new(v.iter().map(|p| (p.0, p.1)), colour.stroke_width(2)))?;
+                if k == 0 {
+                    sent.label("sum of the corrections sent to the TCS (applied_dx; the TCS applies its 0.3 gain)")
+                        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+                }
+                let measured =
+                    c.draw_series(DashedLineSeries::new(v.iter().map(|p| (p.0, p.2)), 4, 4, colour.into()))?;
+                if k == 0 {
+                    measured
+                        .label("sum of the measured offsets dx (the paper's X_n; equal to the above for the baseline)")
+                        .legend(|(x, y)| PathElement::new([(x, y), (x + 6, y)], BLACK));
+                }
             }
+            c.configure_series_labels()
+                .position(SeriesLabelPosition::UpperLeft)
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()?;
             root.present()?;
         }
         save(&tmp, path)

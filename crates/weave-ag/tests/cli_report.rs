@@ -122,7 +122,9 @@ fn report_numbers_equal_an_independent_recomputation_and_bad_files_are_skipped_b
             im += v * ps;
             (pc, ps) = (pc * c0 - ps * s0, pc * s0 + ps * c0);
         }
-        let want = re * re + im * im;
+        // One-sided density (arcsec^2/Hz): 2 dt / N |H|^2, once at 0 and N/2.
+        let c = if k == 0 || 2 * k == n { 1.0 } else { 2.0 };
+        let want = c * 10.0 / n as f64 * (re * re + im * im);
         assert!(rel(got[k].as_f64().unwrap(), want) < 1e-9 || want < 1e-20, "PSD bin {k}: {} vs {want}", got[k]);
     }
 }
