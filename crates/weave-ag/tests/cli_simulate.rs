@@ -135,6 +135,17 @@ fn solve_matches_a_rendered_frame_and_names_bad_input() {
     let o = run(&["solve", &p("f.fits"), "--catalog", &p("c.csv"), "--guide-star", &id]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["guide_star"]["source_id"].as_i64().unwrap().to_string(), id);
+    // A catalogue of the field centre only does not reach the off-axis detector: the message
+    // says where the detector looks and how far the catalogue must reach.
+    let o = run(&["sim", "catalog", "--field", "201.5,-12.0", "--radius", "0.2", "--output", &p("small.csv")]);
+    assert!(o.status.success());
+    let o = run(&["solve", &p("f.fits"), "--catalog", &p("small.csv")]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["status"], "sparse", "{v}");
+    let msg = v["message"].as_str().unwrap();
+    assert!(msg.contains("deg from the field centre") && msg.contains("must cover"), "{msg}");
+    let reach: f64 = msg.split("deg about that point (").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+    assert!((0.5..0.7).contains(&reach), "the detector is 0.46 deg off axis: {msg}");
     // Bad input.
     std::fs::write(dir.join("bad.fits"), b"SIMPLE  =                    T / truncated").unwrap();
     let o = run(&["solve", &p("bad.fits"), "--catalog", &p("c.csv")]);

@@ -278,6 +278,23 @@ pub fn expected_positions(
     out
 }
 
+/// Why nothing can be matched when no catalogue star falls on the detector: where the
+/// off-axis LIFU AG detector looks and how far the catalogue must reach, so that a user whose
+/// catalogue covers only the field centre knows what to fetch.
+fn no_reference_message(profile: &InstrumentProfile, fa: &FrameAstrometry, field: &Pointing) -> String {
+    let q = reference_cone(profile, fa, 0.0, 0.0);
+    let off = ag_catalog::separation_deg(field.ra_deg, field.dec_deg, q.ra_deg, q.dec_deg);
+    format!(
+        "no catalogue star is expected on the detector: nothing to match. The LIFU AG detector looks at \
+         RA {:.4}, Dec {:+.4} deg, {off:.2} deg from the field centre; the catalogue must cover {:.3} deg \
+         about that point ({:.2} deg about the field centre) to the solver's magnitude limit",
+        q.ra_deg,
+        q.dec_deg,
+        q.radius_deg,
+        off + q.radius_deg
+    )
+}
+
 /// The cone that holds the catalogue stars that can fall on the LIFU AG detector: about the
 /// detector's sky position (expected astrometry `fa`) reaching `margin_arcsec` beyond its
 /// corners, brighter than `g_max`.
@@ -443,13 +460,7 @@ impl Solver {
             return Solution::failed("no_stars", msg, n_det, n_ref, t0);
         }
         if expected.is_empty() {
-            return Solution::failed(
-                "sparse",
-                "no catalogue star is expected on the detector: nothing to match".into(),
-                n_det,
-                0,
-                t0,
-            );
+            return Solution::failed("sparse", no_reference_message(profile, &fa, &ctx.pointing), n_det, 0, t0);
         }
         // Match in arcsec about the detector centre (keeps the rotation prior meaningful for an
         // off-axis camera).
