@@ -425,8 +425,16 @@ pub fn read_image(bytes: &[u8]) -> Result<Image, FitsError> {
     let mut data = Vec::with_capacity(n);
     let scale = |v: f64| (v * bscale + bzero) as f32;
     match bitpix {
-        8 => data.extend(raw.iter().map(|&b| scale(b as f64))),
-        16 => data.extend(raw.chunks_exact(2).map(|c| scale(i16::from_be_bytes([c[0], c[1]]) as f64))),
+        8 => {
+            let table: Vec<f32> = (0..=255u8).map(|b| scale(b as f64)).collect();
+            data.extend(raw.iter().map(|&b| table[b as usize]))
+        }
+        16 => {
+            // Camera frames are 16-bit: one table of the 65536 scaled values (the same
+            // arithmetic, so the same bits) costs less than scaling a megapixel one by one.
+            let table: Vec<f32> = (0..=u16::MAX).map(|u| scale(u as i16 as f64)).collect();
+            data.extend(raw.chunks_exact(2).map(|c| table[u16::from_be_bytes([c[0], c[1]]) as usize]))
+        }
         32 => data.extend(raw.chunks_exact(4).map(|c| scale(i32::from_be_bytes([c[0], c[1], c[2], c[3]]) as f64))),
         -32 => data.extend(raw.chunks_exact(4).map(|c| scale(f32::from_be_bytes([c[0], c[1], c[2], c[3]]) as f64))),
         _ => data.extend(
