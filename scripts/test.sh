@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
-# The test command (README): every test of the workspace, doc tests included. Needs only the
-# Rust toolchain and a C compiler (erfars builds ERFA from source as the independent reference
-# for the astrometry). Later issues that need servers (Redis, Chromium) install and start them
-# here. Ends with one summary line, "tests: N passed, M failed".
+# The test command (README): every test of the workspace. Needs only the Rust toolchain and a C
+# compiler (erfars builds ERFA from source as the independent reference for the astrometry).
+# Later issues that need servers (Redis, Chromium) install and start them here. Ends with one
+# summary line, "tests: N passed, M failed".
+#
+# There is no doc-test pass: it compiled the workspace a second time (about 4 of the 7 minutes
+# on a fresh clone on 2 cores) for one example, which is now tests/doc_example.rs in
+# ag-astrometry; examples in docs are marked `ignore` or `text` and live as tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 log=$(mktemp)
 trap 'rm -f "$log"' EXIT
-cargo test --workspace --doc 2>&1 | tee "$log"
-cargo test --workspace --all-targets 2>&1 | tee -a "$log"
+cargo test --workspace --all-targets 2>&1 | tee "$log"
 passed=$(grep -E '^test result:' "$log" | sed -E 's/.* ([0-9]+) passed.*/\1/' | awk '{s+=$1} END {print s+0}')
 failed=$(grep -E '^test result:' "$log" | sed -E 's/.* ([0-9]+) failed.*/\1/' | awk '{s+=$1} END {print s+0}')
 echo "tests: ${passed} passed, ${failed} failed"

@@ -27,7 +27,9 @@
 //! centre, so the standard coordinates carry only the differential part (paper, Appendix A).
 //!
 //! # Example
-//! ```
+//! (compiled and run by the test command as `tests/doc_example.rs`; the test command skips the
+//! doc-test pass, which cost a second build of the workspace)
+//! ```ignore
 //! use ag_astrometry::*;
 //! let profile = InstrumentProfile::weave();
 //! let conditions = ObservingConditions {
