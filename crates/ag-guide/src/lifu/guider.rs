@@ -7,9 +7,7 @@ use ag_catalog::{CatalogueSource, GaiaStar};
 use ag_devices::{Camera, Clock, Tcs};
 use serde::Serialize;
 
-use super::solve::{
-    median, prepare_reference_stars, reference_cone, FrameView, RefStar, Solution, SolveConfig, Solver,
-};
+use super::solve::{prepare_reference_stars, reference_cone, RefStar, Solution, SolveConfig, Solver};
 use crate::context::{frame_context, FrameContext};
 use crate::engine::{drive, AcqInput, AcqStep, ConeQuery, Engine, GuideFrame, GuidePlan, ModeLogic};
 use crate::error::{bail, invalid, Context, Result};
@@ -301,35 +299,6 @@ pub(super) struct Prepared {
     pub(super) guide: usize,
 }
 
-/// What acquisition waits for after asking the telescope to move.
-#[derive(Debug, Clone, Default)]
-enum AcqWait {
-    #[default]
-    Nothing,
-    /// The offset to a richer field of a sparse one: (dx, dy, stars here, stars there).
-    Sparse(f64, f64, usize, usize),
-    /// A correction, with the frame's row (recorded once the move is done) and its verdict.
-    Correction { row: Box<TelemetryRow>, pe: (f64, f64, f64), converged: bool },
-    /// The blind offset back from the sparse-field offset.
-    Back,
-}
-
-/// Acquisition's state between frames.
-#[derive(Debug, Clone, Default)]
-struct Acquisition {
-    t_start: Option<ag_astrometry::UtcTime>,
-    exposure: f64,
-    warnings: Vec<String>,
-    sparse: (f64, f64),
-    last: Option<(f64, f64, f64)>,
-    ambiguous: usize,
-    first: Option<(FrameContext, Solution)>,
-    close: bool,
-    iteration: usize,
-    t_exp: f64,
-    wait: AcqWait,
-}
-
 /// The LIFU autoguider. It implements [`ModeLogic`], so an [`Engine`] runs its OBs; `run_ob`
 /// does so to the end against devices.
 pub struct LifuGuider<'a> {
@@ -340,7 +309,7 @@ pub struct LifuGuider<'a> {
     pub(super) frame: u32,
     pub(super) plan: Option<ObPlan>,
     pub(super) prepared: Prepared,
-    acq: Acquisition,
+    pub(super) acq: super::acquire::Acquisition,
     /// The field's astrometry when the catalogue was asked for.
     query_fa: Option<FrameAstrometry>,
     pub(super) guide: Option<super::guide::GuideState>,
@@ -357,7 +326,7 @@ impl<'a> LifuGuider<'a> {
             frame: 0,
             plan: None,
             prepared: Prepared::default(),
-            acq: Acquisition::default(),
+            acq: Default::default(),
             query_fa: None,
             guide: None,
         }
@@ -406,7 +375,7 @@ impl<'a> LifuGuider<'a> {
         Ok(Prepared { refs, guide })
     }
 
-    fn on_detector(&self, p: PixelXY) -> bool {
+    pub(super) fn on_detector(&self, p: PixelXY) -> bool {
         let det = &self.profile.lifu.detector;
         let m = self.config.guide_star_margin_px;
         p.x > m && p.y > m && p.x < det.nx as f64 - m && p.y < det.ny as f64 - m
@@ -468,7 +437,7 @@ impl<'a> LifuGuider<'a> {
         frame_context(&header_of(frame), self.profile, &format!("AG frame {}", self.frame))
     }
 
-    fn plan(&self) -> &ObPlan {
+    pub(super) fn plan(&self) -> &ObPlan {
         self.plan.as_ref().expect("an OB is loaded (LifuGuider::engine)")
     }
 
@@ -476,7 +445,7 @@ impl<'a> LifuGuider<'a> {
     pub fn engine(&mut self, plan: &ObPlan, auto_guide: bool) -> Engine<&mut Self> {
         self.plan = Some(plan.clone());
         self.prepared = Prepared::default();
-        self.acq = Acquisition::default();
+        self.acq = Default::default();
         self.guide = None;
         let guide_plan = GuidePlan {
             field: plan.field,
@@ -502,252 +471,6 @@ impl<'a> LifuGuider<'a> {
         let mut engine = self.engine(plan, true);
         let out = drive(&mut engine, tcs, camera, clock, Some(catalogue), record)?;
         Ok((out.acquisition, out.guiding))
-    }
-
-    fn acq_result(&mut self, success: bool, iterations: usize, failure: String, tcs: &dyn Tcs) -> AcquisitionResult {
-        let t_start = self.acq.t_start.unwrap_or_else(|| tcs.time());
-        AcquisitionResult {
-            success,
-            iterations,
-            duration_s: tcs.time().seconds_since(&t_start).unwrap_or(0.0),
-            failure,
-            warnings: std::mem::take(&mut self.acq.warnings),
-            last_error: self.acq.last,
-            first: self.acq.first.take(),
-        }
-    }
-
-    fn fail(&mut self, failure: String, tcs: &dyn Tcs) -> AcqStep {
-        let it = self.acq.iteration;
-        AcqStep::Finished(self.acq_result(false, it, failure, tcs))
-    }
-
-    /// Acquisition begins: the sparse-field check (and its offset), then the first frame.
-    fn acquisition_start(&mut self, tcs: &dyn Tcs) -> AcqStep {
-        self.acq =
-            Acquisition { t_start: Some(tcs.time()), exposure: self.config.acq_exposure_s, ..Acquisition::default() };
-        // Sparse field: acquire at a nearby offset with more stars, then return blind.
-        match self.sparse_offset(tcs, &self.prepared.refs, Some(self.prepared.guide)) {
-            Ok(Some((dx, dy, n0, n1))) => {
-                self.acq.wait = AcqWait::Sparse(dx, dy, n0, n1);
-                return AcqStep::Move { dx_arcsec: dx, dy_arcsec: dy, drot_deg: 0.0 };
-            }
-            Ok(None) => {}
-            Err(e) => self.acq.warnings.push(format!("sparse-field check failed: {e:#}")),
-        }
-        self.next_acquisition_exposure(tcs)
-    }
-
-    fn next_acquisition_exposure(&mut self, tcs: &dyn Tcs) -> AcqStep {
-        if self.acq.iteration >= self.config.max_iterations {
-            self.acq.iteration = self.config.max_iterations;
-            return self.fail(format!("not converged after {} frames", self.config.max_iterations), tcs);
-        }
-        self.acq.iteration += 1;
-        // Close to the target, a longer exposure averages down the atmospheric image motion
-        // that sets the floor of a single measurement.
-        let exposure = self.acq.exposure;
-        self.acq.t_exp = if self.acq.close {
-            (exposure * self.config.final_exposure_factor).min(self.config.max_acq_exposure_s)
-        } else {
-            exposure
-        };
-        AcqStep::Expose { exposure_s: self.acq.t_exp }
-    }
-
-    /// An acquisition frame: solve; retry, fail, or move.
-    fn acquisition_frame(&mut self, frame: ag_devices::Frame, tcs: &dyn Tcs) -> (Vec<TelemetryRow>, AcqStep) {
-        let mut ctx = match self.context_of(&frame) {
-            Ok(c) => c,
-            Err(e) => return (Vec::new(), self.fail(format!("{e:#}"), tcs)),
-        };
-        let t_exp = self.acq.t_exp;
-        let sparse = self.acq.sparse;
-        if sparse != (0.0, 0.0) {
-            // Where the telescope is meant to point now: the field plus the sparse offset.
-            ctx.pointing = dithered(&ctx.pointing, sparse.0, sparse.1);
-        }
-        let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t_exp };
-        let sol = self.solver.solve(self.profile, view, &ctx, &self.prepared.refs);
-        if self.acq.first.is_none() {
-            self.acq.first = Some((ctx.clone(), sol.clone()));
-        }
-        let mut row = self.row(0, Phase::Acquisition, &ctx, sol.status);
-        row.n_stars = sol.n_matched;
-        row.fwhm_arcsec = sol.fwhm_arcsec.unwrap_or(f64::NAN);
-        row.transparency = sol.transparency.unwrap_or(f64::NAN);
-        row.snr = median(sol.matches.iter().map(|m| m.snr)).unwrap_or(f64::NAN);
-        let Some(pe) = sol.pointing_error.filter(|_| sol.status == "matched") else {
-            let exposure = self.acq.exposure;
-            let max = self.config.max_acq_exposure_s;
-            let step = match sol.status {
-                "no_stars" | "no_match" | "sparse" if exposure < max => {
-                    self.acq.warnings.push(format!(
-                        "frame {}: {} ({}); lengthening the exposure to {:.0} s",
-                        self.frame,
-                        sol.status,
-                        sol.message,
-                        (exposure * 2.0).min(max)
-                    ));
-                    self.acq.exposure = (exposure * 2.0).min(max);
-                    self.next_acquisition_exposure(tcs)
-                }
-                "ambiguous" if self.acq.ambiguous == 0 => {
-                    self.acq.ambiguous += 1;
-                    self.next_acquisition_exposure(tcs)
-                }
-                _ => {
-                    let why = match sol.status {
-                        "sparse" => format!("sparse field: {}", sol.message),
-                        "no_stars" => format!("no stars even in {exposure:.0} s exposures (cloud?): {}", sol.message),
-                        _ => format!("{}: {}", sol.status, sol.message),
-                    };
-                    self.fail(why, tcs)
-                }
-            };
-            return (vec![row], step);
-        };
-        self.acq.last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
-        row.dx_arcsec = pe.east_arcsec;
-        row.dy_arcsec = pe.north_arcsec;
-        row.drot_mdeg = pe.pa_deg * 1e3;
-        let size = pe.east_arcsec.hypot(pe.north_arcsec);
-        let c = &self.config;
-        if size > c.max_offset_arcsec || !size.is_finite() {
-            let why = format!(
-                "solution asks for a {size:.0} arcsec offset, beyond the {:.0} arcsec limit: refused",
-                c.max_offset_arcsec
-            );
-            return (vec![row], self.fail(why, tcs));
-        }
-        if pe.pa_deg.abs() > c.encoder_fault_deg {
-            self.acq.warnings.push(format!(
-                "frame {}: rotation correction of {:.2} deg exceeds {:.1} deg: possible rotator-encoder fault",
-                self.frame, pe.pa_deg, c.encoder_fault_deg
-            ));
-        }
-        let mut converged = size < c.converge_arcsec && pe.pa_deg.abs() < c.converge_rot_deg;
-        // Tracking drift during the exposures can hold the error at the limit; from frame
-        // `hold_after_frames`, `hold_factor` times the limit is close enough for guiding.
-        if !converged
-            && self.acq.iteration >= c.hold_after_frames
-            && size < c.hold_factor * c.converge_arcsec
-            && pe.pa_deg.abs() < c.hold_factor * c.converge_rot_deg
-        {
-            converged = true;
-            self.acq.warnings.push(format!(
-                "frame {}: error {size:.2} arcsec holds near the {:.2} arcsec limit (drift?); guiding takes over",
-                self.frame, c.converge_arcsec
-            ));
-        }
-        let f = c.close_factor;
-        self.acq.close = size < f * c.converge_arcsec && pe.pa_deg.abs() < f * c.converge_rot_deg;
-        // Apply the correction (the last, small one too: it costs nothing).
-        let drot_deg = if pe.pa_deg.abs() > 1e-5 { -pe.pa_deg } else { 0.0 };
-        self.acq.wait =
-            AcqWait::Correction { row: Box::new(row), pe: (pe.east_arcsec, pe.north_arcsec, pe.pa_deg), converged };
-        (Vec::new(), AcqStep::Move { dx_arcsec: -pe.east_arcsec, dy_arcsec: -pe.north_arcsec, drot_deg })
-    }
-
-    /// The telescope moved (or refused to).
-    fn acquisition_moved(
-        &mut self,
-        result: std::result::Result<(), ag_devices::DeviceError>,
-        tcs: &dyn Tcs,
-    ) -> (Vec<TelemetryRow>, AcqStep) {
-        match std::mem::take(&mut self.acq.wait) {
-            AcqWait::Sparse(dx, dy, n0, n1) => {
-                match result {
-                    Ok(()) => {
-                        self.acq.sparse = (dx, dy);
-                        self.acq.warnings.push(format!(
-                            "sparse field: {n0} catalogue stars expected on the detector; acquiring at an offset \
-                             of ({dx:+.0}, {dy:+.0}) arcsec where {n1} are, then returning blind"
-                        ));
-                    }
-                    Err(e) => {
-                        self.acq.warnings.push(format!("sparse field: the offset to a richer field was refused: {e}"))
-                    }
-                }
-                (Vec::new(), self.next_acquisition_exposure(tcs))
-            }
-            AcqWait::Correction { mut row, pe, converged } => {
-                if let Err(e) = result {
-                    return (vec![*row], self.fail(format!("TCS refused the offset: {e}"), tcs));
-                }
-                row.applied_dx_arcsec = -pe.0;
-                row.applied_dy_arcsec = -pe.1;
-                row.applied_drot_mdeg = -pe.2 * 1e3;
-                let sparse = self.acq.sparse;
-                let step = if converged && sparse != (0.0, 0.0) {
-                    self.acq.wait = AcqWait::Back;
-                    AcqStep::Move { dx_arcsec: -sparse.0, dy_arcsec: -sparse.1, drot_deg: 0.0 }
-                } else if converged {
-                    let it = self.acq.iteration;
-                    AcqStep::Finished(self.acq_result(true, it, String::new(), tcs))
-                } else {
-                    self.next_acquisition_exposure(tcs)
-                };
-                (vec![*row], step)
-            }
-            AcqWait::Back => match result {
-                Ok(()) => {
-                    let it = self.acq.iteration;
-                    (Vec::new(), AcqStep::Finished(self.acq_result(true, it, String::new(), tcs)))
-                }
-                Err(e) => {
-                    let why = format!("acquired at the sparse-field offset, but the TCS refused the offset back: {e}");
-                    (Vec::new(), self.fail(why, tcs))
-                }
-            },
-            AcqWait::Nothing => {
-                (Vec::new(), self.fail("the telescope answered a move the AG did not ask for".into(), tcs))
-            }
-        }
-    }
-
-    /// Whether the field is sparse (fewer than `sparse_min_stars` catalogue stars expected on the
-    /// detector) and, if so, the telescope offset within `sparse_search_arcsec` (a grid of
-    /// `sparse_grid_arcsec`) that puts the most stars there while the guide star stays on the
-    /// detector: (dx, dy, stars now, stars there). `None` when the field is not sparse or no
-    /// offset does better.
-    fn sparse_offset(
-        &self,
-        tcs: &dyn Tcs,
-        refs: &[RefStar],
-        guide: Option<usize>,
-    ) -> Result<Option<(f64, f64, usize, usize)>> {
-        let (cond, field) = self.conditions(tcs)?;
-        let geometry = self.profile.lifu.plate_geometry(&self.profile.optics);
-        let det = &self.profile.lifu.detector;
-        let lim = self.config.sparse_mag_limit;
-        let count = |fa: &FrameAstrometry| -> (usize, bool) {
-            let on = |r: &RefStar| fa.plate(&r.prepared).map(|p| det.pixel(p)).is_some_and(|p| self.on_detector(p));
-            (refs.iter().filter(|r| r.g_mag <= lim && on(r)).count(), guide.is_none_or(|g| on(&refs[g])))
-        };
-        let fa0 = FrameAstrometry::new(&cond, &field, &geometry)?;
-        let (n0, _) = count(&fa0);
-        if n0 >= self.config.sparse_min_stars {
-            return Ok(None);
-        }
-        let step = self.config.sparse_grid_arcsec;
-        let k = (self.config.sparse_search_arcsec / step).floor() as i32;
-        let mut best: Option<(f64, f64, usize)> = None;
-        for i in -k..=k {
-            for j in -k..=k {
-                let (dx, dy) = (i as f64 * step, j as f64 * step);
-                if dx.hypot(dy) > self.config.sparse_search_arcsec || (i, j) == (0, 0) {
-                    continue;
-                }
-                let fa = FrameAstrometry::with_sky(fa0.sky().clone(), &dithered(&field, dx, dy), &geometry)?;
-                let (n, guide_ok) = count(&fa);
-                let better = best.is_none_or(|b| n > b.2 || (n == b.2 && dx.hypot(dy) < b.0.hypot(b.1)));
-                if guide_ok && n > n0 && better {
-                    best = Some((dx, dy, n));
-                }
-            }
-        }
-        Ok(best.map(|(dx, dy, n)| (dx, dy, n0, n)))
     }
 
     pub(super) fn row(&self, exposure: u32, phase: Phase, ctx: &FrameContext, status: &str) -> TelemetryRow {
@@ -784,13 +507,7 @@ impl ModeLogic for LifuGuider<'_> {
             AcqInput::Frame(Ok(f)) => self.acquisition_frame(f, tcs),
             AcqInput::Frame(Err(e)) => (Vec::new(), self.fail(format!("camera: {e}"), tcs)),
             AcqInput::Moved(r) => self.acquisition_moved(r, tcs),
-            AcqInput::Cancelled(why) => {
-                let rows = match std::mem::take(&mut self.acq.wait) {
-                    AcqWait::Correction { row, .. } => vec![*row],
-                    _ => Vec::new(),
-                };
-                (rows, self.fail(why, tcs))
-            }
+            AcqInput::Cancelled(why) => self.acquisition_cancelled(why, tcs),
         }
     }
 

@@ -1,6 +1,7 @@
 //! The LIFU AG (paper section 2): an off-axis imaging guider 94 mm from the LIFU, blind
 //! acquisition by pattern matching against the catalogue, guiding on computed guide pixels.
 
+mod acquire;
 mod guide;
 mod guider;
 mod solve;

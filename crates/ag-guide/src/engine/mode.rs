@@ -1,0 +1,161 @@
+//! What a mode (LIFU, MOS) contributes to the engine: how a frame is solved, when acquisition
+//! has converged, how a guide frame becomes a correction.
+
+use ag_astrometry::Pointing;
+use ag_catalog::GaiaStar;
+use ag_devices::{DeviceError, Frame, GuideCorrection, Tcs};
+
+use super::ConeQuery;
+use crate::error::Result;
+use crate::lifu::AcquisitionResult;
+use crate::telemetry::{Phase, TelemetryRow};
+
+/// What a mode's acquisition wants next.
+#[derive(Debug, Clone, PartialEq)]
+pub enum AcqStep {
+    /// Take a frame.
+    Expose {
+        /// Seconds.
+        exposure_s: f64,
+    },
+    /// Move the telescope (offset; then the rotator when `drot_deg` is not zero); the mode is
+    /// told with [`AcqInput::Moved`].
+    Move {
+        /// East (arcsec).
+        dx_arcsec: f64,
+        /// North (arcsec).
+        dy_arcsec: f64,
+        /// Rotator (deg); 0 for none.
+        drot_deg: f64,
+    },
+    /// Acquisition is over (success or not).
+    Finished(AcquisitionResult),
+}
+
+/// What happened, for a mode's acquisition.
+#[derive(Debug)]
+pub enum AcqInput {
+    /// Acquisition begins.
+    Start,
+    /// The frame asked for, or the camera's failure.
+    Frame(std::result::Result<Frame, DeviceError>),
+    /// The move asked for, done or refused.
+    Moved(std::result::Result<(), DeviceError>),
+    /// Acquisition ends here (stop, abort) for this reason: the mode returns any row it holds
+    /// and a failed result.
+    Cancelled(String),
+}
+
+/// A guide frame, measured.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GuideFrame {
+    /// Its telemetry (`applied_*` filled when a correction is sent).
+    pub row: TelemetryRow,
+    /// What to send; `None` when nothing is.
+    pub correction: Option<GuideCorrection>,
+    /// What became of it.
+    pub kind: GuideFrameKind,
+}
+
+/// A guide frame's verdict, for the engine's bookkeeping.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GuideFrameKind {
+    /// Measured, correction sent.
+    Guided,
+    /// The star(s) not found.
+    Lost,
+    /// Measured, but the error is beyond the correction gate: nothing sent.
+    Refused,
+}
+
+/// What a mode (LIFU, MOS) contributes to the engine.
+pub trait ModeLogic {
+    /// Before acquisition: the catalogue query the mode needs, if any.
+    fn prepare(&mut self, tcs: &dyn Tcs) -> Result<Option<ConeQuery>>;
+    /// The catalogue's answer to [`ModeLogic::prepare`]'s query.
+    fn catalogue(&mut self, stars: Vec<GaiaStar>, tcs: &dyn Tcs) -> Result<()>;
+    /// Acquisition: rows to record (in order) and the next step.
+    fn acquisition(&mut self, input: AcqInput, tcs: &dyn Tcs) -> (Vec<TelemetryRow>, AcqStep);
+    /// Guiding begins (the loop has just been closed).
+    fn guide_start(&mut self, tcs: &dyn Tcs) -> Result<()>;
+    /// A science exposure begins (after any dither).
+    fn exposure_start(&mut self, tcs: &dyn Tcs) -> Result<()>;
+    /// Where the field must be for the coming guide frame, when it moves (a moving target).
+    fn field_for_next_frame(&mut self, tcs: &dyn Tcs, exposure_s: f64) -> Result<Option<Pointing>>;
+    /// Measure a guide frame of science exposure `exposure`.
+    fn guide_frame(&mut self, frame: Frame, exposure: u32) -> Result<GuideFrame>;
+    /// The field moved (a dither): forget what followed the old positions.
+    fn dithered(&mut self);
+    /// Guide exposure (s).
+    fn guide_exposure_s(&self) -> f64;
+    /// The coming acquisition exposure (s) (after a pause, or a `SetExposure`).
+    fn acquisition_exposure_s(&self) -> f64;
+    /// Set the exposure time of the phase's following frames.
+    fn set_exposure(&mut self, phase: Phase, seconds: f64);
+    /// Readout and processing between guide frames (s).
+    fn frame_overhead_s(&self) -> f64;
+    /// Consecutive lost frames before guiding gives up.
+    fn max_lost_frames(&self) -> usize;
+    /// Why guiding gave up after `n` lost frames.
+    fn lost_message(&self, n: usize) -> String;
+    /// The guide star (or first fibre's star) for the result.
+    fn guide_star_id(&self) -> i64;
+    /// Change the guide star (LIFU); `Err` with the reason when not possible.
+    fn set_guide_star(&mut self, source_id: i64) -> std::result::Result<(), String>;
+    /// Exclude fibres (MOS); `Err` with the reason when not possible.
+    fn exclude_fibres(&mut self, fibres: &[u32]) -> std::result::Result<(), String>;
+}
+
+impl<T: ModeLogic + ?Sized> ModeLogic for &mut T {
+    fn prepare(&mut self, tcs: &dyn Tcs) -> Result<Option<ConeQuery>> {
+        (**self).prepare(tcs)
+    }
+    fn catalogue(&mut self, stars: Vec<GaiaStar>, tcs: &dyn Tcs) -> Result<()> {
+        (**self).catalogue(stars, tcs)
+    }
+    fn acquisition(&mut self, input: AcqInput, tcs: &dyn Tcs) -> (Vec<TelemetryRow>, AcqStep) {
+        (**self).acquisition(input, tcs)
+    }
+    fn guide_start(&mut self, tcs: &dyn Tcs) -> Result<()> {
+        (**self).guide_start(tcs)
+    }
+    fn exposure_start(&mut self, tcs: &dyn Tcs) -> Result<()> {
+        (**self).exposure_start(tcs)
+    }
+    fn field_for_next_frame(&mut self, tcs: &dyn Tcs, exposure_s: f64) -> Result<Option<Pointing>> {
+        (**self).field_for_next_frame(tcs, exposure_s)
+    }
+    fn guide_frame(&mut self, frame: Frame, exposure: u32) -> Result<GuideFrame> {
+        (**self).guide_frame(frame, exposure)
+    }
+    fn dithered(&mut self) {
+        (**self).dithered()
+    }
+    fn guide_exposure_s(&self) -> f64 {
+        (**self).guide_exposure_s()
+    }
+    fn acquisition_exposure_s(&self) -> f64 {
+        (**self).acquisition_exposure_s()
+    }
+    fn set_exposure(&mut self, phase: Phase, seconds: f64) {
+        (**self).set_exposure(phase, seconds)
+    }
+    fn frame_overhead_s(&self) -> f64 {
+        (**self).frame_overhead_s()
+    }
+    fn max_lost_frames(&self) -> usize {
+        (**self).max_lost_frames()
+    }
+    fn lost_message(&self, n: usize) -> String {
+        (**self).lost_message(n)
+    }
+    fn guide_star_id(&self) -> i64 {
+        (**self).guide_star_id()
+    }
+    fn set_guide_star(&mut self, source_id: i64) -> std::result::Result<(), String> {
+        (**self).set_guide_star(source_id)
+    }
+    fn exclude_fibres(&mut self, fibres: &[u32]) -> std::result::Result<(), String> {
+        (**self).exclude_fibres(fibres)
+    }
+}
