@@ -1,7 +1,252 @@
-//! Guide-loop building blocks shared by the LIFU and MOS guiders: the slow drift integral, the
-//! rotation Kalman filter with its outlier gate, and the correction gate.
+//! The guide loop's plug-ins, in the spirit of PHD2's guide algorithms: each role is a trait or
+//! a small type with the present behaviours as implementations, chosen by name in the
+//! configuration, never by an `if` in the loop.
+//!
+//! - [`GuideAlgorithm`]: from the stars measured on a guide frame to the error estimate.
+//!   [`GuideStarXy`] (`guide_star_xy`, the paper's baseline: one guide star, x and y only) and
+//!   [`MultiStarKalman`] (`multi_star_kalman`: every matched unblended star, rotation through a
+//!   Kalman filter with an outlier gate and a conditioning monitor, translation at the filtered
+//!   rotation). [`GuideAlgorithmKind`] names them; [`GuideAlgorithmKind::build`] makes one.
+//! - [`DriftIntegral`]: the AG's slow integral of the measured error (LIFU and MOS).
+//! - [`CorrectionLimits`]: the maximum step (an error beyond it is not sent) and an optional
+//!   maximum rate (a correction is cut to what the rate allows since the last one).
+//! - [`RotationKalman`]: the filter inside `multi_star_kalman`.
 
+use ag_astrometry::{PixelXY, PlateXY};
 use ag_devices::GuideCorrection;
+use ag_match::{fit_rigid, PointPair, RigidConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::telemetry::FrameStatus;
+
+/// A guide star measured on a frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StarPair {
+    /// Index in the reference stars.
+    pub index: usize,
+    /// Expected plate position (mm).
+    pub expected: PlateXY,
+    /// Measured plate position (mm).
+    pub measured: PlateXY,
+    /// Position error (mm, 1 sigma per axis, blending included).
+    pub sigma_mm: f64,
+    /// SNR.
+    pub snr: f64,
+    /// FWHM (px).
+    pub fwhm_px: f64,
+    /// Expected detector position (px).
+    pub expected_px: PixelXY,
+    /// Flux (e-).
+    pub flux: f64,
+}
+
+/// A guide frame's error estimate on the plate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    /// Rotation of measured against expected about the plate origin (rad).
+    pub rotation_rad: f64,
+    /// Its variance (rad^2; 0 when not measured).
+    pub rotation_variance: f64,
+    /// Translation (mm).
+    pub translation_mm: (f64, f64),
+    /// The frame's status (rotation used, outlier, degenerate, off).
+    pub status: FrameStatus,
+    /// Whether the rotation is known well enough to correct.
+    pub rotation_usable: bool,
+}
+
+/// From a guide frame's measured stars to its error estimate.
+pub trait GuideAlgorithm: std::fmt::Debug + Send {
+    /// Its name in the configuration.
+    fn name(&self) -> &'static str;
+    /// Measure only the guide star (else every unblended star on the detector).
+    fn guide_star_only(&self) -> bool;
+    /// Whether it measures rotation at all (telemetry reports none, not zero, when not).
+    fn measures_rotation(&self) -> bool;
+    /// The estimate from `pairs` (non-empty; `guide` is the guide star's index), `dt` s after
+    /// the previous frame; rigid fits are made about `centre_mm`.
+    fn estimate(&mut self, pairs: &[StarPair], guide: usize, dt: f64, centre_mm: (f64, f64)) -> Estimate;
+    /// The correction just sent will remove this plate rotation (rad) through the TCS loop.
+    fn sent(&mut self, plate_rotation_rad: f64);
+    /// The field moved (a dither): what followed the old positions no longer applies.
+    fn dithered(&mut self);
+}
+
+/// The guide algorithms by name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GuideAlgorithmKind {
+    /// [`GuideStarXy`].
+    GuideStarXy,
+    /// [`MultiStarKalman`].
+    MultiStarKalman,
+}
+
+impl std::str::FromStr for GuideAlgorithmKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "guide_star_xy" => Ok(Self::GuideStarXy),
+            "multi_star_kalman" => Ok(Self::MultiStarKalman),
+            other => Err(format!("{other:?} is not a guide algorithm (guide_star_xy, multi_star_kalman)")),
+        }
+    }
+}
+
+/// The settings of [`MultiStarKalman`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KalmanSettings {
+    /// Gain the TCS applies to guide corrections (for the filter's prediction).
+    pub tcs_gain: f64,
+    /// Random-walk process noise (rad^2 per s).
+    pub process_rad2_per_s: f64,
+    /// Rotation is measured from this many stars on.
+    pub min_stars: usize,
+    /// Sigma clipping of the per-frame rigid fit.
+    pub clip_sigma: f64,
+    /// Rotation measurements worse than this (1 sigma, deg) are not used.
+    pub max_sigma_deg: f64,
+    /// Rotation is corrected only once the filter's sigma is below this (deg).
+    pub enable_sigma_deg: f64,
+}
+
+impl GuideAlgorithmKind {
+    /// The algorithm, ready for an OB.
+    pub fn build(self, kalman: KalmanSettings) -> Box<dyn GuideAlgorithm> {
+        match self {
+            Self::GuideStarXy => Box::new(GuideStarXy),
+            Self::MultiStarKalman => Box::new(MultiStarKalman::new(kalman)),
+        }
+    }
+}
+
+/// The paper's WEAVE algorithm: the guide star's offset from its guide pixel, x and y only.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GuideStarXy;
+
+impl GuideAlgorithm for GuideStarXy {
+    fn name(&self) -> &'static str {
+        "guide_star_xy"
+    }
+    fn guide_star_only(&self) -> bool {
+        true
+    }
+    fn measures_rotation(&self) -> bool {
+        false
+    }
+    fn estimate(&mut self, pairs: &[StarPair], guide: usize, _dt: f64, _centre_mm: (f64, f64)) -> Estimate {
+        let p = pairs.iter().find(|p| p.index == guide).unwrap_or(&pairs[0]);
+        Estimate {
+            rotation_rad: 0.0,
+            rotation_variance: 0.0,
+            translation_mm: (p.measured.x_mm - p.expected.x_mm, p.measured.y_mm - p.expected.y_mm),
+            status: FrameStatus::Guiding,
+            rotation_usable: false,
+        }
+    }
+    fn sent(&mut self, _plate_rotation_rad: f64) {}
+    fn dithered(&mut self) {}
+}
+
+/// Every measured star: the rotation from a weighted rigid fit, through a [`RotationKalman`]
+/// (predicted by what the TCS removed, gated at 4 sigma, corrected only once its sigma is below
+/// `enable_sigma_deg`: the conditioning monitor), and the translation as the weighted mean at
+/// the filtered rotation.
+#[derive(Debug, Clone)]
+pub struct MultiStarKalman {
+    settings: KalmanSettings,
+    filter: RotationKalman,
+    last_sent: f64,
+}
+
+impl MultiStarKalman {
+    /// A fresh filter.
+    pub fn new(settings: KalmanSettings) -> Self {
+        MultiStarKalman { settings, filter: RotationKalman::default(), last_sent: 0.0 }
+    }
+
+    /// Predict, then update from this frame's rigid fit; the frame's status.
+    fn update_rotation(&mut self, pairs: &[StarPair], dt: f64, centre_mm: (f64, f64)) -> FrameStatus {
+        let c = self.settings;
+        // Predict: the TCS removed gain x what was sent last time.
+        self.filter.predict(c.tcs_gain * self.last_sent, c.process_rad2_per_s, dt);
+        if pairs.len() < c.min_stars {
+            return FrameStatus::RotOff;
+        }
+        let pp: Vec<PointPair> = pairs
+            .iter()
+            .map(|p| PointPair {
+                rx: p.expected.x_mm,
+                ry: p.expected.y_mm,
+                mx: p.measured.x_mm,
+                my: p.measured.y_mm,
+                wx: 1.0 / (p.sigma_mm * p.sigma_mm),
+                wy: 1.0 / (p.sigma_mm * p.sigma_mm),
+            })
+            .collect();
+        let rc = RigidConfig {
+            centre: centre_mm,
+            // Relative weights: the covariance is scaled by the reduced chi-square, so an
+            // optimistic centroid error does not make the filter overconfident.
+            weights_are_inverse_variances: false,
+            clip_sigma: Some(c.clip_sigma),
+            ..RigidConfig::default()
+        };
+        let Ok(fit) = fit_rigid(&pp, &rc) else { return FrameStatus::Guiding };
+        let var = fit.covariance[0][0];
+        let good = fit.rotation_solved && var.is_finite() && var.sqrt().to_degrees() < c.max_sigma_deg;
+        if !good {
+            return FrameStatus::RotDegenerate;
+        }
+        match self.filter.update(fit.rotation_rad, var) {
+            RotationUpdate::Used => FrameStatus::Guiding,
+            RotationUpdate::Outlier => FrameStatus::RotOutlier,
+        }
+    }
+}
+
+/// Translation with the rotation fixed at `rot` (weighted mean of the stars' offsets).
+fn weighted_translation(pairs: &[StarPair], rot: f64) -> (f64, f64) {
+    let (sn, cs) = rot.sin_cos();
+    let (mut sx, mut sy, mut sw) = (0.0, 0.0, 0.0);
+    for p in pairs {
+        let w = 1.0 / (p.sigma_mm * p.sigma_mm);
+        sx += w * (p.measured.x_mm - (cs * p.expected.x_mm - sn * p.expected.y_mm));
+        sy += w * (p.measured.y_mm - (sn * p.expected.x_mm + cs * p.expected.y_mm));
+        sw += w;
+    }
+    (sx / sw, sy / sw)
+}
+
+impl GuideAlgorithm for MultiStarKalman {
+    fn name(&self) -> &'static str {
+        "multi_star_kalman"
+    }
+    fn guide_star_only(&self) -> bool {
+        false
+    }
+    fn measures_rotation(&self) -> bool {
+        true
+    }
+    fn estimate(&mut self, pairs: &[StarPair], _guide: usize, dt: f64, centre_mm: (f64, f64)) -> Estimate {
+        let status = self.update_rotation(pairs, dt, centre_mm);
+        let rot = self.filter.rotation();
+        let var = self.filter.variance();
+        Estimate {
+            rotation_rad: rot,
+            rotation_variance: var,
+            translation_mm: weighted_translation(pairs, rot),
+            status,
+            rotation_usable: self.filter.initialised() && var.sqrt().to_degrees() < self.settings.enable_sigma_deg,
+        }
+    }
+    fn sent(&mut self, plate_rotation_rad: f64) {
+        self.last_sent = plate_rotation_rad;
+    }
+    fn dithered(&mut self) {
+        self.last_sent = 0.0;
+    }
+}
 
 /// The AG's own slow integral of the measured error, added to each correction, so that a steady
 /// drift leaves no lag (the TCS's fixed-gain integrator alone trails a ramp by the drift per
@@ -123,20 +368,39 @@ impl RotationKalman {
     }
 }
 
-/// The correction gate: an error beyond it is not sent (a misidentification or a jump, not a
-/// guide error the loop should chase).
+/// The correction limits. The maximum step is a gate: an error beyond it is not sent (a
+/// misidentification or a jump, not a guide error the loop should chase). The maximum rate,
+/// when set, cuts a correction to what the rate allows over the time since the previous frame
+/// (the TCS then catches up over several frames instead of jumping).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CorrectionGate {
+pub struct CorrectionLimits {
     /// Largest translation (arcsec).
     pub max_arcsec: f64,
     /// Largest rotation (deg).
     pub max_rot_deg: f64,
+    /// Largest translation per second of time between frames (arcsec/s); none: no limit.
+    pub max_rate_arcsec_per_s: Option<f64>,
 }
 
-impl CorrectionGate {
-    /// Whether an error of (dx, dy) arcsec and `drot` deg is beyond the gate.
+impl CorrectionLimits {
+    /// Whether an error of (dx, dy) arcsec and `drot` deg is beyond the maximum step.
     pub fn refuses(&self, dx: f64, dy: f64, drot: f64) -> bool {
         dx.hypot(dy) > self.max_arcsec || drot.abs() > self.max_rot_deg
+    }
+
+    /// Cut the translation of `c` to the maximum rate over `dt` s; whether it was cut.
+    pub fn limit_rate(&self, c: &mut GuideCorrection, dt: f64) -> bool {
+        let Some(rate) = self.max_rate_arcsec_per_s else { return false };
+        let size = c.dx_arcsec.hypot(c.dy_arcsec);
+        let allowed = rate * dt.max(0.0);
+        if size > allowed && size > 0.0 {
+            let f = allowed / size;
+            c.dx_arcsec *= f;
+            c.dy_arcsec *= f;
+            true
+        } else {
+            false
+        }
     }
 }
 
@@ -162,6 +426,53 @@ mod tests {
         let mut c = GuideCorrection { dx_arcsec: 0.3, dy_arcsec: 0.0, drot_deg: 0.0 };
         off.apply(1.0, 1.0, 1.0, &mut c);
         assert_eq!(c.dx_arcsec, 0.3);
+    }
+
+    #[test]
+    fn the_rate_limit_cuts_and_the_step_gate_refuses() {
+        let mut l = CorrectionLimits { max_arcsec: 5.0, max_rot_deg: 0.2, max_rate_arcsec_per_s: None };
+        assert!(l.refuses(4.0, 3.1, 0.0) && l.refuses(0.0, 0.0, 0.3) && !l.refuses(3.0, 3.0, 0.1));
+        let mut c = GuideCorrection { dx_arcsec: 3.0, dy_arcsec: 4.0, drot_deg: 0.01 };
+        assert!(!l.limit_rate(&mut c, 1.0), "no rate limit by default");
+        l.max_rate_arcsec_per_s = Some(0.5);
+        assert!(l.limit_rate(&mut c, 2.0));
+        assert!(
+            (c.dx_arcsec.hypot(c.dy_arcsec) - 1.0).abs() < 1e-12 && (c.dx_arcsec / c.dy_arcsec - 0.75).abs() < 1e-12
+        );
+        assert_eq!(c.drot_deg, 0.01);
+        assert!(!l.limit_rate(&mut c, 10.0));
+    }
+
+    #[test]
+    fn the_baseline_measures_the_guide_star_only_and_the_kalman_all() {
+        let p = |index, dx: f64| StarPair {
+            index,
+            expected: PlateXY { x_mm: index as f64, y_mm: -(index as f64) },
+            measured: PlateXY { x_mm: index as f64 + dx, y_mm: -(index as f64) },
+            sigma_mm: 0.001,
+            snr: 50.0,
+            fwhm_px: 3.0,
+            expected_px: PixelXY { x: 0.0, y: 0.0 },
+            flux: 1e4,
+        };
+        let pairs = [p(0, 0.01), p(1, 0.03), p(2, 0.02)];
+        let k = KalmanSettings {
+            tcs_gain: 0.3,
+            process_rad2_per_s: 1e-12,
+            min_stars: 3,
+            clip_sigma: 3.0,
+            max_sigma_deg: 0.1,
+            enable_sigma_deg: 0.01,
+        };
+        let mut b = GuideAlgorithmKind::GuideStarXy.build(k);
+        let e = b.estimate(&pairs, 1, 5.0, (0.0, 0.0));
+        assert_eq!(e.translation_mm, (pairs[1].measured.x_mm - 1.0, 0.0));
+        assert!(b.guide_star_only() && !b.measures_rotation() && !e.rotation_usable);
+        let mut m = "multi_star_kalman".parse::<GuideAlgorithmKind>().unwrap().build(k);
+        let e = m.estimate(&pairs, 1, 5.0, (0.0, 0.0));
+        assert!(!m.guide_star_only() && m.measures_rotation());
+        assert!(e.translation_mm.0 > 0.0099 && e.translation_mm.0 < 0.0301, "a mean of all three: {e:?}");
+        assert!("kalman".parse::<GuideAlgorithmKind>().is_err());
     }
 
     #[test]

@@ -105,7 +105,7 @@ fn acquisition_converges_and_guiding_holds_the_target() {
         };
         let mut r = rig(config, field, 1.0);
         let mut lifu = LifuConfig::new(&r.profile);
-        lifu.strategy = strategy;
+        lifu.apply(strategy);
         let mut guider = LifuGuider::new(&r.profile, lifu);
         let mut rows = Vec::new();
         let (acq, guiding) = guider

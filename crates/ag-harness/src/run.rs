@@ -67,7 +67,7 @@ pub fn run_scenario(
     let mut camera =
         SimCamera::new(tcs.clone(), profile.clone(), camera_config, CameraMode::Lifu, truth, seeing, sc.seed);
     let mut config = LifuConfig::new(&profile);
-    config.strategy = if sc.baseline { Strategy::Baseline } else { Strategy::Improved };
+    config.apply(if sc.baseline { Strategy::Baseline } else { Strategy::Improved });
     // The AG is not told the seeing: its solver measures it on the first frame and follows it.
     let mut guider = LifuGuider::new(&profile, config);
     let guide_star = if sc.guide_mag > 0.0 { guider.star_near_magnitude(&tcs, &sky, sc.guide_mag)? } else { None };

@@ -5,50 +5,27 @@
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, PlateXY};
 use ag_devices::{GuideCorrection, Tcs};
 use ag_imaging::{measure_fibres, FibreRegion};
-use ag_match::{fit_rigid, PointPair, RigidConfig};
 
-use super::guider::{LifuConfig, LifuGuider, Strategy};
+use super::guider::{GuidePositions, LifuConfig, LifuGuider};
 use super::solve::{blend_shift_px, centroid_sigma_px, median, pa_rotation_sign, pointing_error_at_target};
 use super::solve::{seeing_estimate, usable, RefStar};
-use crate::algorithms::{CorrectionGate, DriftIntegral, RotationKalman, RotationUpdate};
+use crate::algorithms::{CorrectionLimits, DriftIntegral, GuideAlgorithm, KalmanSettings, StarPair};
 use crate::engine::{GuideFrame, GuideFrameKind};
 use crate::error::Result;
 use crate::telemetry::{FrameStatus, Phase};
 
-/// A guide star measured on a frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct StarPair {
-    /// Index in the reference stars.
-    index: usize,
-    /// Expected plate position (mm).
-    expected: PlateXY,
-    /// Measured plate position (mm).
-    measured: PlateXY,
-    /// Position error (mm, 1 sigma per axis, blending included).
-    sigma_mm: f64,
-    /// SNR.
-    snr: f64,
-    /// FWHM (px).
-    fwhm_px: f64,
-    /// Expected detector position (px).
-    expected_px: PixelXY,
-    /// Flux (e-).
-    flux: f64,
-}
-
 /// Guiding's state between frames.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub(super) struct GuideState {
     /// The settings for this OB (the acquisition's seeing in the measuring filter).
     pub(super) c: LifuConfig,
     fwhm_px: f64,
-    filter: RotationKalman,
+    /// The guide algorithm chosen by name in the configuration.
+    algorithm: Box<dyn GuideAlgorithm>,
     integral: DriftIntegral,
-    gate: CorrectionGate,
+    limits: CorrectionLimits,
     /// Last measured mean shift of the stars from their expected places (px).
     shift_px: (f64, f64),
-    /// What the TCS will remove of the rotation, in plate radians (the filter's prediction).
-    last_sent_rot: f64,
     last_time: ag_astrometry::UtcTime,
     /// Baseline: the guide positions' astrometry, fixed for the science exposure.
     fixed: Option<FrameAstrometry>,
@@ -57,7 +34,7 @@ pub(super) struct GuideState {
 impl GuideState {
     pub(super) fn dithered(&mut self) {
         self.shift_px = (0.0, 0.0);
-        self.last_sent_rot = 0.0;
+        self.algorithm.dithered();
         self.integral.reset();
     }
 }
@@ -71,21 +48,27 @@ impl LifuGuider<'_> {
         // ran away in testing.)
         let fwhm_px = self.solver.fwhm_px();
         c.solve.set_fwhm_px(fwhm_px);
-        let integral = DriftIntegral::new(
-            if c.strategy == Strategy::Improved { c.drift_gain } else { 0.0 },
-            c.drift_integral_limit_arcsec,
-            c.drift_integral_limit_rot_deg,
-        );
-        let gate =
-            CorrectionGate { max_arcsec: c.guide_search_arcsec * c.gate_search_factor, max_rot_deg: c.gate_rot_deg };
+        let integral = DriftIntegral::new(c.drift_gain, c.drift_integral_limit_arcsec, c.drift_integral_limit_rot_deg);
+        let limits = CorrectionLimits {
+            max_arcsec: c.guide_search_arcsec * c.gate_search_factor,
+            max_rot_deg: c.gate_rot_deg,
+            max_rate_arcsec_per_s: c.max_rate_arcsec_per_s,
+        };
+        let algorithm = c.guide_algorithm.build(KalmanSettings {
+            tcs_gain: c.tcs_gain,
+            process_rad2_per_s: c.rotation_process_deg2_per_s.to_radians().to_radians(),
+            min_stars: c.rotation_min_stars,
+            clip_sigma: c.rotation_clip_sigma,
+            max_sigma_deg: c.rotation_max_sigma_deg,
+            enable_sigma_deg: c.rotation_enable_sigma_deg,
+        });
         self.guide = Some(GuideState {
             c,
             fwhm_px,
-            filter: RotationKalman::default(),
+            algorithm,
             integral,
-            gate,
+            limits,
             shift_px: (0.0, 0.0),
-            last_sent_rot: 0.0,
             last_time: tcs.time(),
             fixed: None,
         });
@@ -97,7 +80,7 @@ impl LifuGuider<'_> {
         let (cond, field) = self.conditions(tcs)?;
         let Some(g) = self.guide.as_mut() else { return Ok(()) };
         g.fixed = None;
-        if g.c.strategy == Strategy::Baseline {
+        if g.c.guide_positions == GuidePositions::PerExposure {
             let cond = ObservingConditions { utc: cond.utc.plus_seconds(g.c.guide_exposure_s / 2.0)?, ..cond };
             g.fixed = Some(FrameAstrometry::new(&cond, &field, &geometry)?);
         }
@@ -143,9 +126,8 @@ impl LifuGuider<'_> {
         )
         .unwrap_or(f64::NAN);
         row.snr = pairs.iter().find(|p| p.index == guide).map(|p| p.snr).unwrap_or(f64::NAN);
-        let strategy = c.strategy;
         let guide_seen = pairs.iter().any(|p| p.index == guide);
-        if pairs.is_empty() || (strategy == Strategy::Baseline && !guide_seen) {
+        if pairs.is_empty() || (g.algorithm.guide_star_only() && !guide_seen) {
             row.status = if found_any { FrameStatus::Lost } else { FrameStatus::NoStars };
             g.fixed = fixed;
             self.guide = Some(g);
@@ -162,37 +144,31 @@ impl LifuGuider<'_> {
         let dt = now.seconds_since(&g.last_time).unwrap_or(0.0).max(0.0);
         g.last_time = now;
         let sign = pa_rotation_sign(fa, &ctx.pointing, &geometry);
-        let (rot, t_mm, status) = match strategy {
-            Strategy::Baseline => {
-                let p = pairs.iter().find(|p| p.index == guide).unwrap_or(&pairs[0]);
-                (0.0, (p.measured.x_mm - p.expected.x_mm, p.measured.y_mm - p.expected.y_mm), FrameStatus::Guiding)
-            }
-            Strategy::Improved => {
-                let status = update_rotation(profile, &mut g, &pairs, dt);
-                let rot = g.filter.rotation();
-                (rot, weighted_translation(&pairs, rot), status)
-            }
-        };
-        let c = &g.c;
-        let pe = pointing_error_at_target(profile, fa, rot, t_mm, sign, g.filter.variance());
-        // Rotation is corrected only once the filter knows it well (conditioning monitor).
-        let rot_enabled = strategy == Strategy::Improved
-            && g.filter.initialised()
-            && g.filter.variance().sqrt().to_degrees() < c.rotation_enable_sigma_deg;
-        let drot_deg = if rot_enabled { pe.pa_deg } else { 0.0 };
-        let wild = g.gate.refuses(pe.east_arcsec, pe.north_arcsec, drot_deg);
+        let centre = det.plate(PixelXY { x: (det.nx as f64 - 1.0) / 2.0, y: (det.ny as f64 - 1.0) / 2.0 });
+        let est = g.algorithm.estimate(&pairs, guide, dt, (centre.x_mm, centre.y_mm));
+        let pe =
+            pointing_error_at_target(profile, fa, est.rotation_rad, est.translation_mm, sign, est.rotation_variance);
+        // Rotation is corrected only once the algorithm knows it well (conditioning monitor).
+        let drot_deg = if est.rotation_usable { pe.pa_deg } else { 0.0 };
+        let wild = g.limits.refuses(pe.east_arcsec, pe.north_arcsec, drot_deg);
         let mut correction = GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg };
         if !wild {
+            // A slow integral of the measured error on top of it, so that a steady drift
+            // leaves no lag (the TCS's fixed-gain integrator alone trails a ramp by the drift
+            // per frame over its gain: 0.1-0.2 arcsec for the drifts of Fig. 11).
             g.integral.apply(pe.east_arcsec, pe.north_arcsec, drot_deg, &mut correction);
+            g.limits.limit_rate(&mut correction, dt);
         }
-        g.last_sent_rot = if rot_enabled { sign * correction.drot_deg.to_radians() } else { 0.0 };
+        // What the TCS will remove of the rotation, in plate radians (the filter's prediction).
+        let sent_rot = if est.rotation_usable && !wild { sign * correction.drot_deg.to_radians() } else { 0.0 };
+        g.algorithm.sent(sent_rot);
+        let status = est.status;
         row.dx_arcsec = pe.east_arcsec;
         row.dy_arcsec = pe.north_arcsec;
-        // The baseline measures no rotation (one star): none is reported, not zero.
-        row.drot_mdeg = if strategy == Strategy::Baseline { f64::NAN } else { pe.pa_deg * 1e3 };
+        // An algorithm that measures no rotation (one star) reports none, not zero.
+        row.drot_mdeg = if g.algorithm.measures_rotation() { pe.pa_deg * 1e3 } else { f64::NAN };
         let out = if wild {
             row.status = FrameStatus::RefusedWild;
-            g.last_sent_rot = 0.0;
             GuideFrame { row, correction: None, kind: GuideFrameKind::Refused }
         } else {
             row.applied_dx_arcsec = correction.dx_arcsec;
@@ -205,60 +181,6 @@ impl LifuGuider<'_> {
         self.guide = Some(g);
         Ok(out)
     }
-}
-
-/// The rotation filter's predict and update from this frame's stars; the frame's status.
-fn update_rotation(profile: &InstrumentProfile, g: &mut GuideState, pairs: &[StarPair], dt: f64) -> FrameStatus {
-    let c = &g.c;
-    // Predict: the TCS removed gain x what was sent last time.
-    g.filter.predict(c.tcs_gain * g.last_sent_rot, c.rotation_process_deg2_per_s.to_radians().to_radians(), dt);
-    if pairs.len() < c.rotation_min_stars {
-        return FrameStatus::RotOff;
-    }
-    let det = &profile.lifu.detector;
-    let pp: Vec<PointPair> = pairs
-        .iter()
-        .map(|p| PointPair {
-            rx: p.expected.x_mm,
-            ry: p.expected.y_mm,
-            mx: p.measured.x_mm,
-            my: p.measured.y_mm,
-            wx: 1.0 / (p.sigma_mm * p.sigma_mm),
-            wy: 1.0 / (p.sigma_mm * p.sigma_mm),
-        })
-        .collect();
-    let centre = det.plate(PixelXY { x: (det.nx as f64 - 1.0) / 2.0, y: (det.ny as f64 - 1.0) / 2.0 });
-    let rc = RigidConfig {
-        centre: (centre.x_mm, centre.y_mm),
-        // Relative weights: the covariance is scaled by the reduced chi-square, so an
-        // optimistic centroid error does not make the filter overconfident.
-        weights_are_inverse_variances: false,
-        clip_sigma: Some(c.rotation_clip_sigma),
-        ..RigidConfig::default()
-    };
-    let Ok(fit) = fit_rigid(&pp, &rc) else { return FrameStatus::Guiding };
-    let var = fit.covariance[0][0];
-    let good = fit.rotation_solved && var.is_finite() && var.sqrt().to_degrees() < c.rotation_max_sigma_deg;
-    if !good {
-        return FrameStatus::RotDegenerate;
-    }
-    match g.filter.update(fit.rotation_rad, var) {
-        RotationUpdate::Used => FrameStatus::Guiding,
-        RotationUpdate::Outlier => FrameStatus::RotOutlier,
-    }
-}
-
-/// Translation with the rotation fixed at `rot` (weighted mean of the stars' offsets).
-fn weighted_translation(pairs: &[StarPair], rot: f64) -> (f64, f64) {
-    let (sn, cs) = rot.sin_cos();
-    let (mut sx, mut sy, mut sw) = (0.0, 0.0, 0.0);
-    for p in pairs {
-        let w = 1.0 / (p.sigma_mm * p.sigma_mm);
-        sx += w * (p.measured.x_mm - (cs * p.expected.x_mm - sn * p.expected.y_mm));
-        sy += w * (p.measured.y_mm - (sn * p.expected.x_mm + cs * p.expected.y_mm));
-        sw += w;
-    }
-    (sx / sw, sy / sw)
 }
 
 /// Measure the expected stars in regions of interest; the accepted pairs, and whether any
@@ -299,7 +221,7 @@ fn measure_stars(
         })
         .collect();
     on.sort_by(|a, b| refs[a.0].g_mag.total_cmp(&refs[b.0].g_mag));
-    let baseline = c.strategy == Strategy::Baseline;
+    let baseline = g.algorithm.guide_star_only();
     let chosen: Vec<(usize, PlateXY, PixelXY)> = on
         .iter()
         .filter(|&&(i, _, e)| {

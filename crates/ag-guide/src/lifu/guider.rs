@@ -8,21 +8,44 @@ use ag_devices::{Camera, Clock, Tcs};
 use serde::Serialize;
 
 use super::solve::{prepare_reference_stars, reference_cone, RefStar, Solution, SolveConfig, Solver};
+use crate::algorithms::GuideAlgorithmKind;
 use crate::context::{frame_context, FrameContext};
 use crate::engine::{drive, AcqInput, AcqStep, ConeQuery, Engine, GuideFrame, GuidePlan, ModeLogic};
 use crate::error::{bail, invalid, Context, Result};
 use crate::frame::header_of;
 use crate::telemetry::{Mode, Phase, TelemetryRow};
 
-/// How guiding measures the error.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+/// A named set of guiding choices ([`LifuConfig::apply`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Strategy {
-    /// The paper's WEAVE algorithm: one guide star, x and y only, guide pixel recomputed per
-    /// science exposure.
+    /// The paper's WEAVE algorithm: `guide_star_xy` (one guide star, x and y only), guide
+    /// positions per science exposure, no drift integral.
     Baseline,
-    /// All matched stars, rotation through a Kalman filter with a conditioning monitor, guide
-    /// positions recomputed every frame.
+    /// `multi_star_kalman` (all matched stars, rotation through a Kalman filter with a
+    /// conditioning monitor), guide positions every frame, the drift integral at gain 0.05.
     Improved,
+}
+
+impl std::str::FromStr for Strategy {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s.trim() {
+            "baseline" => Ok(Strategy::Baseline),
+            "improved" => Ok(Strategy::Improved),
+            other => Err(format!("{other:?} is not a guiding preset (baseline, improved)")),
+        }
+    }
+}
+
+/// When the guide stars' expected positions are recomputed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GuidePositions {
+    /// Once per science exposure, at its start (the paper's WEAVE AG).
+    PerExposure,
+    /// For every guide frame, at its mid-exposure (refraction and aberration followed).
+    PerFrame,
 }
 
 /// LIFU AG settings.
@@ -51,8 +74,13 @@ pub struct LifuConfig {
     pub guide_exposure_s: f64,
     /// Camera readout and processing between guide frames (s).
     pub frame_overhead_s: f64,
-    /// Guiding strategy.
-    pub strategy: Strategy,
+    /// The guide algorithm, by name (see [`crate::algorithms`]).
+    pub guide_algorithm: GuideAlgorithmKind,
+    /// When the guide positions are recomputed.
+    pub guide_positions: GuidePositions,
+    /// Correction limit: the largest guide correction per second between frames (arcsec/s);
+    /// none by default (the step gate alone).
+    pub max_rate_arcsec_per_s: Option<f64>,
     /// Gain the TCS applies to guide corrections (for the rotation filter's prediction).
     pub tcs_gain: f64,
     /// Rotation filter: random-walk process noise (deg^2 per s).
@@ -136,7 +164,9 @@ impl LifuConfig {
             encoder_fault_deg: 1.0,
             guide_exposure_s: 5.0,
             frame_overhead_s: 0.5,
-            strategy: Strategy::Improved,
+            guide_algorithm: GuideAlgorithmKind::MultiStarKalman,
+            guide_positions: GuidePositions::PerFrame,
+            max_rate_arcsec_per_s: None,
             tcs_gain: 0.3,
             rotation_process_deg2_per_s: 1e-8,
             rotation_max_sigma_deg: 0.1,
@@ -167,6 +197,24 @@ impl LifuConfig {
             rim_fwhm: 0.5,
             flux_check_min_stars: 5,
             flux_ratio_range: (0.25, 4.0),
+        }
+    }
+}
+
+impl LifuConfig {
+    /// Set the guiding choices of a preset (the rest of the configuration is kept).
+    pub fn apply(&mut self, preset: Strategy) {
+        match preset {
+            Strategy::Baseline => {
+                self.guide_algorithm = GuideAlgorithmKind::GuideStarXy;
+                self.guide_positions = GuidePositions::PerExposure;
+                self.drift_gain = 0.0;
+            }
+            Strategy::Improved => {
+                self.guide_algorithm = GuideAlgorithmKind::MultiStarKalman;
+                self.guide_positions = GuidePositions::PerFrame;
+                self.drift_gain = 0.05;
+            }
         }
     }
 }

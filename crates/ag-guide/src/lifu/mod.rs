@@ -6,7 +6,9 @@ mod guide;
 mod guider;
 mod solve;
 
-pub use guider::{dithered, AcquisitionResult, Ephemeris, GuidingResult, LifuConfig, LifuGuider, ObPlan, Strategy};
+pub use guider::{
+    dithered, AcquisitionResult, Ephemeris, GuidePositions, GuidingResult, LifuConfig, LifuGuider, ObPlan, Strategy,
+};
 pub use solve::{
     expected_positions, median, pa_rotation_sign, pointing_error_at, pointing_error_at_target, prepare_reference_stars,
     reference_cone, reference_stars, seeing_estimate, transparency, usable, Expected, FrameView, MatchRow,

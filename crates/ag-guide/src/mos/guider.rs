@@ -6,7 +6,7 @@ use ag_catalog::GaiaStar;
 use ag_devices::{Camera, Clock, DeviceError, Frame, GuideCorrection, Tcs};
 
 use super::{solve_mos, spiral, FibreCalibration, MosConfig, MosPlan, MosSolution};
-use crate::algorithms::{CorrectionGate, DriftIntegral};
+use crate::algorithms::{CorrectionLimits, DriftIntegral};
 use crate::context::{frame_context, FrameContext};
 use crate::engine::{drive, AcqInput, AcqStep, ConeQuery, Engine, GuideFrame, GuideFrameKind, GuidePlan, ModeLogic};
 use crate::error::{invalid, Result};
@@ -52,7 +52,7 @@ pub struct MosGuider<'a> {
     plan: Option<MosPlan>,
     acq: Acquisition,
     /// Guiding: the settings of this OB, the drift integral, the gate.
-    guide: Option<(MosConfig, DriftIntegral, CorrectionGate)>,
+    guide: Option<(MosConfig, DriftIntegral, CorrectionLimits)>,
 }
 
 impl<'a> MosGuider<'a> {
@@ -373,7 +373,8 @@ impl ModeLogic for MosGuider<'_> {
     fn guide_start(&mut self, _tcs: &dyn Tcs) -> Result<()> {
         let c = self.config.clone();
         let integral = DriftIntegral::new(c.drift_gain, c.drift_integral_limit_arcsec, c.drift_integral_limit_rot_deg);
-        let gate = CorrectionGate { max_arcsec: c.gate_arcsec, max_rot_deg: c.gate_rot_deg };
+        let gate =
+            CorrectionLimits { max_arcsec: c.gate_arcsec, max_rot_deg: c.gate_rot_deg, max_rate_arcsec_per_s: None };
         self.guide = Some((c, integral, gate));
         Ok(())
     }
