@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 use ag_astrometry::{InstrumentProfile, Pointing};
 use ag_devices::{Clock, SimulatedClock, Tcs};
+use ag_guide::mos::FibreTarget;
 use ag_sim::camera::{CameraConfig, Seeing};
 use ag_sim::device::{CameraMode, SimCamera};
 use ag_sim::sky::SyntheticSky;
@@ -14,36 +15,28 @@ use ag_telemetry::{Mode, TelemetryRow};
 use crate::summary::WtlField;
 use crate::{bail, Context, HarnessError, ObSummary, Outcome, Result, Scenario};
 
-/// A WEAVE-Tumble-Less OB: one plate configured for three fields up to about 11 deg apart. A
-/// central guide fibre on the optical axis is shared (each field is centred on a star), and two
-/// field-specific guide fibres serve each field. The telescope slews blind from field to field
-/// and the AG reacquires at once on that field's set (the other fields' fibres see blank sky).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn run_wtl(
-    sc: &Scenario,
-    ob_id: u64,
-    sink: &mut dyn FnMut(&TelemetryRow) -> std::result::Result<(), String>,
-    mut tcs: SimTcs,
-    clock: Arc<SimulatedClock>,
-    camera_config: CameraConfig,
-    seeing: Seeing,
-) -> Result<Outcome> {
+/// The plan of a WEAVE-Tumble-Less plate: three fields (the scenario's, then 7 deg East 4 deg
+/// North and 5 deg West 8 deg North of it), each centred on a star of G 13-16 (the shared
+/// central fibre 1), with two field-specific guide fibres each (2-3, 4-5, 6-7), and the fibre
+/// set-up the simulated camera renders.
+pub struct WtlPlan {
+    /// The fields, in observing order.
+    pub fields: Vec<Pointing>,
+    /// Each field's guide fibres (the shared central one first).
+    pub sets: Vec<Vec<FibreTarget>>,
+    /// Every fibre of the plate, for the camera.
+    pub setups: Vec<ag_sim::setup::GuideFibre>,
+}
+
+/// Plan the plate for the fields around `base`, allocated for `planned` conditions.
+pub fn plan_wtl(
+    profile: &InstrumentProfile,
+    sky: &SyntheticSky,
+    base: &Pointing,
+    planned: &ag_astrometry::ObservingConditions,
+) -> Result<WtlPlan> {
     use ag_catalog::CatalogueSource;
-    use ag_guide::mos::{FibreTarget, MosConfig, MosGuider, MosPlan};
-    let profile = InstrumentProfile::weave();
-    let sky = SyntheticSky::default();
-    let c = tcs.config();
-    let start = clock.now();
-    let planned = ag_astrometry::ObservingConditions {
-        utc: start.plus_seconds(600.0)?,
-        site: c.site,
-        eop: c.eop,
-        weather: c.weather,
-    };
-    let base = Pointing { ra_deg: sc.field.0, dec_deg: sc.field.1, sky_pa_deg: sc.field.2 };
-    let mut fields = Vec::new();
-    let mut sets: Vec<Vec<FibreTarget>> = Vec::new();
-    let mut setups = Vec::new();
+    let mut plan = WtlPlan { fields: Vec::new(), sets: Vec::new(), setups: Vec::new() };
     for (k, (dx, dy)) in [(0.0, 0.0), (7.0, 4.0), (-5.0, 8.0)].iter().enumerate() {
         let guess = base.offset_by(dx * 3600.0, dy * 3600.0);
         let catalogue = sky.cone(guess.ra_deg, guess.dec_deg, 1.0, None)?;
@@ -64,7 +57,7 @@ pub(crate) fn run_wtl(
             dec_deg: centre_star.star.dec_deg,
             sky_pa_deg: base.sky_pa_deg,
         };
-        let guides = ag_sim::setup::allocate_guide_fibres(&profile, &planned, &field, &catalogue, (13.0, 17.0), 0.9)?;
+        let guides = ag_sim::setup::allocate_guide_fibres(profile, planned, &field, &catalogue, (13.0, 17.0), 0.9)?;
         let far: Vec<_> = guides.iter().filter(|g| g.plate.x_mm.hypot(g.plate.y_mm) > 60.0).take(2).collect();
         if far.len() < 2 {
             bail!("WTL field {}: fewer than two guide stars away from the centre", k + 1);
@@ -86,22 +79,52 @@ pub(crate) fn run_wtl(
                 g_mag: s.g_mag,
                 plate: g.plate,
             });
-            setups.push(ag_sim::setup::GuideFibre {
+            plan.setups.push(ag_sim::setup::GuideFibre {
                 fibre_id: id,
                 source_id: g.source_id,
                 plate: g.plate,
                 g_mag: g.g_mag,
             });
         }
-        fields.push(field);
-        sets.push(set);
+        plan.fields.push(field);
+        plan.sets.push(set);
     }
-    setups.push(ag_sim::setup::GuideFibre {
+    plan.setups.push(ag_sim::setup::GuideFibre {
         fibre_id: 1,
-        source_id: sets[0][0].source_id,
+        source_id: plan.sets[0][0].source_id,
         plate: ag_astrometry::PlateXY { x_mm: 0.0, y_mm: 0.0 },
-        g_mag: sets[0][0].g_mag,
+        g_mag: plan.sets[0][0].g_mag,
     });
+    Ok(plan)
+}
+
+/// A WEAVE-Tumble-Less OB: one plate configured for three fields up to about 11 deg apart. A
+/// central guide fibre on the optical axis is shared (each field is centred on a star), and two
+/// field-specific guide fibres serve each field. The telescope slews blind from field to field
+/// and the AG reacquires at once on that field's set (the other fields' fibres see blank sky).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_wtl(
+    sc: &Scenario,
+    ob_id: u64,
+    sink: &mut dyn FnMut(&TelemetryRow) -> std::result::Result<(), String>,
+    mut tcs: SimTcs,
+    clock: Arc<SimulatedClock>,
+    camera_config: CameraConfig,
+    seeing: Seeing,
+) -> Result<Outcome> {
+    use ag_guide::mos::{MosConfig, MosGuider, MosPlan};
+    let profile = InstrumentProfile::weave();
+    let sky = SyntheticSky::default();
+    let c = tcs.config();
+    let start = clock.now();
+    let planned = ag_astrometry::ObservingConditions {
+        utc: start.plus_seconds(600.0)?,
+        site: c.site,
+        eop: c.eop,
+        weather: c.weather,
+    };
+    let base = Pointing { ra_deg: sc.field.0, dec_deg: sc.field.1, sky_pa_deg: sc.field.2 };
+    let WtlPlan { fields, sets, setups } = plan_wtl(&profile, &sky, &base, &planned)?;
     let mut camera = SimCamera::new(
         tcs.clone(),
         profile.clone(),

@@ -152,106 +152,12 @@ enum Command {
     /// Writes DIR/summary.json (acquisition and guiding figures, with the simulator's truth),
     /// DIR/telemetry.csv (one row per AG frame, flushed as it goes), DIR/telemetry.fits (the
     /// same as a binary table) and DIR/replay.txt (one line that replays the OB with --replay).
-    Simulate {
-        /// lifu or mos.
-        #[arg(long, default_value = "lifu")]
-        mode: String,
-        /// How the conditions not given are drawn: paper (spread like the paper's dataset:
-        /// seeing 0.35-4.5 arcsec, airmass to 2.1, guide stars G 14.5-20) or nominal (seeing
-        /// 0.5-1.5 arcsec, altitude above 35 deg). The same default as `campaign`, so a seed is
-        /// the same OB in both.
-        #[arg(long, default_value = "paper")]
-        conditions: String,
-        /// Seed: chooses everything not given.
-        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
-        seed: u64,
-        /// Field centre RA,DEC (deg).
-        #[arg(long, allow_hyphen_values = true)]
-        field: Option<String>,
-        /// UTC start (ISO 8601).
-        #[arg(long)]
-        start: Option<String>,
-        /// Median seeing (arcsec).
-        #[arg(long, allow_negative_numbers = true)]
-        seeing: Option<f64>,
-        /// Guide star magnitude (the AG picks the star nearest to it).
-        #[arg(long, allow_negative_numbers = true)]
-        guide_mag: Option<f64>,
-        /// Initial pointing error (arcsec, random direction).
-        #[arg(long, allow_negative_numbers = true)]
-        pointing_error: Option<f64>,
-        /// Initial rotator error (deg).
-        #[arg(long, allow_negative_numbers = true)]
-        rotation_error: Option<f64>,
-        /// Science exposures.
-        #[arg(long, default_value_t = 3)]
-        exposures: u32,
-        /// Science exposure time (s).
-        #[arg(long, default_value_t = 1020.0, allow_negative_numbers = true)]
-        exposure_time: f64,
-        /// The paper's algorithm (one star, x/y only, guide pixel per exposure).
-        #[arg(long)]
-        baseline: bool,
-        /// Dither between exposures by this step (arcsec): centre, East, North, West, South.
-        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-        dither: f64,
-        /// MOS: deployed guide fibres (1-8).
-        #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=8))]
-        fibres: u32,
-        /// MOS: a WEAVE-Tumble-Less OB (three fields up to about 11 deg apart on one plate, a
-        /// shared central guide fibre, two field-specific ones each, blind slews between them).
-        #[arg(long)]
-        wtl: bool,
-        /// Replay the OB described by this line (DIR/replay.txt of an earlier run, or a
-        /// campaign's obs.json "replay").
-        #[arg(long)]
-        replay: Option<String>,
-        /// hips2fits service for the finding chart's background ("none": render it from the
-        /// catalogue; so it is also when the service cannot be reached).
-        #[arg(long, default_value = ag_catalog::HIPS2FITS)]
-        survey: String,
-        /// Output directory.
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Simulate(SimulateArgs),
     /// Many simulated OBs (seeds S, S+1, ...) in parallel, then their statistics.
     ///
     /// Writes DIR/telemetry.csv (every OB's frames), DIR/obs.json (each OB's summary) and
     /// DIR/campaign.json (acquisition success, iterations, final errors, guiding rms).
-    Campaign {
-        /// lifu or mos.
-        #[arg(long, default_value = "lifu")]
-        mode: String,
-        /// Number of OBs.
-        #[arg(long, default_value_t = 20)]
-        obs: usize,
-        /// First seed.
-        #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
-        seed: u64,
-        /// The paper's algorithm.
-        #[arg(long)]
-        baseline: bool,
-        /// Science exposures per OB.
-        #[arg(long, default_value_t = 3)]
-        exposures: u32,
-        /// Science exposure time (s).
-        #[arg(long, default_value_t = 1020.0, allow_negative_numbers = true)]
-        exposure_time: f64,
-        /// How conditions are drawn: paper (spread like the paper's dataset) or nominal; the
-        /// same default as `simulate`.
-        #[arg(long, default_value = "paper")]
-        conditions: String,
-        /// Run the same OBs with the improved and the baseline algorithms (DIR/improved,
-        /// DIR/baseline) and report them side by side with the paper (DIR/report).
-        #[arg(long, conflicts_with = "baseline")]
-        compare: bool,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
-        /// Output directory.
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Campaign(CampaignArgs),
     /// The simulators: render a frame, export the synthetic catalogue.
     Sim {
         #[command(subcommand)]
@@ -367,20 +273,7 @@ enum Command {
     /// Moffat PSF for a centred fibre and at the median and 90th-percentile offsets of the
     /// Rayleigh law C(>R) = exp(-R^2/sigma^2). Prints JSON {centred, median_offset_arcsec, median,
     /// p90_offset_arcsec, p90}.
-    FluxLoss {
-        /// Guiding rms (arcsec).
-        #[arg(long, allow_negative_numbers = true)]
-        sigma: f64,
-        /// Seeing FWHM (arcsec).
-        #[arg(long, allow_negative_numbers = true)]
-        seeing: f64,
-        /// Fibre diameter (arcsec).
-        #[arg(long, allow_negative_numbers = true)]
-        fibre: f64,
-        /// Moffat beta.
-        #[arg(long, default_value_t = 2.5, allow_negative_numbers = true)]
-        beta: f64,
-    },
+    FluxLoss(FluxLossArgs),
     /// The paper's per-OB statistics from telemetry CSV files (equations 6-10: rms in x, y, xy
     /// and rotation over the guiding phase, cumulative corrections, PSD on a 10-s grid) and
     /// their summary per mode, as DIR/report.json. Unreadable files are named and skipped.
@@ -534,24 +427,7 @@ fn main() -> ExitCode {
         Command::Predict { frame, catalog, output } => cmd_predict::run(&frame, &catalog, &output),
         Command::Sim { command } => run_sim(command),
         Command::Report { inputs, out } => cmd_report::run(&inputs, &out),
-        Command::FluxLoss { sigma, seeing, fibre, beta } => (|| {
-            for (name, v) in [("--sigma", sigma), ("--seeing", seeing), ("--fibre", fibre)] {
-                if !(v.is_finite() && v > 0.0 && v < 100.0) {
-                    anyhow::bail!("{name} {v} arcsec is not a positive size");
-                }
-            }
-            if !(beta.is_finite() && beta > 1.0 && beta < 100.0) {
-                anyhow::bail!("--beta {beta}: a Moffat needs beta > 1");
-            }
-            let l = ag_report::flux_loss(sigma, seeing, fibre, beta);
-            output::print_line(&serde_json::to_string_pretty(&serde_json::json!({
-                "centred": l.centred,
-                "median_offset_arcsec": l.median_offset_arcsec,
-                "median": l.median,
-                "p90_offset_arcsec": l.p90_offset_arcsec,
-                "p90": l.p90,
-            }))?)
-        })(),
+        Command::FluxLoss(a) => run_flux_loss(&a),
         Command::Focus { simulate, mode, seed, seeing, true_focus, true_tilt, steps, step, out } => {
             if simulate {
                 cmd_focus::run(&cmd_focus::FocusOptions {
@@ -590,75 +466,8 @@ fn main() -> ExitCode {
                 output: output.as_deref(),
             })
         }
-        Command::Campaign { mode, obs, seed, baseline, exposures, exposure_time, conditions, compare, quiet, out } => {
-            (|| {
-                let mos = parse_mos_mode(&mode)?;
-                if obs == 0 {
-                    anyhow::bail!("--obs 0: a campaign needs at least one OB");
-                }
-                let o = ag_harness::campaign::CampaignOptions {
-                    obs,
-                    seed,
-                    baseline,
-                    exposures,
-                    exposure_time,
-                    mos,
-                    conditions: conditions.parse::<ag_harness::Conditions>()?,
-                };
-                if compare {
-                    cmd_campaign::compare(&o, !quiet, &out)
-                } else {
-                    cmd_campaign::run(&o, !quiet, &out).map(|_| ())
-                }
-            })()
-        }
-        Command::Simulate {
-            mode,
-            conditions,
-            seed,
-            field,
-            start,
-            seeing,
-            guide_mag,
-            pointing_error,
-            rotation_error,
-            exposures,
-            exposure_time,
-            baseline,
-            dither,
-            fibres,
-            wtl,
-            replay,
-            survey,
-            out,
-        } => (|| {
-            let mos = parse_mos_mode(&mode)?;
-            if wtl && !mos {
-                anyhow::bail!("--wtl is a MOS mode: add --mode mos");
-            }
-            let scenario = match replay {
-                Some(line) => ag_harness::Scenario::from_line(&line)?,
-                None => ag_harness::draw(&ag_harness::SimulateOptions {
-                    conditions: conditions.parse::<ag_harness::Conditions>()?,
-                    seed,
-                    field: field.as_deref().map(cmd_sim::parse_field).transpose()?,
-                    start,
-                    seeing,
-                    guide_mag,
-                    pointing_error,
-                    rotation_error,
-                    exposures,
-                    exposure_time,
-                    baseline,
-                    dither,
-                    mos,
-                    fibres,
-                    wtl,
-                })?,
-            };
-            let survey = (survey != "none").then_some(survey.as_str());
-            cmd_simulate::run(&scenario, &out, survey)
-        })(),
+        Command::Campaign(a) => run_campaign(a),
+        Command::Simulate(a) => run_simulate(a),
         Command::Profile { check } => run_profile(check),
     };
     match result {
@@ -668,6 +477,216 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+#[derive(Debug, clap::Args)]
+struct SimulateArgs {
+    /// lifu or mos.
+    #[arg(long, default_value = "lifu")]
+    mode: String,
+    /// How the conditions not given are drawn: paper (spread like the paper's dataset:
+    /// seeing 0.35-4.5 arcsec, airmass to 2.1, guide stars G 14.5-20) or nominal (seeing
+    /// 0.5-1.5 arcsec, altitude above 35 deg). The same default as `campaign`, so a seed is
+    /// the same OB in both.
+    #[arg(long, default_value = "paper")]
+    conditions: String,
+    /// Seed: chooses everything not given.
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
+    seed: u64,
+    /// Field centre RA,DEC (deg).
+    #[arg(long, allow_hyphen_values = true)]
+    field: Option<String>,
+    /// UTC start (ISO 8601).
+    #[arg(long)]
+    start: Option<String>,
+    /// Median seeing (arcsec).
+    #[arg(long, allow_negative_numbers = true)]
+    seeing: Option<f64>,
+    /// Guide star magnitude (the AG picks the star nearest to it).
+    #[arg(long, allow_negative_numbers = true)]
+    guide_mag: Option<f64>,
+    /// Initial pointing error (arcsec, random direction).
+    #[arg(long, allow_negative_numbers = true)]
+    pointing_error: Option<f64>,
+    /// Initial rotator error (deg).
+    #[arg(long, allow_negative_numbers = true)]
+    rotation_error: Option<f64>,
+    /// Science exposures.
+    #[arg(long, default_value_t = 3)]
+    exposures: u32,
+    /// Science exposure time (s).
+    #[arg(long, default_value_t = 1020.0, allow_negative_numbers = true)]
+    exposure_time: f64,
+    /// The paper's algorithm (one star, x/y only, guide pixel per exposure).
+    #[arg(long)]
+    baseline: bool,
+    /// Dither between exposures by this step (arcsec): centre, East, North, West, South.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    dither: f64,
+    /// MOS: deployed guide fibres (1-8).
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=8))]
+    fibres: u32,
+    /// MOS: a WEAVE-Tumble-Less OB (three fields up to about 11 deg apart on one plate, a
+    /// shared central guide fibre, two field-specific ones each, blind slews between them).
+    #[arg(long)]
+    wtl: bool,
+    /// Replay the OB described by this line (DIR/replay.txt of an earlier run, or a
+    /// campaign's obs.json "replay").
+    #[arg(long)]
+    replay: Option<String>,
+    /// hips2fits service for the finding chart's background ("none": render it from the
+    /// catalogue; so it is also when the service cannot be reached).
+    #[arg(long, default_value = ag_catalog::HIPS2FITS)]
+    survey: String,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, clap::Args)]
+struct CampaignArgs {
+    /// lifu or mos.
+    #[arg(long, default_value = "lifu")]
+    mode: String,
+    /// Number of OBs.
+    #[arg(long, default_value_t = 20)]
+    obs: usize,
+    /// First seed.
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
+    seed: u64,
+    /// The paper's algorithm.
+    #[arg(long)]
+    baseline: bool,
+    /// Science exposures per OB.
+    #[arg(long, default_value_t = 3)]
+    exposures: u32,
+    /// Science exposure time (s).
+    #[arg(long, default_value_t = 1020.0, allow_negative_numbers = true)]
+    exposure_time: f64,
+    /// How conditions are drawn: paper (spread like the paper's dataset) or nominal; the
+    /// same default as `simulate`.
+    #[arg(long, default_value = "paper")]
+    conditions: String,
+    /// Run the same OBs with the improved and the baseline algorithms (DIR/improved,
+    /// DIR/baseline) and report them side by side with the paper (DIR/report).
+    #[arg(long, conflicts_with = "baseline")]
+    compare: bool,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, clap::Args)]
+struct FluxLossArgs {
+    /// Guiding rms (arcsec).
+    #[arg(long, allow_negative_numbers = true)]
+    sigma: f64,
+    /// Seeing FWHM (arcsec).
+    #[arg(long, allow_negative_numbers = true)]
+    seeing: f64,
+    /// Fibre diameter (arcsec).
+    #[arg(long, allow_negative_numbers = true)]
+    fibre: f64,
+    /// Moffat beta.
+    #[arg(long, default_value_t = 2.5, allow_negative_numbers = true)]
+    beta: f64,
+}
+
+/// `flux-loss`: the paper's section 6.2 estimate for given numbers.
+fn run_flux_loss(a: &FluxLossArgs) -> anyhow::Result<()> {
+    let FluxLossArgs { sigma, seeing, fibre, beta } = *a;
+    for (name, v) in [("--sigma", sigma), ("--seeing", seeing), ("--fibre", fibre)] {
+        if !(v.is_finite() && v > 0.0 && v < 100.0) {
+            anyhow::bail!("{name} {v} arcsec is not a positive size");
+        }
+    }
+    if !(beta.is_finite() && beta > 1.0 && beta < 100.0) {
+        anyhow::bail!("--beta {beta}: a Moffat needs beta > 1");
+    }
+    let l = ag_report::flux_loss(sigma, seeing, fibre, beta);
+    output::print_line(&serde_json::to_string_pretty(&serde_json::json!({
+        "centred": l.centred,
+        "median_offset_arcsec": l.median_offset_arcsec,
+        "median": l.median,
+        "p90_offset_arcsec": l.p90_offset_arcsec,
+        "p90": l.p90,
+    }))?)
+}
+
+/// `campaign`: parse, then run (or compare) through ag-harness.
+fn run_campaign(a: CampaignArgs) -> anyhow::Result<()> {
+    let CampaignArgs { mode, obs, seed, baseline, exposures, exposure_time, conditions, compare, quiet, out } = a;
+    let mos = parse_mos_mode(&mode)?;
+    if obs == 0 {
+        anyhow::bail!("--obs 0: a campaign needs at least one OB");
+    }
+    let o = ag_harness::campaign::CampaignOptions {
+        obs,
+        seed,
+        baseline,
+        exposures,
+        exposure_time,
+        mos,
+        conditions: conditions.parse::<ag_harness::Conditions>()?,
+    };
+    if compare {
+        cmd_campaign::compare(&o, !quiet, &out)
+    } else {
+        cmd_campaign::run(&o, !quiet, &out).map(|_| ())
+    }
+}
+
+/// `simulate`: the scenario from the replay line or drawn from the options, then one OB.
+fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
+    let SimulateArgs {
+        mode,
+        conditions,
+        seed,
+        field,
+        start,
+        seeing,
+        guide_mag,
+        pointing_error,
+        rotation_error,
+        exposures,
+        exposure_time,
+        baseline,
+        dither,
+        fibres,
+        wtl,
+        replay,
+        survey,
+        out,
+    } = a;
+    let mos = parse_mos_mode(&mode)?;
+    if wtl && !mos {
+        anyhow::bail!("--wtl is a MOS mode: add --mode mos");
+    }
+    let scenario = match replay {
+        Some(line) => ag_harness::Scenario::from_line(&line)?,
+        None => ag_harness::draw(&ag_harness::SimulateOptions {
+            conditions: conditions.parse::<ag_harness::Conditions>()?,
+            seed,
+            field: field.as_deref().map(cmd_sim::parse_field).transpose()?,
+            start,
+            seeing,
+            guide_mag,
+            pointing_error,
+            rotation_error,
+            exposures,
+            exposure_time,
+            baseline,
+            dither,
+            mos,
+            fibres,
+            wtl,
+        })?,
+    };
+    let survey = (survey != "none").then_some(survey.as_str());
+    cmd_simulate::run(&scenario, &out, survey)
 }
 
 fn run_sim(command: SimCommand) -> anyhow::Result<()> {
