@@ -6,12 +6,14 @@
 //!   AG (`ag-guide`) run unmodified through its engine, the simulator's truth added to every
 //!   telemetry row; MOS fibres allocated, WEAVE-Tumble-Less fields planned ([`wtl`]);
 //! - [`summary`]: the typed result of an OB ([`ObSummary`]) and its AG-log line;
-//! - [`campaign`]: many OBs in parallel and their statistics.
+//! - [`campaign`]: many OBs in parallel and their statistics;
+//! - [`focus`]: a simulated focus run (true focus and tilt known).
 //!
 //! The binary parses options, calls these, and writes files; nothing here writes a file.
 #![deny(missing_docs)]
 
 pub mod campaign;
+pub mod focus;
 pub mod run;
 pub mod scenario;
 pub mod summary;

@@ -4,22 +4,11 @@
 
 use std::io::Write;
 use std::path::Path;
-use std::sync::Arc;
 
-use ag_astrometry::{InstrumentProfile, ObservingConditions, UtcTime};
-use ag_catalog::CatalogueSource;
-use ag_devices::{SimulatedClock, Tcs};
-use ag_guide::focus::{sweep_lifu, sweep_mos, FocusConfig, FocusElement, FocusResult};
-use ag_guide::mos::default_calibration;
-use ag_imaging::DetectConfig;
-use ag_sim::camera::{CameraConfig, Seeing};
-use ag_sim::device::{CameraMode, SimCamera};
-use ag_sim::setup::{allocate_guide_fibres, fibre_setups};
-use ag_sim::sky::SyntheticSky;
-use ag_sim::tcs::{SimTcs, SimTcsConfig};
+use ag_guide::focus::{FocusElement, FocusResult};
+use ag_harness::focus::{run_focus, FocusRun, FocusRunOptions};
 use anyhow::{bail, Context, Result};
 use plotters::prelude::*;
-use rand::{Rng, SeedableRng};
 use serde_json::json;
 
 use crate::output::AtomicFile;
@@ -53,80 +42,18 @@ pub fn run(o: &FocusOptions) -> Result<()> {
         "internal" => (FocusElement::Internal, true),
         other => bail!("--mode {other:?}: expected mos, lifu or internal"),
     };
-    if !((2..=41).contains(&o.steps) && o.step > 0.0 && o.step <= 1.0) {
-        bail!("--steps must be 2..41 and --step in (0, 1] mm");
-    }
+    let run = run_focus(&FocusRunOptions {
+        element,
+        mos,
+        seed: o.seed,
+        seeing: o.seeing,
+        true_focus: o.true_focus,
+        true_tilt: o.true_tilt,
+        steps: o.steps,
+        step: o.step,
+    })?;
     std::fs::create_dir_all(o.out).with_context(|| format!("creating {}", o.out.display()))?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(o.seed ^ 0xF0C5);
-    let true_focus = o.true_focus.unwrap_or_else(|| rng.gen_range(-0.1..0.1));
-    let true_tilt = o.true_tilt.unwrap_or_else(|| rng.gen_range(0.01..0.03));
-    let tilt_dir: f64 = rng.gen_range(0.0..360.0);
-    let profile = InstrumentProfile::weave();
-    let field = ag_harness::scenario::focus_field(o.seed);
-    let start = UtcTime::parse_iso(ag_harness::scenario::FOCUS_START)?;
-    let clock = Arc::new(SimulatedClock::new(start, None)?);
-    let tcs_best = if element == FocusElement::Telescope { true_focus } else { 0.0 };
-    let mut tcs = SimTcs::new(SimTcsConfig { best_focus_mm: tcs_best, seed: o.seed, ..SimTcsConfig::default() }, clock);
-    tcs.slew(field)?;
-    let sky = SyntheticSky::default();
-    let mut camera_config = CameraConfig::default();
-    if element == FocusElement::Internal {
-        camera_config.internal_best_focus_mm = true_focus;
-    }
-    let positions: Vec<f64> = (0..o.steps).map(|k| (k as f64 - (o.steps - 1) as f64 / 2.0) * o.step).collect();
-    let result: FocusResult = if mos {
-        let catalogue = sky.cone(field.ra_deg, field.dec_deg, 1.0, None)?;
-        let c = tcs.config();
-        let cond = ObservingConditions { utc: start, site: c.site, eop: c.eop, weather: c.weather };
-        let guides = allocate_guide_fibres(&profile, &cond, &field, &catalogue, (13.0, 16.5), 0.9)?;
-        let mut setups = fibre_setups(&profile, &guides);
-        // The focal-plane tilt: the best focus rises along tilt_dir on the plate.
-        let (sd, cd) = tilt_dir.to_radians().sin_cos();
-        if element == FocusElement::Telescope {
-            for s in &mut setups {
-                s.focus_offset_mm = -true_tilt.to_radians().tan() * (s.plate.x_mm * cd + s.plate.y_mm * sd);
-            }
-        }
-        let targets = ag_harness::run::fibre_targets(&guides, &catalogue);
-        let mut camera = SimCamera::new(
-            tcs.clone(),
-            profile.clone(),
-            camera_config,
-            CameraMode::Mos(setups),
-            sky.truth_cone(field.ra_deg, field.dec_deg, 1.05, None)?,
-            Seeing::Fixed(o.seeing),
-            o.seed,
-        );
-        let px_per_arcsec = profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * profile.mos.px_per_mm();
-        let config = FocusConfig {
-            positions: positions.clone(),
-            exposure_s: 10.0,
-            element,
-            min_snr: 20.0,
-            detect: DetectConfig { fwhm_px: o.seeing * px_per_arcsec, ..DetectConfig::default() },
-        };
-        sweep_mos(&profile, &mut tcs, &mut camera, &targets, &default_calibration(&profile), &config)?
-    } else {
-        let mut camera = SimCamera::new(
-            tcs.clone(),
-            profile.clone(),
-            camera_config,
-            CameraMode::Lifu,
-            sky.truth_cone(field.ra_deg, field.dec_deg, 0.65, None)?,
-            Seeing::Fixed(o.seeing),
-            o.seed,
-        );
-        let mut solve = ag_guide::lifu::SolveConfig::lifu(&profile);
-        solve.set_fwhm_arcsec(o.seeing, &profile);
-        let config = FocusConfig {
-            positions: positions.clone(),
-            exposure_s: 10.0,
-            element,
-            min_snr: 20.0,
-            detect: solve.detect,
-        };
-        sweep_lifu(&profile, &mut tcs, &mut camera, &config)?
-    };
+    let (result, positions) = (&run.result, &run.positions);
     // The plane is fitted in mm of best focus against mm of plate: the simulator's tilt is a
     // slope of best focus, so the recovered tilt compares directly.
     let per_star: Vec<serde_json::Value> = result
@@ -158,16 +85,16 @@ pub fn run(o: &FocusOptions) -> Result<()> {
         "tilt_direction_deg": result.tilt_direction_deg,
         "plane_rms_um": result.plane_rms_um,
         "warnings": result.warnings,
-        "simulator_truth": {"best_focus_mm": true_focus, "tilt_deg": if mos && element == FocusElement::Telescope { json!(true_tilt) } else { json!(null) },
-                            "tilt_direction_deg": if mos && element == FocusElement::Telescope { json!(tilt_dir) } else { json!(null) }},
+        "simulator_truth": {"best_focus_mm": run.truth.best_focus_mm, "tilt_deg": run.truth.tilt_deg,
+                            "tilt_direction_deg": run.truth.tilt_direction_deg},
     });
     let mut f = AtomicFile::create(&o.out.join("focus.json"))?;
     serde_json::to_writer_pretty(&mut *f.writer(), &summary)?;
     f.commit()?;
-    plot_curves(&o.out.join("focus_curves.png"), &result)?;
+    plot_curves(&o.out.join("focus_curves.png"), result)?;
     let plane = mos && result.tilt_deg.is_some();
     if plane {
-        plot_plane(&o.out.join("focal_plane.png"), &result)?;
+        plot_plane(&o.out.join("focal_plane.png"), result)?;
     }
     let mut f = AtomicFile::create(&o.out.join("index.html"))?;
     write!(
@@ -185,7 +112,14 @@ pub fn run(o: &FocusOptions) -> Result<()> {
         if plane { "<img src=\"focal_plane.png\">" } else { "" }
     )?;
     f.commit()?;
-    // The long-term history: one line per run.
+    append_history(o, &run)?;
+    crate::output::print_line(&serde_json::to_string_pretty(&summary)?)?;
+    Ok(())
+}
+
+/// The long-term history: one line per run (focus_history.csv).
+fn append_history(o: &FocusOptions, run: &FocusRun) -> Result<()> {
+    let result = &run.result;
     let hist = o.out.join("focus_history.csv");
     let new = !hist.exists();
     let mut h = std::fs::OpenOptions::new()
@@ -199,7 +133,7 @@ pub fn run(o: &FocusOptions) -> Result<()> {
     writeln!(
         h,
         "{},{},{},{},{},{},{},{},{},{}",
-        tcs.time().to_iso(),
+        run.end.to_iso(),
         o.mode,
         o.seed,
         o.seeing,
@@ -210,7 +144,6 @@ pub fn run(o: &FocusOptions) -> Result<()> {
         fmt(result.plane_rms_um, 2),
         result.warnings.len()
     )?;
-    crate::output::print_line(&serde_json::to_string_pretty(&summary)?)?;
     Ok(())
 }
 
