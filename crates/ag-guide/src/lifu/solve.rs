@@ -15,7 +15,7 @@ use std::time::Instant;
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, PixelXY, PlateXY, Pointing, PreparedStar, ARCSEC_PER_RAD};
 use ag_catalog::CatalogueSource;
 use ag_imaging::{DetectConfig, Detection, Detector, Source};
-use ag_match::{fit_rigid, MatchConfig, MatchStatus, Matcher, Point, PointPair, RigidConfig};
+use ag_match::{fit_rigid, MatchConfig, MatchStatus, Matcher, Point, PointPair, RigidConfig, RigidFit};
 use serde::Serialize;
 
 use crate::context::FrameContext;
@@ -400,6 +400,69 @@ impl Solver {
         self.detector.detect(data, nx, ny, None)
     }
 
+    /// Detect, following the seeing: a filter much narrower or wider than the stars finds them
+    /// worse, and the edge margin must grow with the images; when the stars' median FWHM differs
+    /// from the filter's by more than `adapt_fwhm`, the frame is detected again with theirs.
+    fn detect_following_seeing(&mut self, data: &[f32], nx: usize, ny: usize) -> Detection {
+        let mut detection = self.detect(data, nx, ny);
+        if self.config.adapt_fwhm > 0.0 {
+            let measured = median(
+                detection.sources.iter().filter(|s| usable(s) && s.snr >= 10.0 && s.flags & 2 == 0).map(|s| s.fwhm),
+            );
+            if let Some(m) = measured.filter(|m| (m / self.config.detect.fwhm_px - 1.0).abs() > self.config.adapt_fwhm)
+            {
+                self.set_fwhm_px(m);
+                detection = self.detect(data, nx, ny);
+            }
+        }
+        detection
+    }
+
+    /// Refine the matcher's fit on the identified pairs with inverse-variance weights (the
+    /// matcher's fit weighs every star alike; bright stars know the rotation far better), with
+    /// a floor of 0.02 px for what the centroid error does not know, and 3-sigma clipping. The
+    /// matcher's fit stands when the refinement fails or turns by more than 0.01 rad.
+    #[allow(clippy::too_many_arguments)]
+    fn refine(
+        &self,
+        profile: &InstrumentProfile,
+        f: &RigidFit,
+        pairs: &[(usize, usize)],
+        sources: &[&Source],
+        expected: &[Expected],
+        refs: &[RefStar],
+        (measured, reference): (&[Point], &[Point]),
+    ) -> RigidFit {
+        let px_arcsec = profile.lifu.pixel_scale_arcsec;
+        let fwhm = self.config.detect.fwhm_px;
+        let all: Vec<(PixelXY, f64)> = expected.iter().map(|e| (e.pixel, refs[e.index].g_mag)).collect();
+        let pairs: Vec<PointPair> = pairs
+            .iter()
+            .map(|&(mi, ri)| {
+                let s = sources[mi];
+                let e = &expected[ri];
+                let blend = blend_shift_px(e.pixel, refs[e.index].g_mag, &all, fwhm);
+                let sig = centroid_sigma_px(s).hypot(blend) * px_arcsec;
+                let w = 1.0 / (sig * sig);
+                PointPair {
+                    rx: reference[ri].x,
+                    ry: reference[ri].y,
+                    mx: measured[mi].x,
+                    my: measured[mi].y,
+                    wx: w,
+                    wy: w,
+                }
+            })
+            .collect();
+        let rc = RigidConfig { weights_are_inverse_variances: true, clip_sigma: Some(3.0), ..RigidConfig::default() };
+        match fit_rigid(&pairs, &rc) {
+            Ok(refined) if refined.rotation_rad.is_finite() && (refined.rotation_rad - f.rotation_rad).abs() < 0.01 => {
+                refined
+            }
+            _ => f.clone(),
+        }
+    }
+
     /// Solve one frame taken in `ctx`, against `refs`.
     pub fn solve(
         &mut self,
@@ -425,19 +488,7 @@ impl Solver {
             Ok(fa) => fa,
             Err(e) => return Solution::failed("error", format!("astrometry: {e}"), 0, 0, t0),
         };
-        let mut detection = self.detect(data, nx, ny);
-        // Follow the seeing: a filter much narrower or wider than the stars finds them worse,
-        // and the edge margin must grow with the images.
-        if self.config.adapt_fwhm > 0.0 {
-            let measured = median(
-                detection.sources.iter().filter(|s| usable(s) && s.snr >= 10.0 && s.flags & 2 == 0).map(|s| s.fwhm),
-            );
-            if let Some(m) = measured.filter(|m| (m / self.config.detect.fwhm_px - 1.0).abs() > self.config.adapt_fwhm)
-            {
-                self.set_fwhm_px(m);
-                detection = self.detect(data, nx, ny);
-            }
-        }
+        let detection = self.detect_following_seeing(data, nx, ny);
         let expected = expected_positions(profile, &fa, refs, &self.config);
         let n_ref = expected.iter().filter(|e| det.contains(e.pixel)).count();
         if let Some(reason) = detection.empty {
@@ -490,41 +541,7 @@ impl Solver {
             // weighs every star alike; bright stars know the rotation far better), with a floor
             // of 0.02 px for what the centroid error does not know, and 3-sigma clipping.
             (MatchStatus::Matched, Some(f)) => {
-                let px_arcsec = profile.lifu.pixel_scale_arcsec;
-                let fwhm = self.config.detect.fwhm_px;
-                let all: Vec<(PixelXY, f64)> = expected.iter().map(|e| (e.pixel, refs[e.index].g_mag)).collect();
-                let pairs: Vec<PointPair> = result
-                    .pairs
-                    .iter()
-                    .map(|&(mi, ri)| {
-                        let s = sources[mi];
-                        let e = &expected[ri];
-                        let blend = blend_shift_px(e.pixel, refs[e.index].g_mag, &all, fwhm);
-                        let sig = centroid_sigma_px(s).hypot(blend) * px_arcsec;
-                        let w = 1.0 / (sig * sig);
-                        PointPair {
-                            rx: reference[ri].x,
-                            ry: reference[ri].y,
-                            mx: measured[mi].x,
-                            my: measured[mi].y,
-                            wx: w,
-                            wy: w,
-                        }
-                    })
-                    .collect();
-                let rc = RigidConfig {
-                    weights_are_inverse_variances: true,
-                    clip_sigma: Some(3.0),
-                    ..RigidConfig::default()
-                };
-                match fit_rigid(&pairs, &rc) {
-                    Ok(refined)
-                        if refined.rotation_rad.is_finite() && (refined.rotation_rad - f.rotation_rad).abs() < 0.01 =>
-                    {
-                        refined
-                    }
-                    _ => f.clone(),
-                }
+                self.refine(profile, f, &result.pairs, &sources, &expected, refs, (&measured, &reference))
             }
             (MatchStatus::Ambiguous, _) => {
                 return Solution::failed("ambiguous", result.message, n_det, n_ref, t0);
