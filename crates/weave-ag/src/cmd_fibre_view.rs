@@ -11,35 +11,17 @@
 
 use std::path::Path;
 
-use ag_astrometry::{FrameAstrometry, InstrumentProfile, PixelXY, Standard, ARCSEC_PER_RAD};
+use ag_astrometry::{FrameAstrometry, InstrumentProfile, PixelXY};
 use ag_guide::context::{frame_context, Mode};
 use ag_guide::lifu::FrameView;
+use ag_guide::mos::views::{bias_outside_fibres, remapped_image, FibrePanel};
 use ag_guide::mos::{default_calibration, read_calibration, read_fibres, solve_mos, MosConfig};
-use ag_imaging::stats::sigma_clipped_stats;
-use ag_imaging::{write_fits, Header, Image, Storage, Value};
+use ag_imaging::{write_fits, Storage};
 use anyhow::{bail, Context, Result};
 use plotters::prelude::*;
-use rand::SeedableRng;
-use rand_distr::{Distribution, Normal};
 
 use crate::output::AtomicFile;
 use crate::plot::{init_fonts, FONT_FAMILY};
-
-fn bilinear(data: &[f32], nx: usize, ny: usize, x: f64, y: f64) -> Option<f64> {
-    if !(x >= 0.0 && y >= 0.0 && x <= (nx - 1) as f64 && y <= (ny - 1) as f64) {
-        return None;
-    }
-    let (i, j) = (x.floor() as usize, y.floor() as usize);
-    let (i1, j1) = ((i + 1).min(nx - 1), (j + 1).min(ny - 1));
-    let (fx, fy) = (x - i as f64, y - j as f64);
-    let g = |a: usize, b: usize| data[b * nx + a] as f64;
-    Some(
-        g(i, j) * (1.0 - fx) * (1.0 - fy)
-            + g(i1, j) * fx * (1.0 - fy)
-            + g(i, j1) * (1.0 - fx) * fy
-            + g(i1, j1) * fx * fy,
-    )
-}
 
 /// Run the command.
 pub fn run(
@@ -65,46 +47,11 @@ pub fn run(
     let mos = &profile.mos;
     let (nx, ny) = (image.nx, image.ny);
     let r = mos.fibre_diameter_px() / 2.0;
-    // Bias from outside the fibres.
-    let mut outside = Vec::new();
-    for y in (0..ny).step_by(6) {
-        for x in (0..nx).step_by(6) {
-            if cal.iter().all(|c| (x as f64 - c.ccd.x).hypot(y as f64 - c.ccd.y) > r + 6.0) {
-                outside.push(image.data[y * nx + x]);
-            }
-        }
-    }
-    let (bias, sigma) = sigma_clipped_stats(&mut outside, 3.0).context("no pixels outside the fibres")?;
-    // 1. The remapped image: crops of (2r + 4) px in a row of tiles, 2 px gaps.
-    let tile = (2.0 * r).ceil() as usize + 4;
-    let gap = 2;
-    let (w, h) = (cal.len() * (tile + gap) + gap, tile + 2 * gap);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x000F_1B5E);
-    let noise = Normal::new(bias as f64, sigma.max(1e-3) as f64).context("bias noise")?;
-    let mut raster: Vec<f32> = (0..w * h).map(|_| noise.sample(&mut rng) as f32).collect();
-    for (k, c) in cal.iter().enumerate() {
-        let (x0, y0) = (c.ccd.x.round() as i64 - tile as i64 / 2, c.ccd.y.round() as i64 - tile as i64 / 2);
-        for j in 0..tile {
-            for i in 0..tile {
-                let (x, y) = (x0 + i as i64, y0 + j as i64);
-                if x >= 0 && y >= 0 && (x as usize) < nx && (y as usize) < ny {
-                    raster[(gap + j) * w + gap + k * (tile + gap) + i] = image.data[y as usize * nx + x as usize];
-                }
-            }
-        }
-    }
-    let mut header = Header::new();
-    header.set("AGMODE", Value::Str("MOS".into()), "remapped fibre view");
-    header.set("ORIGFILE", Value::Str(origin.chars().take(60).collect()), "frame remapped");
-    header.set("TILEPX", Value::Int(tile as i64), "tile size (px)");
-    for (k, c) in cal.iter().enumerate() {
-        header.set(&format!("FIBRE{}", k + 1), Value::Int(c.fibre_id as i64), "fibre in this tile (left to right)");
-    }
+    let (bias, sigma) = bias_outside_fibres(&image.data, nx, ny, &cal, r).context("no pixels outside the fibres")?;
+    // 1. The remapped image.
+    let remap = remapped_image(&image.data, nx, ny, &cal, r, (bias, sigma), &origin);
     let mut f = AtomicFile::create(remapped)?;
-    std::io::Write::write_all(
-        f.writer(),
-        &write_fits(&Image { nx: w, ny: h, data: raster, header }, Storage::Float32, &[]),
-    )?;
+    std::io::Write::write_all(f.writer(), &write_fits(&remap, Storage::Float32, &[]))?;
     f.commit()?;
 
     // 2. The representation.
@@ -138,22 +85,9 @@ pub fn run(
         root.draw(&Text::new("plate y", (ox - 20, oy - 56), font.clone()))?;
         for t in &targets {
             let Some(c) = cal.iter().find(|c| c.fibre_id == t.fibre_id) else { continue };
-            let map = mos.fibre_mapping(t.plate, 0.0, c.ccd, c.orientation_deg);
-            let s0 = fa.standard_of_plate(&t.plate);
+            let panel = FibrePanel::new(&profile, &fa, t.plate, c);
             // Resample North up, East left: panel pixel (i, j) -> sky offset -> plate -> CCD.
-            let mut vals = vec![f64::NAN; (panel_px * panel_px) as usize];
-            for j in 0..panel_px {
-                for i in 0..panel_px {
-                    let east = -((i as f64 + 0.5) / panel_px as f64 - 0.5) * panel_arcsec;
-                    let north = (0.5 - (j as f64 + 0.5) / panel_px as f64) * panel_arcsec;
-                    let st = Standard { xi: s0.xi + east / ARCSEC_PER_RAD, eta: s0.eta + north / ARCSEC_PER_RAD };
-                    let p = map.pixel(fa.plate_of_standard(&st));
-                    if (p.x - c.ccd.x).hypot(p.y - c.ccd.y) <= r {
-                        vals[(j * panel_px + i) as usize] =
-                            bilinear(&image.data, nx, ny, p.x, p.y).unwrap_or(f64::NAN) - bias as f64;
-                    }
-                }
-            }
+            let vals = panel.resample(&image.data, nx, ny, r, bias as f64, panel_px as usize, panel_arcsec);
             let peak = vals.iter().copied().filter(|v| v.is_finite()).fold(1e-9, f64::max);
             let (cx, cy) = to_canvas(t.plate.x_mm, t.plate.y_mm);
             let (px0, py0) = (cx - panel_px / 2, cy - panel_px / 2);
@@ -170,8 +104,7 @@ pub fn run(
             root.draw(&Text::new(format!("{}", t.fibre_id), (px0, py0 - 16), font.clone()))?;
             // Overlays: the sky offset of a CCD position, on the panel.
             let panel_of = |p: PixelXY| {
-                let s = fa.standard_of_plate(&map.plate(p));
-                let (e, n) = ((s.xi - s0.xi) * ARCSEC_PER_RAD, (s.eta - s0.eta) * ARCSEC_PER_RAD);
+                let (e, n) = panel.sky_offset(p);
                 (cx + (-e / panel_arcsec * panel_px as f64) as i32, cy - (n / panel_arcsec * panel_px as f64) as i32)
             };
             if let Some(m) = sol.matches.iter().find(|m| m.fibre_id == t.fibre_id) {

@@ -9,11 +9,13 @@
 //!
 //! - [`solve_mos`] (solve.rs): one frame's per-fibre measurement and rigid fit;
 //! - [`MosGuider`] (guider.rs): acquisition with the spiral search and guiding, on the engine;
-//! - files.rs: the fibre set-up (FIBRES.csv) and calibration (CAL.csv) files.
+//! - files.rs: the fibre set-up (FIBRES.csv) and calibration (CAL.csv) files;
+//! - [`views`]: the remapped image and the North-up fibre panels of section 3.1.
 
 mod files;
 mod guider;
 mod solve;
+pub mod views;
 
 pub use files::{read_calibration, read_fibres, write_calibration, write_fibres, CALIBRATION_COLUMNS, FIBRE_COLUMNS};
 pub use guider::MosGuider;
