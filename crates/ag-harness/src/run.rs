@@ -82,25 +82,12 @@ pub fn run_scenario(
         ephemeris: None,
     };
     let truth = LifuTruth { tcs: tcs.clone(), profile: profile.clone() };
-    let mut rows: Vec<TelemetryRow> = Vec::new();
-    let mut sink_error = None;
-    let mut record = |mut row: TelemetryRow, t: &dyn Tcs| {
-        if let Some((x, y, r)) = truth.target_error(&t.time()) {
-            // Sign: the truth is the displacement of the axis (same convention as dx, dy).
-            row.true_dx_arcsec = x;
-            row.true_dy_arcsec = y;
-            row.true_drot_mdeg = r * 1e3;
-        }
-        if let Err(e) = sink(&row) {
-            sink_error.get_or_insert(e);
-        }
-        rows.push(row);
-    };
+    let mut rec = Recorder::new(sink);
     let t0 = clock.now();
-    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &sky, &plan, &mut record)?;
-    if let Some(e) = sink_error {
-        return Err(HarnessError::Sink(e));
-    }
+    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &sky, &plan, &mut |row, t| {
+        rec.record(row, truth.target_error(&t.time()))
+    })?;
+    let rows = rec.finish()?;
     let summary = ObSummary::new(
         sc,
         Mode::Lifu,
@@ -175,24 +162,12 @@ fn run_mos(
         seeing_arcsec: Some(sc.seeing),
     };
     let truth_tcs = tcs.clone();
-    let mut rows: Vec<TelemetryRow> = Vec::new();
-    let mut sink_error = None;
-    let mut record = |mut row: TelemetryRow, t: &dyn Tcs| {
-        if let Some((x, y, r)) = truth_tcs.pointing_error_at(&t.time()) {
-            row.true_dx_arcsec = x;
-            row.true_dy_arcsec = y;
-            row.true_drot_mdeg = r * 1e3;
-        }
-        if let Err(e) = sink(&row) {
-            sink_error.get_or_insert(e);
-        }
-        rows.push(row);
-    };
+    let mut rec = Recorder::new(sink);
     let t0 = clock.now();
-    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut record)?;
-    if let Some(e) = sink_error {
-        return Err(HarnessError::Sink(e));
-    }
+    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut |row, t| {
+        rec.record(row, truth_tcs.pointing_error_at(&t.time()))
+    })?;
+    let rows = rec.finish()?;
     let summary = ObSummary::new(
         sc,
         Mode::Mos,
@@ -202,6 +177,48 @@ fn run_mos(
         clock.now().seconds_since(&t0).unwrap_or(f64::NAN),
     );
     Ok(Outcome { summary, rows, first: None })
+}
+
+/// Collects an OB's telemetry rows: the simulator's truth (East arcsec, North arcsec, rotation
+/// deg) set on each, each passed to the sink as it comes; a sink's failure is kept for the end.
+pub(crate) struct Recorder<'a> {
+    sink: &'a mut dyn FnMut(&TelemetryRow) -> std::result::Result<(), String>,
+    rows: Vec<TelemetryRow>,
+    error: Option<String>,
+}
+
+impl<'a> Recorder<'a> {
+    pub(crate) fn new(sink: &'a mut dyn FnMut(&TelemetryRow) -> std::result::Result<(), String>) -> Self {
+        Recorder { sink, rows: Vec::new(), error: None }
+    }
+
+    /// Record a row with the truth of its moment (sign: the displacement of the axis, the
+    /// convention of dx, dy).
+    pub(crate) fn record(&mut self, mut row: TelemetryRow, truth: Option<(f64, f64, f64)>) {
+        if let Some((x, y, r)) = truth {
+            row.true_dx_arcsec = x;
+            row.true_dy_arcsec = y;
+            row.true_drot_mdeg = r * 1e3;
+        }
+        if let Err(e) = (self.sink)(&row) {
+            self.error.get_or_insert(e);
+        }
+        self.rows.push(row);
+    }
+
+    /// The rows so far, or the sink's first failure.
+    pub(crate) fn check(&mut self) -> Result<()> {
+        match self.error.take() {
+            Some(e) => Err(HarnessError::Sink(e)),
+            None => Ok(()),
+        }
+    }
+
+    /// The rows, or the sink's first failure.
+    pub(crate) fn finish(mut self) -> Result<Vec<TelemetryRow>> {
+        self.check()?;
+        Ok(self.rows)
+    }
 }
 
 /// The simulator's truth for a LIFU OB: where the target falls relative to the central LIFU

@@ -13,7 +13,7 @@ use ag_sim::tcs::SimTcs;
 use ag_telemetry::{Mode, TelemetryRow};
 
 use crate::summary::WtlField;
-use crate::{bail, Context, HarnessError, ObSummary, Outcome, Result, Scenario};
+use crate::{bail, Context, ObSummary, Outcome, Result, Scenario};
 
 /// The plan of a WEAVE-Tumble-Less plate: three fields (the scenario's, then 7 deg East 4 deg
 /// North and 5 deg West 8 deg North of it), each centred on a star of G 13-16 (the shared
@@ -137,7 +137,7 @@ pub(crate) fn run_wtl(
     camera.follow_sky(sky);
     let config = MosConfig::new(&profile);
     let truth_tcs = tcs.clone();
-    let mut rows: Vec<TelemetryRow> = Vec::new();
+    let mut rec = crate::run::Recorder::new(sink);
     let mut per_field = Vec::new();
     let t0 = clock.now();
     let mut last_acq = None;
@@ -157,23 +157,11 @@ pub(crate) fn run_wtl(
             readout_s: 0.0,
             seeing_arcsec: Some(sc.seeing),
         };
-        let mut sink_error = None;
-        let mut record = |mut row: TelemetryRow, t: &dyn Tcs| {
-            if let Some((x, y, r)) = truth_tcs.pointing_error_at(&t.time()) {
-                row.true_dx_arcsec = x;
-                row.true_dy_arcsec = y;
-                row.true_drot_mdeg = r * 1e3;
-            }
+        let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut |mut row, t| {
             row.exposure = k as u32 + 1;
-            if let Err(e) = sink(&row) {
-                sink_error.get_or_insert(e);
-            }
-            rows.push(row);
-        };
-        let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut record)?;
-        if let Some(e) = sink_error {
-            return Err(HarnessError::Sink(e));
-        }
+            rec.record(row, truth_tcs.pointing_error_at(&t.time()))
+        })?;
+        rec.check()?;
         per_field.push(WtlField {
             field: k + 1,
             ra_deg: field.ra_deg,
@@ -192,6 +180,7 @@ pub(crate) fn run_wtl(
         }
     }
     let acq = last_acq.context("no WTL field observed")?;
+    let rows = rec.finish()?;
     let mut summary = ObSummary::new(
         sc,
         Mode::Mos,

@@ -14,45 +14,21 @@ use serde_json::json;
 use crate::output::AtomicFile;
 use crate::plot::{init_fonts, FONT_FAMILY};
 
-/// Options of a simulated focus run.
-pub struct FocusOptions<'a> {
-    /// mos, lifu or internal.
-    pub mode: &'a str,
-    /// Seed.
-    pub seed: u64,
-    /// Seeing (arcsec).
-    pub seeing: f64,
-    /// True best focus (mm); drawn within +-0.1 mm if not given.
-    pub true_focus: Option<f64>,
-    /// True focal-plane tilt (deg); drawn within 0.01-0.03 if not given (MOS).
-    pub true_tilt: Option<f64>,
-    /// Positions in the sweep.
-    pub steps: usize,
-    /// Step (mm).
-    pub step: f64,
-    /// Output directory.
-    pub out: &'a Path,
-}
-
-/// Run it.
-pub fn run(o: &FocusOptions) -> Result<()> {
-    let (element, mos) = match o.mode {
+/// The element and the stars of a `--mode` (mos, lifu or internal): (element, MOS fibres).
+pub fn mode_of(mode: &str) -> Result<(FocusElement, bool)> {
+    Ok(match mode {
         "mos" => (FocusElement::Telescope, true),
         "lifu" => (FocusElement::Telescope, false),
         "internal" => (FocusElement::Internal, true),
         other => bail!("--mode {other:?}: expected mos, lifu or internal"),
-    };
-    let run = run_focus(&FocusRunOptions {
-        element,
-        mos,
-        seed: o.seed,
-        seeing: o.seeing,
-        true_focus: o.true_focus,
-        true_tilt: o.true_tilt,
-        steps: o.steps,
-        step: o.step,
-    })?;
-    std::fs::create_dir_all(o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    })
+}
+
+/// Run it: `mode` is the command line's word for `o.element` and `o.mos`.
+pub fn run(mode: &str, o: &FocusRunOptions, out: &Path) -> Result<()> {
+    let run = run_focus(o)?;
+    let mos = o.mos;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let (result, positions) = (&run.result, &run.positions);
     // The plane is fitted in mm of best focus against mm of plate: the simulator's tilt is a
     // slope of best focus, so the recovered tilt compares directly.
@@ -73,7 +49,7 @@ pub fn run(o: &FocusOptions) -> Result<()> {
         })
         .collect();
     let summary = json!({
-        "mode": o.mode,
+        "mode": mode,
         "element": format!("{:?}", result.element),
         "seed": o.seed,
         "seeing_arcsec": o.seeing,
@@ -88,21 +64,21 @@ pub fn run(o: &FocusOptions) -> Result<()> {
         "simulator_truth": {"best_focus_mm": run.truth.best_focus_mm, "tilt_deg": run.truth.tilt_deg,
                             "tilt_direction_deg": run.truth.tilt_direction_deg},
     });
-    let mut f = AtomicFile::create(&o.out.join("focus.json"))?;
+    let mut f = AtomicFile::create(&out.join("focus.json"))?;
     serde_json::to_writer_pretty(&mut *f.writer(), &summary)?;
     f.commit()?;
-    plot_curves(&o.out.join("focus_curves.png"), result)?;
+    plot_curves(&out.join("focus_curves.png"), result)?;
     let plane = mos && result.tilt_deg.is_some();
     if plane {
-        plot_plane(&o.out.join("focal_plane.png"), result)?;
+        plot_plane(&out.join("focal_plane.png"), result)?;
     }
-    let mut f = AtomicFile::create(&o.out.join("index.html"))?;
+    let mut f = AtomicFile::create(&out.join("index.html"))?;
     write!(
         f.writer(),
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>weave-ag focus run</title></head><body>\
          <h1>Focus run ({})</h1><p>Best focus {} mm &plusmn; {} mm; tilt {} deg towards {} deg, plane rms {} um.</p>\
          <p>Warnings:</p><ul>{}</ul><img src=\"focus_curves.png\"> {}<p><a href=\"focus.json\">focus.json</a></p></body></html>",
-        o.mode,
+        mode,
         fmt(result.best_focus_mm, 4),
         fmt(result.best_focus_err_mm, 4),
         fmt(result.tilt_deg, 4),
@@ -112,15 +88,15 @@ pub fn run(o: &FocusOptions) -> Result<()> {
         if plane { "<img src=\"focal_plane.png\">" } else { "" }
     )?;
     f.commit()?;
-    append_history(o, &run)?;
+    append_history(mode, o, out, &run)?;
     crate::output::print_line(&serde_json::to_string_pretty(&summary)?)?;
     Ok(())
 }
 
 /// The long-term history: one line per run (focus_history.csv).
-fn append_history(o: &FocusOptions, run: &FocusRun) -> Result<()> {
+fn append_history(mode: &str, o: &FocusRunOptions, out: &Path, run: &FocusRun) -> Result<()> {
     let result = &run.result;
-    let hist = o.out.join("focus_history.csv");
+    let hist = out.join("focus_history.csv");
     let new = !hist.exists();
     let mut h = std::fs::OpenOptions::new()
         .create(true)
@@ -134,7 +110,7 @@ fn append_history(o: &FocusOptions, run: &FocusRun) -> Result<()> {
         h,
         "{},{},{},{},{},{},{},{},{},{}",
         run.end.to_iso(),
-        o.mode,
+        mode,
         o.seed,
         o.seeing,
         fmt(result.best_focus_mm, 5),

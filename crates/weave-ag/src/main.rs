@@ -430,15 +430,18 @@ fn main() -> ExitCode {
         Command::FluxLoss(a) => run_flux_loss(&a),
         Command::Focus { simulate, mode, seed, seeing, true_focus, true_tilt, steps, step, out } => {
             if simulate {
-                cmd_focus::run(&cmd_focus::FocusOptions {
-                    mode: &mode,
-                    seed,
-                    seeing,
-                    true_focus,
-                    true_tilt,
-                    steps,
-                    step,
-                    out: &out,
+                cmd_focus::mode_of(&mode).and_then(|(element, mos)| {
+                    let o = ag_harness::focus::FocusRunOptions {
+                        element,
+                        mos,
+                        seed,
+                        seeing,
+                        true_focus,
+                        true_tilt,
+                        steps,
+                        step,
+                    };
+                    cmd_focus::run(&mode, &o, &out)
                 })
             } else {
                 Err(anyhow::anyhow!("focus: only --simulate is available (real devices need their drivers)"))

@@ -35,7 +35,7 @@ mod mode;
 
 pub use driver::{drive, perform};
 pub use machine::Engine;
-pub use mode::{AcqInput, AcqStep, GuideFrame, GuideFrameKind, ModeLogic};
+pub use mode::{AcqInput, AcqStep, AcquisitionLog, GuideFrame, GuideFrameKind, ModeLogic};
 
 use ag_astrometry::Pointing;
 use ag_catalog::{CatalogError, GaiaStar};
@@ -241,6 +241,8 @@ pub struct ObOutcome {
 
 /// What the engine answers to an event.
 #[derive(Debug)]
+// A few values per step, moved at once: boxing the large variant would buy nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum Output {
     /// A device action to carry out; its answer is the next event.
     Request(Request),

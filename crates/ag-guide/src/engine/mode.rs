@@ -12,6 +12,8 @@ use crate::telemetry::{Phase, TelemetryRow};
 
 /// What a mode's acquisition wants next.
 #[derive(Debug, Clone, PartialEq)]
+// One value per step, moved at once: boxing the large variant would buy nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum AcqStep {
     /// Take a frame.
     Expose {
@@ -44,6 +46,41 @@ pub enum AcqInput {
     /// Acquisition ends here (stop, abort) for this reason: the mode returns any row it holds
     /// and a failed result.
     Cancelled(String),
+}
+
+/// What every acquisition keeps for its result: when it began, its warnings, the last measured
+/// error and the first frame's context and solution (LIFU: the finding chart).
+#[derive(Debug, Clone, Default)]
+pub struct AcquisitionLog {
+    /// When the first exposure was asked for.
+    pub t_start: Option<ag_astrometry::UtcTime>,
+    /// Warnings so far.
+    pub warnings: Vec<String>,
+    /// Last measured pointing error (arcsec East, North) and PA error (deg).
+    pub last: Option<(f64, f64, f64)>,
+    /// The first frame's context and solution.
+    pub first: Option<(crate::context::FrameContext, crate::lifu::Solution)>,
+}
+
+impl AcquisitionLog {
+    /// A log starting now.
+    pub fn starting(tcs: &dyn Tcs) -> Self {
+        AcquisitionLog { t_start: Some(tcs.time()), ..Default::default() }
+    }
+
+    /// The acquisition's result (the warnings and the first frame handed over).
+    pub fn result(&mut self, success: bool, iterations: usize, failure: String, tcs: &dyn Tcs) -> AcquisitionResult {
+        let t_start = self.t_start.unwrap_or_else(|| tcs.time());
+        AcquisitionResult {
+            success,
+            iterations,
+            duration_s: tcs.time().seconds_since(&t_start).unwrap_or(0.0),
+            failure,
+            warnings: std::mem::take(&mut self.warnings),
+            last_error: self.last,
+            first: self.first.take(),
+        }
+    }
 }
 
 /// A guide frame, measured.

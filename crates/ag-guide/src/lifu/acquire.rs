@@ -6,9 +6,8 @@ use ag_astrometry::FrameAstrometry;
 use ag_devices::{DeviceError, Frame, Tcs};
 
 use super::guider::{dithered, AcquisitionResult, LifuGuider};
-use super::solve::{median, FrameView, RefStar, Solution};
-use crate::context::FrameContext;
-use crate::engine::AcqStep;
+use super::solve::{median, FrameView, RefStar};
+use crate::engine::{AcqStep, AcquisitionLog};
 use crate::error::Result;
 use crate::telemetry::{Phase, TelemetryRow};
 
@@ -28,13 +27,10 @@ pub(super) enum AcqWait {
 /// Acquisition's state between frames.
 #[derive(Debug, Clone, Default)]
 pub(super) struct Acquisition {
-    pub(super) t_start: Option<ag_astrometry::UtcTime>,
+    pub(super) log: AcquisitionLog,
     pub(super) exposure: f64,
-    pub(super) warnings: Vec<String>,
     pub(super) sparse: (f64, f64),
-    pub(super) last: Option<(f64, f64, f64)>,
     pub(super) ambiguous: usize,
-    pub(super) first: Option<(FrameContext, Solution)>,
     pub(super) close: bool,
     pub(super) iteration: usize,
     pub(super) t_exp: f64,
@@ -43,16 +39,7 @@ pub(super) struct Acquisition {
 
 impl LifuGuider<'_> {
     fn acq_result(&mut self, success: bool, iterations: usize, failure: String, tcs: &dyn Tcs) -> AcquisitionResult {
-        let t_start = self.acq.t_start.unwrap_or_else(|| tcs.time());
-        AcquisitionResult {
-            success,
-            iterations,
-            duration_s: tcs.time().seconds_since(&t_start).unwrap_or(0.0),
-            failure,
-            warnings: std::mem::take(&mut self.acq.warnings),
-            last_error: self.acq.last,
-            first: self.acq.first.take(),
-        }
+        self.acq.log.result(success, iterations, failure, tcs)
     }
 
     pub(super) fn fail(&mut self, failure: String, tcs: &dyn Tcs) -> AcqStep {
@@ -62,8 +49,11 @@ impl LifuGuider<'_> {
 
     /// Acquisition begins: the sparse-field check (and its offset), then the first frame.
     pub(super) fn acquisition_start(&mut self, tcs: &dyn Tcs) -> AcqStep {
-        self.acq =
-            Acquisition { t_start: Some(tcs.time()), exposure: self.config.acq_exposure_s, ..Acquisition::default() };
+        self.acq = Acquisition {
+            log: AcquisitionLog::starting(tcs),
+            exposure: self.config.acq_exposure_s,
+            ..Acquisition::default()
+        };
         // Sparse field: acquire at a nearby offset with more stars, then return blind.
         match self.sparse_offset(tcs, &self.prepared.refs, Some(self.prepared.guide)) {
             Ok(Some((dx, dy, n0, n1))) => {
@@ -71,7 +61,7 @@ impl LifuGuider<'_> {
                 return AcqStep::Move { dx_arcsec: dx, dy_arcsec: dy, drot_deg: 0.0 };
             }
             Ok(None) => {}
-            Err(e) => self.acq.warnings.push(format!("sparse-field check failed: {e:#}")),
+            Err(e) => self.acq.log.warnings.push(format!("sparse-field check failed: {e:#}")),
         }
         self.next_acquisition_exposure(tcs)
     }
@@ -107,8 +97,8 @@ impl LifuGuider<'_> {
         }
         let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t_exp };
         let sol = self.solver.solve(self.profile, view, &ctx, &self.prepared.refs);
-        if self.acq.first.is_none() {
-            self.acq.first = Some((ctx.clone(), sol.clone()));
+        if self.acq.log.first.is_none() {
+            self.acq.log.first = Some((ctx.clone(), sol.clone()));
         }
         let mut row = self.row(0, Phase::Acquisition, &ctx, sol.status);
         row.n_stars = sol.n_matched;
@@ -120,7 +110,7 @@ impl LifuGuider<'_> {
             let max = self.config.max_acq_exposure_s;
             let step = match sol.status {
                 "no_stars" | "no_match" | "sparse" if exposure < max => {
-                    self.acq.warnings.push(format!(
+                    self.acq.log.warnings.push(format!(
                         "frame {}: {} ({}); lengthening the exposure to {:.0} s",
                         self.frame,
                         sol.status,
@@ -145,7 +135,7 @@ impl LifuGuider<'_> {
             };
             return (vec![row], step);
         };
-        self.acq.last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
+        self.acq.log.last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
         row.dx_arcsec = pe.east_arcsec;
         row.dy_arcsec = pe.north_arcsec;
         row.drot_mdeg = pe.pa_deg * 1e3;
@@ -159,7 +149,7 @@ impl LifuGuider<'_> {
             return (vec![row], self.fail(why, tcs));
         }
         if pe.pa_deg.abs() > c.encoder_fault_deg {
-            self.acq.warnings.push(format!(
+            self.acq.log.warnings.push(format!(
                 "frame {}: rotation correction of {:.2} deg exceeds {:.1} deg: possible rotator-encoder fault",
                 self.frame, pe.pa_deg, c.encoder_fault_deg
             ));
@@ -173,7 +163,7 @@ impl LifuGuider<'_> {
             && pe.pa_deg.abs() < c.hold_factor * c.converge_rot_deg
         {
             converged = true;
-            self.acq.warnings.push(format!(
+            self.acq.log.warnings.push(format!(
                 "frame {}: error {size:.2} arcsec holds near the {:.2} arcsec limit (drift?); guiding takes over",
                 self.frame, c.converge_arcsec
             ));
@@ -198,14 +188,16 @@ impl LifuGuider<'_> {
                 match result {
                     Ok(()) => {
                         self.acq.sparse = (dx, dy);
-                        self.acq.warnings.push(format!(
+                        self.acq.log.warnings.push(format!(
                             "sparse field: {n0} catalogue stars expected on the detector; acquiring at an offset \
                              of ({dx:+.0}, {dy:+.0}) arcsec where {n1} are, then returning blind"
                         ));
                     }
-                    Err(e) => {
-                        self.acq.warnings.push(format!("sparse field: the offset to a richer field was refused: {e}"))
-                    }
+                    Err(e) => self
+                        .acq
+                        .log
+                        .warnings
+                        .push(format!("sparse field: the offset to a richer field was refused: {e}")),
                 }
                 (Vec::new(), self.next_acquisition_exposure(tcs))
             }

@@ -1,14 +1,15 @@
 //! The MOS autoguider on the engine: acquisition with the spiral search, guiding on every
 //! fibre that shows its star.
 
-use ag_astrometry::UtcTime;
 use ag_catalog::GaiaStar;
 use ag_devices::{Camera, Clock, DeviceError, Frame, GuideCorrection, Tcs};
 
 use super::{solve_mos, spiral, FibreCalibration, MosConfig, MosPlan, MosSolution};
 use crate::algorithms::{CorrectionLimits, DriftIntegral};
 use crate::context::{frame_context, FrameContext};
-use crate::engine::{drive, AcqInput, AcqStep, ConeQuery, Engine, GuideFrame, GuideFrameKind, GuidePlan, ModeLogic};
+use crate::engine::{
+    drive, AcqInput, AcqStep, AcquisitionLog, ConeQuery, Engine, GuideFrame, GuideFrameKind, GuidePlan, ModeLogic,
+};
 use crate::error::{invalid, Result};
 use crate::lifu::{median, AcquisitionResult, GuidingResult};
 use crate::telemetry::{FrameStatus, Mode, Phase, TelemetryRow};
@@ -28,9 +29,7 @@ enum AcqWait {
 /// Acquisition's state between frames.
 #[derive(Debug, Clone, Default)]
 struct Acquisition {
-    t_start: Option<UtcTime>,
-    warnings: Vec<String>,
-    last: Option<(f64, f64, f64)>,
+    log: AcquisitionLog,
     frames: usize,
     iteration: usize,
     path: std::vec::IntoIter<(f64, f64)>,
@@ -133,16 +132,7 @@ impl<'a> MosGuider<'a> {
     }
 
     fn result(&mut self, success: bool, iterations: usize, failure: String, tcs: &dyn Tcs) -> AcqStep {
-        let t_start = self.acq.t_start.unwrap_or_else(|| tcs.time());
-        AcqStep::Finished(AcquisitionResult {
-            success,
-            iterations,
-            duration_s: tcs.time().seconds_since(&t_start).unwrap_or(0.0),
-            failure,
-            warnings: std::mem::take(&mut self.acq.warnings),
-            last_error: self.acq.last,
-            first: None,
-        })
+        AcqStep::Finished(self.acq.log.result(success, iterations, failure, tcs))
     }
 
     fn fail(&mut self, failure: String, tcs: &dyn Tcs) -> AcqStep {
@@ -159,7 +149,7 @@ impl<'a> MosGuider<'a> {
         let path =
             if c.spiral_step_arcsec > 0.0 { spiral(c.spiral_step_arcsec, c.spiral_max_arcsec) } else { Vec::new() };
         self.acq = Acquisition {
-            t_start: Some(tcs.time()),
+            log: AcquisitionLog::starting(tcs),
             frames: c.max_iterations.max(1) + path.len() + 1,
             path: path.into_iter(),
             ..Acquisition::default()
@@ -198,12 +188,13 @@ impl<'a> MosGuider<'a> {
         if self.acq.spiral_at != (0.0, 0.0) {
             let at = self.acq.spiral_at;
             self.acq
+                .log
                 .warnings
                 .push(format!("spiral search: a star appeared at ({:+.0}, {:+.0}) arcsec; handing over", at.0, at.1));
             self.acq.spiral_at = (0.0, 0.0);
             self.acq.path = Vec::new().into_iter();
         }
-        self.acq.last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
+        self.acq.log.last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
         let size = pe.east_arcsec.hypot(pe.north_arcsec);
         if size > c.max_offset_arcsec || !size.is_finite() {
             let why = format!(
@@ -213,7 +204,7 @@ impl<'a> MosGuider<'a> {
             return (vec![row], self.fail(why, tcs));
         }
         if pe.pa_deg.abs() > c.encoder_fault_deg {
-            self.acq.warnings.push(format!(
+            self.acq.log.warnings.push(format!(
                 "frame {}: rotation correction of {:.2} deg: possible rotator-encoder fault",
                 self.frame, pe.pa_deg
             ));
@@ -227,7 +218,7 @@ impl<'a> MosGuider<'a> {
         if sol.n_detected == 1 && sol.n_reference >= c.lone_min_fibres && size < c.converge_arcsec {
             self.acq.lone += 1;
             if self.acq.lone == 2 {
-                self.acq.warnings.push(format!(
+                self.acq.log.warnings.push(format!(
                     "frame {}: one fibre's star is centred but no other fibre shows one: probably a field star; spiral search",
                     self.frame
                 ));
@@ -248,14 +239,14 @@ impl<'a> MosGuider<'a> {
             return self.fail(sol.message.clone(), tcs);
         }
         if sol.status == "matched" {
-            self.acq.warnings.push(format!(
+            self.acq.log.warnings.push(format!(
                 "spiral search: frame {} shows only {} star(s); searching on",
                 self.frame, sol.n_detected
             ));
         }
         // No star in any fibre: warn at once, then walk the spiral.
         if self.acq.iteration == 1 {
-            self.acq.warnings.push(format!("no signal in any fibre: {}", sol.message));
+            self.acq.log.warnings.push(format!("no signal in any fibre: {}", sol.message));
         }
         if self.config.spiral_step_arcsec <= 0.0 {
             return self.fail(format!("no stars in the fibres: {}", sol.message), tcs);
