@@ -70,3 +70,59 @@ fn separate_processes_share_one_simulated_telescope() {
     assert!(e.contains("rotator offset") || e.contains("number"), "{e}");
     assert!(tcs.state().is_ok(), "server still up");
 }
+
+#[test]
+fn serve_prints_where_it_listens_runs_an_ob_and_refuses_bad_options() {
+    let dir = tmpdir("serve");
+    let token = dir.join("token");
+    std::fs::write(&token, "t0ken\n").unwrap();
+    let (_s, l) = start(
+        &[
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--speed",
+            "200",
+            "--start",
+            "2026-03-10T23:30:00Z",
+            "--token-file",
+            token.to_str().unwrap(),
+            "--out",
+            dir.to_str().unwrap(),
+        ],
+        1,
+    );
+    let base = addr(&l[0]);
+    assert!(base.starts_with("http://127.0.0.1:"), "loopback by default: {base}");
+    let status: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
+    assert_eq!(status["state"], "idle");
+    let ob =
+        r#"{"mode":"lifu","ob_id":5,"field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":120,"readout_s":0}"#;
+    match ureq::post(&format!("{base}/api/v1/ob")).send_string(ob) {
+        Err(ureq::Error::Status(401, _)) => {}
+        other => panic!("without the token: {other:?}"),
+    }
+    let auth = "Bearer t0ken";
+    ureq::post(&format!("{base}/api/v1/ob")).set("Authorization", auth).send_string(ob).unwrap();
+    ureq::post(&format!("{base}/api/v1/acquire")).set("Authorization", auth).send_string("{}").unwrap();
+    // The OB runs to its end (120 s of guiding at 200 x real time).
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        let s: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
+        if s["outcome"].is_object() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "the OB did not end: {s}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(status["state"], "done", "{status}");
+    let csv = std::fs::read_to_string(dir.join("ob_5").join("telemetry.csv")).unwrap();
+    assert_eq!(csv.lines().count() as u64, status["frames"].as_u64().unwrap() + 1, "every frame on disk");
+    // Bad options are refused by name.
+    let o = run(&["serve", "--speed", "0"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--speed"));
+    let empty = dir.join("empty");
+    std::fs::write(&empty, "  \n").unwrap();
+    let o = run(&["serve", "--listen", "127.0.0.1:0", "--token-file", empty.to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("empty"));
+}

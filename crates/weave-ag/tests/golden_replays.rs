@@ -28,27 +28,40 @@ fn fnv_matches_published_vectors() {
     assert_eq!(fnv1a64(b"foobar"), 0x8594_4171_f739_67e8);
 }
 
+/// Replay one recorded line; a description of the difference, if any.
+fn check(dir: &std::path::Path, line: &str) -> Option<String> {
+    let mut parts = line.splitn(4, '\t');
+    let (name, digest, count, replay) =
+        (parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap());
+    let out = dir.join(name);
+    let o = common::run(&["simulate", "--replay", replay, "--survey", "none", "--out", out.to_str().unwrap()]);
+    if !o.status.success() {
+        return Some(format!("{name}: {}", String::from_utf8_lossy(&o.stderr)));
+    }
+    let csv = std::fs::read(out.join("telemetry.csv")).unwrap();
+    let got = format!("{:016x}", fnv1a64(&csv));
+    let lines = csv.iter().filter(|&&b| b == b'\n').count();
+    (got != digest || lines.to_string() != count)
+        .then(|| format!("{name}: digest {got} (recorded {digest}), {lines} lines (recorded {count})"))
+}
+
 #[test]
 fn recorded_replays_reproduce_their_telemetry_bit_for_bit() {
     let table = include_str!("data/golden_replays.tsv");
     let dir = common::tmpdir("golden");
-    let mut failures = Vec::new();
-    let mut n = 0;
-    for line in table.lines().filter(|l| !l.trim().is_empty()) {
-        let mut parts = line.splitn(4, '\t');
-        let (name, digest, count, replay) =
-            (parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap());
-        let out = dir.join(name);
-        let o = common::run(&["simulate", "--replay", replay, "--survey", "none", "--out", out.to_str().unwrap()]);
-        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
-        let csv = std::fs::read(out.join("telemetry.csv")).unwrap();
-        let got = format!("{:016x}", fnv1a64(&csv));
-        let lines = csv.iter().filter(|&&b| b == b'\n').count();
-        if got != digest || lines.to_string() != count {
-            failures.push(format!("{name}: digest {got} (recorded {digest}), {lines} lines (recorded {count})"));
-        }
-        n += 1;
-    }
+    let lines: Vec<&str> = table.lines().filter(|l| !l.trim().is_empty()).collect();
+    let n = lines.len();
+    // Two at a time (the machine's two cores); each replay is its own process.
+    let failures: Vec<String> = std::thread::scope(|scope| {
+        let handles: Vec<_> = lines
+            .chunks(lines.len().div_ceil(2))
+            .map(|chunk| {
+                let dir = &dir;
+                scope.spawn(move || chunk.iter().filter_map(|line| check(dir, line)).collect::<Vec<String>>())
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().unwrap()).collect()
+    });
     assert_eq!(n, 20, "the table holds 20 recorded replays");
     assert!(failures.is_empty(), "telemetry differs from the recording:\n{}", failures.join("\n"));
     let _ = std::fs::remove_dir_all(&dir);

@@ -99,6 +99,11 @@ impl<M: ModeLogic> Engine<M> {
         }
     }
 
+    /// The science exposures it guides through.
+    pub fn plan(&self) -> &GuidePlan {
+        &self.plan
+    }
+
     /// The current state.
     pub fn state(&self) -> AgState {
         self.state

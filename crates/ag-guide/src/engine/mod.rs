@@ -201,7 +201,7 @@ impl AgState {
 
 /// Something worth telling whoever watches.
 #[derive(Debug, Clone, PartialEq, Serialize)]
-#[serde(tag = "notice", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Notice {
     /// The state changed.
     StateChanged {

@@ -505,6 +505,15 @@ impl<'a> LifuGuider<'a> {
         Engine::new(self, guide_plan, auto_guide)
     }
 
+    /// An engine that owns the guider (for a service whose guide thread keeps it).
+    pub fn into_engine(mut self, plan: &ObPlan, auto_guide: bool) -> Engine<Self> {
+        let guide_plan = {
+            let e = self.engine(plan, auto_guide);
+            e.plan().clone()
+        };
+        Engine::new(self, guide_plan, auto_guide)
+    }
+
     /// Run a whole OB: prepare, acquire, guide through the exposures. `record` receives every
     /// telemetry row (with the TCS, so a simulator can add its truth).
     pub fn run_ob(

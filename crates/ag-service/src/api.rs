@@ -1,0 +1,296 @@
+//! The control API: HTTP + JSON under `/api/v1`, events as a WebSocket (or a long poll), an
+//! OpenAPI document generated from the same route table the dispatcher uses.
+//!
+//! Requests are served by a few worker threads; each only parses, checks and sends a message to
+//! the guide thread, so no client can slow the guide loop. Bodies are limited to 64 KiB,
+//! WebSocket clients to 16 at once (each on its own thread, dropped when it stops reading).
+
+use std::io::Read;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::Sender;
+use std::sync::Arc;
+use std::time::Duration;
+
+use ag_guide::engine::{AgState, Command};
+use serde_json::{json, Value};
+use tiny_http::{Header, Method, Request, Response, Server};
+
+use crate::ob::LifuOb;
+use crate::runner::{Control, Inbox, Shared};
+
+/// Largest request body (bytes).
+pub const MAX_BODY: usize = 64 * 1024;
+/// WebSocket clients at once.
+pub const MAX_EVENT_CLIENTS: usize = 16;
+
+/// The routes: method, path, whether it changes anything (token-protected), what it does.
+pub const ROUTES: &[(&str, &str, bool, &str)] = &[
+    ("GET", "/api/v1/status", false, "The AG's state, the OB loaded, the last frame, the last event's number."),
+    ("GET", "/api/v1/openapi.json", false, "This API described as OpenAPI 3.0."),
+    ("GET", "/api/v1/telemetry", false, "Telemetry rows kept, after row `after` (query; 0 = all)."),
+    ("GET", "/api/v1/events", false, "Events after `since` (query): a WebSocket when asked to upgrade, else a long poll (JSON, up to 1 s)."),
+    ("POST", "/api/v1/ob", true, "Load a LIFU OB: {mode, ob_id, field {ra_deg, dec_deg, sky_pa_deg}, guide_star, exposures, exposure_s, readout_s, dithers, auto_guide}."),
+    ("POST", "/api/v1/acquire", true, "Begin the loaded OB: preparation, then acquisition; returns at once."),
+    ("POST", "/api/v1/guide/start", true, "Start guiding (an OB loaded with auto_guide false, once acquired)."),
+    ("POST", "/api/v1/guide/stop", true, "Stop: the OB ends at the next frame boundary, the guide loop opened."),
+    ("POST", "/api/v1/pause", true, "Take no further exposure until resumed."),
+    ("POST", "/api/v1/resume", true, "Continue after a pause."),
+    ("POST", "/api/v1/abort", true, "End the OB now (the action in flight finishes; the loop is opened)."),
+    ("POST", "/api/v1/dither", true, "Move the field between guide frames: {dx_arcsec, dy_arcsec}."),
+    ("POST", "/api/v1/exposure", true, "Exposure time of the following frames of the current phase: {seconds}."),
+    ("POST", "/api/v1/guide-star", true, "Guide on another catalogue star: {source_id}."),
+];
+
+/// The OpenAPI document, from [`ROUTES`].
+pub fn openapi() -> Value {
+    let mut paths = serde_json::Map::new();
+    for (method, path, mutating, what) in ROUTES {
+        let mut op = json!({
+            "summary": what,
+            "responses": {
+                "200": {"description": "done; JSON body"},
+                "400": {"description": "bad input: {error, field, reason}"},
+                "409": {"description": "not in this state: {error, state}"},
+            }
+        });
+        if *mutating {
+            op["security"] = json!([{"bearer": []}]);
+            op["responses"]["401"] = json!({"description": "a token is required"});
+        }
+        let entry = paths.entry(path.to_string()).or_insert_with(|| json!({}));
+        entry[method.to_ascii_lowercase()] = op;
+    }
+    json!({
+        "openapi": "3.0.3",
+        "info": {"title": "weave-ag control API", "version": "1"},
+        "paths": paths,
+        "components": {"securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}}},
+    })
+}
+
+/// The API's state.
+pub struct Api {
+    pub(crate) shared: Arc<Shared>,
+    pub(crate) inbox: Mutex<Sender<Inbox>>,
+    pub(crate) token: Option<String>,
+    pub(crate) ws_clients: AtomicUsize,
+}
+
+use std::sync::Mutex;
+
+fn reply_json(req: Request, code: u16, body: &Value) {
+    let header = Header::from_bytes("Content-Type", "application/json").expect("a valid header");
+    let _ = req.respond(Response::from_string(body.to_string()).with_status_code(code).with_header(header));
+}
+
+fn error(req: Request, code: u16, msg: &str, extra: Value) {
+    let mut body = json!({"error": msg});
+    if let (Some(b), Some(e)) = (body.as_object_mut(), extra.as_object()) {
+        b.extend(e.clone());
+    }
+    reply_json(req, code, &body);
+}
+
+fn query(url: &str, key: &str) -> Option<String> {
+    let q = url.split_once('?')?.1;
+    q.split('&').find_map(|kv| kv.split_once('=').filter(|(k, _)| *k == key).map(|(_, v)| v.to_string()))
+}
+
+impl Api {
+    fn send(&self, msg: Control) -> bool {
+        self.inbox.lock().unwrap_or_else(|p| p.into_inner()).send(Inbox::Control(msg)).is_ok()
+    }
+
+    /// Serve one request.
+    pub fn handle(self: &Arc<Self>, mut req: Request) {
+        let url = req.url().to_string();
+        let path = url.split('?').next().unwrap_or("").to_string();
+        let method = req.method().as_str().to_ascii_uppercase();
+        let Some(&(_, _, mutating, _)) = ROUTES.iter().find(|(m, p, _, _)| *p == path && *m == method) else {
+            if ROUTES.iter().any(|(_, p, _, _)| *p == path) {
+                return error(req, 405, &format!("{method} is not allowed on {path}"), json!({}));
+            }
+            return error(req, 404, &format!("no route {path}"), json!({}));
+        };
+        if mutating {
+            if let Some(t) = &self.token {
+                let given = req
+                    .headers()
+                    .iter()
+                    .find(|h| h.field.equiv("Authorization"))
+                    .map(|h| h.value.as_str().trim().to_string());
+                if given.as_deref() != Some(&format!("Bearer {t}")) {
+                    return error(req, 401, "this endpoint needs the bearer token", json!({}));
+                }
+            }
+        }
+        let mut body = String::new();
+        if *req.method() == Method::Post {
+            let mut limited = req.as_reader().take(MAX_BODY as u64 + 1);
+            if limited.read_to_string(&mut body).is_err() {
+                return error(req, 400, "the body is not UTF-8 text", json!({"field": "body"}));
+            }
+            if body.len() > MAX_BODY {
+                return error(req, 413, &format!("the body is over {MAX_BODY} bytes"), json!({"field": "body"}));
+            }
+        }
+        match path.as_str() {
+            "/api/v1/status" => {
+                let s = self.shared.status.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                reply_json(req, 200, &json!(s))
+            }
+            "/api/v1/openapi.json" => reply_json(req, 200, &openapi()),
+            "/api/v1/telemetry" => {
+                let after: usize = query(&url, "after").and_then(|v| v.parse().ok()).unwrap_or(0);
+                let rows: Vec<_> = self
+                    .shared
+                    .telemetry
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .iter()
+                    .skip(after)
+                    .cloned()
+                    .collect();
+                reply_json(req, 200, &json!({"after": after, "rows": rows}))
+            }
+            "/api/v1/events" => self.events(req, &url),
+            "/api/v1/ob" => match LifuOb::parse(&body) {
+                Ok(ob) => {
+                    let (tx, rx) = std::sync::mpsc::channel();
+                    if !self.send(Control::Load(Box::new(ob), tx)) {
+                        return error(req, 503, "the guide thread has stopped", json!({}));
+                    }
+                    match rx.recv_timeout(Duration::from_secs(10)) {
+                        Ok(Ok(id)) => reply_json(req, 201, &json!({"ob_id": id})),
+                        Ok(Err((why, state))) => error(req, 409, &why, json!({"state": state})),
+                        Err(_) => error(req, 503, "the guide thread did not answer", json!({})),
+                    }
+                }
+                Err(e) => error(req, 400, &e.to_string(), json!({"field": e.field, "reason": e.reason})),
+            },
+            "/api/v1/acquire" => {
+                let (tx, rx) = std::sync::mpsc::channel();
+                self.send(Control::Start(tx));
+                self.verdict(req, rx, "acquire")
+            }
+            other => match command_of(other, &body) {
+                Ok(c) => {
+                    let (tx, rx) = std::sync::mpsc::channel();
+                    let name = c.name();
+                    self.send(Control::Command(c, tx));
+                    self.verdict(req, rx, name)
+                }
+                Err((field, reason)) => {
+                    error(req, 400, &format!("{field}: {reason}"), json!({"field": field, "reason": reason}))
+                }
+            },
+        }
+    }
+
+    fn verdict(&self, req: Request, rx: std::sync::mpsc::Receiver<Result<(), (String, AgState)>>, name: &str) {
+        match rx.recv_timeout(Duration::from_secs(10)) {
+            Ok(Ok(())) => {
+                let seq = self.shared.events.last_seq();
+                reply_json(req, 202, &json!({"accepted": name, "operation": seq}))
+            }
+            Ok(Err((why, state))) => error(req, 409, &why, json!({"state": state})),
+            Err(_) => error(req, 503, "the guide thread did not answer", json!({})),
+        }
+    }
+
+    fn events(self: &Arc<Self>, req: Request, url: &str) {
+        let since: u64 = query(url, "since").and_then(|v| v.parse().ok()).unwrap_or(0);
+        let key = req.headers().iter().find(|h| h.field.equiv("Sec-WebSocket-Key")).map(|h| h.value.to_string());
+        let Some(key) = key else {
+            // A long poll: what came after `since`, waiting up to 1 s for something.
+            let (events, lost) = self.shared.events.since(since, Duration::from_secs(1));
+            return reply_json(req, 200, &json!({"events": events, "lost": lost}));
+        };
+        if self.ws_clients.fetch_add(1, Ordering::SeqCst) >= MAX_EVENT_CLIENTS {
+            self.ws_clients.fetch_sub(1, Ordering::SeqCst);
+            return error(req, 503, &format!("at most {MAX_EVENT_CLIENTS} event clients at once"), json!({}));
+        }
+        let accept = tungstenite::handshake::derive_accept_key(key.as_bytes());
+        let response = Response::empty(101)
+            .with_header(Header::from_bytes("Upgrade", "websocket").expect("header"))
+            .with_header(Header::from_bytes("Connection", "Upgrade").expect("header"))
+            .with_header(Header::from_bytes("Sec-WebSocket-Accept", accept.as_bytes()).expect("header"));
+        let stream = req.upgrade("websocket", response);
+        let api = self.clone();
+        std::thread::spawn(move || {
+            let mut ws = tungstenite::WebSocket::from_raw_socket(stream, tungstenite::protocol::Role::Server, None);
+            let mut last = since;
+            'serve: loop {
+                let (events, lost) = api.shared.events.since(last, Duration::from_secs(1));
+                if lost {
+                    let note = json!({"kind": "events_lost", "after": last}).to_string();
+                    if ws.send(tungstenite::Message::text(note)).is_err() {
+                        break;
+                    }
+                }
+                for e in events {
+                    last = e.seq;
+                    let text = serde_json::to_string(&e).unwrap_or_default();
+                    if ws.send(tungstenite::Message::text(text)).is_err() {
+                        break 'serve;
+                    }
+                }
+                if ws.flush().is_err() {
+                    break;
+                }
+            }
+            api.ws_clients.fetch_sub(1, Ordering::SeqCst);
+        });
+    }
+}
+
+/// An engine command from a route and its body: the JSON field at fault and why, when bad.
+fn command_of(path: &str, body: &str) -> Result<Command, (String, String)> {
+    let value = |body: &str| -> Result<Value, (String, String)> {
+        serde_json::from_str(body).map_err(|e| ("body".to_string(), format!("not JSON: {e}")))
+    };
+    let number = |v: &Value, key: &str| -> Result<f64, (String, String)> {
+        match v.get(key) {
+            Some(Value::Number(n)) => n.as_f64().ok_or((key.into(), "not a number".into())),
+            Some(other) => Err((key.into(), format!("{other} is not a number"))),
+            None => Err((key.into(), "missing".into())),
+        }
+    };
+    Ok(match path {
+        "/api/v1/guide/start" => Command::StartGuiding,
+        "/api/v1/guide/stop" => Command::Stop,
+        "/api/v1/pause" => Command::Pause,
+        "/api/v1/resume" => Command::Resume,
+        "/api/v1/abort" => Command::Abort,
+        "/api/v1/dither" => {
+            let v = value(body)?;
+            Command::Dither { dx_arcsec: number(&v, "dx_arcsec")?, dy_arcsec: number(&v, "dy_arcsec")? }
+        }
+        "/api/v1/exposure" => Command::SetExposure { seconds: number(&value(body)?, "seconds")? },
+        "/api/v1/guide-star" => {
+            let v = value(body)?;
+            match v.get("source_id").and_then(Value::as_i64) {
+                Some(id) => Command::SetGuideStar { source_id: id },
+                None => return Err(("source_id".into(), "missing or not an integer".into())),
+            }
+        }
+        other => return Err(("path".into(), format!("{other} is not a command"))),
+    })
+}
+
+/// Serve on `server` with `workers` threads until the server is dropped.
+pub fn serve(server: Arc<Server>, api: Arc<Api>, workers: usize) -> Vec<std::thread::JoinHandle<()>> {
+    (0..workers.max(1))
+        .map(|k| {
+            let (server, api) = (server.clone(), api.clone());
+            std::thread::Builder::new()
+                .name(format!("ag-api-{k}"))
+                .spawn(move || {
+                    while let Ok(req) = server.recv() {
+                        api.handle(req);
+                    }
+                })
+                .expect("spawning an API worker")
+        })
+        .collect()
+}

@@ -1,0 +1,86 @@
+//! The service's event log: every event numbered and time-stamped, the last `capacity` kept so
+//! that a client that reconnects with its last sequence number gets what it missed; waiters are
+//! woken on each new event. Bounded: a client that stops reading never makes it grow.
+
+use std::collections::VecDeque;
+use std::sync::{Condvar, Mutex};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use serde::Serialize;
+
+/// One event as clients see it.
+#[derive(Debug, Clone, Serialize)]
+pub struct LoggedEvent {
+    /// Sequence number, from 1, without gaps.
+    pub seq: u64,
+    /// Wall-clock time (Unix seconds).
+    pub wall_time: f64,
+    /// The event (a JSON object with a `kind`).
+    #[serde(flatten)]
+    pub body: serde_json::Value,
+}
+
+/// The bounded log.
+pub struct EventLog {
+    inner: Mutex<(u64, VecDeque<LoggedEvent>)>,
+    changed: Condvar,
+    capacity: usize,
+}
+
+impl EventLog {
+    /// A log keeping the last `capacity` events.
+    pub fn new(capacity: usize) -> Self {
+        EventLog { inner: Mutex::new((0, VecDeque::new())), changed: Condvar::new(), capacity: capacity.max(1) }
+    }
+
+    /// Append an event (`body` must be a JSON object with a `kind`); its sequence number.
+    pub fn push(&self, body: serde_json::Value) -> u64 {
+        let wall_time = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+        let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        g.0 += 1;
+        let seq = g.0;
+        g.1.push_back(LoggedEvent { seq, wall_time, body });
+        while g.1.len() > self.capacity {
+            g.1.pop_front();
+        }
+        self.changed.notify_all();
+        seq
+    }
+
+    /// The last sequence number given (0: none yet).
+    pub fn last_seq(&self) -> u64 {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner()).0
+    }
+
+    /// Events after `seq`, waiting up to `wait` for one when there are none; and whether some
+    /// were lost (older than the history kept).
+    pub fn since(&self, seq: u64, wait: Duration) -> (Vec<LoggedEvent>, bool) {
+        let g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        let (g, _) = self.changed.wait_timeout_while(g, wait, |g| g.0 <= seq).unwrap_or_else(|p| p.into_inner());
+        let first = g.1.front().map_or(g.0 + 1, |e| e.seq);
+        let lost = seq + 1 < first;
+        (g.1.iter().filter(|e| e.seq > seq).cloned().collect(), lost)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn history_is_bounded_and_a_late_reader_is_told_what_it_lost() {
+        let log = EventLog::new(3);
+        for k in 0..5 {
+            log.push(serde_json::json!({"kind": "test", "k": k}));
+        }
+        assert_eq!(log.last_seq(), 5);
+        let (ev, lost) = log.since(0, Duration::ZERO);
+        assert!(lost);
+        assert_eq!(ev.iter().map(|e| e.seq).collect::<Vec<_>>(), [3, 4, 5]);
+        let (ev, lost) = log.since(3, Duration::ZERO);
+        assert!(!lost);
+        assert_eq!(ev.len(), 2);
+        let (ev, _) = log.since(5, Duration::from_millis(10));
+        assert!(ev.is_empty(), "nothing new: the wait times out");
+    }
+}

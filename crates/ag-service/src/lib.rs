@@ -1,0 +1,116 @@
+//! `weave-ag serve`: the AG as one long-running application. The engine runs on a guide
+//! thread, the (simulated) devices on a worker thread, and the control API for a sequencer and
+//! operators on a few HTTP worker threads (see [`api::ROUTES`]). Events (state changes, frames,
+//! corrections, warnings, command verdicts, the OB's end) are numbered and kept in a bounded log
+//! ([`events::EventLog`]); a client that reconnects with its last number gets what it missed.
+//!
+//! So far: LIFU OBs on the simulated TCS and camera (at real time or a multiple), the API and the
+//! event stream. To come (issue 15): MOS and WTL OBs, the settled criterion, the Redis
+//! noticeboard, remote devices, the sequencer.
+#![deny(missing_docs)]
+
+pub mod api;
+pub mod events;
+pub mod ob;
+pub mod runner;
+
+use std::net::SocketAddr;
+use std::sync::atomic::AtomicUsize;
+use std::sync::{Arc, Mutex};
+
+use ag_guide::engine::AgState;
+
+pub use runner::SimSetup;
+
+/// How to run the service.
+#[derive(Debug, Clone)]
+pub struct ServiceConfig {
+    /// Where to listen (loopback unless told otherwise).
+    pub listen: String,
+    /// The bearer token mutating endpoints need, if any.
+    pub token: Option<String>,
+    /// The simulated observatory.
+    pub sim: SimSetup,
+    /// Events kept for clients that reconnect.
+    pub event_history: usize,
+    /// Telemetry rows kept for `/api/v1/telemetry`.
+    pub telemetry_history: usize,
+}
+
+/// A running service.
+pub struct Service {
+    /// Where it listens.
+    pub addr: SocketAddr,
+    server: Arc<tiny_http::Server>,
+    inbox: std::sync::mpsc::Sender<runner::Inbox>,
+    guide: Option<std::thread::JoinHandle<()>>,
+}
+
+/// Why the service could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// The address could not be bound.
+    #[error("cannot listen on {addr}: {reason}")]
+    Listen {
+        /// The address asked for.
+        addr: String,
+        /// Why.
+        reason: String,
+    },
+    /// The threads could not start.
+    #[error("{0}")]
+    Start(String),
+}
+
+impl Service {
+    /// Start it: bind, spawn the guide thread, the device worker and the API workers.
+    pub fn start(config: ServiceConfig) -> Result<Service, ServiceError> {
+        let server = tiny_http::Server::http(&config.listen)
+            .map_err(|e| ServiceError::Listen { addr: config.listen.clone(), reason: e.to_string() })?;
+        let addr = server
+            .server_addr()
+            .to_ip()
+            .ok_or_else(|| ServiceError::Listen { addr: config.listen.clone(), reason: "not an IP address".into() })?;
+        let server = Arc::new(server);
+        let shared = Arc::new(runner::Shared {
+            status: Mutex::new(runner::Status {
+                state: AgState::Idle,
+                ob_id: None,
+                mode: "LIFU",
+                frames: 0,
+                last_frame: None,
+                utc: config.sim.start.to_iso(),
+                last_seq: 0,
+                outcome: None,
+            }),
+            events: events::EventLog::new(config.event_history),
+            telemetry: Mutex::new(Default::default()),
+            telemetry_capacity: config.telemetry_history,
+        });
+        let (inbox, guide) = runner::spawn(config.sim.clone(), shared.clone()).map_err(ServiceError::Start)?;
+        let api = Arc::new(api::Api {
+            shared,
+            inbox: Mutex::new(inbox.clone()),
+            token: config.token.clone(),
+            ws_clients: AtomicUsize::new(0),
+        });
+        api::serve(server.clone(), api, 4);
+        Ok(Service { addr, server, inbox, guide: Some(guide) })
+    }
+
+    /// Stop: the guide thread ends (after the device answer in flight), the server closes.
+    pub fn stop(mut self) {
+        let _ = self.inbox.send(runner::Inbox::Control(runner::Control::Shutdown));
+        self.server.unblock();
+        if let Some(g) = self.guide.take() {
+            let _ = g.join();
+        }
+    }
+
+    /// Wait until the guide thread ends (it ends on `Shutdown`).
+    pub fn wait(mut self) {
+        if let Some(g) = self.guide.take() {
+            let _ = g.join();
+        }
+    }
+}

@@ -1,0 +1,314 @@
+//! The guide thread and the device worker.
+//!
+//! The guide thread owns the engine and nothing else that can block: it waits on one inbox for
+//! control messages (from the API) and device answers (from the worker), steps the engine, and
+//! hands its requests to the device worker. So a command is taken the moment it arrives, also
+//! while an exposure is in flight (the engine then honours it at the next safe point), and no
+//! client can slow the loop: the API only sends messages. The device worker owns the simulated
+//! TCS and camera and carries out one request at a time on the shared simulated clock.
+
+use std::path::PathBuf;
+use std::sync::mpsc::{Receiver, Sender};
+use std::sync::{Arc, Mutex};
+
+use ag_astrometry::{InstrumentProfile, Pointing, UtcTime};
+use ag_devices::{SimulatedClock, Tcs};
+use ag_guide::engine::{perform, AgState, Command, Engine, Event, Notice, Output, Request};
+use ag_guide::lifu::{LifuConfig, LifuGuider};
+use ag_sim::camera::{CameraConfig, Seeing};
+use ag_sim::device::{CameraMode, SimCamera};
+use ag_sim::sky::SyntheticSky;
+use ag_sim::tcs::{SimTcs, SimTcsConfig};
+use ag_telemetry::{CsvWriter, TelemetryRow};
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use serde_json::json;
+
+use crate::events::EventLog;
+use crate::ob::LifuOb;
+
+/// What the API tells the guide thread.
+pub enum Control {
+    /// Load an OB; the answer is its id, or why not (with the state).
+    Load(Box<LifuOb>, Sender<Result<u64, (String, AgState)>>),
+    /// Begin the loaded OB (acquisition).
+    Start(Sender<Result<(), (String, AgState)>>),
+    /// An engine command; the answer is accepted, or refused with the reason and the state.
+    Command(Command, Sender<Result<(), (String, AgState)>>),
+    /// End the service (the OB in flight is aborted first).
+    Shutdown,
+}
+
+/// The guide thread's inbox.
+pub enum Inbox {
+    /// From the API.
+    Control(Control),
+    /// A device answer.
+    Device(Event),
+}
+
+/// What the status endpoint shows.
+#[derive(Debug, Clone, Serialize)]
+pub struct Status {
+    /// The engine's state (idle when no OB is loaded).
+    pub state: AgState,
+    /// The OB loaded, if any.
+    pub ob_id: Option<u64>,
+    /// LIFU (the only mode the service runs so far).
+    pub mode: &'static str,
+    /// Frames recorded in this OB.
+    pub frames: u64,
+    /// The last frame's telemetry.
+    pub last_frame: Option<TelemetryRow>,
+    /// The simulated UTC.
+    pub utc: String,
+    /// The last event's sequence number.
+    pub last_seq: u64,
+    /// The last OB's outcome or error, once it is over.
+    pub outcome: Option<serde_json::Value>,
+}
+
+/// What the threads share with the API.
+pub struct Shared {
+    /// The status.
+    pub status: Mutex<Status>,
+    /// The events.
+    pub events: EventLog,
+    /// Telemetry rows of the current and past OBs, the last `telemetry_capacity` kept.
+    pub telemetry: Mutex<std::collections::VecDeque<TelemetryRow>>,
+    /// How many rows are kept.
+    pub telemetry_capacity: usize,
+}
+
+/// How the simulated observatory behind the service is set up.
+#[derive(Debug, Clone)]
+pub struct SimSetup {
+    /// The simulated UTC at start.
+    pub start: UtcTime,
+    /// Real-time multiple (none: as fast as the machine goes).
+    pub speed: Option<f64>,
+    /// Seed of every OB's pointing and rotator errors and noise (mixed with the OB id).
+    pub seed: u64,
+    /// Where per-OB telemetry is written (`DIR/ob_N/telemetry.csv`), if anywhere.
+    pub out: Option<PathBuf>,
+}
+
+enum DeviceMsg {
+    Setup(Pointing, u64, Sender<Result<SimTcs, String>>),
+    Perform(Request),
+    Stop,
+}
+
+/// Start the two threads; the inbox's sender is the API's way in.
+pub fn spawn(setup: SimSetup, shared: Arc<Shared>) -> Result<(Sender<Inbox>, std::thread::JoinHandle<()>), String> {
+    let clock = Arc::new(SimulatedClock::new(setup.start, setup.speed).map_err(|e| e.to_string())?);
+    let (inbox_tx, inbox_rx) = std::sync::mpsc::channel::<Inbox>();
+    let (dev_tx, dev_rx) = std::sync::mpsc::channel::<DeviceMsg>();
+    let answers = inbox_tx.clone();
+    let worker_clock = clock.clone();
+    let seed = setup.seed;
+    std::thread::Builder::new()
+        .name("ag-devices".into())
+        .spawn(move || device_worker(dev_rx, answers, worker_clock, seed))
+        .map_err(|e| e.to_string())?;
+    let guide = std::thread::Builder::new()
+        .name("ag-guide".into())
+        .spawn(move || guide_thread(inbox_rx, dev_tx, shared, setup.out))
+        .map_err(|e| e.to_string())?;
+    Ok((inbox_tx, guide))
+}
+
+fn device_worker(rx: Receiver<DeviceMsg>, answers: Sender<Inbox>, clock: Arc<SimulatedClock>, seed: u64) {
+    let profile = InstrumentProfile::weave();
+    let sky = SyntheticSky::default();
+    let mut rig: Option<(SimTcs, SimCamera)> = None;
+    while let Ok(msg) = rx.recv() {
+        match msg {
+            DeviceMsg::Setup(field, ob_id, reply) => {
+                // Each OB meets the telescope after a slew: pointing error 2-30 arcsec in a random
+                // direction, rotator error up to 0.3 deg, drawn from the seed and the OB id.
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ob_id.wrapping_mul(0x9E37_79B9));
+                let (size, dir): (f64, f64) = (rng.gen_range(2.0..30.0), rng.gen_range(0.0..std::f64::consts::TAU));
+                let config = SimTcsConfig {
+                    pointing_error_arcsec: (size * dir.cos(), size * dir.sin()),
+                    rotator_error_deg: rng.gen_range(-0.3..0.3),
+                    drift_arcsec_per_hour: (rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0)),
+                    wind_speed_m_s: rng.gen_range(0.0..10.0),
+                    seed: seed ^ ob_id,
+                    ..SimTcsConfig::default()
+                };
+                let mut tcs = SimTcs::new(config, clock.clone());
+                let r = tcs.slew(field).map_err(|e| e.to_string()).map(|_| {
+                    let mut camera = SimCamera::new(
+                        tcs.clone(),
+                        profile.clone(),
+                        CameraConfig::default(),
+                        CameraMode::Lifu,
+                        Vec::new(),
+                        Seeing::Range(0.7, 0.9),
+                        seed ^ ob_id,
+                    );
+                    camera.follow_sky(sky);
+                    rig = Some((tcs.clone(), camera));
+                    tcs
+                });
+                let _ = reply.send(r);
+            }
+            DeviceMsg::Perform(request) => {
+                let event = match rig.as_mut() {
+                    Some((tcs, camera)) => perform(request, tcs, camera, clock.as_ref(), Some(&sky)),
+                    None => Event::DeviceError(ag_devices::DeviceError {
+                        device: "service",
+                        reason: "no OB is set up on the devices".into(),
+                    }),
+                };
+                if answers.send(Inbox::Device(event)).is_err() {
+                    return;
+                }
+            }
+            DeviceMsg::Stop => return,
+        }
+    }
+}
+
+/// One OB on the guide thread.
+struct Ob<'p> {
+    engine: Engine<LifuGuider<'p>>,
+    tcs: SimTcs,
+    csv: Option<CsvWriter<std::io::BufWriter<std::fs::File>>>,
+    started: bool,
+}
+
+fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<Shared>, out: Option<PathBuf>) {
+    let profile = InstrumentProfile::weave();
+    let mut ob: Option<Ob<'_>> = None;
+    let event = |body: serde_json::Value| {
+        let seq = shared.events.push(body);
+        shared.status.lock().unwrap_or_else(|p| p.into_inner()).last_seq = seq;
+    };
+    while let Ok(msg) = inbox.recv() {
+        let state = ob.as_ref().map_or(AgState::Idle, |o| o.engine.state());
+        let outputs = match msg {
+            Inbox::Control(Control::Shutdown) => {
+                let _ = devices.send(DeviceMsg::Stop);
+                return;
+            }
+            Inbox::Control(Control::Load(req, reply)) => {
+                if ob.as_ref().is_some_and(|o| !o.engine.state().is_final()) {
+                    let _ = reply.send(Err((format!("an OB is {:?}: stop or abort it first", state), state)));
+                    continue;
+                }
+                let (tx, rx) = std::sync::mpsc::channel();
+                let _ = devices.send(DeviceMsg::Setup(req.pointing(), req.ob_id, tx));
+                match rx.recv().unwrap_or_else(|_| Err("the device worker is gone".into())) {
+                    Ok(tcs) => {
+                        let guider = LifuGuider::new(&profile, LifuConfig::new(&profile));
+                        let engine = guider.into_engine(&req.plan(), req.auto_guide);
+                        let csv = out.as_ref().and_then(|d| {
+                            let dir = d.join(format!("ob_{}", req.ob_id));
+                            std::fs::create_dir_all(&dir).ok()?;
+                            let f = std::fs::File::create(dir.join("telemetry.csv")).ok()?;
+                            CsvWriter::new(std::io::BufWriter::new(f)).ok()
+                        });
+                        ob = Some(Ob { engine, tcs, csv, started: false });
+                        {
+                            let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+                            s.state = AgState::Idle;
+                            s.ob_id = Some(req.ob_id);
+                            s.frames = 0;
+                            s.last_frame = None;
+                            s.outcome = None;
+                        }
+                        event(json!({"kind": "ob_loaded", "ob_id": req.ob_id}));
+                        let _ = reply.send(Ok(req.ob_id));
+                    }
+                    Err(e) => {
+                        let _ =
+                            reply.send(Err((format!("the simulated telescope cannot observe the field: {e}"), state)));
+                    }
+                }
+                continue;
+            }
+            Inbox::Control(Control::Start(reply)) => match ob.as_mut() {
+                Some(o) if !o.started => {
+                    o.started = true;
+                    let _ = reply.send(Ok(()));
+                    o.engine.step(Event::Start, &o.tcs)
+                }
+                Some(o) => {
+                    let s = o.engine.state();
+                    let _ = reply.send(Err((format!("the OB has begun ({s:?})"), s)));
+                    continue;
+                }
+                None => {
+                    let _ = reply.send(Err(("no OB is loaded".into(), AgState::Idle)));
+                    continue;
+                }
+            },
+            Inbox::Control(Control::Command(c, reply)) => match ob.as_mut() {
+                Some(o) => {
+                    let outs = o.engine.step(Event::Command(c), &o.tcs);
+                    let verdict = outs.iter().find_map(|x| match x {
+                        Output::Notice(Notice::CommandAccepted { .. }) => Some(Ok(())),
+                        Output::Notice(Notice::CommandRefused { reason, .. }) => {
+                            Some(Err((reason.clone(), o.engine.state())))
+                        }
+                        _ => None,
+                    });
+                    let _ = reply.send(verdict.unwrap_or(Ok(())));
+                    outs
+                }
+                None => {
+                    let _ = reply.send(Err(("no OB is loaded".into(), AgState::Idle)));
+                    continue;
+                }
+            },
+            Inbox::Device(ev) => match ob.as_mut() {
+                Some(o) => o.engine.step(ev, &o.tcs),
+                None => continue,
+            },
+        };
+        let Some(o) = ob.as_mut() else { continue };
+        for out in outputs {
+            match out {
+                Output::Request(r) => {
+                    if let Request::Guide(c) = &r {
+                        event(json!({"kind": "correction", "dx_arcsec": c.dx_arcsec, "dy_arcsec": c.dy_arcsec,
+                                     "drot_deg": c.drot_deg}));
+                    }
+                    let _ = devices.send(DeviceMsg::Perform(r));
+                }
+                Output::Telemetry(row) => {
+                    if let Some(w) = o.csv.as_mut() {
+                        if let Err(e) = w.write(&row) {
+                            event(json!({"kind": "warning", "message": format!("telemetry file: {e}")}));
+                        }
+                    }
+                    event(json!({"kind": "frame", "row": *row}));
+                    {
+                        let mut t = shared.telemetry.lock().unwrap_or_else(|p| p.into_inner());
+                        t.push_back((*row).clone());
+                        while t.len() > shared.telemetry_capacity {
+                            t.pop_front();
+                        }
+                    }
+                    let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+                    s.frames += 1;
+                    s.last_frame = Some(*row);
+                }
+                Output::Notice(n) => event(serde_json::to_value(&n).unwrap_or_else(|_| json!({"notice": "?"}))),
+                Output::Finished(r) => {
+                    let body = match &r {
+                        Ok(outcome) => json!({"kind": "ob_finished", "outcome": outcome}),
+                        Err(e) => json!({"kind": "ob_failed", "error": e.to_string()}),
+                    };
+                    shared.status.lock().unwrap_or_else(|p| p.into_inner()).outcome = Some(body.clone());
+                    event(body);
+                }
+            }
+        }
+        let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+        s.state = o.engine.state();
+        s.utc = o.tcs.time().to_iso();
+    }
+}

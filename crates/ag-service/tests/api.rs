@@ -1,0 +1,209 @@
+//! The service end to end through a real HTTP client (ureq) and a real WebSocket client
+//! (tungstenite): load a LIFU OB, acquire, guide, dither, pause, resume and abort while it runs,
+//! with the events and telemetry checked; bad input answered 4xx by name; the token honoured.
+
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
+
+use ag_astrometry::UtcTime;
+use ag_service::{Service, ServiceConfig, SimSetup};
+use serde_json::Value;
+
+fn service(token: Option<&str>, speed: f64) -> Service {
+    Service::start(ServiceConfig {
+        listen: "127.0.0.1:0".into(),
+        token: token.map(String::from),
+        sim: SimSetup {
+            start: UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap(),
+            speed: Some(speed),
+            seed: 7,
+            out: None,
+        },
+        event_history: 100_000,
+        telemetry_history: 100_000,
+    })
+    .unwrap()
+}
+
+fn url(s: &Service, path: &str) -> String {
+    format!("http://{}{path}", s.addr)
+}
+
+/// (status, JSON body) of a request, 4xx and 5xx included.
+fn call(method: &str, url: &str, body: Option<&str>, token: Option<&str>) -> (u16, Value) {
+    let mut req = ureq::request(method, url).timeout(Duration::from_secs(20));
+    if let Some(t) = token {
+        req = req.set("Authorization", &format!("Bearer {t}"));
+    }
+    let r = match body {
+        Some(b) => req.set("Content-Type", "application/json").send_string(b),
+        None => req.call(),
+    };
+    let resp = match r {
+        Ok(r) => r,
+        Err(ureq::Error::Status(_, r)) => r,
+        Err(e) => panic!("{method} {url}: {e}"),
+    };
+    let code = resp.status();
+    let text = resp.into_string().unwrap();
+    (code, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+}
+
+const OB: &str = r#"{"mode":"lifu","ob_id":11,"field":{"ra_deg":165,"dec_deg":35,"sky_pa_deg":40},"exposures":1,"exposure_s":900,"readout_s":0}"#;
+
+struct Events {
+    ws: tungstenite::WebSocket<TcpStream>,
+    seen: Vec<Value>,
+}
+
+impl Events {
+    fn connect(s: &Service, since: u64) -> Events {
+        let stream = TcpStream::connect(s.addr).unwrap();
+        stream.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+        let (ws, _) = tungstenite::client(format!("ws://{}/api/v1/events?since={since}", s.addr), stream).unwrap();
+        Events { ws, seen: Vec::new() }
+    }
+
+    /// Read events until one satisfies `want`; returns it.
+    fn until(&mut self, what: &str, want: impl Fn(&Value) -> bool) -> Value {
+        let t0 = Instant::now();
+        loop {
+            assert!(t0.elapsed() < Duration::from_secs(60), "no event {what} within 60 s");
+            let msg = self.ws.read().unwrap_or_else(|e| panic!("waiting for {what}: {e}"));
+            let Ok(text) = msg.to_text() else { continue };
+            let v: Value = serde_json::from_str(text).unwrap();
+            if let (Some(last), Some(seq)) = (self.seen.last().and_then(|e| e["seq"].as_u64()), v["seq"].as_u64()) {
+                assert_eq!(seq, last + 1, "events arrive in order without gaps");
+            }
+            self.seen.push(v.clone());
+            if want(&v) {
+                return v;
+            }
+        }
+    }
+}
+
+fn state_to(to: &'static str) -> impl Fn(&Value) -> bool {
+    move |v| v["kind"] == "state_changed" && v["to"] == to
+}
+
+#[test]
+fn a_lifu_ob_is_driven_through_the_api_with_commands_while_it_runs() {
+    let s = service(None, 50.0);
+    let (code, st) = call("GET", &url(&s, "/api/v1/status"), None, None);
+    assert_eq!(code, 200);
+    assert_eq!(st["state"], "idle");
+    // Nothing loaded yet.
+    let (code, v) = call("POST", &url(&s, "/api/v1/acquire"), Some("{}"), None);
+    assert_eq!(code, 409, "{v}");
+    // Bad OBs are refused by field.
+    let (code, v) =
+        call("POST", &url(&s, "/api/v1/ob"), Some(&OB.replace("\"exposures\":1", "\"exposures\":-1")), None);
+    assert_eq!((code, v["field"].as_str()), (400, Some("exposures")), "{v}");
+    let (code, v) = call("POST", &url(&s, "/api/v1/ob"), Some(&OB.replace("\"dec_deg\":35", "\"dec_deg\":135")), None);
+    assert_eq!((code, v["field"].as_str()), (400, Some("field.dec_deg")), "{v}");
+    let (code, v) = call("POST", &url(&s, "/api/v1/ob"), Some("{\"mode\":"), None);
+    assert_eq!(code, 400, "{v}");
+    let (code, _) = call("GET", &url(&s, "/api/v1/nothing"), None, None);
+    assert_eq!(code, 404);
+    let (code, _) = call("GET", &url(&s, "/api/v1/ob"), None, None);
+    assert_eq!(code, 405);
+    let big = format!("{{\"pad\":\"{}\"}}", "x".repeat(100_000));
+    let (code, _) = call("POST", &url(&s, "/api/v1/ob"), Some(&big), None);
+    assert_eq!(code, 413);
+
+    let (code, v) = call("POST", &url(&s, "/api/v1/ob"), Some(OB), None);
+    assert_eq!((code, v["ob_id"].as_u64()), (201, Some(11)), "{v}");
+    let mut ev = Events::connect(&s, 0);
+    ev.until("ob_loaded", |v| v["kind"] == "ob_loaded");
+    let (code, v) = call("POST", &url(&s, "/api/v1/dither"), Some(r#"{"dx_arcsec":3,"dy_arcsec":0}"#), None);
+    assert_eq!(code, 409, "no dither before guiding: {v}");
+    assert_eq!(v["state"], "idle");
+    let (code, _) = call("POST", &url(&s, "/api/v1/acquire"), Some("{}"), None);
+    assert_eq!(code, 202);
+    ev.until("acquiring", state_to("acquiring"));
+    ev.until("guiding", state_to("guiding"));
+    ev.until("a guide frame", |v| v["kind"] == "frame" && v["row"]["phase"] == "guiding");
+
+    // A dither while guiding: the loop opened, the field moved, guiding resumed.
+    let (code, v) = call("POST", &url(&s, "/api/v1/dither"), Some(r#"{"dx_arcsec":4,"dy_arcsec":-2}"#), None);
+    assert_eq!(code, 202, "{v}");
+    ev.until("dithering", state_to("dithering"));
+    ev.until("guiding again", state_to("guiding"));
+    let (code, v) = call("POST", &url(&s, "/api/v1/dither"), Some(r#"{"dx_arcsec":"four"}"#), None);
+    assert_eq!((code, v["field"].as_str()), (400, Some("dx_arcsec")), "{v}");
+
+    // Pause and resume.
+    let (code, _) = call("POST", &url(&s, "/api/v1/pause"), Some("{}"), None);
+    assert_eq!(code, 202);
+    ev.until("paused", state_to("paused"));
+    let (code, v) = call("POST", &url(&s, "/api/v1/pause"), Some("{}"), None);
+    assert_eq!((code, v["state"].as_str()), (409, Some("paused")), "{v}");
+    let (code, _) = call("POST", &url(&s, "/api/v1/resume"), Some("{}"), None);
+    assert_eq!(code, 202);
+    ev.until("resumed", state_to("guiding"));
+    ev.until("a frame after resuming", |v| v["kind"] == "frame");
+
+    // Abort: the OB ends, the loop is opened.
+    let (code, _) = call("POST", &url(&s, "/api/v1/abort"), Some("{}"), None);
+    assert_eq!(code, 202);
+    let end = ev.until("the end", |v| v["kind"] == "ob_finished");
+    assert_eq!(end["outcome"]["state"], "aborted", "{end}");
+    assert!(end["outcome"]["acquisition"]["success"].as_bool().unwrap());
+
+    // Every frame event has its telemetry row, in order.
+    let frames: Vec<&Value> = ev.seen.iter().filter(|v| v["kind"] == "frame").collect();
+    let (code, t) = call("GET", &url(&s, "/api/v1/telemetry"), None, None);
+    assert_eq!(code, 200);
+    let rows = t["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), frames.len(), "one row per frame event");
+    for (r, f) in rows.iter().zip(&frames) {
+        assert_eq!(r, &f["row"]);
+    }
+    let (_, st) = call("GET", &url(&s, "/api/v1/status"), None, None);
+    assert_eq!(st["state"], "aborted");
+    assert_eq!(st["frames"].as_u64().unwrap() as usize, rows.len());
+    // A client that reconnects from a sequence number gets what it missed, and nothing else.
+    let from = ev.seen[ev.seen.len() / 2]["seq"].as_u64().unwrap();
+    let (_, poll) = call("GET", &url(&s, &format!("/api/v1/events?since={from}")), None, None);
+    let got: Vec<u64> = poll["events"].as_array().unwrap().iter().map(|e| e["seq"].as_u64().unwrap()).collect();
+    assert_eq!(got.first(), Some(&(from + 1)));
+    assert_eq!(got.last(), ev.seen.last().and_then(|e| e["seq"].as_u64()).as_ref());
+    // A new OB may be loaded now.
+    let (code, _) = call("POST", &url(&s, "/api/v1/ob"), Some(&OB.replace("\"ob_id\":11", "\"ob_id\":12")), None);
+    assert_eq!(code, 201);
+    s.stop();
+}
+
+#[test]
+fn the_token_guards_what_changes_and_the_openapi_document_lists_every_route() {
+    let s = service(Some("s3cret"), 1.0);
+    let (code, _) = call("POST", &url(&s, "/api/v1/ob"), Some(OB), None);
+    assert_eq!(code, 401);
+    let (code, _) = call("POST", &url(&s, "/api/v1/ob"), Some(OB), Some("wrong"));
+    assert_eq!(code, 401);
+    let (code, _) = call("POST", &url(&s, "/api/v1/ob"), Some(OB), Some("s3cret"));
+    assert_eq!(code, 201);
+    let (code, _) = call("GET", &url(&s, "/api/v1/status"), None, None);
+    assert_eq!(code, 200, "reading needs no token");
+    let (code, doc) = call("GET", &url(&s, "/api/v1/openapi.json"), None, None);
+    assert_eq!(code, 200);
+    assert_eq!(doc["openapi"], "3.0.3");
+    let paths = doc["paths"].as_object().unwrap();
+    for (method, path, mutating, _) in ag_service::api::ROUTES {
+        let op = &paths[*path][method.to_ascii_lowercase()];
+        assert!(op.is_object(), "{method} {path} documented");
+        assert_eq!(op.get("security").is_some(), *mutating, "{method} {path}: security as the server enforces it");
+        // Every documented route exists: without a token a mutating one is 401, never 404.
+        let (code, _) = if *method == "GET" {
+            call("GET", &url(&s, path), None, None)
+        } else {
+            call("POST", &url(&s, path), Some("{}"), None)
+        };
+        assert_ne!(code, 404, "{method} {path}");
+        if *mutating {
+            assert_eq!(code, 401, "{method} {path}");
+        }
+    }
+    s.stop();
+}
