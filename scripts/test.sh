@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The test command (README): every test of the workspace. Needs only the Rust toolchain and a C
 # compiler (erfars builds ERFA from source as the independent reference for the astrometry).
-# Later issues that need servers (Redis, Chromium) install and start them here. Ends with one
+# Servers the tests need are installed here when missing (Redis now; Chromium and INDI later)
+# and started by the tests themselves on free loopback ports in temporary directories. Ends with one
 # summary line, "tests: N passed, M failed".
 #
 # There is no doc-test pass: it compiled the workspace a second time (about 4 of the 7 minutes
@@ -9,6 +10,15 @@
 # ag-astrometry; examples in docs are marked `ignore` or `text` and live as tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# The noticeboard tests run a real Redis (Debian's redis-server, checked with redis-cli). Install
+# it when missing; a test whose server cannot start then fails, it never skips.
+if ! command -v redis-server >/dev/null 2>&1 || ! command -v redis-cli >/dev/null 2>&1; then
+    echo "installing Debian's redis-server for the noticeboard tests"
+    sudo=""
+    if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
+    export DEBIAN_FRONTEND=noninteractive
+    $sudo apt-get install -y redis-server >/dev/null 2>&1 || { $sudo apt-get update >/dev/null && $sudo apt-get install -y redis-server >/dev/null; }
+fi
 log=$(mktemp)
 trap 'rm -f "$log"' EXIT
 cargo test --workspace --all-targets 2>&1 | tee "$log"

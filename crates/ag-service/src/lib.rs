@@ -4,13 +4,18 @@
 //! corrections, warnings, command verdicts, the OB's end) are numbered and kept in a bounded log
 //! ([`events::EventLog`]); a client that reconnects with its last number gets what it missed.
 //!
-//! So far: LIFU OBs on the simulated TCS and camera (at real time or a multiple), the API and the
-//! event stream. To come (issue 15): MOS and WTL OBs, the settled criterion, the Redis
-//! noticeboard, remote devices, the sequencer.
+//! The AG's state is also published on a noticeboard ([`noticeboard`]: Redis, or in-process),
+//! under the key schema documented there.
+//!
+//! So far: LIFU OBs on the simulated TCS and camera (at real time or a multiple), the API, the
+//! event stream and the noticeboard (written; the AG does not yet read the TCS state from it).
+//! To come (issue 15): MOS and WTL OBs, the settled criterion, reading the observatory's state
+//! from the noticeboard, remote devices, the sequencer.
 #![deny(missing_docs)]
 
 pub mod api;
 pub mod events;
+pub mod noticeboard;
 pub mod ob;
 pub mod runner;
 
@@ -35,6 +40,8 @@ pub struct ServiceConfig {
     pub event_history: usize,
     /// Telemetry rows kept for `/api/v1/telemetry`.
     pub telemetry_history: usize,
+    /// The noticeboard: `redis://HOST:PORT`, or none for the in-process one.
+    pub redis: Option<String>,
 }
 
 /// A running service.
@@ -44,6 +51,8 @@ pub struct Service {
     server: Arc<tiny_http::Server>,
     inbox: std::sync::mpsc::Sender<runner::Inbox>,
     guide: Option<std::thread::JoinHandle<()>>,
+    /// The in-process noticeboard, when no Redis was given.
+    pub memory_board: Option<noticeboard::MemoryBoard>,
 }
 
 /// Why the service could not start.
@@ -72,6 +81,20 @@ impl Service {
             .to_ip()
             .ok_or_else(|| ServiceError::Listen { addr: config.listen.clone(), reason: "not an IP address".into() })?;
         let server = Arc::new(server);
+        let (board_tx, board_rx) = std::sync::mpsc::channel();
+        let (board, memory_board): (Box<dyn noticeboard::Board>, _) = match &config.redis {
+            Some(url) => (Box::new(noticeboard::RedisBoard::new(url).map_err(ServiceError::Start)?), None),
+            None => {
+                let m = noticeboard::MemoryBoard::default();
+                (Box::new(m.clone()), Some(m))
+            }
+        };
+        let events = Arc::new(events::EventLog::new(config.event_history));
+        let board_events = events.clone();
+        std::thread::Builder::new()
+            .name("ag-noticeboard".into())
+            .spawn(move || noticeboard::run_board(board, board_rx, board_events))
+            .map_err(|e| ServiceError::Start(e.to_string()))?;
         let shared = Arc::new(runner::Shared {
             status: Mutex::new(runner::Status {
                 state: AgState::Idle,
@@ -83,9 +106,10 @@ impl Service {
                 last_seq: 0,
                 outcome: None,
             }),
-            events: events::EventLog::new(config.event_history),
+            events,
             telemetry: Mutex::new(Default::default()),
             telemetry_capacity: config.telemetry_history,
+            board: Mutex::new(board_tx),
         });
         let (inbox, guide) = runner::spawn(config.sim.clone(), shared.clone()).map_err(ServiceError::Start)?;
         let api = Arc::new(api::Api {
@@ -95,7 +119,7 @@ impl Service {
             ws_clients: AtomicUsize::new(0),
         });
         api::serve(server.clone(), api, 4);
-        Ok(Service { addr, server, inbox, guide: Some(guide) })
+        Ok(Service { addr, server, inbox, guide: Some(guide), memory_board })
     }
 
     /// Stop: the guide thread ends (after the device answer in flight), the server closes.

@@ -73,11 +73,20 @@ pub struct Shared {
     /// The status.
     pub status: Mutex<Status>,
     /// The events.
-    pub events: EventLog,
+    pub events: Arc<EventLog>,
     /// Telemetry rows of the current and past OBs, the last `telemetry_capacity` kept.
     pub telemetry: Mutex<std::collections::VecDeque<TelemetryRow>>,
     /// How many rows are kept.
     pub telemetry_capacity: usize,
+    /// The noticeboard thread's inbox.
+    pub board: Mutex<Sender<crate::noticeboard::BoardMsg>>,
+}
+
+impl Shared {
+    fn board(&self, msg: crate::noticeboard::BoardMsg) {
+        // The board thread may be gone (it ends only when the service does): nothing to do then.
+        let _ = self.board.lock().unwrap_or_else(|p| p.into_inner()).send(msg);
+    }
 }
 
 /// How the simulated observatory behind the service is set up.
@@ -183,7 +192,15 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
     let profile = InstrumentProfile::weave();
     let mut ob: Option<Ob<'_>> = None;
     let event = |body: serde_json::Value| {
+        use crate::noticeboard::BoardMsg;
+        if body["kind"] == "state_changed" {
+            let s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+            let v = json!({"state": body["to"], "ob_id": s.ob_id, "utc": s.utc});
+            shared.board(BoardMsg::Set("weave:ag:state", v.to_string()));
+        }
+        let text = body.to_string();
         let seq = shared.events.push(body);
+        shared.board(BoardMsg::Publish("weave:ag:events", format!("{{\"seq\":{seq},{}", &text[1..])));
         shared.status.lock().unwrap_or_else(|p| p.into_inner()).last_seq = seq;
     };
     while let Ok(msg) = inbox.recv() {
@@ -219,6 +236,11 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                             s.last_frame = None;
                             s.outcome = None;
                         }
+                        shared.board(crate::noticeboard::BoardMsg::Set(
+                            "weave:ag:ob",
+                            json!({"ob_id": req.ob_id, "field": req.pointing().ra_deg, "plan": format!("{:?}", req.plan())})
+                                .to_string(),
+                        ));
                         event(json!({"kind": "ob_loaded", "ob_id": req.ob_id}));
                         let _ = reply.send(Ok(req.ob_id));
                     }
@@ -273,8 +295,10 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
             match out {
                 Output::Request(r) => {
                     if let Request::Guide(c) = &r {
-                        event(json!({"kind": "correction", "dx_arcsec": c.dx_arcsec, "dy_arcsec": c.dy_arcsec,
-                                     "drot_deg": c.drot_deg}));
+                        let v = json!({"kind": "correction", "dx_arcsec": c.dx_arcsec, "dy_arcsec": c.dy_arcsec,
+                                       "drot_deg": c.drot_deg});
+                        shared.board(crate::noticeboard::BoardMsg::Set("weave:ag:correction", v.to_string()));
+                        event(v);
                     }
                     let _ = devices.send(DeviceMsg::Perform(r));
                 }
@@ -284,6 +308,11 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                             event(json!({"kind": "warning", "message": format!("telemetry file: {e}")}));
                         }
                     }
+                    shared.board(crate::noticeboard::BoardMsg::Set(
+                        "weave:ag:solution",
+                        serde_json::to_string(&*row).unwrap_or_default(),
+                    ));
+                    shared.board(crate::noticeboard::BoardMsg::Row(row.clone()));
                     event(json!({"kind": "frame", "row": *row}));
                     {
                         let mut t = shared.telemetry.lock().unwrap_or_else(|p| p.into_inner());

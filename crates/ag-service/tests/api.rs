@@ -21,6 +21,7 @@ fn service(token: Option<&str>, speed: f64) -> Service {
         },
         event_history: 100_000,
         telemetry_history: 100_000,
+        redis: None,
     })
     .unwrap()
 }
@@ -162,6 +163,20 @@ fn a_lifu_ob_is_driven_through_the_api_with_commands_while_it_runs() {
     }
     let (_, st) = call("GET", &url(&s, "/api/v1/status"), None, None);
     assert_eq!(st["state"], "aborted");
+    // The in-process noticeboard has every row too, and the latest state.
+    let board = s.memory_board.clone().expect("no Redis given: the in-process board");
+    let t0 = Instant::now();
+    while board.state.lock().unwrap().stream.len() < rows.len() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "the board did not catch up");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    {
+        let b = board.state.lock().unwrap();
+        assert_eq!(b.stream.len(), rows.len());
+        assert!(b.stream.windows(2).all(|w| w[1].0 > w[0].0), "ids increase");
+        let state: Value = serde_json::from_str(&b.keys["weave:ag:state"]).unwrap();
+        assert_eq!(state["state"], "aborted");
+    }
     assert_eq!(st["frames"].as_u64().unwrap() as usize, rows.len());
     // A client that reconnects from a sequence number gets what it missed, and nothing else.
     let from = ev.seen[ev.seen.len() / 2]["seq"].as_u64().unwrap();

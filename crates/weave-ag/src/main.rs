@@ -507,6 +507,10 @@ struct ServeArgs {
     /// Write each OB's telemetry to DIR/ob_N/telemetry.csv.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// The noticeboard: redis://HOST:PORT (default: an in-process one). The AG goes on when it
+    /// is unreachable and appends what it kept once it is back.
+    #[arg(long)]
+    redis: Option<String>,
 }
 
 /// `serve`: start the service and run until killed.
@@ -536,6 +540,7 @@ fn run_serve(a: ServeArgs) -> anyhow::Result<()> {
         sim: ag_service::SimSetup { start, speed: Some(a.speed), seed: a.seed, out: a.out.clone() },
         event_history: 100_000,
         telemetry_history: 1_000_000,
+        redis: a.redis.clone(),
     })?;
     output::print_line(&format!("listening on http://{}", service.addr))?;
     service.wait();

@@ -1,0 +1,180 @@
+//! The noticeboard on a real Redis server (Debian's redis-server, started here on a free
+//! loopback port in a temporary directory), read back with `redis-cli`, an independent client:
+//! every telemetry row in the stream exactly once, the state and heartbeat keys, and Redis
+//! killed and restarted mid-OB without a row lost or duplicated. A test whose Redis cannot
+//! start fails.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use ag_astrometry::UtcTime;
+use ag_service::{Service, ServiceConfig, SimSetup};
+
+struct Redis {
+    child: Option<Child>,
+    port: u16,
+    dir: PathBuf,
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+impl Redis {
+    fn start(name: &str) -> Redis {
+        let dir = std::env::temp_dir().join(format!("ag-service-redis-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut r = Redis { child: None, port: free_port(), dir };
+        r.spawn();
+        r
+    }
+
+    /// (Re)start on the same port and directory; the append-only file (fsync always) keeps
+    /// what was written before a kill.
+    fn spawn(&mut self) {
+        let child = Command::new("redis-server")
+            .args(["--port", &self.port.to_string(), "--bind", "127.0.0.1", "--dir"])
+            .arg(&self.dir)
+            .args(["--save", "", "--appendonly", "yes", "--appendfsync", "always", "--daemonize", "no"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("redis-server must be installed (the test command installs Debian's redis-server)");
+        self.child = Some(child);
+        let t0 = Instant::now();
+        while self.cli(&["PING"]).trim() != "PONG" {
+            assert!(t0.elapsed() < Duration::from_secs(10), "redis-server did not start on port {}", self.port);
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    fn cli(&self, args: &[&str]) -> String {
+        let o = Command::new("redis-cli").args(["-p", &self.port.to_string(), "--raw"]).args(args).output();
+        match o {
+            Ok(o) => String::from_utf8_lossy(&o.stdout).to_string(),
+            Err(e) => panic!("redis-cli: {e}"),
+        }
+    }
+
+    fn url(&self) -> String {
+        format!("redis://127.0.0.1:{}/", self.port)
+    }
+
+    /// The `frame` field of every stream entry, in stream order.
+    fn frames(&self) -> Vec<u64> {
+        let out = self.cli(&["XRANGE", "weave:ag:telemetry", "-", "+"]);
+        let lines: Vec<&str> = out.lines().collect();
+        lines.windows(2).filter(|w| w[0] == "frame").map(|w| w[1].parse().unwrap()).collect()
+    }
+}
+
+impl Drop for Redis {
+    fn drop(&mut self) {
+        self.kill();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn service(redis: &str) -> Service {
+    Service::start(ServiceConfig {
+        listen: "127.0.0.1:0".into(),
+        token: None,
+        sim: SimSetup {
+            start: UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap(),
+            speed: Some(100.0),
+            seed: 3,
+            out: None,
+        },
+        event_history: 100_000,
+        telemetry_history: 100_000,
+        redis: Some(redis.into()),
+    })
+    .unwrap()
+}
+
+fn post(s: &Service, path: &str, body: &str) {
+    ureq::post(&format!("http://{}{path}", s.addr)).send_string(body).unwrap();
+}
+
+fn status(s: &Service) -> serde_json::Value {
+    ureq::get(&format!("http://{}/api/v1/status", s.addr)).call().unwrap().into_json().unwrap()
+}
+
+fn wait_for(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(t0.elapsed() < Duration::from_secs(secs), "{what}: not within {secs} s");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn ob(id: u64, exposure_s: f64) -> String {
+    format!(
+        r#"{{"mode":"lifu","ob_id":{id},"field":{{"ra_deg":165,"dec_deg":35}},"exposures":1,"exposure_s":{exposure_s},"readout_s":0}}"#
+    )
+}
+
+fn check_stream(r: &Redis, frames: u64) {
+    let got = r.frames();
+    let want: Vec<u64> = (1..=frames).collect();
+    assert_eq!(got, want, "every frame once, in order");
+}
+
+#[test]
+fn every_row_reaches_the_stream_and_the_keys_say_the_state() {
+    let r = Redis::start("plain");
+    let s = service(&r.url());
+    post(&s, "/api/v1/ob", &ob(21, 300.0));
+    post(&s, "/api/v1/acquire", "{}");
+    wait_for("the OB's end", 60, || status(&s)["outcome"].is_object());
+    let frames = status(&s)["frames"].as_u64().unwrap();
+    assert!(frames > 20, "{frames} frames");
+    wait_for("the stream", 10, || r.cli(&["XLEN", "weave:ag:telemetry"]).trim() == frames.to_string());
+    check_stream(&r, frames);
+    let state: serde_json::Value = serde_json::from_str(&r.cli(&["GET", "weave:ag:state"])).unwrap();
+    assert_eq!(state["state"], "done", "{state}");
+    assert_eq!(state["ob_id"], 21);
+    let solution: serde_json::Value = serde_json::from_str(&r.cli(&["GET", "weave:ag:solution"])).unwrap();
+    assert_eq!(solution["frame"].as_u64(), Some(frames));
+    let ttl: i64 = r.cli(&["TTL", "weave:ag:heartbeat"]).trim().parse().unwrap();
+    assert!((1..=5).contains(&ttl), "the heartbeat expires: TTL {ttl}");
+    // A row's fields are the telemetry columns.
+    let out = r.cli(&["XRANGE", "weave:ag:telemetry", "-", "+", "COUNT", "1"]);
+    for col in ["ob_id", "time_utc", "phase", "dx_arcsec", "status", "true_dx_arcsec"] {
+        assert!(out.lines().any(|l| l == col), "column {col} in the stream entry: {out}");
+    }
+    s.stop();
+}
+
+#[test]
+fn redis_killed_and_restarted_mid_ob_loses_and_duplicates_nothing() {
+    let mut r = Redis::start("restart");
+    let s = service(&r.url());
+    post(&s, "/api/v1/ob", &ob(22, 1200.0));
+    post(&s, "/api/v1/acquire", "{}");
+    wait_for("guide frames", 60, || status(&s)["frames"].as_u64().unwrap_or(0) >= 15);
+    r.kill();
+    let at_kill = status(&s)["frames"].as_u64().unwrap();
+    // The AG goes on without its noticeboard.
+    wait_for("frames while Redis is down", 60, || status(&s)["frames"].as_u64().unwrap() >= at_kill + 20);
+    assert_ne!(status(&s)["state"], "failed");
+    r.spawn();
+    wait_for("the OB's end", 120, || status(&s)["outcome"].is_object());
+    let frames = status(&s)["frames"].as_u64().unwrap();
+    wait_for("the stream to catch up", 20, || r.cli(&["XLEN", "weave:ag:telemetry"]).trim() == frames.to_string());
+    check_stream(&r, frames);
+    let events: serde_json::Value =
+        ureq::get(&format!("http://{}/api/v1/events?since=0", s.addr)).call().unwrap().into_json().unwrap();
+    let kinds: Vec<&str> = events["events"].as_array().unwrap().iter().filter_map(|e| e["kind"].as_str()).collect();
+    assert!(kinds.contains(&"noticeboard_lost") && kinds.contains(&"noticeboard_back"), "{kinds:?}");
+    s.stop();
+}
