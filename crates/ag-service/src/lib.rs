@@ -55,6 +55,18 @@ pub struct Service {
     pub memory_board: Option<noticeboard::MemoryBoard>,
 }
 
+/// Asks a running service to end: the OB in flight is aborted at once (the frame being taken
+/// finishes and is recorded, the loop is opened), then the guide thread ends.
+#[derive(Clone)]
+pub struct ShutdownHandle(std::sync::mpsc::Sender<runner::Inbox>);
+
+impl ShutdownHandle {
+    /// Ask.
+    pub fn shutdown(&self) {
+        let _ = self.0.send(runner::Inbox::Control(runner::Control::Shutdown));
+    }
+}
+
 /// Why the service could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
@@ -129,6 +141,11 @@ impl Service {
         if let Some(g) = self.guide.take() {
             let _ = g.join();
         }
+    }
+
+    /// A handle that asks the service to end (from a signal handler's thread, say).
+    pub fn shutdown_handle(&self) -> ShutdownHandle {
+        ShutdownHandle(self.inbox.clone())
     }
 
     /// Wait until the guide thread ends (it ends on `Shutdown`).

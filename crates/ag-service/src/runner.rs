@@ -35,7 +35,8 @@ pub enum Control {
     Start(Sender<Result<(), (String, AgState)>>),
     /// An engine command; the answer is accepted, or refused with the reason and the state.
     Command(Command, Sender<Result<(), (String, AgState)>>),
-    /// End the service (the OB in flight is aborted first).
+    /// End the service: an OB in flight is aborted (the frame being taken finishes and is
+    /// recorded, the guide loop is opened), then the threads end.
     Shutdown,
 }
 
@@ -191,6 +192,7 @@ struct Ob<'p> {
 fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<Shared>, out: Option<PathBuf>) {
     let profile = InstrumentProfile::weave();
     let mut ob: Option<Ob<'_>> = None;
+    let mut shutting_down = false;
     let event = |body: serde_json::Value| {
         use crate::noticeboard::BoardMsg;
         if body["kind"] == "state_changed" {
@@ -206,10 +208,16 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
     while let Ok(msg) = inbox.recv() {
         let state = ob.as_ref().map_or(AgState::Idle, |o| o.engine.state());
         let outputs = match msg {
-            Inbox::Control(Control::Shutdown) => {
-                let _ = devices.send(DeviceMsg::Stop);
-                return;
-            }
+            Inbox::Control(Control::Shutdown) => match ob.as_mut() {
+                Some(o) if o.started && !o.engine.state().is_final() => {
+                    shutting_down = true;
+                    o.engine.step(Event::Command(Command::Abort), &o.tcs)
+                }
+                _ => {
+                    let _ = devices.send(DeviceMsg::Stop);
+                    return;
+                }
+            },
             Inbox::Control(Control::Load(req, reply)) => {
                 if ob.as_ref().is_some_and(|o| !o.engine.state().is_final()) {
                     let _ = reply.send(Err((format!("an OB is {:?}: stop or abort it first", state), state)));
@@ -336,8 +344,17 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                 }
             }
         }
-        let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
-        s.state = o.engine.state();
-        s.utc = o.tcs.time().to_iso();
+        {
+            let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+            s.state = o.engine.state();
+            s.utc = o.tcs.time().to_iso();
+        }
+        if shutting_down && o.engine.state().is_final() {
+            if let Some(w) = o.csv.take() {
+                drop(w);
+            }
+            let _ = devices.send(DeviceMsg::Stop);
+            return;
+        }
     }
 }

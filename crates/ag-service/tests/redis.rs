@@ -90,7 +90,7 @@ fn service(redis: &str) -> Service {
         token: None,
         sim: SimSetup {
             start: UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap(),
-            speed: Some(100.0),
+            speed: Some(200.0),
             seed: 3,
             out: None,
         },
@@ -159,7 +159,7 @@ fn every_row_reaches_the_stream_and_the_keys_say_the_state() {
 fn redis_killed_and_restarted_mid_ob_loses_and_duplicates_nothing() {
     let mut r = Redis::start("restart");
     let s = service(&r.url());
-    post(&s, "/api/v1/ob", &ob(22, 1200.0));
+    post(&s, "/api/v1/ob", &ob(22, 1500.0));
     post(&s, "/api/v1/acquire", "{}");
     wait_for("guide frames", 60, || status(&s)["frames"].as_u64().unwrap_or(0) >= 15);
     r.kill();

@@ -543,7 +543,18 @@ fn run_serve(a: ServeArgs) -> anyhow::Result<()> {
         redis: a.redis.clone(),
     })?;
     output::print_line(&format!("listening on http://{}", service.addr))?;
+    // SIGTERM or SIGINT: the OB in flight is aborted (its current frame finishes and is
+    // recorded, the loop opened), telemetry is flushed, and the process exits 0.
+    let mut signals = signal_hook::iterator::Signals::new([signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT])
+        .context("installing the signal handlers")?;
+    let handle = service.shutdown_handle();
+    std::thread::spawn(move || {
+        if signals.forever().next().is_some() {
+            handle.shutdown();
+        }
+    });
     service.wait();
+    eprintln!("weave-ag: serve: stopped");
     Ok(())
 }
 

@@ -126,3 +126,51 @@ fn serve_prints_where_it_listens_runs_an_ob_and_refuses_bad_options() {
     let o = run(&["serve", "--listen", "127.0.0.1:0", "--token-file", empty.to_str().unwrap()]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("empty"));
 }
+
+#[test]
+fn sigterm_ends_serve_cleanly_with_whole_telemetry_rows() {
+    let dir = tmpdir("serve-term");
+    let (mut s, l) = start(
+        &[
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--speed",
+            "50",
+            "--start",
+            "2026-03-10T23:30:00Z",
+            "--out",
+            dir.to_str().unwrap(),
+        ],
+        1,
+    );
+    let base = addr(&l[0]);
+    let ob = r#"{"mode":"lifu","ob_id":8,"field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":3600,"readout_s":0}"#;
+    ureq::post(&format!("{base}/api/v1/ob")).send_string(ob).unwrap();
+    ureq::post(&format!("{base}/api/v1/acquire")).send_string("{}").unwrap();
+    let t0 = std::time::Instant::now();
+    loop {
+        let st: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
+        if st["frames"].as_u64().unwrap_or(0) >= 10 {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "no frames: {st}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let pid = s.0.id().to_string();
+    assert!(std::process::Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = s.0.try_wait().unwrap() {
+            break st;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "serve did not end after SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "exit status {status}");
+    let csv = std::fs::read_to_string(dir.join("ob_8").join("telemetry.csv")).unwrap();
+    assert!(csv.ends_with('\n'), "the last row is whole");
+    let width = csv.lines().next().unwrap().split(',').count();
+    assert!(csv.lines().count() > 10);
+    assert!(csv.lines().all(|l| l.split(',').count() == width), "every row whole");
+}
