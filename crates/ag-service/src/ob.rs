@@ -43,6 +43,28 @@ pub struct LifuOb {
     /// Guide as soon as acquired (else wait for `POST /api/v1/guide/start`).
     #[serde(default = "yes")]
     pub auto_guide: bool,
+    /// When guiding counts as settled (after acquisition and after each dither).
+    #[serde(default)]
+    pub settle: Settle,
+}
+
+/// The settled criterion, as PHD2's: the guide error below `arcsec` for `time_s` seconds
+/// (simulated time, frame to frame), within `timeout_s` of the start of settling.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Settle {
+    /// Largest error that counts as settled (arcsec).
+    pub arcsec: f64,
+    /// For how long (s).
+    pub time_s: f64,
+    /// Give up after (s).
+    pub timeout_s: f64,
+}
+
+impl Default for Settle {
+    fn default() -> Self {
+        Settle { arcsec: 0.3, time_s: 10.0, timeout_s: 120.0 }
+    }
 }
 
 fn default_readout() -> f64 {
@@ -110,6 +132,9 @@ impl LifuOb {
         if self.dithers.len() > self.exposures as usize {
             return Err(bad("dithers", format!("{} dithers for {} exposures", self.dithers.len(), self.exposures)));
         }
+        range("settle.arcsec", self.settle.arcsec, 0.01, 60.0, "arcsec")?;
+        range("settle.time_s", self.settle.time_s, 0.0, 3600.0, "s")?;
+        range("settle.timeout_s", self.settle.timeout_s, 1.0, 7200.0, "s")?;
         for (k, (dx, dy)) in self.dithers.iter().enumerate() {
             range(&format!("dithers[{k}][0]"), *dx, -60.0, 60.0, "arcsec")?;
             range(&format!("dithers[{k}][1]"), *dy, -60.0, 60.0, "arcsec")?;

@@ -187,6 +187,49 @@ struct Ob<'p> {
     tcs: SimTcs,
     csv: Option<CsvWriter<std::io::BufWriter<std::fs::File>>>,
     started: bool,
+    settle: crate::ob::Settle,
+    settling: Option<Settling>,
+}
+
+/// A settling in progress: when it began, since when the error has stayed below the limit.
+struct Settling {
+    begun: UtcTime,
+    below_since: Option<UtcTime>,
+    frames: u32,
+}
+
+/// A settling's next step for a guiding frame: the event to emit and whether it ended.
+fn settle_step(st: &mut Settling, settle: &crate::ob::Settle, row: &TelemetryRow) -> Option<(serde_json::Value, bool)> {
+    let t = UtcTime::parse_iso(&row.time_utc).ok()?;
+    st.frames += 1;
+    let distance = row.dx_arcsec.hypot(row.dy_arcsec);
+    if distance.is_finite() && distance <= settle.arcsec {
+        st.below_since.get_or_insert(t);
+    } else {
+        st.below_since = None;
+    }
+    let settled_s = st.below_since.map_or(0.0, |b| t.seconds_since(&b).unwrap_or(0.0));
+    let elapsed = t.seconds_since(&st.begun).unwrap_or(0.0);
+    // A microsecond of slack: the times come from ISO strings through TT.
+    if st.below_since.is_some() && settled_s + 1e-6 >= settle.time_s {
+        return Some((
+            json!({"kind": "settle_done", "status": 0, "total_frames": st.frames, "elapsed_s": elapsed}),
+            true,
+        ));
+    }
+    if elapsed > settle.timeout_s {
+        return Some((
+            json!({"kind": "settle_done", "status": 1, "total_frames": st.frames, "elapsed_s": elapsed,
+                   "error": format!("not settled within {} s (error {distance:.3} arcsec, limit {})",
+                                    settle.timeout_s, settle.arcsec)}),
+            true,
+        ));
+    }
+    Some((
+        json!({"kind": "settling", "distance_arcsec": distance, "settled_s": settled_s, "elapsed_s": elapsed,
+                 "limit_arcsec": settle.arcsec}),
+        false,
+    ))
 }
 
 fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<Shared>, out: Option<PathBuf>) {
@@ -235,7 +278,7 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                             let f = std::fs::File::create(dir.join("telemetry.csv")).ok()?;
                             CsvWriter::new(std::io::BufWriter::new(f)).ok()
                         });
-                        ob = Some(Ob { engine, tcs, csv, started: false });
+                        ob = Some(Ob { engine, tcs, csv, started: false, settle: req.settle, settling: None });
                         {
                             let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
                             s.state = AgState::Idle;
@@ -322,6 +365,16 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                     ));
                     shared.board(crate::noticeboard::BoardMsg::Row(row.clone()));
                     event(json!({"kind": "frame", "row": *row}));
+                    if row.phase == ag_telemetry::Phase::Guiding {
+                        if let Some(st) = o.settling.as_mut() {
+                            if let Some((body, done)) = settle_step(st, &o.settle, &row) {
+                                event(body);
+                                if done {
+                                    o.settling = None;
+                                }
+                            }
+                        }
+                    }
                     {
                         let mut t = shared.telemetry.lock().unwrap_or_else(|p| p.into_inner());
                         t.push_back((*row).clone());
@@ -333,7 +386,23 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                     s.frames += 1;
                     s.last_frame = Some(*row);
                 }
-                Output::Notice(n) => event(serde_json::to_value(&n).unwrap_or_else(|_| json!({"notice": "?"}))),
+                Output::Notice(n) => {
+                    // Settling begins when guiding begins, and again when a dither ends.
+                    let settle_after = match &n {
+                        Notice::StateChanged { from, to: AgState::Guiding, .. }
+                            if matches!(from, AgState::Acquired | AgState::Dithering) =>
+                        {
+                            Some(*from)
+                        }
+                        _ => None,
+                    };
+                    event(serde_json::to_value(&n).unwrap_or_else(|_| json!({"kind": "?"})));
+                    if let Some(from) = settle_after {
+                        o.settling = Some(Settling { begun: o.tcs.time(), below_since: None, frames: 0 });
+                        event(json!({"kind": "settle_begin", "after": from, "limit_arcsec": o.settle.arcsec,
+                                     "time_s": o.settle.time_s, "timeout_s": o.settle.timeout_s}));
+                    }
+                }
                 Output::Finished(r) => {
                     let body = match &r {
                         Ok(outcome) => json!({"kind": "ob_finished", "outcome": outcome}),
@@ -356,5 +425,47 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
             let _ = devices.send(DeviceMsg::Stop);
             return;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ag_telemetry::{Mode, Phase};
+
+    fn row(t: &UtcTime, s: f64, err: f64) -> TelemetryRow {
+        let mut r = TelemetryRow::blank(1, Mode::Lifu, Phase::Guiding);
+        r.time_utc = t.plus_seconds(s).unwrap().to_iso();
+        r.dx_arcsec = err;
+        r.dy_arcsec = 0.0;
+        r
+    }
+
+    #[test]
+    fn settling_needs_the_time_below_the_limit_and_times_out_otherwise() {
+        let t0 = UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap();
+        let limits = crate::ob::Settle { arcsec: 0.3, time_s: 10.0, timeout_s: 60.0 };
+        let mut st = Settling { begun: t0, below_since: None, frames: 0 };
+        // Below, then above (the clock restarts), then below for 10 s.
+        for (s, e, done) in
+            [(5.0, 0.1, false), (10.0, 0.5, false), (15.0, 0.2, false), (20.0, 0.1, false), (25.0, 0.2, true)]
+        {
+            let (ev, d) = settle_step(&mut st, &limits, &row(&t0, s, e)).unwrap();
+            assert_eq!(d, done, "at {s} s: {ev}");
+            if d {
+                assert_eq!(ev["status"], 0);
+                assert_eq!(ev["total_frames"], 5);
+            }
+        }
+        let mut st = Settling { begun: t0, below_since: None, frames: 0 };
+        let (ev, d) = settle_step(&mut st, &limits, &row(&t0, 30.0, 2.0)).unwrap();
+        assert!(!d && ev["kind"] == "settling");
+        let (ev, d) = settle_step(&mut st, &limits, &row(&t0, 61.0, 2.0)).unwrap();
+        assert!(d && ev["status"] == 1, "{ev}");
+        assert!(ev["error"].as_str().unwrap().contains("not settled within 60 s"));
+        // A frame without a measurement is not below the limit.
+        let mut st = Settling { begun: t0, below_since: None, frames: 0 };
+        let (ev, _) = settle_step(&mut st, &limits, &row(&t0, 5.0, f64::NAN)).unwrap();
+        assert_eq!(ev["settled_s"], 0.0);
     }
 }

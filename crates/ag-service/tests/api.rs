@@ -124,13 +124,24 @@ fn a_lifu_ob_is_driven_through_the_api_with_commands_while_it_runs() {
     assert_eq!(code, 202);
     ev.until("acquiring", state_to("acquiring"));
     ev.until("guiding", state_to("guiding"));
-    ev.until("a guide frame", |v| v["kind"] == "frame" && v["row"]["phase"] == "guiding");
+    let begin = ev.until("settling begins", |v| v["kind"] == "settle_begin");
+    assert_eq!(begin["after"], "acquired");
+    let done = ev.until("settled", |v| v["kind"] == "settle_done");
+    assert_eq!(done["status"], 0, "settled after acquisition: {done}");
+    // Settled means the error stayed below the limit for the time asked (10 s by default):
+    // the settling events before it say so.
+    let last_settling = ev.seen.iter().rev().find(|v| v["kind"] == "settling").unwrap();
+    assert!(last_settling["distance_arcsec"].as_f64().unwrap() <= 0.3);
 
     // A dither while guiding: the loop opened, the field moved, guiding resumed.
     let (code, v) = call("POST", &url(&s, "/api/v1/dither"), Some(r#"{"dx_arcsec":4,"dy_arcsec":-2}"#), None);
     assert_eq!(code, 202, "{v}");
     ev.until("dithering", state_to("dithering"));
     ev.until("guiding again", state_to("guiding"));
+    let begin = ev.until("settling after the dither", |v| v["kind"] == "settle_begin");
+    assert_eq!(begin["after"], "dithering");
+    let done = ev.until("settled after the dither", |v| v["kind"] == "settle_done");
+    assert_eq!(done["status"], 0, "{done}");
     let (code, v) = call("POST", &url(&s, "/api/v1/dither"), Some(r#"{"dx_arcsec":"four"}"#), None);
     assert_eq!((code, v["field"].as_str()), (400, Some("dx_arcsec")), "{v}");
 
