@@ -136,7 +136,8 @@ impl Api {
         }
         match path.as_str() {
             "/api/v1/status" => {
-                let s = self.shared.status.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                let mut s = self.shared.status.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                s.frame_latency_ms.refresh();
                 reply_json(req, 200, &json!(s))
             }
             "/api/v1/openapi.json" => reply_json(req, 200, &openapi()),

@@ -117,6 +117,7 @@ impl Service {
                 utc: config.sim.start.to_iso(),
                 last_seq: 0,
                 outcome: None,
+                frame_latency_ms: Default::default(),
             }),
             events,
             telemetry: Mutex::new(Default::default()),

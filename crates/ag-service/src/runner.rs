@@ -67,6 +67,48 @@ pub struct Status {
     pub last_seq: u64,
     /// The last OB's outcome or error, once it is over.
     pub outcome: Option<serde_json::Value>,
+    /// The guide thread's own time per guide frame (ms): the engine's processing of the frame
+    /// plus its dispatch of the correction, without the camera's modelled readout wait.
+    pub frame_latency_ms: Latency,
+}
+
+/// Percentiles of the frame latency over the service's life (the last 100 000 frames).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Latency {
+    /// Frames measured.
+    pub n: usize,
+    /// Median (ms).
+    pub p50: Option<f64>,
+    /// 99th percentile (ms).
+    pub p99: Option<f64>,
+    /// Worst (ms).
+    pub max: Option<f64>,
+    #[serde(skip)]
+    samples: std::collections::VecDeque<f64>,
+}
+
+impl Latency {
+    fn add(&mut self, ms: f64) {
+        self.samples.push_back(ms);
+        if self.samples.len() > 100_000 {
+            self.samples.pop_front();
+        }
+        self.n = self.samples.len();
+    }
+
+    /// Compute the percentiles (by whoever reads them, not on the guide thread).
+    pub fn refresh(&mut self) {
+        let mut v: Vec<f64> = self.samples.iter().copied().collect();
+        if v.is_empty() {
+            return;
+        }
+        v.sort_by(f64::total_cmp);
+        let q = |f: f64| v.get(((v.len() - 1) as f64 * f).round() as usize).copied();
+        self.n = v.len();
+        self.p50 = q(0.5);
+        self.p99 = q(0.99);
+        self.max = v.last().copied();
+    }
 }
 
 /// What the threads share with the API.
@@ -189,6 +231,8 @@ struct Ob<'p> {
     started: bool,
     settle: crate::ob::Settle,
     settling: Option<Settling>,
+    /// The current guide frame's processing time (ms), until its correction is dispatched.
+    frame_ms: Option<f64>,
 }
 
 /// A settling in progress: when it began, since when the error has stayed below the limit.
@@ -278,7 +322,15 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                             let f = std::fs::File::create(dir.join("telemetry.csv")).ok()?;
                             CsvWriter::new(std::io::BufWriter::new(f)).ok()
                         });
-                        ob = Some(Ob { engine, tcs, csv, started: false, settle: req.settle, settling: None });
+                        ob = Some(Ob {
+                            engine,
+                            tcs,
+                            csv,
+                            started: false,
+                            settle: req.settle,
+                            settling: None,
+                            frame_ms: None,
+                        });
                         {
                             let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
                             s.state = AgState::Idle;
@@ -337,7 +389,26 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                 }
             },
             Inbox::Device(ev) => match ob.as_mut() {
-                Some(o) => o.engine.step(ev, &o.tcs),
+                Some(o) => {
+                    // Frame latency: the guide frame's processing, then (after the modelled
+                    // readout) the step that dispatches its correction.
+                    let (is_frame, is_timer) = (matches!(ev, Event::Frame(_)), matches!(ev, Event::Timer));
+                    let t = std::time::Instant::now();
+                    let outs = o.engine.step(ev, &o.tcs);
+                    let ms = t.elapsed().as_secs_f64() * 1e3;
+                    let guiding = o.engine.state() == AgState::Guiding;
+                    if is_frame && guiding {
+                        o.frame_ms = Some(ms);
+                    } else if is_timer {
+                        if let Some(f) = o.frame_ms.take() {
+                            if outs.iter().any(|x| matches!(x, Output::Request(Request::Guide(_)))) {
+                                let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+                                s.frame_latency_ms.add(f + ms);
+                            }
+                        }
+                    }
+                    outs
+                }
                 None => continue,
             },
         };
