@@ -233,3 +233,66 @@ fn the_token_guards_what_changes_and_the_openapi_document_lists_every_route() {
     }
     s.stop();
 }
+
+#[test]
+fn a_thousand_malformed_requests_and_a_client_that_never_reads_do_not_disturb_guiding() {
+    let s = service(None, 50.0);
+    let (code, _) = call("POST", &url(&s, "/api/v1/ob"), Some(&OB.replace("900", "3600")), None);
+    assert_eq!(code, 201);
+    // A WebSocket client that never reads, connected from the start.
+    let stuck = TcpStream::connect(s.addr).unwrap();
+    let (_stuck_ws, _) = tungstenite::client(format!("ws://{}/api/v1/events?since=0", s.addr), stuck).unwrap();
+    let mut ev = Events::connect(&s, 0);
+    call("POST", &url(&s, "/api/v1/acquire"), Some("{}"), None);
+    ev.until("guiding", state_to("guiding"));
+    let frames_before = call("GET", &url(&s, "/api/v1/status"), None, None).1["frames"].as_u64().unwrap();
+    let bad: Vec<(&str, &str, String)> = vec![
+        ("POST", "/api/v1/ob", "{\"mode\":\"lifu\",\"ob_id\":-3}".into()),
+        ("POST", "/api/v1/ob", "[1,2,3]".into()),
+        ("POST", "/api/v1/ob", "\u{0}\u{1}garbage".into()),
+        ("POST", "/api/v1/dither", "{\"dx_arcsec\":1e999,\"dy_arcsec\":0}".into()),
+        ("POST", "/api/v1/dither", "{\"dx_arcsec\":null}".into()),
+        ("POST", "/api/v1/exposure", "{\"seconds\":-1}".into()),
+        ("POST", "/api/v1/exposure", "{\"seconds\":\"long\"}".into()),
+        ("POST", "/api/v1/guide-star", "{\"source_id\":1.5}".into()),
+        ("POST", "/api/v1/ob", "x".repeat(70_000)),
+        ("GET", "/api/v1/../../etc/passwd", String::new()),
+        ("DELETE", "/api/v1/status", String::new()),
+        ("POST", "/api/v1/resume", "{}".into()),
+    ];
+    let answered: Vec<u16> = std::thread::scope(|scope| {
+        let hs: Vec<_> = (0..2)
+            .map(|k| {
+                let bad = &bad;
+                let s = &s;
+                scope.spawn(move || {
+                    // At least 500 requests from each of two clients, and for at least 1.5 s
+                    // (about eight guide frames at 50 x real time).
+                    let t0 = Instant::now();
+                    let mut codes = Vec::new();
+                    let mut i = 0;
+                    while codes.len() < 500 || t0.elapsed() < Duration::from_millis(1500) {
+                        let (m, p, b) = &bad[(i + k) % bad.len()];
+                        let body = (!b.is_empty() || *m == "POST").then_some(b.as_str());
+                        codes.push(call(m, &url(s, p), body, None).0);
+                        i += 1;
+                    }
+                    codes
+                })
+            })
+            .collect();
+        hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
+    });
+    assert!(answered.len() >= 1000);
+    assert!(answered.iter().all(|c| (400..500).contains(c)), "every malformed request answered 4xx: {answered:?}");
+    // Guiding went on meanwhile and is still on.
+    let st = call("GET", &url(&s, "/api/v1/status"), None, None).1;
+    assert_eq!(st["state"], "guiding", "{st}");
+    let frames_after = st["frames"].as_u64().unwrap();
+    assert!(frames_after >= frames_before + 3, "frames kept coming: {frames_before} -> {frames_after}");
+    // The reading client still gets every event in order (Events checks the sequence).
+    ev.until("another guide frame", |v| v["kind"] == "frame");
+    call("POST", &url(&s, "/api/v1/abort"), Some("{}"), None);
+    ev.until("the end", |v| v["kind"] == "ob_finished");
+    s.stop();
+}
