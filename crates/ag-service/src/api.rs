@@ -15,7 +15,7 @@ use ag_guide::engine::{AgState, Command};
 use serde_json::{json, Value};
 use tiny_http::{Header, Method, Request, Response, Server};
 
-use crate::ob::LifuOb;
+use crate::ob::ObRequest;
 use crate::runner::{Control, Inbox, Shared};
 
 /// Largest request body (bytes).
@@ -29,7 +29,7 @@ pub const ROUTES: &[(&str, &str, bool, &str)] = &[
     ("GET", "/api/v1/openapi.json", false, "This API described as OpenAPI 3.0."),
     ("GET", "/api/v1/telemetry", false, "Telemetry rows kept, after row `after` (query; 0 = all)."),
     ("GET", "/api/v1/events", false, "Events after `since` (query): a WebSocket when asked to upgrade, else a long poll (JSON, up to 1 s)."),
-    ("POST", "/api/v1/ob", true, "Load a LIFU OB: {mode, ob_id, field {ra_deg, dec_deg, sky_pa_deg}, guide_star, exposures, exposure_s, readout_s, dithers, auto_guide}."),
+    ("POST", "/api/v1/ob", true, "Load an OB: {mode (lifu, mos), ob_id, field {ra_deg, dec_deg, sky_pa_deg}, exposures, exposure_s, readout_s, auto_guide, settle {arcsec, time_s, timeout_s}; LIFU: guide_star, dithers; MOS: fibres (FIBRES.csv as a list, or \"auto\"), seeing_arcsec}."),
     ("POST", "/api/v1/acquire", true, "Begin the loaded OB: preparation, then acquisition; returns at once."),
     ("POST", "/api/v1/guide/start", true, "Start guiding (an OB loaded with auto_guide false, once acquired)."),
     ("POST", "/api/v1/guide/stop", true, "Stop: the OB ends at the next frame boundary, the guide loop opened."),
@@ -155,7 +155,7 @@ impl Api {
                 reply_json(req, 200, &json!({"after": after, "rows": rows}))
             }
             "/api/v1/events" => self.events(req, &url),
-            "/api/v1/ob" => match LifuOb::parse(&body) {
+            "/api/v1/ob" => match ObRequest::parse(&body) {
                 Ok(ob) => {
                     let (tx, rx) = std::sync::mpsc::channel();
                     if !self.send(Control::Load(Box::new(ob), tx)) {

@@ -7,10 +7,11 @@
 //! The AG's state is also published on a noticeboard ([`noticeboard`]: Redis, or in-process),
 //! under the key schema documented there.
 //!
-//! So far: LIFU OBs on the simulated TCS and camera (at real time or a multiple), the API, the
-//! event stream and the noticeboard (written; the AG does not yet read the TCS state from it).
-//! To come (issue 15): MOS and WTL OBs, the settled criterion, reading the observatory's state
-//! from the noticeboard, remote devices, the sequencer.
+//! So far: LIFU and MOS OBs on the simulated TCS and camera (at real time or a multiple), the
+//! API, the event stream with the settled criterion, and the noticeboard (written; the AG does
+//! not yet read the TCS state from it). To come (issue 15): WTL and non-sidereal OBs, focus and
+//! calibration operations, reading the observatory's state from the noticeboard, remote
+//! devices, the sequencer.
 #![deny(missing_docs)]
 
 pub mod api;

@@ -17,12 +17,67 @@ pub struct FieldJson {
     pub sky_pa_deg: f64,
 }
 
-/// A LIFU OB.
+/// A guide fibre of a MOS OB: FIBRES.csv's columns (deployed fibres only).
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FibreJson {
+    /// Fibre number (the profile's calibration id).
+    pub fibre_id: u32,
+    /// Gaia source id of its guide star.
+    pub source_id: i64,
+    /// Plate position of the fibre (mm).
+    pub plate_x_mm: f64,
+    /// See `plate_x_mm`.
+    pub plate_y_mm: f64,
+    /// ICRS RA (deg).
+    pub ra: f64,
+    /// ICRS Dec (deg).
+    pub dec: f64,
+    /// Proper motion in RA (mas/yr, times cos Dec).
+    #[serde(default)]
+    pub pmra: f64,
+    /// Proper motion in Dec (mas/yr).
+    #[serde(default)]
+    pub pmdec: f64,
+    /// Parallax (mas).
+    #[serde(default)]
+    pub parallax: f64,
+    /// Radial velocity (km/s).
+    #[serde(default)]
+    pub radial_velocity: f64,
+    /// G magnitude.
+    pub phot_g_mean_mag: f64,
+    /// Epoch of the astrometry (Julian year).
+    #[serde(default = "gaia_epoch")]
+    pub ref_epoch: f64,
+}
+
+fn gaia_epoch() -> f64 {
+    2016.0
+}
+
+/// A MOS OB's fibres: given, or allocated by the simulated observatory from its sky.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum Fibres {
+    /// FIBRES.csv as JSON.
+    List(Vec<FibreJson>),
+    /// "auto": guide stars of G 13-17 allocated on the synthetic sky (simulation only).
+    Auto(String),
+}
+
+/// An OB (LIFU or MOS).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct LifuOb {
-    /// The mode: "lifu".
+pub struct ObRequest {
+    /// The mode: "lifu" or "mos".
     pub mode: String,
+    /// MOS: the guide fibres.
+    #[serde(default)]
+    pub fibres: Option<Fibres>,
+    /// MOS: the site monitor's seeing (arcsec), the measuring filter's start.
+    #[serde(default)]
+    pub seeing_arcsec: Option<f64>,
     /// OB identifier (telemetry).
     pub ob_id: u64,
     /// The field.
@@ -97,11 +152,11 @@ fn range(field: &str, v: f64, lo: f64, hi: f64, unit: &str) -> Result<(), ObErro
     }
 }
 
-impl LifuOb {
+impl ObRequest {
     /// Parse and check an OB from its JSON text.
-    pub fn parse(text: &str) -> Result<LifuOb, ObError> {
+    pub fn parse(text: &str) -> Result<ObRequest, ObError> {
         let value: serde_json::Value = serde_json::from_str(text).map_err(|e| bad("body", format!("not JSON: {e}")))?;
-        let ob: LifuOb = serde_path_to_error::deserialize(value).map_err(|e| {
+        let ob: ObRequest = serde_path_to_error::deserialize(value).map_err(|e| {
             let path = e.path().to_string();
             let msg = e.inner().to_string();
             // A missing field is reported at its parent; serde names it in `...`.
@@ -118,8 +173,41 @@ impl LifuOb {
     }
 
     fn check(&self) -> Result<(), ObError> {
-        if self.mode != "lifu" {
-            return Err(bad("mode", format!("{:?}: this service runs LIFU OBs so far (MOS is to come)", self.mode)));
+        match (self.mode.as_str(), &self.fibres) {
+            ("lifu", None) => {}
+            ("lifu", Some(_)) => return Err(bad("fibres", "a LIFU OB has no guide fibres")),
+            ("mos", None) => return Err(bad("fibres", "a MOS OB needs its guide fibres (a list, or \"auto\")")),
+            ("mos", Some(Fibres::Auto(a))) if a != "auto" => {
+                return Err(bad("fibres", format!("{a:?}: a list of fibres, or \"auto\"")))
+            }
+            ("mos", Some(Fibres::List(list))) => {
+                if list.is_empty() || list.len() > 8 {
+                    return Err(bad("fibres", format!("{} fibres: 1 to 8", list.len())));
+                }
+                for (k, f) in list.iter().enumerate() {
+                    range(&format!("fibres[{k}].plate_x_mm"), f.plate_x_mm, -250.0, 250.0, "mm")?;
+                    range(&format!("fibres[{k}].plate_y_mm"), f.plate_y_mm, -250.0, 250.0, "mm")?;
+                    range(&format!("fibres[{k}].ra"), f.ra, 0.0, 360.0, "deg")?;
+                    range(&format!("fibres[{k}].dec"), f.dec, -90.0, 90.0, "deg")?;
+                    range(&format!("fibres[{k}].phot_g_mean_mag"), f.phot_g_mean_mag, 3.0, 21.0, "")?;
+                    if list.iter().filter(|g| g.fibre_id == f.fibre_id).count() > 1 {
+                        return Err(bad(&format!("fibres[{k}].fibre_id"), format!("fibre {} twice", f.fibre_id)));
+                    }
+                }
+            }
+            ("mos", _) => {}
+            (other, _) => return Err(bad("mode", format!("{other:?}: lifu or mos"))),
+        }
+        if self.mode == "mos" {
+            if self.guide_star.is_some() {
+                return Err(bad("guide_star", "a MOS OB guides on its fibres' stars"));
+            }
+            if !self.dithers.is_empty() {
+                return Err(bad("dithers", "MOS dithers are not supported yet"));
+            }
+        }
+        if let Some(s) = self.seeing_arcsec {
+            range("seeing_arcsec", s, 0.2, 5.0, "arcsec")?;
         }
         range("field.ra_deg", self.field.ra_deg, 0.0, 360.0, "deg")?;
         range("field.dec_deg", self.field.dec_deg, -90.0, 90.0, "deg")?;
@@ -147,6 +235,46 @@ impl LifuOb {
         Pointing { ra_deg: self.field.ra_deg, dec_deg: self.field.dec_deg, sky_pa_deg: self.field.sky_pa_deg }
     }
 
+    /// Whether it is a MOS OB.
+    pub fn is_mos(&self) -> bool {
+        self.mode == "mos"
+    }
+
+    /// The given fibres as the AG takes them (empty for "auto" or LIFU).
+    pub fn fibre_targets(&self) -> Vec<ag_guide::mos::FibreTarget> {
+        let Some(Fibres::List(list)) = &self.fibres else { return Vec::new() };
+        list.iter()
+            .map(|f| ag_guide::mos::FibreTarget {
+                fibre_id: f.fibre_id,
+                source_id: f.source_id,
+                star: ag_astrometry::CatalogueStar {
+                    ra_deg: f.ra,
+                    dec_deg: f.dec,
+                    pmra_masyr: f.pmra,
+                    pmdec_masyr: f.pmdec,
+                    parallax_mas: f.parallax,
+                    rv_kms: f.radial_velocity,
+                    ref_epoch_jyear: f.ref_epoch,
+                },
+                g_mag: f.phot_g_mean_mag,
+                plate: ag_astrometry::PlateXY { x_mm: f.plate_x_mm, y_mm: f.plate_y_mm },
+            })
+            .collect()
+    }
+
+    /// The MOS AG's plan, with the fibres in use.
+    pub fn mos_plan(&self, fibres: Vec<ag_guide::mos::FibreTarget>) -> ag_guide::mos::MosPlan {
+        ag_guide::mos::MosPlan {
+            ob_id: self.ob_id,
+            field: self.pointing(),
+            fibres,
+            exposures: self.exposures,
+            exposure_s: self.exposure_s,
+            readout_s: self.readout_s,
+            seeing_arcsec: self.seeing_arcsec,
+        }
+    }
+
     /// The AG's plan.
     pub fn plan(&self) -> ObPlan {
         ObPlan {
@@ -170,20 +298,30 @@ mod tests {
 
     #[test]
     fn a_good_ob_parses_and_bad_ones_name_their_field() {
-        let ob = LifuOb::parse(OK).unwrap();
+        let ob = ObRequest::parse(OK).unwrap();
         assert_eq!(ob.plan().ob_id, 3);
         assert!(ob.auto_guide && ob.readout_s == 60.0);
-        let e = LifuOb::parse(&OK.replace("\"exposures\":1", "\"exposures\":0")).unwrap_err();
+        let e = ObRequest::parse(&OK.replace("\"exposures\":1", "\"exposures\":0")).unwrap_err();
         assert_eq!(e.field, "exposures");
-        let e = LifuOb::parse(&OK.replace("\"dec_deg\":35", "\"dec_deg\":95")).unwrap_err();
+        let e = ObRequest::parse(&OK.replace("\"dec_deg\":35", "\"dec_deg\":95")).unwrap_err();
         assert_eq!(e.field, "field.dec_deg");
-        let e = LifuOb::parse(&OK.replace("\"ob_id\":3,", "\"ob_id\":3,\"colour\":1,")).unwrap_err();
+        let e = ObRequest::parse(&OK.replace("\"ob_id\":3,", "\"ob_id\":3,\"colour\":1,")).unwrap_err();
         assert_eq!(e.field, "colour", "{e}");
-        let e = LifuOb::parse(&OK.replace("\"ob_id\":3,", "")).unwrap_err();
+        let e = ObRequest::parse(&OK.replace("\"ob_id\":3,", "")).unwrap_err();
         assert_eq!(e.field, "ob_id", "{e}");
-        let e = LifuOb::parse("{not json").unwrap_err();
+        let e = ObRequest::parse("{not json").unwrap_err();
         assert_eq!(e.field, "body");
-        let e = LifuOb::parse(&OK.replace("\"lifu\"", "\"mos\"")).unwrap_err();
+        let e = ObRequest::parse(&OK.replace("\"lifu\"", "\"mos\"")).unwrap_err();
+        assert_eq!(e.field, "fibres", "a MOS OB needs fibres");
+        let mos = OK.replace("\"lifu\"", "\"mos\",\"fibres\":\"auto\"");
+        assert!(ObRequest::parse(&mos).unwrap().is_mos());
+        let e = ObRequest::parse(&OK.replace("\"lifu\"", "\"ifu\"")).unwrap_err();
         assert_eq!(e.field, "mode");
+        let e = ObRequest::parse(&OK.replace("\"lifu\"", "\"mos\",\"fibres\":[]")).unwrap_err();
+        assert_eq!(e.field, "fibres");
+        let one =
+            r#"[{"fibre_id":1,"source_id":5,"plate_x_mm":10,"plate_y_mm":900,"ra":165,"dec":35,"phot_g_mean_mag":15}]"#;
+        let e = ObRequest::parse(&OK.replace("\"lifu\"", &format!("\"mos\",\"fibres\":{one}"))).unwrap_err();
+        assert_eq!(e.field, "fibres[0].plate_y_mm");
     }
 }

@@ -15,6 +15,7 @@ use ag_astrometry::{InstrumentProfile, Pointing, UtcTime};
 use ag_devices::{SimulatedClock, Tcs};
 use ag_guide::engine::{perform, AgState, Command, Engine, Event, Notice, Output, Request};
 use ag_guide::lifu::{LifuConfig, LifuGuider};
+use ag_guide::mos::{FibreTarget, MosConfig, MosGuider};
 use ag_sim::camera::{CameraConfig, Seeing};
 use ag_sim::device::{CameraMode, SimCamera};
 use ag_sim::sky::SyntheticSky;
@@ -25,12 +26,12 @@ use serde::Serialize;
 use serde_json::json;
 
 use crate::events::EventLog;
-use crate::ob::LifuOb;
+use crate::ob::ObRequest;
 
 /// What the API tells the guide thread.
 pub enum Control {
     /// Load an OB; the answer is its id, or why not (with the state).
-    Load(Box<LifuOb>, Sender<Result<u64, (String, AgState)>>),
+    Load(Box<ObRequest>, Sender<Result<u64, (String, AgState)>>),
     /// Begin the loaded OB (acquisition).
     Start(Sender<Result<(), (String, AgState)>>),
     /// An engine command; the answer is accepted, or refused with the reason and the state.
@@ -55,7 +56,7 @@ pub struct Status {
     pub state: AgState,
     /// The OB loaded, if any.
     pub ob_id: Option<u64>,
-    /// LIFU (the only mode the service runs so far).
+    /// LIFU or MOS (of the OB loaded).
     pub mode: &'static str,
     /// Frames recorded in this OB.
     pub frames: u64,
@@ -145,8 +146,12 @@ pub struct SimSetup {
     pub out: Option<PathBuf>,
 }
 
+/// What a set-up found: the TCS handle for reads, and the MOS fibres in use.
+type SetupResult = Result<(SimTcs, Vec<FibreTarget>), String>;
+
 enum DeviceMsg {
-    Setup(Pointing, u64, Sender<Result<SimTcs, String>>),
+    /// Field, OB id, MOS fibres (none: LIFU; empty: allocate), the answer.
+    Setup(Pointing, u64, Option<Vec<FibreTarget>>, Sender<SetupResult>),
     Perform(Request),
     Stop,
 }
@@ -176,33 +181,10 @@ fn device_worker(rx: Receiver<DeviceMsg>, answers: Sender<Inbox>, clock: Arc<Sim
     let mut rig: Option<(SimTcs, SimCamera)> = None;
     while let Ok(msg) = rx.recv() {
         match msg {
-            DeviceMsg::Setup(field, ob_id, reply) => {
-                // Each OB meets the telescope after a slew: pointing error 2-30 arcsec in a random
-                // direction, rotator error up to 0.3 deg, drawn from the seed and the OB id.
-                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ob_id.wrapping_mul(0x9E37_79B9));
-                let (size, dir): (f64, f64) = (rng.gen_range(2.0..30.0), rng.gen_range(0.0..std::f64::consts::TAU));
-                let config = SimTcsConfig {
-                    pointing_error_arcsec: (size * dir.cos(), size * dir.sin()),
-                    rotator_error_deg: rng.gen_range(-0.3..0.3),
-                    drift_arcsec_per_hour: (rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0)),
-                    wind_speed_m_s: rng.gen_range(0.0..10.0),
-                    seed: seed ^ ob_id,
-                    ..SimTcsConfig::default()
-                };
-                let mut tcs = SimTcs::new(config, clock.clone());
-                let r = tcs.slew(field).map_err(|e| e.to_string()).map(|_| {
-                    let mut camera = SimCamera::new(
-                        tcs.clone(),
-                        profile.clone(),
-                        CameraConfig::default(),
-                        CameraMode::Lifu,
-                        Vec::new(),
-                        Seeing::Range(0.7, 0.9),
-                        seed ^ ob_id,
-                    );
-                    camera.follow_sky(sky);
+            DeviceMsg::Setup(field, ob_id, fibres, reply) => {
+                let r = set_up(&profile, &sky, &clock, seed, field, ob_id, fibres).map(|(tcs, camera, fibres)| {
                     rig = Some((tcs.clone(), camera));
-                    tcs
+                    (tcs, fibres)
                 });
                 let _ = reply.send(r);
             }
@@ -223,9 +205,118 @@ fn device_worker(rx: Receiver<DeviceMsg>, answers: Sender<Inbox>, clock: Arc<Sim
     }
 }
 
+/// A fresh simulated telescope and camera for an OB. Each OB meets the telescope after a slew:
+/// pointing error 2-30 arcsec (LIFU) or 0.5-5 arcsec (MOS, after a pointing model) in a random
+/// direction, rotator error up to 0.3 deg (LIFU) or 0.03 deg (MOS), drifts and wind, drawn from
+/// the seed and the OB id. MOS fibres given as "auto" are allocated on the synthetic sky.
+#[allow(clippy::type_complexity)]
+fn set_up(
+    profile: &InstrumentProfile,
+    sky: &SyntheticSky,
+    clock: &Arc<SimulatedClock>,
+    seed: u64,
+    field: Pointing,
+    ob_id: u64,
+    fibres: Option<Vec<FibreTarget>>,
+) -> Result<(SimTcs, SimCamera, Vec<FibreTarget>), String> {
+    use ag_catalog::CatalogueSource;
+    let mos = fibres.is_some();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ob_id.wrapping_mul(0x9E37_79B9));
+    let size: f64 = if mos { rng.gen_range(0.5..5.0) } else { rng.gen_range(2.0..30.0) };
+    let dir: f64 = rng.gen_range(0.0..std::f64::consts::TAU);
+    let rot = if mos { 0.03 } else { 0.3 };
+    let config = SimTcsConfig {
+        pointing_error_arcsec: (size * dir.cos(), size * dir.sin()),
+        rotator_error_deg: rng.gen_range(-rot..rot),
+        drift_arcsec_per_hour: (rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0)),
+        wind_speed_m_s: rng.gen_range(0.0..10.0),
+        seed: seed ^ ob_id,
+        ..SimTcsConfig::default()
+    };
+    let mut tcs = SimTcs::new(config, clock.clone());
+    tcs.slew(field).map_err(|e| e.to_string())?;
+    let (mode, targets) = match fibres {
+        None => (CameraMode::Lifu, Vec::new()),
+        Some(mut targets) => {
+            let catalogue = sky.cone(field.ra_deg, field.dec_deg, 1.0, None).map_err(|e| e.to_string())?;
+            if targets.is_empty() {
+                let c = tcs.config();
+                let cond = ag_astrometry::ObservingConditions {
+                    utc: tcs.time(),
+                    site: c.site,
+                    eop: c.eop,
+                    weather: c.weather,
+                };
+                let guides =
+                    ag_sim::setup::allocate_guide_fibres(profile, &cond, &field, &catalogue, (13.0, 17.0), 0.9)
+                        .map_err(|e| e.to_string())?;
+                targets = guides
+                    .iter()
+                    .filter_map(|g| {
+                        let s = catalogue.iter().find(|s| s.source_id == g.source_id)?;
+                        Some(FibreTarget {
+                            fibre_id: g.fibre_id,
+                            source_id: g.source_id,
+                            star: s.star,
+                            g_mag: s.g_mag,
+                            plate: g.plate,
+                        })
+                    })
+                    .collect();
+                if targets.is_empty() {
+                    return Err("no guide star of G 13-17 can be allocated in this field".into());
+                }
+            }
+            let guides: Vec<ag_sim::setup::GuideFibre> = targets
+                .iter()
+                .map(|t| ag_sim::setup::GuideFibre {
+                    fibre_id: t.fibre_id,
+                    source_id: t.source_id,
+                    plate: t.plate,
+                    g_mag: t.g_mag,
+                })
+                .collect();
+            (CameraMode::Mos(ag_sim::setup::fibre_setups(profile, &guides)), targets)
+        }
+    };
+    let mut camera = SimCamera::new(
+        tcs.clone(),
+        profile.clone(),
+        CameraConfig::default(),
+        mode,
+        Vec::new(),
+        Seeing::Range(0.7, 0.9),
+        seed ^ ob_id,
+    );
+    camera.follow_sky(*sky);
+    Ok((tcs, camera, targets))
+}
+
+/// The engine of either mode.
+enum AnyEngine<'p> {
+    Lifu(Engine<LifuGuider<'p>>),
+    Mos(Engine<MosGuider<'p>>),
+}
+
+impl AnyEngine<'_> {
+    fn step(&mut self, e: Event, tcs: &dyn Tcs) -> Vec<Output> {
+        match self {
+            AnyEngine::Lifu(x) => x.step(e, tcs),
+            AnyEngine::Mos(x) => x.step(e, tcs),
+        }
+    }
+
+    fn state(&self) -> AgState {
+        match self {
+            AnyEngine::Lifu(x) => x.state(),
+            AnyEngine::Mos(x) => x.state(),
+        }
+    }
+}
+
 /// One OB on the guide thread.
 struct Ob<'p> {
-    engine: Engine<LifuGuider<'p>>,
+    engine: AnyEngine<'p>,
     tcs: SimTcs,
     csv: Option<CsvWriter<std::io::BufWriter<std::fs::File>>>,
     started: bool,
@@ -311,11 +402,17 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                     continue;
                 }
                 let (tx, rx) = std::sync::mpsc::channel();
-                let _ = devices.send(DeviceMsg::Setup(req.pointing(), req.ob_id, tx));
+                let fibres = req.is_mos().then(|| req.fibre_targets());
+                let _ = devices.send(DeviceMsg::Setup(req.pointing(), req.ob_id, fibres, tx));
                 match rx.recv().unwrap_or_else(|_| Err("the device worker is gone".into())) {
-                    Ok(tcs) => {
-                        let guider = LifuGuider::new(&profile, LifuConfig::new(&profile));
-                        let engine = guider.into_engine(&req.plan(), req.auto_guide);
+                    Ok((tcs, fibres)) => {
+                        let engine = if req.is_mos() {
+                            let guider = MosGuider::new(&profile, MosConfig::new(&profile));
+                            AnyEngine::Mos(guider.into_engine(&req.mos_plan(fibres), req.auto_guide))
+                        } else {
+                            let guider = LifuGuider::new(&profile, LifuConfig::new(&profile));
+                            AnyEngine::Lifu(guider.into_engine(&req.plan(), req.auto_guide))
+                        };
                         let csv = out.as_ref().and_then(|d| {
                             let dir = d.join(format!("ob_{}", req.ob_id));
                             std::fs::create_dir_all(&dir).ok()?;
@@ -335,6 +432,7 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                             let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
                             s.state = AgState::Idle;
                             s.ob_id = Some(req.ob_id);
+                            s.mode = if req.is_mos() { "MOS" } else { "LIFU" };
                             s.frames = 0;
                             s.last_frame = None;
                             s.outcome = None;

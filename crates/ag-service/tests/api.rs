@@ -296,3 +296,29 @@ fn a_thousand_malformed_requests_and_a_client_that_never_reads_do_not_disturb_gu
     ev.until("the end", |v| v["kind"] == "ob_finished");
     s.stop();
 }
+
+#[test]
+fn a_mos_ob_with_allocated_fibres_acquires_guides_settles_and_stops() {
+    let s = service(None, 100.0);
+    let ob = r#"{"mode":"mos","ob_id":31,"field":{"ra_deg":165,"dec_deg":35,"sky_pa_deg":10},"fibres":"auto","seeing_arcsec":0.8,"exposures":1,"exposure_s":1800,"readout_s":0}"#;
+    let (code, v) = call("POST", &url(&s, "/api/v1/ob"), Some(ob), None);
+    assert_eq!(code, 201, "{v}");
+    let (code, v) = call("POST", &url(&s, "/api/v1/guide-star"), Some(r#"{"source_id":5}"#), None);
+    assert_eq!(code, 409, "a MOS OB guides on its fibres: {v}");
+    let mut ev = Events::connect(&s, 0);
+    call("POST", &url(&s, "/api/v1/acquire"), Some("{}"), None);
+    ev.until("guiding", state_to("guiding"));
+    let done = ev.until("settled", |v| v["kind"] == "settle_done");
+    assert_eq!(done["status"], 0, "{done}");
+    let frame = ev.until("a guide frame", |v| v["kind"] == "frame" && v["row"]["phase"] == "guiding");
+    assert_eq!(frame["row"]["mode"], "MOS");
+    assert!(frame["row"]["n_stars"].as_u64().unwrap() >= 2, "{frame}");
+    let (_, st) = call("GET", &url(&s, "/api/v1/status"), None, None);
+    assert_eq!(st["mode"], "MOS");
+    let (code, _) = call("POST", &url(&s, "/api/v1/guide/stop"), Some("{}"), None);
+    assert_eq!(code, 202);
+    let end = ev.until("the end", |v| v["kind"] == "ob_finished");
+    assert_eq!(end["outcome"]["state"], "done", "a stopped OB is done: {end}");
+    assert!(end["outcome"]["guiding"]["failure"].as_str().unwrap().contains("stopped"));
+    s.stop();
+}

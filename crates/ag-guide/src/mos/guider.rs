@@ -87,6 +87,15 @@ impl<'a> MosGuider<'a> {
         Engine::new(self, guide_plan, auto_guide)
     }
 
+    /// An engine that owns the guider (for a service whose guide thread keeps it).
+    pub fn into_engine(mut self, plan: &MosPlan, auto_guide: bool) -> Engine<Self> {
+        let guide_plan = {
+            let e = self.engine(plan, auto_guide);
+            e.plan().clone()
+        };
+        Engine::new(self, guide_plan, auto_guide)
+    }
+
     /// Acquire, then guide through the exposures.
     pub fn run_ob(
         &mut self,
