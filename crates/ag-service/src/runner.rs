@@ -294,8 +294,8 @@ fn set_up(
 
 /// The engine of either mode.
 enum AnyEngine<'p> {
-    Lifu(Engine<LifuGuider<'p>>),
-    Mos(Engine<MosGuider<'p>>),
+    Lifu(Box<Engine<LifuGuider<'p>>>),
+    Mos(Box<Engine<MosGuider<'p>>>),
 }
 
 impl AnyEngine<'_> {
@@ -408,10 +408,10 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                     Ok((tcs, fibres)) => {
                         let engine = if req.is_mos() {
                             let guider = MosGuider::new(&profile, MosConfig::new(&profile));
-                            AnyEngine::Mos(guider.into_engine(&req.mos_plan(fibres), req.auto_guide))
+                            AnyEngine::Mos(Box::new(guider.into_engine(&req.mos_plan(fibres), req.auto_guide)))
                         } else {
                             let guider = LifuGuider::new(&profile, LifuConfig::new(&profile));
-                            AnyEngine::Lifu(guider.into_engine(&req.plan(), req.auto_guide))
+                            AnyEngine::Lifu(Box::new(guider.into_engine(&req.plan(), req.auto_guide)))
                         };
                         let csv = out.as_ref().and_then(|d| {
                             let dir = d.join(format!("ob_{}", req.ob_id));
