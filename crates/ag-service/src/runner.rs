@@ -250,19 +250,7 @@ fn set_up(
                 let guides =
                     ag_sim::setup::allocate_guide_fibres(profile, &cond, &field, &catalogue, (13.0, 17.0), 0.9)
                         .map_err(|e| e.to_string())?;
-                targets = guides
-                    .iter()
-                    .filter_map(|g| {
-                        let s = catalogue.iter().find(|s| s.source_id == g.source_id)?;
-                        Some(FibreTarget {
-                            fibre_id: g.fibre_id,
-                            source_id: g.source_id,
-                            star: s.star,
-                            g_mag: s.g_mag,
-                            plate: g.plate,
-                        })
-                    })
-                    .collect();
+                targets = ag_harness::run::fibre_targets(&guides, &catalogue);
                 if targets.is_empty() {
                     return Err("no guide star of G 13-17 can be allocated in this field".into());
                 }
