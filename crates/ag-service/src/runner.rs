@@ -355,22 +355,154 @@ fn settle_step(st: &mut Settling, settle: &crate::ob::Settle, row: &TelemetryRow
     ))
 }
 
+/// Log an event (numbered), publish it on the noticeboard, and keep the state key current.
+fn emit(shared: &Shared, body: serde_json::Value) {
+    use crate::noticeboard::BoardMsg;
+    if body["kind"] == "state_changed" {
+        let s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+        let v = json!({"state": body["to"], "ob_id": s.ob_id, "utc": s.utc});
+        shared.board(BoardMsg::Set("weave:ag:state", v.to_string()));
+    }
+    let text = body.to_string();
+    let seq = shared.events.push(body);
+    shared.board(BoardMsg::Publish("weave:ag:events", format!("{{\"seq\":{seq},{}", &text[1..])));
+    shared.status.lock().unwrap_or_else(|p| p.into_inner()).last_seq = seq;
+}
+
+/// Set up the devices for an OB and make its engine; the reason when the field cannot be
+/// observed.
+fn load<'p>(
+    profile: &'p InstrumentProfile,
+    shared: &Shared,
+    devices: &Sender<DeviceMsg>,
+    out: Option<&std::path::Path>,
+    req: &ObRequest,
+) -> Result<Ob<'p>, String> {
+    let event = |body: serde_json::Value| emit(shared, body);
+    let (tx, rx) = std::sync::mpsc::channel();
+    let fibres = req.is_mos().then(|| req.fibre_targets());
+    let _ = devices.send(DeviceMsg::Setup(req.pointing(), req.ob_id, fibres, tx));
+    let (tcs, fibres) = rx
+        .recv()
+        .unwrap_or_else(|_| Err("the device worker is gone".into()))
+        .map_err(|e| format!("the simulated telescope cannot observe the field: {e}"))?;
+    {
+        {
+            let engine = if req.is_mos() {
+                let guider = MosGuider::new(profile, MosConfig::new(profile));
+                AnyEngine::Mos(Box::new(guider.into_engine(&req.mos_plan(fibres), req.auto_guide)))
+            } else {
+                let guider = LifuGuider::new(profile, LifuConfig::new(profile));
+                AnyEngine::Lifu(Box::new(guider.into_engine(&req.plan(), req.auto_guide)))
+            };
+            let csv = out.as_ref().and_then(|d| {
+                let dir = d.join(format!("ob_{}", req.ob_id));
+                std::fs::create_dir_all(&dir).ok()?;
+                let f = std::fs::File::create(dir.join("telemetry.csv")).ok()?;
+                CsvWriter::new(std::io::BufWriter::new(f)).ok()
+            });
+            let ob = Ob { engine, tcs, csv, started: false, settle: req.settle, settling: None, frame_ms: None };
+            {
+                let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+                s.state = AgState::Idle;
+                s.ob_id = Some(req.ob_id);
+                s.mode = if req.is_mos() { "MOS" } else { "LIFU" };
+                s.frames = 0;
+                s.last_frame = None;
+                s.outcome = None;
+            }
+            shared.board(crate::noticeboard::BoardMsg::Set(
+                "weave:ag:ob",
+                json!({"ob_id": req.ob_id, "field": req.pointing().ra_deg, "plan": format!("{:?}", req.plan())})
+                    .to_string(),
+            ));
+            event(json!({"kind": "ob_loaded", "ob_id": req.ob_id}));
+            Ok(ob)
+        }
+    }
+}
+
+/// Carry out what the engine answered: requests to the device worker, rows to the files, the
+/// log and the noticeboard, notices and the end as events (settling followed on the way).
+fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, outputs: Vec<Output>) {
+    let event = |body: serde_json::Value| emit(shared, body);
+    for out in outputs {
+        match out {
+            Output::Request(r) => {
+                if let Request::Guide(c) = &r {
+                    let v = json!({"kind": "correction", "dx_arcsec": c.dx_arcsec, "dy_arcsec": c.dy_arcsec,
+                                   "drot_deg": c.drot_deg});
+                    shared.board(crate::noticeboard::BoardMsg::Set("weave:ag:correction", v.to_string()));
+                    event(v);
+                }
+                let _ = devices.send(DeviceMsg::Perform(r));
+            }
+            Output::Telemetry(row) => {
+                if let Some(w) = o.csv.as_mut() {
+                    if let Err(e) = w.write(&row) {
+                        event(json!({"kind": "warning", "message": format!("telemetry file: {e}")}));
+                    }
+                }
+                shared.board(crate::noticeboard::BoardMsg::Set(
+                    "weave:ag:solution",
+                    serde_json::to_string(&*row).unwrap_or_default(),
+                ));
+                shared.board(crate::noticeboard::BoardMsg::Row(row.clone()));
+                event(json!({"kind": "frame", "row": *row}));
+                if row.phase == ag_telemetry::Phase::Guiding {
+                    if let Some(st) = o.settling.as_mut() {
+                        if let Some((body, done)) = settle_step(st, &o.settle, &row) {
+                            event(body);
+                            if done {
+                                o.settling = None;
+                            }
+                        }
+                    }
+                }
+                {
+                    let mut t = shared.telemetry.lock().unwrap_or_else(|p| p.into_inner());
+                    t.push_back((*row).clone());
+                    while t.len() > shared.telemetry_capacity {
+                        t.pop_front();
+                    }
+                }
+                let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+                s.frames += 1;
+                s.last_frame = Some(*row);
+            }
+            Output::Notice(n) => {
+                // Settling begins when guiding begins, and again when a dither ends.
+                let settle_after = match &n {
+                    Notice::StateChanged { from, to: AgState::Guiding, .. }
+                        if matches!(from, AgState::Acquired | AgState::Dithering) =>
+                    {
+                        Some(*from)
+                    }
+                    _ => None,
+                };
+                event(serde_json::to_value(&n).unwrap_or_else(|_| json!({"kind": "?"})));
+                if let Some(from) = settle_after {
+                    o.settling = Some(Settling { begun: o.tcs.time(), below_since: None, frames: 0 });
+                    event(json!({"kind": "settle_begin", "after": from, "limit_arcsec": o.settle.arcsec,
+                                 "time_s": o.settle.time_s, "timeout_s": o.settle.timeout_s}));
+                }
+            }
+            Output::Finished(r) => {
+                let body = match &r {
+                    Ok(outcome) => json!({"kind": "ob_finished", "outcome": outcome}),
+                    Err(e) => json!({"kind": "ob_failed", "error": e.to_string()}),
+                };
+                shared.status.lock().unwrap_or_else(|p| p.into_inner()).outcome = Some(body.clone());
+                event(body);
+            }
+        }
+    }
+}
+
 fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<Shared>, out: Option<PathBuf>) {
     let profile = InstrumentProfile::weave();
     let mut ob: Option<Ob<'_>> = None;
     let mut shutting_down = false;
-    let event = |body: serde_json::Value| {
-        use crate::noticeboard::BoardMsg;
-        if body["kind"] == "state_changed" {
-            let s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
-            let v = json!({"state": body["to"], "ob_id": s.ob_id, "utc": s.utc});
-            shared.board(BoardMsg::Set("weave:ag:state", v.to_string()));
-        }
-        let text = body.to_string();
-        let seq = shared.events.push(body);
-        shared.board(BoardMsg::Publish("weave:ag:events", format!("{{\"seq\":{seq},{}", &text[1..])));
-        shared.status.lock().unwrap_or_else(|p| p.into_inner()).last_seq = seq;
-    };
     while let Ok(msg) = inbox.recv() {
         let state = ob.as_ref().map_or(AgState::Idle, |o| o.engine.state());
         let outputs = match msg {
@@ -389,53 +521,13 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                     let _ = reply.send(Err((format!("an OB is {:?}: stop or abort it first", state), state)));
                     continue;
                 }
-                let (tx, rx) = std::sync::mpsc::channel();
-                let fibres = req.is_mos().then(|| req.fibre_targets());
-                let _ = devices.send(DeviceMsg::Setup(req.pointing(), req.ob_id, fibres, tx));
-                match rx.recv().unwrap_or_else(|_| Err("the device worker is gone".into())) {
-                    Ok((tcs, fibres)) => {
-                        let engine = if req.is_mos() {
-                            let guider = MosGuider::new(&profile, MosConfig::new(&profile));
-                            AnyEngine::Mos(Box::new(guider.into_engine(&req.mos_plan(fibres), req.auto_guide)))
-                        } else {
-                            let guider = LifuGuider::new(&profile, LifuConfig::new(&profile));
-                            AnyEngine::Lifu(Box::new(guider.into_engine(&req.plan(), req.auto_guide)))
-                        };
-                        let csv = out.as_ref().and_then(|d| {
-                            let dir = d.join(format!("ob_{}", req.ob_id));
-                            std::fs::create_dir_all(&dir).ok()?;
-                            let f = std::fs::File::create(dir.join("telemetry.csv")).ok()?;
-                            CsvWriter::new(std::io::BufWriter::new(f)).ok()
-                        });
-                        ob = Some(Ob {
-                            engine,
-                            tcs,
-                            csv,
-                            started: false,
-                            settle: req.settle,
-                            settling: None,
-                            frame_ms: None,
-                        });
-                        {
-                            let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
-                            s.state = AgState::Idle;
-                            s.ob_id = Some(req.ob_id);
-                            s.mode = if req.is_mos() { "MOS" } else { "LIFU" };
-                            s.frames = 0;
-                            s.last_frame = None;
-                            s.outcome = None;
-                        }
-                        shared.board(crate::noticeboard::BoardMsg::Set(
-                            "weave:ag:ob",
-                            json!({"ob_id": req.ob_id, "field": req.pointing().ra_deg, "plan": format!("{:?}", req.plan())})
-                                .to_string(),
-                        ));
-                        event(json!({"kind": "ob_loaded", "ob_id": req.ob_id}));
+                match load(&profile, &shared, &devices, out.as_deref(), &req) {
+                    Ok(new) => {
+                        ob = Some(new);
                         let _ = reply.send(Ok(req.ob_id));
                     }
-                    Err(e) => {
-                        let _ =
-                            reply.send(Err((format!("the simulated telescope cannot observe the field: {e}"), state)));
+                    Err(why) => {
+                        let _ = reply.send(Err((why, state)));
                     }
                 }
                 continue;
@@ -499,77 +591,7 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
             },
         };
         let Some(o) = ob.as_mut() else { continue };
-        for out in outputs {
-            match out {
-                Output::Request(r) => {
-                    if let Request::Guide(c) = &r {
-                        let v = json!({"kind": "correction", "dx_arcsec": c.dx_arcsec, "dy_arcsec": c.dy_arcsec,
-                                       "drot_deg": c.drot_deg});
-                        shared.board(crate::noticeboard::BoardMsg::Set("weave:ag:correction", v.to_string()));
-                        event(v);
-                    }
-                    let _ = devices.send(DeviceMsg::Perform(r));
-                }
-                Output::Telemetry(row) => {
-                    if let Some(w) = o.csv.as_mut() {
-                        if let Err(e) = w.write(&row) {
-                            event(json!({"kind": "warning", "message": format!("telemetry file: {e}")}));
-                        }
-                    }
-                    shared.board(crate::noticeboard::BoardMsg::Set(
-                        "weave:ag:solution",
-                        serde_json::to_string(&*row).unwrap_or_default(),
-                    ));
-                    shared.board(crate::noticeboard::BoardMsg::Row(row.clone()));
-                    event(json!({"kind": "frame", "row": *row}));
-                    if row.phase == ag_telemetry::Phase::Guiding {
-                        if let Some(st) = o.settling.as_mut() {
-                            if let Some((body, done)) = settle_step(st, &o.settle, &row) {
-                                event(body);
-                                if done {
-                                    o.settling = None;
-                                }
-                            }
-                        }
-                    }
-                    {
-                        let mut t = shared.telemetry.lock().unwrap_or_else(|p| p.into_inner());
-                        t.push_back((*row).clone());
-                        while t.len() > shared.telemetry_capacity {
-                            t.pop_front();
-                        }
-                    }
-                    let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
-                    s.frames += 1;
-                    s.last_frame = Some(*row);
-                }
-                Output::Notice(n) => {
-                    // Settling begins when guiding begins, and again when a dither ends.
-                    let settle_after = match &n {
-                        Notice::StateChanged { from, to: AgState::Guiding, .. }
-                            if matches!(from, AgState::Acquired | AgState::Dithering) =>
-                        {
-                            Some(*from)
-                        }
-                        _ => None,
-                    };
-                    event(serde_json::to_value(&n).unwrap_or_else(|_| json!({"kind": "?"})));
-                    if let Some(from) = settle_after {
-                        o.settling = Some(Settling { begun: o.tcs.time(), below_since: None, frames: 0 });
-                        event(json!({"kind": "settle_begin", "after": from, "limit_arcsec": o.settle.arcsec,
-                                     "time_s": o.settle.time_s, "timeout_s": o.settle.timeout_s}));
-                    }
-                }
-                Output::Finished(r) => {
-                    let body = match &r {
-                        Ok(outcome) => json!({"kind": "ob_finished", "outcome": outcome}),
-                        Err(e) => json!({"kind": "ob_failed", "error": e.to_string()}),
-                    };
-                    shared.status.lock().unwrap_or_else(|p| p.into_inner()).outcome = Some(body.clone());
-                    event(body);
-                }
-            }
-        }
+        apply_outputs(&shared, &devices, o, outputs);
         {
             let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
             s.state = o.engine.state();

@@ -12,6 +12,7 @@ mod cmd_focus;
 mod cmd_match;
 mod cmd_predict;
 mod cmd_report;
+mod cmd_serve;
 mod cmd_sim;
 mod cmd_simulate;
 mod cmd_solve;
@@ -156,7 +157,7 @@ enum Command {
     /// The AG as a running service: the engine on a simulated TCS and camera, an HTTP/JSON
     /// control API under /api/v1 (described at /api/v1/openapi.json) and a WebSocket event
     /// stream (/api/v1/events). Prints `listening on http://ADDR` and runs until killed.
-    Serve(ServeArgs),
+    Serve(cmd_serve::ServeArgs),
     /// Many simulated OBs (seeds S, S+1, ...) in parallel, then their statistics.
     ///
     /// Writes DIR/telemetry.csv (every OB's frames), DIR/obs.json (each OB's summary) and
@@ -475,7 +476,7 @@ fn main() -> ExitCode {
         }
         Command::Campaign(a) => run_campaign(a),
         Command::Simulate(a) => run_simulate(a),
-        Command::Serve(a) => run_serve(a),
+        Command::Serve(a) => cmd_serve::run(a),
         Command::Profile { check } => run_profile(check),
     };
     match result {
@@ -485,77 +486,6 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
-}
-
-#[derive(Debug, clap::Args)]
-struct ServeArgs {
-    /// Where to listen (loopback unless told otherwise; port 0: any free port).
-    #[arg(long, default_value = "127.0.0.1:8470")]
-    listen: String,
-    /// Simulated time runs this many times faster than real time.
-    #[arg(long, default_value_t = 1.0)]
-    speed: f64,
-    /// Seed of the simulated telescope's errors and noise.
-    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
-    seed: u64,
-    /// Simulated UTC at start (ISO 8601; default: now).
-    #[arg(long)]
-    start: Option<String>,
-    /// A file holding the bearer token that changing endpoints then need.
-    #[arg(long)]
-    token_file: Option<PathBuf>,
-    /// Write each OB's telemetry to DIR/ob_N/telemetry.csv.
-    #[arg(long)]
-    out: Option<PathBuf>,
-    /// The noticeboard: redis://HOST:PORT (default: an in-process one). The AG goes on when it
-    /// is unreachable and appends what it kept once it is back.
-    #[arg(long)]
-    redis: Option<String>,
-}
-
-/// `serve`: start the service and run until killed.
-fn run_serve(a: ServeArgs) -> anyhow::Result<()> {
-    use anyhow::Context;
-    if !(a.speed.is_finite() && a.speed > 0.0 && a.speed <= 10_000.0) {
-        anyhow::bail!("--speed {} is not in (0, 10000]", a.speed);
-    }
-    let start = match &a.start {
-        Some(s) => ag_astrometry::UtcTime::parse_iso(s).with_context(|| format!("--start {s:?}"))?,
-        None => ag_devices::Clock::now(&ag_devices::SystemClock),
-    };
-    let token = match &a.token_file {
-        Some(p) => {
-            let t = std::fs::read_to_string(p).with_context(|| format!("--token-file {}", p.display()))?;
-            let t = t.trim().to_string();
-            if t.is_empty() {
-                anyhow::bail!("--token-file {}: the file is empty", p.display());
-            }
-            Some(t)
-        }
-        None => None,
-    };
-    let service = ag_service::Service::start(ag_service::ServiceConfig {
-        listen: a.listen.clone(),
-        token,
-        sim: ag_service::SimSetup { start, speed: Some(a.speed), seed: a.seed, out: a.out.clone() },
-        event_history: 100_000,
-        telemetry_history: 1_000_000,
-        redis: a.redis.clone(),
-    })?;
-    output::print_line(&format!("listening on http://{}", service.addr))?;
-    // SIGTERM or SIGINT: the OB in flight is aborted (its current frame finishes and is
-    // recorded, the loop opened), telemetry is flushed, and the process exits 0.
-    let mut signals = signal_hook::iterator::Signals::new([signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT])
-        .context("installing the signal handlers")?;
-    let handle = service.shutdown_handle();
-    std::thread::spawn(move || {
-        if signals.forever().next().is_some() {
-            handle.shutdown();
-        }
-    });
-    service.wait();
-    eprintln!("weave-ag: serve: stopped");
-    Ok(())
 }
 
 #[derive(Debug, clap::Args)]

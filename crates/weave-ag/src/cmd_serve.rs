@@ -1,0 +1,74 @@
+//! `weave-ag serve`: the AG as a running service (ag-service), until SIGTERM or SIGINT.
+
+use std::path::PathBuf;
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// Where to listen (loopback unless told otherwise; port 0: any free port).
+    #[arg(long, default_value = "127.0.0.1:8470")]
+    pub listen: String,
+    /// Simulated time runs this many times faster than real time.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Seed of the simulated telescope's errors and noise.
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = crate::parse_seed)]
+    pub seed: u64,
+    /// Simulated UTC at start (ISO 8601; default: now).
+    #[arg(long)]
+    pub start: Option<String>,
+    /// A file holding the bearer token that changing endpoints then need.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Write each OB's telemetry to DIR/ob_N/telemetry.csv.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// The noticeboard: redis://HOST:PORT (default: an in-process one). The AG goes on when it
+    /// is unreachable and appends what it kept once it is back.
+    #[arg(long)]
+    pub redis: Option<String>,
+}
+
+/// `serve`: start the service and run until killed.
+pub fn run(a: ServeArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    if !(a.speed.is_finite() && a.speed > 0.0 && a.speed <= 10_000.0) {
+        anyhow::bail!("--speed {} is not in (0, 10000]", a.speed);
+    }
+    let start = match &a.start {
+        Some(s) => ag_astrometry::UtcTime::parse_iso(s).with_context(|| format!("--start {s:?}"))?,
+        None => ag_devices::Clock::now(&ag_devices::SystemClock),
+    };
+    let token = match &a.token_file {
+        Some(p) => {
+            let t = std::fs::read_to_string(p).with_context(|| format!("--token-file {}", p.display()))?;
+            let t = t.trim().to_string();
+            if t.is_empty() {
+                anyhow::bail!("--token-file {}: the file is empty", p.display());
+            }
+            Some(t)
+        }
+        None => None,
+    };
+    let service = ag_service::Service::start(ag_service::ServiceConfig {
+        listen: a.listen.clone(),
+        token,
+        sim: ag_service::SimSetup { start, speed: Some(a.speed), seed: a.seed, out: a.out.clone() },
+        event_history: 100_000,
+        telemetry_history: 1_000_000,
+        redis: a.redis.clone(),
+    })?;
+    crate::output::print_line(&format!("listening on http://{}", service.addr))?;
+    // SIGTERM or SIGINT: the OB in flight is aborted (its current frame finishes and is
+    // recorded, the loop opened), telemetry is flushed, and the process exits 0.
+    let mut signals = signal_hook::iterator::Signals::new([signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT])
+        .context("installing the signal handlers")?;
+    let handle = service.shutdown_handle();
+    std::thread::spawn(move || {
+        if signals.forever().next().is_some() {
+            handle.shutdown();
+        }
+    });
+    service.wait();
+    eprintln!("weave-ag: serve: stopped");
+    Ok(())
+}
