@@ -296,15 +296,9 @@ impl Ephemeris {
     }
 }
 
-/// `field` moved by (dx, dy) arcsec in its tangent plane (gnomonic).
+/// `field` moved by (dx, dy) arcsec in its tangent plane (gnomonic): [`Pointing::offset_by`].
 pub fn dithered(field: &Pointing, dx_arcsec: f64, dy_arcsec: f64) -> Pointing {
-    let r = std::f64::consts::PI / (180.0 * 3600.0);
-    let (xi, eta) = (dx_arcsec * r, dy_arcsec * r);
-    let (a0, d0) = (field.ra_deg.to_radians(), field.dec_deg.to_radians());
-    let den = d0.cos() - eta * d0.sin();
-    let ra = a0 + xi.atan2(den);
-    let dec = (d0.sin() + eta * d0.cos()).atan2((xi * xi + den * den).sqrt());
-    Pointing { ra_deg: ra.to_degrees().rem_euclid(360.0), dec_deg: dec.to_degrees(), sky_pa_deg: field.sky_pa_deg }
+    field.offset_by(dx_arcsec, dy_arcsec)
 }
 
 /// How acquisition ended.
