@@ -307,6 +307,8 @@ struct Ob<'p> {
     engine: AnyEngine<'p>,
     tcs: SimTcs,
     csv: Option<CsvWriter<std::io::BufWriter<std::fs::File>>>,
+    /// Where the OB's files go (`--out DIR/ob_N`), its AG log, and its rows for the FITS table.
+    files: Option<(PathBuf, std::fs::File, Vec<TelemetryRow>)>,
     started: bool,
     settle: crate::ob::Settle,
     settling: Option<Settling>,
@@ -395,13 +397,25 @@ fn load<'p>(
                 let guider = LifuGuider::new(profile, LifuConfig::new(profile));
                 AnyEngine::Lifu(Box::new(guider.into_engine(&req.plan(), req.auto_guide)))
             };
-            let csv = out.as_ref().and_then(|d| {
-                let dir = d.join(format!("ob_{}", req.ob_id));
-                std::fs::create_dir_all(&dir).ok()?;
-                let f = std::fs::File::create(dir.join("telemetry.csv")).ok()?;
-                CsvWriter::new(std::io::BufWriter::new(f)).ok()
-            });
-            let ob = Ob { engine, tcs, csv, started: false, settle: req.settle, settling: None, frame_ms: None };
+            // The OB's files, as `simulate` writes them: telemetry.csv (flushed per row), ag.log
+            // (a line per frame, then the OB's end) and telemetry.fits at the end.
+            let (csv, files) = match out {
+                Some(d) => {
+                    let dir = d.join(format!("ob_{}", req.ob_id));
+                    let opened = std::fs::create_dir_all(&dir).and_then(|_| {
+                        let csv =
+                            CsvWriter::new(std::io::BufWriter::new(std::fs::File::create(dir.join("telemetry.csv"))?))?;
+                        let log = std::fs::File::create(dir.join("ag.log"))?;
+                        Ok((csv, log))
+                    });
+                    match opened {
+                        Ok((csv, log)) => (Some(csv), Some((dir, log, Vec::new()))),
+                        Err(e) => return Err(format!("{}: {e}", dir.display())),
+                    }
+                }
+                None => (None, None),
+            };
+            let ob = Ob { engine, tcs, csv, files, started: false, settle: req.settle, settling: None, frame_ms: None };
             {
                 let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
                 s.state = AgState::Idle;
@@ -442,6 +456,13 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
                     if let Err(e) = w.write(&row) {
                         event(json!({"kind": "warning", "message": format!("telemetry file: {e}")}));
                     }
+                }
+                if let Some((_, log, rows)) = o.files.as_mut() {
+                    use std::io::Write;
+                    if let Err(e) = writeln!(log, "{}", ag_telemetry::log_line(&row)) {
+                        event(json!({"kind": "warning", "message": format!("AG log: {e}")}));
+                    }
+                    rows.push((*row).clone());
                 }
                 shared.board(crate::noticeboard::BoardMsg::Set(
                     "weave:ag:solution",
@@ -493,6 +514,16 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
                     Err(e) => json!({"kind": "ob_failed", "error": e.to_string()}),
                 };
                 shared.status.lock().unwrap_or_else(|p| p.into_inner()).outcome = Some(body.clone());
+                if let Some((dir, mut log, rows)) = o.files.take() {
+                    use std::io::Write;
+                    let _ = writeln!(log, "weave-ag-ob v1 {}", body);
+                    let table = ag_telemetry::fits_table(&rows);
+                    let empty = ag_imaging::Image { nx: 0, ny: 0, data: vec![], header: Default::default() };
+                    let bytes = ag_imaging::write_fits(&empty, ag_imaging::Storage::Float32, &[table]);
+                    if let Err(e) = std::fs::write(dir.join("telemetry.fits"), bytes) {
+                        event(json!({"kind": "warning", "message": format!("telemetry.fits: {e}")}));
+                    }
+                }
                 event(body);
             }
         }

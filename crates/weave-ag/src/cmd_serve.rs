@@ -19,7 +19,7 @@ pub struct ServeArgs {
     /// A file holding the bearer token that changing endpoints then need.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
-    /// Write each OB's telemetry to DIR/ob_N/telemetry.csv.
+    /// Write each OB's telemetry.csv, ag.log and telemetry.fits to DIR/ob_N.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// The noticeboard: redis://HOST:PORT (default: an in-process one). The AG goes on when it

@@ -118,6 +118,16 @@ fn serve_prints_where_it_listens_runs_an_ob_and_refuses_bad_options() {
     assert_eq!(status["state"], "done", "{status}");
     let csv = std::fs::read_to_string(dir.join("ob_5").join("telemetry.csv")).unwrap();
     assert_eq!(csv.lines().count() as u64, status["frames"].as_u64().unwrap() + 1, "every frame on disk");
+    let log = std::fs::read_to_string(dir.join("ob_5").join("ag.log")).unwrap();
+    assert_eq!(
+        log.lines().filter(|l| l.starts_with("weave-ag-frame v1")).count() as u64,
+        status["frames"].as_u64().unwrap()
+    );
+    assert!(log.lines().last().unwrap().starts_with("weave-ag-ob v1"), "the AG log ends with the OB's end");
+    let fits = std::fs::read(dir.join("ob_5").join("telemetry.fits")).unwrap();
+    let tables = ag_imaging::read_tables(&fits).unwrap();
+    assert_eq!(tables[0].name, "AGTELEM");
+    assert_eq!(tables[0].n_rows() as u64, status["frames"].as_u64().unwrap());
     // Bad options are refused by name.
     let o = run(&["serve", "--speed", "0"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--speed"));
