@@ -28,6 +28,8 @@ pub const ROUTES: &[(&str, &str, bool, &str)] = &[
     ("GET", "/api/v1/status", false, "The AG's state, the OB loaded, the last frame, the last event's number."),
     ("GET", "/api/v1/openapi.json", false, "This API described as OpenAPI 3.0."),
     ("GET", "/api/v1/telemetry", false, "Telemetry rows kept, after row `after` (query; 0 = all)."),
+    ("GET", "/api/v1/frame.fits", false, "The latest AG frame as FITS, with its header (404 before the first)."),
+    ("GET", "/api/v1/frame.png", false, "The latest AG frame as an 8-bit PNG, asinh stretch about the median (404 before the first)."),
     ("GET", "/api/v1/events", false, "Events after `since` (query): a WebSocket when asked to upgrade, else a long poll (JSON, up to 1 s)."),
     ("POST", "/api/v1/ob", true, "Load an OB: {mode (lifu, mos), ob_id, field {ra_deg, dec_deg, sky_pa_deg}, exposures, exposure_s, readout_s, auto_guide, settle {arcsec, time_s, timeout_s}; LIFU: guide_star, dithers; MOS: fibres (FIBRES.csv as a list, or \"auto\"), seeing_arcsec}."),
     ("POST", "/api/v1/acquire", true, "Begin the loaded OB: preparation, then acquisition; returns at once."),
@@ -155,6 +157,21 @@ impl Api {
                 reply_json(req, 200, &json!({"after": after, "rows": rows}))
             }
             "/api/v1/events" => self.events(req, &url),
+            "/api/v1/frame.fits" | "/api/v1/frame.png" => {
+                let Some(image) = self.shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()).clone() else {
+                    return error(req, 404, "no frame yet", json!({}));
+                };
+                let (bytes, kind) = if path.ends_with(".fits") {
+                    (ag_imaging::write_fits(&image, ag_imaging::Storage::Float32, &[]), "application/fits")
+                } else {
+                    match png_of(&image) {
+                        Ok(b) => (b, "image/png"),
+                        Err(e) => return error(req, 500, &format!("PNG: {e}"), json!({})),
+                    }
+                };
+                let header = Header::from_bytes("Content-Type", kind).expect("a valid header");
+                let _ = req.respond(Response::from_data(bytes).with_header(header));
+            }
             "/api/v1/ob" => match ObRequest::parse(&body) {
                 Ok(ob) => {
                     let (tx, rx) = std::sync::mpsc::channel();
@@ -243,6 +260,35 @@ impl Api {
             api.ws_clients.fetch_sub(1, Ordering::SeqCst);
         });
     }
+}
+
+/// An 8-bit greyscale PNG of an image: asinh stretch about the median up to the 99.8th
+/// percentile, so faint stars and the sky both show.
+pub fn png_of(image: &ag_imaging::Image) -> Result<Vec<u8>, String> {
+    let mut sorted: Vec<f32> = image.data.iter().copied().filter(|v| v.is_finite()).collect();
+    sorted.sort_by(f32::total_cmp);
+    let med = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0) as f64;
+    let hi = sorted.get(sorted.len() * 998 / 1000).copied().unwrap_or(1.0) as f64;
+    let soft = ((hi - med) / 50.0).max(1e-6);
+    let norm = ((hi - med) / soft).asinh().max(1e-12);
+    // FITS rows run bottom to top; a PNG's top to bottom.
+    let mut pixels = Vec::with_capacity(image.nx * image.ny);
+    for y in (0..image.ny).rev() {
+        for x in 0..image.nx {
+            let v = image.data[y * image.nx + x] as f64;
+            let t = if v.is_finite() { (((v - med).max(0.0) / soft).asinh() / norm).clamp(0.0, 1.0) } else { 0.0 };
+            pixels.push((255.0 * t) as u8);
+        }
+    }
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, image.nx as u32, image.ny as u32);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().map_err(|e| e.to_string())?;
+        w.write_image_data(&pixels).map_err(|e| e.to_string())?;
+    }
+    Ok(out)
 }
 
 /// An engine command from a route and its body: the JSON field at fault and why, when bad.

@@ -124,6 +124,7 @@ impl Service {
             telemetry: Mutex::new(Default::default()),
             telemetry_capacity: config.telemetry_history,
             board: Mutex::new(board_tx),
+            latest_frame: Mutex::new(None),
         });
         let (inbox, guide) = runner::spawn(config.sim.clone(), shared.clone()).map_err(ServiceError::Start)?;
         let api = Arc::new(api::Api {

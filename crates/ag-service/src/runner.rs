@@ -124,6 +124,8 @@ pub struct Shared {
     pub telemetry_capacity: usize,
     /// The noticeboard thread's inbox.
     pub board: Mutex<Sender<crate::noticeboard::BoardMsg>>,
+    /// The latest AG frame (FITS image with its header), for `/api/v1/frame.fits` and `.png`.
+    pub latest_frame: Mutex<Option<Arc<ag_imaging::Image>>>,
 }
 
 impl Shared {
@@ -602,6 +604,11 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                     // Frame latency: the guide frame's processing, then (after the modelled
                     // readout) the step that dispatches its correction.
                     let (is_frame, is_timer) = (matches!(ev, Event::Frame(_)), matches!(ev, Event::Timer));
+                    if let Event::Frame(f) = &ev {
+                        // Kept for the display (a copy: the engine takes the frame).
+                        let image = Arc::new(ag_guide::frame::to_image(f));
+                        *shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()) = Some(image);
+                    }
                     let t = std::time::Instant::now();
                     let outs = o.engine.step(ev, &o.tcs);
                     let ms = t.elapsed().as_secs_f64() * 1e3;

@@ -163,6 +163,18 @@ fn a_lifu_ob_is_driven_through_the_api_with_commands_while_it_runs() {
     assert_eq!(end["outcome"]["state"], "aborted", "{end}");
     assert!(end["outcome"]["acquisition"]["success"].as_bool().unwrap());
 
+    // The latest frame, as FITS (its header says what it is) and as PNG.
+    let fits = ureq::get(&url(&s, "/api/v1/frame.fits")).call().unwrap();
+    let mut bytes = Vec::new();
+    std::io::Read::read_to_end(&mut fits.into_reader(), &mut bytes).unwrap();
+    let image = ag_imaging::read_image(&bytes).unwrap();
+    assert_eq!(image.header.get_str("AGMODE").map(str::trim), Some("LIFU"));
+    assert!(image.nx > 500 && image.ny > 500);
+    let png = ureq::get(&url(&s, "/api/v1/frame.png")).call().unwrap();
+    assert_eq!(png.content_type(), "image/png");
+    let mut bytes = Vec::new();
+    std::io::Read::read_to_end(&mut png.into_reader(), &mut bytes).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
     // Every frame event has its telemetry row, in order.
     let frames: Vec<&Value> = ev.seen.iter().filter(|v| v["kind"] == "frame").collect();
     let (code, t) = call("GET", &url(&s, "/api/v1/telemetry"), None, None);
@@ -204,6 +216,8 @@ fn a_lifu_ob_is_driven_through_the_api_with_commands_while_it_runs() {
 #[test]
 fn the_token_guards_what_changes_and_the_openapi_document_lists_every_route() {
     let s = service(Some("s3cret"), 1.0);
+    let (code, _) = call("GET", &url(&s, "/api/v1/frame.fits"), None, None);
+    assert_eq!(code, 404, "no frame before an OB runs");
     let (code, _) = call("POST", &url(&s, "/api/v1/ob"), Some(OB), None);
     assert_eq!(code, 401);
     let (code, _) = call("POST", &url(&s, "/api/v1/ob"), Some(OB), Some("wrong"));
@@ -226,7 +240,9 @@ fn the_token_guards_what_changes_and_the_openapi_document_lists_every_route() {
         } else {
             call("POST", &url(&s, path), Some("{}"), None)
         };
-        assert_ne!(code, 404, "{method} {path}");
+        if !path.starts_with("/api/v1/frame.") {
+            assert_ne!(code, 404, "{method} {path}");
+        }
         if *mutating {
             assert_eq!(code, 401, "{method} {path}");
         }
