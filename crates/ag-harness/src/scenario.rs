@@ -277,6 +277,19 @@ fn lst_deg(utc: &UtcTime, lon_deg: f64) -> f64 {
     (280.460_618_37 + 360.985_647_366_29 * d + lon_deg).rem_euclid(360.0)
 }
 
+/// The telescope's errors after a slew, as drawn for a simulated OB: the pointing error (arcsec
+/// East, North) of `size` arcsec (drawn when not given) in a random direction, and the rotator
+/// error (deg, drawn when not given). LIFU acquisition is blind over tens of arcsec (2-30);
+/// MOS fibres see 4.8 arcsec, after a pointing model good to a few (0.5-5). The rotator: within
+/// 0.3 deg for the LIFU's blind acquisition, 0.03 deg for MOS (issue 7's range: the stars then
+/// sit partly or wholly outside their fibres). Draws in the order size, direction, rotator.
+pub fn slew_errors<R: Rng>(rng: &mut R, mos: bool, size: Option<f64>, rot: Option<f64>) -> ((f64, f64), f64) {
+    let size = size.unwrap_or_else(|| if mos { rng.gen_range(0.5..5.0) } else { rng.gen_range(2.0..30.0) });
+    let dir: f64 = rng.gen_range(0.0..std::f64::consts::TAU);
+    let rot = rot.unwrap_or_else(|| if mos { rng.gen_range(-0.03..0.03) } else { rng.gen_range(-0.3..0.3) });
+    ((size * dir.cos(), size * dir.sin()), rot)
+}
+
 /// Draw a scenario (what the options leave open comes from the seed).
 pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0x0B5E_55ED);
@@ -318,15 +331,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         },
     };
     let pa = rng.gen_range(0.0..360.0);
-    // LIFU acquisition is blind over tens of arcsec; MOS fibres see 4.8 arcsec, after a pointing
-    // model good to a few arcsec.
-    let size =
-        o.pointing_error.unwrap_or_else(|| if o.mos { rng.gen_range(0.5..5.0) } else { rng.gen_range(2.0..30.0) });
-    let dir = rng.gen_range(0.0..std::f64::consts::TAU);
-    // The rotator after a slew: within 0.3 deg for the LIFU's blind acquisition, 0.03 deg for
-    // MOS (issue 7's range: the stars then sit partly or wholly outside their fibres).
-    let rot =
-        o.rotation_error.unwrap_or_else(|| if o.mos { rng.gen_range(-0.03..0.03) } else { rng.gen_range(-0.3..0.3) });
+    let (pointing_error, rot) = slew_errors(&mut rng, o.mos, o.pointing_error, o.rotation_error);
     let drift = rng.gen_range(10.0..40.0);
     let ddir = rng.gen_range(0.0..std::f64::consts::TAU);
     let seeing = if let Some(s) = o.seeing {
@@ -352,7 +357,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         start: start.to_iso(),
         field: (ra, dec, pa),
         seeing,
-        pointing_error: (size * dir.cos(), size * dir.sin()),
+        pointing_error,
         rotation_error: rot,
         drift: (drift * ddir.cos(), drift * ddir.sin()),
         rotator_drift: rng.gen_range(-0.05..0.05),

@@ -27,7 +27,7 @@ pub const MAX_EVENT_CLIENTS: usize = 16;
 pub const ROUTES: &[(&str, &str, bool, &str)] = &[
     ("GET", "/api/v1/status", false, "The AG's state, the OB loaded, the last frame, the last event's number."),
     ("GET", "/api/v1/openapi.json", false, "This API described as OpenAPI 3.0."),
-    ("GET", "/api/v1/telemetry", false, "Telemetry rows kept, after row `after` (query; 0 = all)."),
+    ("GET", "/api/v1/telemetry", false, "Telemetry rows kept: after row `after` (query; 0 = all), and with `since` (query, ISO 8601 UTC) only frames at mid-exposure after that time."),
     ("GET", "/api/v1/frame.fits", false, "The latest AG frame as FITS, with its header (404 before the first)."),
     ("GET", "/api/v1/frame.png", false, "The latest AG frame as an 8-bit PNG, asinh stretch about the median (404 before the first)."),
     ("GET", "/api/v1/events", false, "Events after `since` (query): a WebSocket when asked to upgrade, else a long poll (JSON, up to 1 s)."),
@@ -144,7 +144,27 @@ impl Api {
             }
             "/api/v1/openapi.json" => reply_json(req, 200, &openapi()),
             "/api/v1/telemetry" => {
-                let after: usize = query(&url, "after").and_then(|v| v.parse().ok()).unwrap_or(0);
+                let after: usize = match query(&url, "after").map(|v| v.parse()) {
+                    None => 0,
+                    Some(Ok(n)) => n,
+                    Some(Err(_)) => {
+                        return error(req, 400, "after: not a row count", json!({"field": "after"}));
+                    }
+                };
+                let since = match query(&url, "since").map(|v| ag_astrometry::UtcTime::parse_iso(&v)) {
+                    None => None,
+                    Some(Ok(t)) => Some(t),
+                    Some(Err(e)) => {
+                        return error(req, 400, &format!("since: {e}"), json!({"field": "since"}));
+                    }
+                };
+                let later = |r: &ag_telemetry::TelemetryRow| match &since {
+                    None => true,
+                    Some(t) => ag_astrometry::UtcTime::parse_iso(&r.time_utc)
+                        .ok()
+                        .and_then(|u| u.seconds_since(t).ok())
+                        .is_some_and(|d| d > 0.0),
+                };
                 let rows: Vec<_> = self
                     .shared
                     .telemetry
@@ -152,6 +172,7 @@ impl Api {
                     .unwrap_or_else(|p| p.into_inner())
                     .iter()
                     .skip(after)
+                    .filter(|r| later(r))
                     .cloned()
                     .collect();
                 reply_json(req, 200, &json!({"after": after, "rows": rows}))

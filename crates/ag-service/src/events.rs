@@ -35,16 +35,22 @@ impl EventLog {
 
     /// Append an event (`body` must be a JSON object with a `kind`); its sequence number.
     pub fn push(&self, body: serde_json::Value) -> u64 {
+        self.push_logged(body).seq
+    }
+
+    /// Append an event; the event as clients see it (numbered and time-stamped).
+    pub fn push_logged(&self, body: serde_json::Value) -> LoggedEvent {
         let wall_time = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
         let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
         g.0 += 1;
         let seq = g.0;
-        g.1.push_back(LoggedEvent { seq, wall_time, body });
+        let event = LoggedEvent { seq, wall_time, body };
+        g.1.push_back(event.clone());
         while g.1.len() > self.capacity {
             g.1.pop_front();
         }
         self.changed.notify_all();
-        seq
+        event
     }
 
     /// The last sequence number given (0: none yet).

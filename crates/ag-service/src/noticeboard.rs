@@ -6,11 +6,14 @@
 //! | key / channel / stream | what | when |
 //! |---|---|---|
 //! | `weave:ag:state` | `{state, ob_id, utc}` | every state change |
-//! | `weave:ag:ob` | the OB loaded | on load |
+//! | `weave:ag:ob` | the OB loaded `{ob_id, mode, field, exposures, exposure_s, readout_s, dithers, guide_star}` | on load |
 //! | `weave:ag:solution` | the last frame's telemetry row | every frame |
-//! | `weave:ag:correction` | the last correction sent `{dx_arcsec, dy_arcsec, drot_deg}` | every correction |
+//! | `weave:ag:correction` | the last correction sent `{kind, dx_arcsec, dy_arcsec, drot_deg}` | every correction |
+//! | `weave:ag:guide_star` | `{source_id, ob_id}`: the guide star (MOS: the first fibre's) | when guiding begins |
+//! | `weave:ag:fwhm` | `{value, frame, time_utc}`: the seeing measured (arcsec) | every frame that measures it |
+//! | `weave:ag:transparency` | `{value, frame, time_utc}`: measured / expected flux | every frame that measures it |
 //! | `weave:ag:heartbeat` | Unix time (text), with a 5 s time to live: a missing AG is visible | every second |
-//! | channel `weave:ag:events` | every event, as the WebSocket carries it | every event |
+//! | channel `weave:ag:events` | every event, as the WebSocket carries it (`seq`, `wall_time`, `kind`, ...) | every event |
 //! | stream `weave:ag:telemetry` | every telemetry row, one field per column; ids `N-0` increasing | every frame, trimmed to about 1 000 000 entries |
 //!
 //! A board thread owns the connection, so the guide loop only sends it messages. When the

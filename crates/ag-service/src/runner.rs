@@ -166,9 +166,10 @@ pub fn spawn(setup: SimSetup, shared: Arc<Shared>) -> Result<(Sender<Inbox>, std
     let answers = inbox_tx.clone();
     let worker_clock = clock.clone();
     let seed = setup.seed;
+    let worker_shared = shared.clone();
     std::thread::Builder::new()
         .name("ag-devices".into())
-        .spawn(move || device_worker(dev_rx, answers, worker_clock, seed))
+        .spawn(move || device_worker(dev_rx, answers, worker_clock, seed, worker_shared))
         .map_err(|e| e.to_string())?;
     let guide = std::thread::Builder::new()
         .name("ag-guide".into())
@@ -177,7 +178,13 @@ pub fn spawn(setup: SimSetup, shared: Arc<Shared>) -> Result<(Sender<Inbox>, std
     Ok((inbox_tx, guide))
 }
 
-fn device_worker(rx: Receiver<DeviceMsg>, answers: Sender<Inbox>, clock: Arc<SimulatedClock>, seed: u64) {
+fn device_worker(
+    rx: Receiver<DeviceMsg>,
+    answers: Sender<Inbox>,
+    clock: Arc<SimulatedClock>,
+    seed: u64,
+    shared: Arc<Shared>,
+) {
     let profile = InstrumentProfile::weave();
     let sky = SyntheticSky::default();
     let mut rig: Option<(SimTcs, SimCamera)> = None;
@@ -198,6 +205,12 @@ fn device_worker(rx: Receiver<DeviceMsg>, answers: Sender<Inbox>, clock: Arc<Sim
                         reason: "no OB is set up on the devices".into(),
                     }),
                 };
+                if let Event::Frame(f) = &event {
+                    // Kept for the display: a copy made here, off the guide thread (the engine
+                    // takes the frame itself).
+                    let image = Arc::new(ag_guide::frame::to_image(f));
+                    *shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()) = Some(image);
+                }
                 if answers.send(Inbox::Device(event)).is_err() {
                     return;
                 }
@@ -224,12 +237,10 @@ fn set_up(
     use ag_catalog::CatalogueSource;
     let mos = fibres.is_some();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ob_id.wrapping_mul(0x9E37_79B9));
-    let size: f64 = if mos { rng.gen_range(0.5..5.0) } else { rng.gen_range(2.0..30.0) };
-    let dir: f64 = rng.gen_range(0.0..std::f64::consts::TAU);
-    let rot = if mos { 0.03 } else { 0.3 };
+    let (pointing_error, rot) = ag_harness::scenario::slew_errors(&mut rng, mos, None, None);
     let config = SimTcsConfig {
-        pointing_error_arcsec: (size * dir.cos(), size * dir.sin()),
-        rotator_error_deg: rng.gen_range(-rot..rot),
+        pointing_error_arcsec: pointing_error,
+        rotator_error_deg: rot,
         drift_arcsec_per_hour: (rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0)),
         wind_speed_m_s: rng.gen_range(0.0..10.0),
         seed: seed ^ ob_id,
@@ -302,6 +313,15 @@ impl AnyEngine<'_> {
             AnyEngine::Mos(x) => x.state(),
         }
     }
+
+    /// The guide star (LIFU) or the first fibre's star (MOS).
+    fn guide_star_id(&self) -> i64 {
+        use ag_guide::engine::ModeLogic;
+        match self {
+            AnyEngine::Lifu(x) => x.mode.guide_star_id(),
+            AnyEngine::Mos(x) => x.mode.guide_star_id(),
+        }
+    }
 }
 
 /// One OB on the guide thread.
@@ -367,10 +387,9 @@ fn emit(shared: &Shared, body: serde_json::Value) {
         let v = json!({"state": body["to"], "ob_id": s.ob_id, "utc": s.utc});
         shared.board(BoardMsg::Set("weave:ag:state", v.to_string()));
     }
-    let text = body.to_string();
-    let seq = shared.events.push(body);
-    shared.board(BoardMsg::Publish("weave:ag:events", format!("{{\"seq\":{seq},{}", &text[1..])));
-    shared.status.lock().unwrap_or_else(|p| p.into_inner()).last_seq = seq;
+    let logged = shared.events.push_logged(body);
+    shared.board(BoardMsg::Publish("weave:ag:events", serde_json::to_string(&logged).unwrap_or_default()));
+    shared.status.lock().unwrap_or_else(|p| p.into_inner()).last_seq = logged.seq;
 }
 
 /// Set up the devices for an OB and make its engine; the reason when the field cannot be
@@ -429,8 +448,11 @@ fn load<'p>(
             }
             shared.board(crate::noticeboard::BoardMsg::Set(
                 "weave:ag:ob",
-                json!({"ob_id": req.ob_id, "field": req.pointing().ra_deg, "plan": format!("{:?}", req.plan())})
-                    .to_string(),
+                json!({"ob_id": req.ob_id, "mode": req.mode, "field": {"ra_deg": req.field.ra_deg,
+                       "dec_deg": req.field.dec_deg, "sky_pa_deg": req.field.sky_pa_deg},
+                       "exposures": req.exposures, "exposure_s": req.exposure_s, "readout_s": req.readout_s,
+                       "dithers": req.dithers, "guide_star": req.guide_star})
+                .to_string(),
             ));
             event(json!({"kind": "ob_loaded", "ob_id": req.ob_id}));
             Ok(ob)
@@ -470,6 +492,14 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
                     "weave:ag:solution",
                     serde_json::to_string(&*row).unwrap_or_default(),
                 ));
+                // The seeing and transparency as other subsystems read them: the last frame's,
+                // when it measured them.
+                for (key, v) in [("weave:ag:fwhm", row.fwhm_arcsec), ("weave:ag:transparency", row.transparency)] {
+                    if v.is_finite() {
+                        let value = json!({"value": v, "frame": row.frame, "time_utc": row.time_utc});
+                        shared.board(crate::noticeboard::BoardMsg::Set(key, value.to_string()));
+                    }
+                }
                 shared.board(crate::noticeboard::BoardMsg::Row(row.clone()));
                 event(json!({"kind": "frame", "row": *row}));
                 if row.phase == ag_telemetry::Phase::Guiding {
@@ -504,6 +534,11 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
                     _ => None,
                 };
                 event(serde_json::to_value(&n).unwrap_or_else(|_| json!({"kind": "?"})));
+                if matches!(n, Notice::StateChanged { to: AgState::Guiding, .. }) {
+                    let ob_id = shared.status.lock().unwrap_or_else(|p| p.into_inner()).ob_id;
+                    let value = json!({"source_id": o.engine.guide_star_id(), "ob_id": ob_id});
+                    shared.board(crate::noticeboard::BoardMsg::Set("weave:ag:guide_star", value.to_string()));
+                }
                 if let Some(from) = settle_after {
                     o.settling = Some(Settling { begun: o.tcs.time(), below_since: None, frames: 0 });
                     event(json!({"kind": "settle_begin", "after": from, "limit_arcsec": o.settle.arcsec,
@@ -604,11 +639,6 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                     // Frame latency: the guide frame's processing, then (after the modelled
                     // readout) the step that dispatches its correction.
                     let (is_frame, is_timer) = (matches!(ev, Event::Frame(_)), matches!(ev, Event::Timer));
-                    if let Event::Frame(f) = &ev {
-                        // Kept for the display (a copy: the engine takes the frame).
-                        let image = Arc::new(ag_guide::frame::to_image(f));
-                        *shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()) = Some(image);
-                    }
                     let t = std::time::Instant::now();
                     let outs = o.engine.step(ev, &o.tcs);
                     let ms = t.elapsed().as_secs_f64() * 1e3;

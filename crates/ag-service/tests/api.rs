@@ -184,6 +184,17 @@ fn a_lifu_ob_is_driven_through_the_api_with_commands_while_it_runs() {
     for (r, f) in rows.iter().zip(&frames) {
         assert_eq!(r, &f["row"]);
     }
+    // Telemetry since a time: only the frames after it.
+    let mid = rows[rows.len() / 2]["time_utc"].as_str().unwrap().to_string();
+    let (code, t2) = call("GET", &url(&s, &format!("/api/v1/telemetry?since={mid}")), None, None);
+    assert_eq!(code, 200);
+    let later = t2["rows"].as_array().unwrap();
+    assert_eq!(later.len(), rows.len() - rows.len() / 2 - 1, "rows after {mid}");
+    assert!(later.iter().all(|r| r["time_utc"].as_str().unwrap() > mid.as_str()));
+    let (code, v) = call("GET", &url(&s, "/api/v1/telemetry?since=yesterday"), None, None);
+    assert_eq!((code, v["field"].as_str()), (400, Some("since")), "{v}");
+    let (code, v) = call("GET", &url(&s, "/api/v1/telemetry?after=-1"), None, None);
+    assert_eq!((code, v["field"].as_str()), (400, Some("after")), "{v}");
     let (_, st) = call("GET", &url(&s, "/api/v1/status"), None, None);
     assert_eq!(st["state"], "aborted");
     // The in-process noticeboard has every row too, and the latest state.

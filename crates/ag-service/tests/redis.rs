@@ -145,6 +145,16 @@ fn every_row_reaches_the_stream_and_the_keys_say_the_state() {
     assert_eq!(state["ob_id"], 21);
     let solution: serde_json::Value = serde_json::from_str(&r.cli(&["GET", "weave:ag:solution"])).unwrap();
     assert_eq!(solution["frame"].as_u64(), Some(frames));
+    let ob: serde_json::Value = serde_json::from_str(&r.cli(&["GET", "weave:ag:ob"])).unwrap();
+    assert_eq!((ob["ob_id"].as_u64(), ob["field"]["dec_deg"].as_f64()), (Some(21), Some(35.0)), "{ob}");
+    let guide: serde_json::Value = serde_json::from_str(&r.cli(&["GET", "weave:ag:guide_star"])).unwrap();
+    assert!(guide["source_id"].as_i64().unwrap() > 0, "{guide}");
+    for key in ["weave:ag:fwhm", "weave:ag:transparency"] {
+        let v: serde_json::Value = serde_json::from_str(&r.cli(&["GET", key])).unwrap();
+        assert!(v["value"].as_f64().unwrap() > 0.0, "{key}: {v}");
+    }
+    let correction: serde_json::Value = serde_json::from_str(&r.cli(&["GET", "weave:ag:correction"])).unwrap();
+    assert!(correction["dx_arcsec"].is_number(), "{correction}");
     let ttl: i64 = r.cli(&["TTL", "weave:ag:heartbeat"]).trim().parse().unwrap();
     assert!((1..=5).contains(&ttl), "the heartbeat expires: TTL {ttl}");
     // A row's fields are the telemetry columns.

@@ -650,52 +650,32 @@ fn run_campaign(a: CampaignArgs) -> anyhow::Result<()> {
 
 /// `simulate`: the scenario from the replay line or drawn from the options, then one OB.
 fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
-    let SimulateArgs {
-        mode,
-        conditions,
-        seed,
-        field,
-        start,
-        seeing,
-        guide_mag,
-        pointing_error,
-        rotation_error,
-        exposures,
-        exposure_time,
-        baseline,
-        dither,
-        fibres,
-        wtl,
-        replay,
-        survey,
-        out,
-    } = a;
-    let mos = parse_mos_mode(&mode)?;
-    if wtl && !mos {
+    let mos = parse_mos_mode(&a.mode)?;
+    if a.wtl && !mos {
         anyhow::bail!("--wtl is a MOS mode: add --mode mos");
     }
-    let scenario = match replay {
-        Some(line) => ag_harness::Scenario::from_line(&line)?,
+    let scenario = match &a.replay {
+        Some(line) => ag_harness::Scenario::from_line(line)?,
         None => ag_harness::draw(&ag_harness::SimulateOptions {
-            conditions: conditions.parse::<ag_harness::Conditions>()?,
-            seed,
-            field: field.as_deref().map(cmd_sim::parse_field).transpose()?,
-            start,
-            seeing,
-            guide_mag,
-            pointing_error,
-            rotation_error,
-            exposures,
-            exposure_time,
-            baseline,
-            dither,
+            conditions: a.conditions.parse::<ag_harness::Conditions>()?,
+            seed: a.seed,
+            field: a.field.as_deref().map(cmd_sim::parse_field).transpose()?,
+            start: a.start.clone(),
+            seeing: a.seeing,
+            guide_mag: a.guide_mag,
+            pointing_error: a.pointing_error,
+            rotation_error: a.rotation_error,
+            exposures: a.exposures,
+            exposure_time: a.exposure_time,
+            baseline: a.baseline,
+            dither: a.dither,
             mos,
-            fibres,
-            wtl,
+            fibres: a.fibres,
+            wtl: a.wtl,
         })?,
     };
-    let survey = (survey != "none").then_some(survey.as_str());
-    cmd_simulate::run(&scenario, &out, survey)
+    let survey = (a.survey != "none").then_some(a.survey.as_str());
+    cmd_simulate::run(&scenario, &a.out, survey)
 }
 
 fn run_sim(command: SimCommand) -> anyhow::Result<()> {

@@ -68,6 +68,13 @@ impl AcquisitionLog {
         AcquisitionLog { t_start: Some(tcs.time()), ..Default::default() }
     }
 
+    /// Why an offset of `size` arcsec is refused, when it is beyond `max` (or not finite): the
+    /// AG never moves the telescope further than its limit on one frame's word.
+    pub fn offset_refused(size: f64, max: f64) -> Option<String> {
+        (size > max || !size.is_finite())
+            .then(|| format!("solution asks for a {size:.0} arcsec offset, beyond the {max:.0} arcsec limit: refused"))
+    }
+
     /// The acquisition's result (the warnings and the first frame handed over).
     pub fn result(&mut self, success: bool, iterations: usize, failure: String, tcs: &dyn Tcs) -> AcquisitionResult {
         let t_start = self.t_start.unwrap_or_else(|| tcs.time());

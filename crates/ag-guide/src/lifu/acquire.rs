@@ -141,11 +141,7 @@ impl LifuGuider<'_> {
         row.drot_mdeg = pe.pa_deg * 1e3;
         let size = pe.east_arcsec.hypot(pe.north_arcsec);
         let c = &self.config;
-        if size > c.max_offset_arcsec || !size.is_finite() {
-            let why = format!(
-                "solution asks for a {size:.0} arcsec offset, beyond the {:.0} arcsec limit: refused",
-                c.max_offset_arcsec
-            );
+        if let Some(why) = AcquisitionLog::offset_refused(size, c.max_offset_arcsec) {
             return (vec![row], self.fail(why, tcs));
         }
         if pe.pa_deg.abs() > c.encoder_fault_deg {

@@ -483,28 +483,30 @@ impl<'a> LifuGuider<'a> {
         self.plan.as_ref().expect("an OB is loaded (LifuGuider::engine)")
     }
 
-    /// An engine for this OB (guiding starts by itself once acquired when `auto_guide`).
-    pub fn engine(&mut self, plan: &ObPlan, auto_guide: bool) -> Engine<&mut Self> {
+    /// Load an OB (forgetting the last one's state); the science exposures to guide through.
+    fn load(&mut self, plan: &ObPlan) -> GuidePlan {
         self.plan = Some(plan.clone());
         self.prepared = Prepared::default();
         self.acq = Default::default();
         self.guide = None;
-        let guide_plan = GuidePlan {
+        GuidePlan {
             field: plan.field,
             exposures: plan.exposures,
             exposure_s: plan.exposure_s,
             readout_s: plan.readout_s,
             dithers: plan.dithers.clone(),
-        };
+        }
+    }
+
+    /// An engine for this OB (guiding starts by itself once acquired when `auto_guide`).
+    pub fn engine(&mut self, plan: &ObPlan, auto_guide: bool) -> Engine<&mut Self> {
+        let guide_plan = self.load(plan);
         Engine::new(self, guide_plan, auto_guide)
     }
 
     /// An engine that owns the guider (for a service whose guide thread keeps it).
     pub fn into_engine(mut self, plan: &ObPlan, auto_guide: bool) -> Engine<Self> {
-        let guide_plan = {
-            let e = self.engine(plan, auto_guide);
-            e.plan().clone()
-        };
+        let guide_plan = self.load(plan);
         Engine::new(self, guide_plan, auto_guide)
     }
 

@@ -72,27 +72,29 @@ impl<'a> MosGuider<'a> {
         self.plan.as_ref().expect("an OB is loaded (MosGuider::engine)")
     }
 
-    /// An engine for this OB (guiding starts by itself once acquired when `auto_guide`).
-    pub fn engine(&mut self, plan: &MosPlan, auto_guide: bool) -> Engine<&mut Self> {
+    /// Load an OB (forgetting the last one's state); the science exposures to guide through.
+    fn load(&mut self, plan: &MosPlan) -> GuidePlan {
         self.plan = Some(plan.clone());
         self.acq = Acquisition::default();
         self.guide = None;
-        let guide_plan = GuidePlan {
+        GuidePlan {
             field: plan.field,
             exposures: plan.exposures,
             exposure_s: plan.exposure_s,
             readout_s: plan.readout_s,
             dithers: Vec::new(),
-        };
+        }
+    }
+
+    /// An engine for this OB (guiding starts by itself once acquired when `auto_guide`).
+    pub fn engine(&mut self, plan: &MosPlan, auto_guide: bool) -> Engine<&mut Self> {
+        let guide_plan = self.load(plan);
         Engine::new(self, guide_plan, auto_guide)
     }
 
     /// An engine that owns the guider (for a service whose guide thread keeps it).
     pub fn into_engine(mut self, plan: &MosPlan, auto_guide: bool) -> Engine<Self> {
-        let guide_plan = {
-            let e = self.engine(plan, auto_guide);
-            e.plan().clone()
-        };
+        let guide_plan = self.load(plan);
         Engine::new(self, guide_plan, auto_guide)
     }
 
@@ -205,11 +207,7 @@ impl<'a> MosGuider<'a> {
         }
         self.acq.log.last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
         let size = pe.east_arcsec.hypot(pe.north_arcsec);
-        if size > c.max_offset_arcsec || !size.is_finite() {
-            let why = format!(
-                "solution asks for a {size:.0} arcsec offset, beyond the {:.0} arcsec limit: refused",
-                c.max_offset_arcsec
-            );
+        if let Some(why) = AcquisitionLog::offset_refused(size, c.max_offset_arcsec) {
             return (vec![row], self.fail(why, tcs));
         }
         if pe.pa_deg.abs() > c.encoder_fault_deg {
