@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use ag_astrometry::{InstrumentProfile, ObservingConditions, UtcTime};
+use ag_astrometry::{InstrumentProfile, ObservingConditions, Pointing, UtcTime};
 use ag_catalog::CatalogueSource;
 use ag_devices::{SimulatedClock, Tcs};
 use ag_guide::focus::{sweep_lifu, sweep_mos, FocusConfig, FocusElement, FocusResult};
@@ -40,6 +40,16 @@ pub struct FocusRunOptions {
     pub step: f64,
 }
 
+/// The element and the stars of a mode word (mos, lifu or internal): (element, MOS fibres).
+pub fn focus_mode(mode: &str) -> Result<(FocusElement, bool)> {
+    Ok(match mode {
+        "mos" => (FocusElement::Telescope, true),
+        "lifu" => (FocusElement::Telescope, false),
+        "internal" => (FocusElement::Internal, true),
+        other => bail!("{other:?}: expected mos, lifu or internal"),
+    })
+}
+
 /// The simulator's truth of a focus run.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FocusTruth {
@@ -64,8 +74,14 @@ pub struct FocusRun {
     pub end: UtcTime,
 }
 
-/// Run a simulated focus sweep.
+/// Run a simulated focus sweep on a clock of its own at [`FOCUS_START`], on the seed's field.
 pub fn run_focus(o: &FocusRunOptions) -> Result<FocusRun> {
+    let clock = Arc::new(SimulatedClock::new(UtcTime::parse_iso(FOCUS_START)?, None)?);
+    run_focus_at(o, clock, focus_field(o.seed))
+}
+
+/// Run a simulated focus sweep on a given clock (the service's, say) and field.
+pub fn run_focus_at(o: &FocusRunOptions, clock: Arc<SimulatedClock>, field: Pointing) -> Result<FocusRun> {
     if !((2..=41).contains(&o.steps) && o.step > 0.0 && o.step <= 1.0) {
         bail!("--steps must be 2..41 and --step in (0, 1] mm");
     }
@@ -79,9 +95,7 @@ pub fn run_focus(o: &FocusRunOptions) -> Result<FocusRun> {
     let true_tilt = o.true_tilt.unwrap_or_else(|| rng.gen_range(0.01..0.03));
     let tilt_dir: f64 = rng.gen_range(0.0..360.0);
     let profile = InstrumentProfile::weave();
-    let field = focus_field(o.seed);
-    let start = UtcTime::parse_iso(FOCUS_START)?;
-    let clock = Arc::new(SimulatedClock::new(start, None)?);
+    let start = ag_devices::Clock::now(clock.as_ref());
     let tcs_best = if element == FocusElement::Telescope { true_focus } else { 0.0 };
     let mut tcs = SimTcs::new(SimTcsConfig { best_focus_mm: tcs_best, seed: o.seed, ..SimTcsConfig::default() }, clock);
     tcs.slew(field)?;

@@ -7,11 +7,13 @@
 //!   telemetry row; MOS fibres allocated, WEAVE-Tumble-Less fields planned ([`wtl`]);
 //! - [`summary`]: the typed result of an OB ([`ObSummary`]) and its AG-log line;
 //! - [`campaign`]: many OBs in parallel and their statistics;
-//! - [`focus`]: a simulated focus run (true focus and tilt known).
+//! - [`focus`]: a simulated focus run (true focus and tilt known);
+//! - [`calibration`]: simulated MOS fibre calibrations (the fibres' true positions known).
 //!
 //! The binary parses options, calls these, and writes files; nothing here writes a file.
 #![deny(missing_docs)]
 
+pub mod calibration;
 pub mod campaign;
 pub mod focus;
 pub mod run;

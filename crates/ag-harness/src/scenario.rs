@@ -277,6 +277,12 @@ fn lst_deg(utc: &UtcTime, lon_deg: f64) -> f64 {
     (280.460_618_37 + 360.985_647_366_29 * d + lon_deg).rem_euclid(360.0)
 }
 
+/// A field near the zenith of La Palma at `utc` (RA = the local sidereal time, Dec 30 deg):
+/// up for an hour or more either way, for runs that need any field (focus, calibrations).
+pub fn zenith_field(utc: &UtcTime) -> ag_astrometry::Pointing {
+    ag_astrometry::Pointing { ra_deg: lst_deg(utc, -17.8792), dec_deg: 30.0, sky_pa_deg: 20.0 }
+}
+
 /// The telescope's errors after a slew, as drawn for a simulated OB: the pointing error (arcsec
 /// East, North) of `size` arcsec (drawn when not given) in a random direction, and the rotator
 /// error (deg, drawn when not given). LIFU acquisition is blind over tens of arcsec (2-30);

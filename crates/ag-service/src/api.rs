@@ -11,12 +11,12 @@ use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::Duration;
 
-use ag_guide::engine::{AgState, Command};
+use ag_guide::engine::Command;
 use serde_json::{json, Value};
 use tiny_http::{Header, Method, Request, Response, Server};
 
 use crate::ob::ObRequest;
-use crate::runner::{Control, Inbox, Shared};
+use crate::runner::{Control, Inbox, Operation, ServiceState, Shared};
 
 /// Largest request body (bytes).
 pub const MAX_BODY: usize = 64 * 1024;
@@ -41,6 +41,8 @@ pub const ROUTES: &[(&str, &str, bool, &str)] = &[
     ("POST", "/api/v1/dither", true, "Move the field between guide frames: {dx_arcsec, dy_arcsec}."),
     ("POST", "/api/v1/exposure", true, "Exposure time of the following frames of the current phase: {seconds}."),
     ("POST", "/api/v1/guide-star", true, "Guide on another catalogue star: {source_id}."),
+    ("POST", "/api/v1/focus", true, "A focus run, no OB in flight (state focusing): {mode (mos, lifu, internal), steps, step_mm, seeing_arcsec}; the result arrives as operation_result."),
+    ("POST", "/api/v1/calibrate", true, "A MOS fibre calibration, no OB in flight (state calibrating): {kind (positions, orientations)}; the result arrives as operation_result."),
 ];
 
 /// The OpenAPI document, from [`ROUTES`].
@@ -207,6 +209,21 @@ impl Api {
                 }
                 Err(e) => error(req, 400, &e.to_string(), json!({"field": e.field, "reason": e.reason})),
             },
+            "/api/v1/focus" | "/api/v1/calibrate" => {
+                let op = if path.ends_with("focus") {
+                    crate::ob::focus_request(&body).map(Operation::Focus)
+                } else {
+                    crate::ob::calibration_request(&body).map(Operation::Calibrate)
+                };
+                match op {
+                    Ok(op) => {
+                        let (tx, rx) = std::sync::mpsc::channel();
+                        self.send(Control::Operation(op, tx));
+                        self.verdict(req, rx, if path.ends_with("focus") { "focus" } else { "calibrate" })
+                    }
+                    Err(e) => error(req, 400, &e.to_string(), json!({"field": e.field, "reason": e.reason})),
+                }
+            }
             "/api/v1/acquire" => {
                 let (tx, rx) = std::sync::mpsc::channel();
                 self.send(Control::Start(tx));
@@ -226,12 +243,9 @@ impl Api {
         }
     }
 
-    fn verdict(&self, req: Request, rx: std::sync::mpsc::Receiver<Result<(), (String, AgState)>>, name: &str) {
+    fn verdict(&self, req: Request, rx: std::sync::mpsc::Receiver<Result<u64, (String, ServiceState)>>, name: &str) {
         match rx.recv_timeout(Duration::from_secs(10)) {
-            Ok(Ok(())) => {
-                let seq = self.shared.events.last_seq();
-                reply_json(req, 202, &json!({"accepted": name, "operation": seq}))
-            }
+            Ok(Ok(id)) => reply_json(req, 202, &json!({"accepted": name, "operation": id})),
             Ok(Err((why, state))) => error(req, 409, &why, json!({"state": state})),
             Err(_) => error(req, 503, "the guide thread did not answer", json!({})),
         }

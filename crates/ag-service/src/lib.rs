@@ -18,6 +18,7 @@ pub mod api;
 pub mod events;
 pub mod noticeboard;
 pub mod ob;
+pub mod operations;
 pub mod runner;
 
 use std::net::SocketAddr;
@@ -110,7 +111,7 @@ impl Service {
             .map_err(|e| ServiceError::Start(e.to_string()))?;
         let shared = Arc::new(runner::Shared {
             status: Mutex::new(runner::Status {
-                state: AgState::Idle,
+                state: runner::ServiceState::Ob(AgState::Idle),
                 ob_id: None,
                 mode: "LIFU",
                 frames: 0,
@@ -125,6 +126,7 @@ impl Service {
             telemetry_capacity: config.telemetry_history,
             board: Mutex::new(board_tx),
             latest_frame: Mutex::new(None),
+            operations: Mutex::new(Default::default()),
         });
         let (inbox, guide) = runner::spawn(config.sim.clone(), shared.clone()).map_err(ServiceError::Start)?;
         let api = Arc::new(api::Api {

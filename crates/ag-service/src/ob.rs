@@ -101,6 +101,26 @@ pub struct ObRequest {
     /// When guiding counts as settled (after acquisition and after each dither).
     #[serde(default)]
     pub settle: Settle,
+    /// MOS: a WEAVE-Tumble-Less plate (fibres "auto"): three fields planned around `field`,
+    /// observed in turn, blind slews between them.
+    #[serde(default)]
+    pub wtl: bool,
+    /// LIFU: a non-sidereal target's ephemeris (the field follows it).
+    #[serde(default)]
+    pub ephemeris: Option<EphemerisJson>,
+}
+
+/// A non-sidereal target's motion: a table of (ISO UTC, RA deg, Dec deg) rows, or uniform
+/// rates from the field at the time the OB is loaded.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EphemerisJson {
+    /// Rows (UTC, RA, Dec), two or more, in increasing time.
+    #[serde(default)]
+    pub rows: Vec<(String, f64, f64)>,
+    /// Or: rates on the sky (arcsec/s, RA times cos Dec, and Dec).
+    #[serde(default)]
+    pub rate_arcsec_s: Option<(f64, f64)>,
 }
 
 /// The settled criterion, as PHD2's: the guide error below `arcsec` for `time_s` seconds
@@ -155,19 +175,7 @@ fn range(field: &str, v: f64, lo: f64, hi: f64, unit: &str) -> Result<(), ObErro
 impl ObRequest {
     /// Parse and check an OB from its JSON text.
     pub fn parse(text: &str) -> Result<ObRequest, ObError> {
-        let value: serde_json::Value = serde_json::from_str(text).map_err(|e| bad("body", format!("not JSON: {e}")))?;
-        let ob: ObRequest = serde_path_to_error::deserialize(value).map_err(|e| {
-            let path = e.path().to_string();
-            let msg = e.inner().to_string();
-            // A missing field is reported at its parent; serde names it in `...`.
-            let named = msg.split('`').nth(1).filter(|_| msg.starts_with("missing"));
-            let field = match (named, path.as_str()) {
-                (Some(n), "." | "") => n.to_string(),
-                (Some(n), p) => format!("{p}.{n}"),
-                (None, p) => p.to_string(),
-            };
-            bad(&field, msg)
-        })?;
+        let ob: ObRequest = parse_body(text)?;
         ob.check()?;
         Ok(ob)
     }
@@ -197,6 +205,30 @@ impl ObRequest {
             }
             ("mos", _) => {}
             (other, _) => return Err(bad("mode", format!("{other:?}: lifu or mos"))),
+        }
+        if self.wtl && !matches!(self.fibres, Some(Fibres::Auto(_))) {
+            return Err(bad("wtl", "a WTL plate is planned by the AG: a MOS OB with fibres \"auto\""));
+        }
+        if let Some(e) = &self.ephemeris {
+            if self.mode == "mos" {
+                return Err(bad("ephemeris", "non-sidereal OBs are LIFU OBs"));
+            }
+            match (e.rows.is_empty(), e.rate_arcsec_s) {
+                (true, Some((a, d))) => {
+                    range("ephemeris.rate_arcsec_s[0]", a, -10.0, 10.0, "arcsec/s")?;
+                    range("ephemeris.rate_arcsec_s[1]", d, -10.0, 10.0, "arcsec/s")?;
+                }
+                (false, None) => {
+                    for (k, (t, _, _)) in e.rows.iter().enumerate() {
+                        ag_astrometry::UtcTime::parse_iso(t)
+                            .map_err(|err| bad(&format!("ephemeris.rows[{k}][0]"), err.to_string()))?;
+                    }
+                    self.ephemeris_at(
+                        &ag_astrometry::UtcTime::parse_iso(&e.rows[0].0).map_err(|_| bad("ephemeris", "?"))?,
+                    )?;
+                }
+                _ => return Err(bad("ephemeris", "give rows or rate_arcsec_s, one of them")),
+            }
         }
         if self.mode == "mos" {
             if self.guide_star.is_some() {
@@ -275,8 +307,29 @@ impl ObRequest {
         }
     }
 
-    /// The AG's plan.
-    pub fn plan(&self) -> ObPlan {
+    /// The ephemeris as the AG takes it (uniform rates start from the field at `now`).
+    pub fn ephemeris_at(&self, now: &ag_astrometry::UtcTime) -> Result<Option<ag_guide::lifu::Ephemeris>, ObError> {
+        let Some(e) = &self.ephemeris else { return Ok(None) };
+        let made = match e.rate_arcsec_s {
+            Some((a, d)) => {
+                let hours = (self.exposures as f64 * (self.exposure_s + self.readout_s)) / 3600.0 + 2.0;
+                ag_guide::lifu::Ephemeris::uniform(now, self.field.ra_deg, self.field.dec_deg, a, d, hours)
+            }
+            None => {
+                let mut rows = Vec::with_capacity(e.rows.len());
+                for (k, (t, ra, dec)) in e.rows.iter().enumerate() {
+                    let t = ag_astrometry::UtcTime::parse_iso(t)
+                        .map_err(|err| bad(&format!("ephemeris.rows[{k}][0]"), err.to_string()))?;
+                    rows.push((t, *ra, *dec));
+                }
+                ag_guide::lifu::Ephemeris::new(&rows)
+            }
+        };
+        made.map(Some).map_err(|err| bad("ephemeris", err.to_string()))
+    }
+
+    /// The AG's plan (a non-sidereal target's uniform motion starts at `now`).
+    pub fn plan(&self, now: &ag_astrometry::UtcTime) -> ObPlan {
         ObPlan {
             ob_id: self.ob_id,
             field: self.pointing(),
@@ -285,9 +338,85 @@ impl ObRequest {
             exposure_s: self.exposure_s,
             readout_s: self.readout_s,
             dithers: self.dithers.clone(),
-            ephemeris: None,
+            // Checked when parsed: only a uniform motion's start is new here.
+            ephemeris: self.ephemeris_at(now).ok().flatten(),
         }
     }
+}
+
+/// A focus run as `POST /api/v1/focus` asks for it: `{mode (mos, lifu, internal), steps,
+/// step_mm, seeing_arcsec}`, defaults mos, 9, 0.05, 0.8.
+pub fn focus_request(text: &str) -> Result<ag_harness::focus::FocusRunOptions, ObError> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct F {
+        #[serde(default = "mos")]
+        mode: String,
+        #[serde(default = "nine")]
+        steps: usize,
+        #[serde(default = "step")]
+        step_mm: f64,
+        #[serde(default = "seeing")]
+        seeing_arcsec: f64,
+    }
+    fn mos() -> String {
+        "mos".into()
+    }
+    fn nine() -> usize {
+        9
+    }
+    fn step() -> f64 {
+        0.05
+    }
+    fn seeing() -> f64 {
+        0.8
+    }
+    let text = if text.trim().is_empty() { "{}" } else { text };
+    let f: F = parse_body(text)?;
+    let (element, mos) = ag_harness::focus::focus_mode(&f.mode).map_err(|e| bad("mode", e.to_string()))?;
+    if !(2..=41).contains(&f.steps) {
+        return Err(bad("steps", format!("{} is not in 2..41", f.steps)));
+    }
+    range("step_mm", f.step_mm, 0.001, 1.0, "mm")?;
+    range("seeing_arcsec", f.seeing_arcsec, 0.2, 5.0, "arcsec")?;
+    Ok(ag_harness::focus::FocusRunOptions {
+        element,
+        mos,
+        seed: 0,
+        seeing: f.seeing_arcsec,
+        true_focus: None,
+        true_tilt: None,
+        steps: f.steps,
+        step: f.step_mm,
+    })
+}
+
+/// A calibration as `POST /api/v1/calibrate` asks for it: `{kind (positions, orientations)}`.
+pub fn calibration_request(text: &str) -> Result<ag_harness::calibration::CalibrationKind, ObError> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct C {
+        kind: String,
+    }
+    let c: C = parse_body(text)?;
+    c.kind.parse().map_err(|e: ag_harness::HarnessError| bad("kind", e.to_string()))
+}
+
+/// A JSON body into `T`, the field at fault named.
+fn parse_body<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, ObError> {
+    let value: serde_json::Value = serde_json::from_str(text).map_err(|e| bad("body", format!("not JSON: {e}")))?;
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let path = e.path().to_string();
+        let msg = e.inner().to_string();
+        // A missing field is reported at its parent; serde names it in `...`.
+        let named = msg.split('`').nth(1).filter(|_| msg.starts_with("missing"));
+        let field = match (named, path.as_str()) {
+            (Some(n), "." | "") => n.to_string(),
+            (Some(n), p) => format!("{p}.{n}"),
+            (None, p) => p.to_string(),
+        };
+        bad(&field, msg)
+    })
 }
 
 #[cfg(test)]
@@ -299,7 +428,7 @@ mod tests {
     #[test]
     fn a_good_ob_parses_and_bad_ones_name_their_field() {
         let ob = ObRequest::parse(OK).unwrap();
-        assert_eq!(ob.plan().ob_id, 3);
+        assert_eq!(ob.plan(&ag_astrometry::UtcTime::parse_iso("2026-03-10T22:00:00Z").unwrap()).ob_id, 3);
         assert!(ob.auto_guide && ob.readout_s == 60.0);
         let e = ObRequest::parse(&OK.replace("\"exposures\":1", "\"exposures\":0")).unwrap_err();
         assert_eq!(e.field, "exposures");

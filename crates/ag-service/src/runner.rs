@@ -28,14 +28,58 @@ use serde_json::json;
 use crate::events::EventLog;
 use crate::ob::ObRequest;
 
+/// The guide thread's answer to a control message: an id (the OB's, or the operation's), or
+/// why not with the state.
+pub type Reply = Sender<Result<u64, (String, ServiceState)>>;
+
+/// The service's state: the engine's, or an operation outside an OB.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServiceState {
+    /// The engine's state (idle when no OB is loaded).
+    Ob(AgState),
+    /// A focus run.
+    Focusing,
+    /// A fibre calibration.
+    Calibrating,
+}
+
+impl ServiceState {
+    /// Its name, as in events and the status.
+    pub fn name(self) -> String {
+        match self {
+            ServiceState::Ob(s) => serde_json::to_value(s).ok().and_then(|v| v.as_str().map(String::from)),
+            ServiceState::Focusing => Some("focusing".into()),
+            ServiceState::Calibrating => Some("calibrating".into()),
+        }
+        .unwrap_or_default()
+    }
+}
+
+impl Serialize for ServiceState {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&self.name())
+    }
+}
+
+/// An operation outside an OB, run on the service's simulated devices and clock.
+#[derive(Debug, Clone)]
+pub enum Operation {
+    /// A focus run (the simulated telescope's best focus drawn from the seed).
+    Focus(ag_harness::focus::FocusRunOptions),
+    /// A MOS fibre calibration (the simulated fibres moved from the stored calibration).
+    Calibrate(ag_harness::calibration::CalibrationKind),
+}
+
 /// What the API tells the guide thread.
 pub enum Control {
     /// Load an OB; the answer is its id, or why not (with the state).
-    Load(Box<ObRequest>, Sender<Result<u64, (String, AgState)>>),
-    /// Begin the loaded OB (acquisition).
-    Start(Sender<Result<(), (String, AgState)>>),
-    /// An engine command; the answer is accepted, or refused with the reason and the state.
-    Command(Command, Sender<Result<(), (String, AgState)>>),
+    Load(Box<ObRequest>, Reply),
+    /// Begin the loaded OB (acquisition); the answer is the operation's id.
+    Start(Reply),
+    /// An engine command; the answer is the operation's id, or the reason it was refused.
+    Command(Command, Reply),
+    /// A focus run or a calibration (no OB in flight); the answer is the operation's id.
+    Operation(Operation, Reply),
     /// End the service: an OB in flight is aborted (the frame being taken finishes and is
     /// recorded, the guide loop is opened), then the threads end.
     Shutdown,
@@ -47,13 +91,15 @@ pub enum Inbox {
     Control(Control),
     /// A device answer.
     Device(Event),
+    /// An operation's result (or why it failed), from the device worker.
+    OperationResult(u64, Result<serde_json::Value, String>),
 }
 
 /// What the status endpoint shows.
 #[derive(Debug, Clone, Serialize)]
 pub struct Status {
-    /// The engine's state (idle when no OB is loaded).
-    pub state: AgState,
+    /// The engine's state (idle when no OB is loaded), or the operation running.
+    pub state: ServiceState,
     /// The OB loaded, if any.
     pub ob_id: Option<u64>,
     /// LIFU or MOS (of the OB loaded).
@@ -126,6 +172,8 @@ pub struct Shared {
     pub board: Mutex<Sender<crate::noticeboard::BoardMsg>>,
     /// The latest AG frame (FITS image with its header), for `/api/v1/frame.fits` and `.png`.
     pub latest_frame: Mutex<Option<Arc<ag_imaging::Image>>>,
+    /// The operations in flight.
+    pub operations: Mutex<crate::operations::Operations>,
 }
 
 impl Shared {
@@ -148,13 +196,30 @@ pub struct SimSetup {
     pub out: Option<PathBuf>,
 }
 
-/// What a set-up found: the TCS handle for reads, and the MOS fibres in use.
-type SetupResult = Result<(SimTcs, Vec<FibreTarget>), String>;
+/// The fields of an OB in observing order, each with its MOS fibres (one field, except for a
+/// WEAVE-Tumble-Less plate's three).
+type Fields = Vec<(Pointing, Vec<FibreTarget>)>;
+
+/// What a set-up found: the TCS handle for reads, and the fields with the MOS fibres in use.
+type SetupResult = Result<(SimTcs, Fields), String>;
+
+/// What the device worker sets up for an OB.
+struct SetupRequest {
+    field: Pointing,
+    ob_id: u64,
+    /// MOS fibres (none: LIFU; empty: allocate).
+    fibres: Option<Vec<FibreTarget>>,
+    /// A WEAVE-Tumble-Less plate planned around the field.
+    wtl: bool,
+}
 
 enum DeviceMsg {
-    /// Field, OB id, MOS fibres (none: LIFU; empty: allocate), the answer.
-    Setup(Pointing, u64, Option<Vec<FibreTarget>>, Sender<SetupResult>),
+    /// Set the rig up for an OB.
+    Setup(SetupRequest, Sender<SetupResult>),
+    /// A blind slew to the next field of a WTL plate.
+    Slew(Pointing, Sender<Result<(), String>>),
     Perform(Request),
+    Operation(u64, Operation),
     Stop,
 }
 
@@ -190,11 +255,18 @@ fn device_worker(
     let mut rig: Option<(SimTcs, SimCamera)> = None;
     while let Ok(msg) = rx.recv() {
         match msg {
-            DeviceMsg::Setup(field, ob_id, fibres, reply) => {
-                let r = set_up(&profile, &sky, &clock, seed, field, ob_id, fibres).map(|(tcs, camera, fibres)| {
+            DeviceMsg::Setup(request, reply) => {
+                let r = set_up(&profile, &sky, &clock, seed, request).map(|(tcs, camera, fields)| {
                     rig = Some((tcs.clone(), camera));
-                    (tcs, fibres)
+                    (tcs, fields)
                 });
+                let _ = reply.send(r);
+            }
+            DeviceMsg::Slew(field, reply) => {
+                let r = match rig.as_mut() {
+                    Some((tcs, _)) => tcs.slew(field).map_err(|e| e.to_string()),
+                    None => Err("no OB is set up on the devices".into()),
+                };
                 let _ = reply.send(r);
             }
             DeviceMsg::Perform(request) => {
@@ -215,7 +287,40 @@ fn device_worker(
                     return;
                 }
             }
+            DeviceMsg::Operation(id, op) => {
+                let result = run_operation(&op, &clock, seed ^ id.wrapping_mul(0x5851_F42D));
+                if answers.send(Inbox::OperationResult(id, result)).is_err() {
+                    return;
+                }
+            }
             DeviceMsg::Stop => return,
+        }
+    }
+}
+
+/// A focus run or calibration on the service's clock, on a field near the zenith; its result as
+/// JSON beside the simulator's truth.
+fn run_operation(op: &Operation, clock: &Arc<SimulatedClock>, seed: u64) -> Result<serde_json::Value, String> {
+    use ag_devices::Clock;
+    let field = ag_harness::scenario::zenith_field(&clock.now());
+    match op {
+        Operation::Focus(o) => {
+            let o = ag_harness::focus::FocusRunOptions { seed, ..*o };
+            let run = ag_harness::focus::run_focus_at(&o, clock.clone(), field).map_err(|e| e.to_string())?;
+            Ok(json!({"positions_mm": run.positions, "result": run.result, "field": [field.ra_deg, field.dec_deg],
+                      "simulator_truth": {"best_focus_mm": run.truth.best_focus_mm, "tilt_deg": run.truth.tilt_deg,
+                                          "tilt_direction_deg": run.truth.tilt_direction_deg}}))
+        }
+        Operation::Calibrate(kind) => {
+            let run = ag_harness::calibration::run_calibration_at(*kind, seed, clock.clone(), field)
+                .map_err(|e| e.to_string())?;
+            let fibres: Vec<_> = run
+                .fibres
+                .iter()
+                .map(|f| json!({"update": f.update, "simulator_truth_error": f.truth_error}))
+                .collect();
+            Ok(json!({"calibration": kind.as_str(), "accepted": run.accepted, "fibres": fibres,
+                      "measured": run.fibres.len(), "of": run.new_calibration.len()}))
         }
     }
 }
@@ -223,18 +328,17 @@ fn device_worker(
 /// A fresh simulated telescope and camera for an OB. Each OB meets the telescope after a slew:
 /// pointing error 2-30 arcsec (LIFU) or 0.5-5 arcsec (MOS, after a pointing model) in a random
 /// direction, rotator error up to 0.3 deg (LIFU) or 0.03 deg (MOS), drifts and wind, drawn from
-/// the seed and the OB id. MOS fibres given as "auto" are allocated on the synthetic sky.
-#[allow(clippy::type_complexity)]
+/// the seed and the OB id. MOS fibres given as "auto" are allocated on the synthetic sky; a WTL
+/// plate is planned around the field (three fields, `ag_harness::wtl::plan_wtl`).
 fn set_up(
     profile: &InstrumentProfile,
     sky: &SyntheticSky,
     clock: &Arc<SimulatedClock>,
     seed: u64,
-    field: Pointing,
-    ob_id: u64,
-    fibres: Option<Vec<FibreTarget>>,
-) -> Result<(SimTcs, SimCamera, Vec<FibreTarget>), String> {
+    request: SetupRequest,
+) -> Result<(SimTcs, SimCamera, Fields), String> {
     use ag_catalog::CatalogueSource;
+    let SetupRequest { field, ob_id, fibres, wtl } = request;
     let mos = fibres.is_some();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ob_id.wrapping_mul(0x9E37_79B9));
     let (pointing_error, rot) = ag_harness::scenario::slew_errors(&mut rng, mos, None, None);
@@ -248,21 +352,30 @@ fn set_up(
     };
     let mut tcs = SimTcs::new(config, clock.clone());
     tcs.slew(field).map_err(|e| e.to_string())?;
-    let (mode, targets) = match fibres {
-        None => (CameraMode::Lifu, Vec::new()),
+    let c = tcs.config();
+    let conditions = |utc| ag_astrometry::ObservingConditions { utc, site: c.site, eop: c.eop, weather: c.weather };
+    let (mode, fields) = match fibres {
+        None => (CameraMode::Lifu, vec![(field, Vec::new())]),
+        Some(_) if wtl => {
+            // Planned for ten minutes ahead, as the harness's WTL OBs are.
+            let planned = conditions(tcs.time().plus_seconds(600.0).map_err(|e| e.to_string())?);
+            let plan = ag_harness::wtl::plan_wtl(profile, sky, &field, &planned).map_err(|e| e.to_string())?;
+            tcs.slew(plan.fields[0]).map_err(|e| e.to_string())?;
+            let mode = CameraMode::Mos(ag_sim::setup::fibre_setups(profile, &plan.setups));
+            (mode, plan.fields.into_iter().zip(plan.sets).collect())
+        }
         Some(mut targets) => {
             let catalogue = sky.cone(field.ra_deg, field.dec_deg, 1.0, None).map_err(|e| e.to_string())?;
             if targets.is_empty() {
-                let c = tcs.config();
-                let cond = ag_astrometry::ObservingConditions {
-                    utc: tcs.time(),
-                    site: c.site,
-                    eop: c.eop,
-                    weather: c.weather,
-                };
-                let guides =
-                    ag_sim::setup::allocate_guide_fibres(profile, &cond, &field, &catalogue, (13.0, 17.0), 0.9)
-                        .map_err(|e| e.to_string())?;
+                let guides = ag_sim::setup::allocate_guide_fibres(
+                    profile,
+                    &conditions(tcs.time()),
+                    &field,
+                    &catalogue,
+                    (13.0, 17.0),
+                    0.9,
+                )
+                .map_err(|e| e.to_string())?;
                 targets = ag_harness::run::fibre_targets(&guides, &catalogue);
                 if targets.is_empty() {
                     return Err("no guide star of G 13-17 can be allocated in this field".into());
@@ -277,7 +390,7 @@ fn set_up(
                     g_mag: t.g_mag,
                 })
                 .collect();
-            (CameraMode::Mos(ag_sim::setup::fibre_setups(profile, &guides)), targets)
+            (CameraMode::Mos(ag_sim::setup::fibre_setups(profile, &guides)), vec![(field, targets)])
         }
     };
     let mut camera = SimCamera::new(
@@ -290,7 +403,7 @@ fn set_up(
         seed ^ ob_id,
     );
     camera.follow_sky(*sky);
-    Ok((tcs, camera, targets))
+    Ok((tcs, camera, fields))
 }
 
 /// The engine of either mode.
@@ -336,6 +449,62 @@ struct Ob<'p> {
     settling: Option<Settling>,
     /// The current guide frame's processing time (ms), until its correction is dispatched.
     frame_ms: Option<f64>,
+    /// A WTL plate: the field being observed (from 1; its rows' `exposure`), the fields still to
+    /// come, and the OB to make their engines from.
+    wtl: Option<Wtl>,
+}
+
+/// The rest of a WEAVE-Tumble-Less plate.
+struct Wtl {
+    field: u32,
+    next: std::collections::VecDeque<(Pointing, Vec<FibreTarget>)>,
+    request: Box<ObRequest>,
+    /// The field just observed succeeded and the next is due.
+    advance: bool,
+}
+
+/// The engine of one field of an OB.
+fn engine_for<'p>(
+    profile: &'p InstrumentProfile,
+    req: &ObRequest,
+    field: Pointing,
+    fibres: Vec<FibreTarget>,
+    now: &UtcTime,
+) -> AnyEngine<'p> {
+    if req.is_mos() {
+        let guider = MosGuider::new(profile, MosConfig::new(profile));
+        let plan = ag_guide::mos::MosPlan { field, ..req.mos_plan(fibres) };
+        AnyEngine::Mos(Box::new(guider.into_engine(&plan, req.auto_guide)))
+    } else {
+        let guider = LifuGuider::new(profile, LifuConfig::new(profile));
+        AnyEngine::Lifu(Box::new(guider.into_engine(&req.plan(now), req.auto_guide)))
+    }
+}
+
+/// Go on to a WTL plate's next field: a blind slew, a fresh engine on its fibres, started.
+fn next_wtl_field<'p>(
+    profile: &'p InstrumentProfile,
+    shared: &Shared,
+    devices: &Sender<DeviceMsg>,
+    o: &mut Ob<'p>,
+) -> Vec<Output> {
+    let Some(w) = o.wtl.as_mut() else { return Vec::new() };
+    w.advance = false;
+    let Some((field, fibres)) = w.next.pop_front() else { return Vec::new() };
+    w.field += 1;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let _ = devices.send(DeviceMsg::Slew(field, tx));
+    let slewed = rx.recv().unwrap_or_else(|_| Err("the device worker is gone".into()));
+    emit(
+        shared,
+        json!({"kind": "wtl_field", "field": w.field, "ra_deg": field.ra_deg, "dec_deg": field.dec_deg,
+                        "slewed": slewed.is_ok()}),
+    );
+    if let Err(e) = slewed {
+        emit(shared, json!({"kind": "warning", "message": format!("WTL field {}: slew failed: {e}", w.field)}));
+    }
+    o.engine = engine_for(profile, &w.request, field, fibres, &o.tcs.time());
+    o.engine.step(Event::Start, &o.tcs)
 }
 
 /// A settling in progress: when it began, since when the error has stayed below the limit.
@@ -387,9 +556,21 @@ fn emit(shared: &Shared, body: serde_json::Value) {
         let v = json!({"state": body["to"], "ob_id": s.ob_id, "utc": s.utc});
         shared.board(BoardMsg::Set("weave:ag:state", v.to_string()));
     }
-    let logged = shared.events.push_logged(body);
-    shared.board(BoardMsg::Publish("weave:ag:events", serde_json::to_string(&logged).unwrap_or_default()));
-    shared.status.lock().unwrap_or_else(|p| p.into_inner()).last_seq = logged.seq;
+    let ended = shared.operations.lock().unwrap_or_else(|p| p.into_inner()).observe(&body);
+    for body in std::iter::once(body).chain(ended) {
+        let logged = shared.events.push_logged(body);
+        shared.board(BoardMsg::Publish("weave:ag:events", serde_json::to_string(&logged).unwrap_or_default()));
+        shared.status.lock().unwrap_or_else(|p| p.into_inner()).last_seq = logged.seq;
+    }
+}
+
+/// Begin an operation: its id (an `operation_done` event at once when nothing is to wait for).
+fn begin(shared: &Shared, name: &str, until: crate::operations::Until) -> u64 {
+    let (id, now) = shared.operations.lock().unwrap_or_else(|p| p.into_inner()).begin(name, until);
+    if let Some(body) = now {
+        emit(shared, body);
+    }
+    id
 }
 
 /// Set up the devices for an OB and make its engine; the reason when the field cannot be
@@ -404,20 +585,18 @@ fn load<'p>(
     let event = |body: serde_json::Value| emit(shared, body);
     let (tx, rx) = std::sync::mpsc::channel();
     let fibres = req.is_mos().then(|| req.fibre_targets());
-    let _ = devices.send(DeviceMsg::Setup(req.pointing(), req.ob_id, fibres, tx));
-    let (tcs, fibres) = rx
+    let request = SetupRequest { field: req.pointing(), ob_id: req.ob_id, fibres, wtl: req.wtl };
+    let _ = devices.send(DeviceMsg::Setup(request, tx));
+    let (tcs, fields) = rx
         .recv()
         .unwrap_or_else(|_| Err("the device worker is gone".into()))
         .map_err(|e| format!("the simulated telescope cannot observe the field: {e}"))?;
     {
         {
-            let engine = if req.is_mos() {
-                let guider = MosGuider::new(profile, MosConfig::new(profile));
-                AnyEngine::Mos(Box::new(guider.into_engine(&req.mos_plan(fibres), req.auto_guide)))
-            } else {
-                let guider = LifuGuider::new(profile, LifuConfig::new(profile));
-                AnyEngine::Lifu(Box::new(guider.into_engine(&req.plan(), req.auto_guide)))
-            };
+            let mut fields: std::collections::VecDeque<_> = fields.into();
+            let (field, fibres) = fields.pop_front().ok_or("the set-up gave no field")?;
+            let engine = engine_for(profile, req, field, fibres, &tcs.time());
+            let wtl = req.wtl.then(|| Wtl { field: 1, next: fields, request: Box::new(req.clone()), advance: false });
             // The OB's files, as `simulate` writes them: telemetry.csv (flushed per row), ag.log
             // (a line per frame, then the OB's end) and telemetry.fits at the end.
             let (csv, files) = match out {
@@ -436,10 +615,11 @@ fn load<'p>(
                 }
                 None => (None, None),
             };
-            let ob = Ob { engine, tcs, csv, files, started: false, settle: req.settle, settling: None, frame_ms: None };
+            let ob =
+                Ob { engine, tcs, csv, files, started: false, settle: req.settle, settling: None, frame_ms: None, wtl };
             {
                 let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
-                s.state = AgState::Idle;
+                s.state = ServiceState::Ob(AgState::Idle);
                 s.ob_id = Some(req.ob_id);
                 s.mode = if req.is_mos() { "MOS" } else { "LIFU" };
                 s.frames = 0;
@@ -475,7 +655,10 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
                 }
                 let _ = devices.send(DeviceMsg::Perform(r));
             }
-            Output::Telemetry(row) => {
+            Output::Telemetry(mut row) => {
+                if let Some(w) = &o.wtl {
+                    row.exposure = w.field;
+                }
                 if let Some(w) = o.csv.as_mut() {
                     if let Err(e) = w.write(&row) {
                         event(json!({"kind": "warning", "message": format!("telemetry file: {e}")}));
@@ -546,6 +729,13 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
                 }
             }
             Output::Finished(r) => {
+                if let (Some(w), Ok(outcome)) = (o.wtl.as_mut(), &r) {
+                    if outcome.state == AgState::Done && !w.next.is_empty() {
+                        event(json!({"kind": "wtl_field_done", "field": w.field, "outcome": outcome}));
+                        w.advance = true;
+                        continue;
+                    }
+                }
                 let body = match &r {
                     Ok(outcome) => json!({"kind": "ob_finished", "outcome": outcome}),
                     Err(e) => json!({"kind": "ob_failed", "error": e.to_string()}),
@@ -567,12 +757,35 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
     }
 }
 
+/// Whether a focus run or calibration may begin: not while an OB is in flight or another runs.
+fn may_operate(ob: Option<&Ob<'_>>, busy: Option<ServiceState>) -> Result<(), (String, ServiceState)> {
+    if let Some(b) = busy {
+        return Err((format!("the AG is {}: wait for it to end", b.name()), b));
+    }
+    match ob.map(|o| o.engine.state()) {
+        Some(s) if !s.is_final() && ob.is_some_and(|o| o.started) => {
+            Err((format!("an OB is {}: stop or abort it first", ServiceState::Ob(s).name()), ServiceState::Ob(s)))
+        }
+        _ => Ok(()),
+    }
+}
+
+fn set_state(shared: &Shared, to: ServiceState, reason: String) {
+    let from = {
+        let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
+        std::mem::replace(&mut s.state, to)
+    };
+    emit(shared, json!({"kind": "state_changed", "from": from, "to": to, "reason": reason}));
+}
+
 fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<Shared>, out: Option<PathBuf>) {
+    use crate::operations::Until;
     let profile = InstrumentProfile::weave();
     let mut ob: Option<Ob<'_>> = None;
+    let mut busy: Option<ServiceState> = None;
     let mut shutting_down = false;
     while let Ok(msg) = inbox.recv() {
-        let state = ob.as_ref().map_or(AgState::Idle, |o| o.engine.state());
+        let state = busy.unwrap_or(ServiceState::Ob(ob.as_ref().map_or(AgState::Idle, |o| o.engine.state())));
         let outputs = match msg {
             Inbox::Control(Control::Shutdown) => match ob.as_mut() {
                 Some(o) if o.started && !o.engine.state().is_final() => {
@@ -585,8 +798,8 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                 }
             },
             Inbox::Control(Control::Load(req, reply)) => {
-                if ob.as_ref().is_some_and(|o| !o.engine.state().is_final()) {
-                    let _ = reply.send(Err((format!("an OB is {:?}: stop or abort it first", state), state)));
+                if busy.is_some() || ob.as_ref().is_some_and(|o| !o.engine.state().is_final()) {
+                    let _ = reply.send(Err((format!("the AG is {}: stop or abort it first", state.name()), state)));
                     continue;
                 }
                 match load(&profile, &shared, &devices, out.as_deref(), &req) {
@@ -600,37 +813,66 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                 }
                 continue;
             }
+            Inbox::Control(Control::Operation(op, reply)) => {
+                if let Err(e) = may_operate(ob.as_ref(), busy) {
+                    let _ = reply.send(Err(e));
+                    continue;
+                }
+                let (name, to) = match &op {
+                    Operation::Focus(_) => ("focus", ServiceState::Focusing),
+                    Operation::Calibrate(_) => ("calibrate", ServiceState::Calibrating),
+                };
+                let id = begin(&shared, name, Until::Result);
+                let _ = reply.send(Ok(id));
+                set_state(&shared, to, format!("{name} (operation {id})"));
+                busy = Some(to);
+                let _ = devices.send(DeviceMsg::Operation(id, op));
+                continue;
+            }
+            Inbox::OperationResult(id, result) => {
+                let body = match result {
+                    Ok(r) => json!({"kind": "operation_result", "operation": id, "result": r}),
+                    Err(e) => json!({"kind": "operation_result", "operation": id, "error": e}),
+                };
+                let reason = if body.get("error").is_some() { "operation failed" } else { "operation done" };
+                emit(&shared, body);
+                busy = None;
+                set_state(&shared, ServiceState::Ob(AgState::Idle), format!("{reason} (operation {id})"));
+                continue;
+            }
             Inbox::Control(Control::Start(reply)) => match ob.as_mut() {
                 Some(o) if !o.started => {
                     o.started = true;
-                    let _ = reply.send(Ok(()));
+                    let _ = reply.send(Ok(begin(&shared, "acquire", Until::Acquired)));
                     o.engine.step(Event::Start, &o.tcs)
                 }
                 Some(o) => {
-                    let s = o.engine.state();
-                    let _ = reply.send(Err((format!("the OB has begun ({s:?})"), s)));
+                    let s = ServiceState::Ob(o.engine.state());
+                    let _ = reply.send(Err((format!("the OB has begun ({})", s.name()), s)));
                     continue;
                 }
                 None => {
-                    let _ = reply.send(Err(("no OB is loaded".into(), AgState::Idle)));
+                    let _ = reply.send(Err(("no OB is loaded".into(), state)));
                     continue;
                 }
             },
             Inbox::Control(Control::Command(c, reply)) => match ob.as_mut() {
                 Some(o) => {
+                    let name = c.name();
                     let outs = o.engine.step(Event::Command(c), &o.tcs);
                     let verdict = outs.iter().find_map(|x| match x {
                         Output::Notice(Notice::CommandAccepted { .. }) => Some(Ok(())),
                         Output::Notice(Notice::CommandRefused { reason, .. }) => {
-                            Some(Err((reason.clone(), o.engine.state())))
+                            Some(Err((reason.clone(), ServiceState::Ob(o.engine.state()))))
                         }
                         _ => None,
                     });
-                    let _ = reply.send(verdict.unwrap_or(Ok(())));
+                    let _ =
+                        reply.send(verdict.unwrap_or(Ok(())).map(|()| begin(&shared, name, Until::of_command(name))));
                     outs
                 }
                 None => {
-                    let _ = reply.send(Err(("no OB is loaded".into(), AgState::Idle)));
+                    let _ = reply.send(Err(("no OB is loaded".into(), state)));
                     continue;
                 }
             },
@@ -660,9 +902,13 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
         };
         let Some(o) = ob.as_mut() else { continue };
         apply_outputs(&shared, &devices, o, outputs);
+        if o.wtl.as_ref().is_some_and(|w| w.advance) && !shutting_down {
+            let outputs = next_wtl_field(&profile, &shared, &devices, o);
+            apply_outputs(&shared, &devices, o, outputs);
+        }
         {
             let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
-            s.state = o.engine.state();
+            s.state = ServiceState::Ob(o.engine.state());
             s.utc = o.tcs.time().to_iso();
         }
         if shutting_down && o.engine.state().is_final() {

@@ -2,91 +2,13 @@
 //! (tungstenite): load a LIFU OB, acquire, guide, dither, pause, resume and abort while it runs,
 //! with the events and telemetry checked; bad input answered 4xx by name; the token honoured.
 
+mod common;
+
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
-use ag_astrometry::UtcTime;
-use ag_service::{Service, ServiceConfig, SimSetup};
+use common::*;
 use serde_json::Value;
-
-fn service(token: Option<&str>, speed: f64) -> Service {
-    Service::start(ServiceConfig {
-        listen: "127.0.0.1:0".into(),
-        token: token.map(String::from),
-        sim: SimSetup {
-            start: UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap(),
-            speed: Some(speed),
-            seed: 7,
-            out: None,
-        },
-        event_history: 100_000,
-        telemetry_history: 100_000,
-        redis: None,
-    })
-    .unwrap()
-}
-
-fn url(s: &Service, path: &str) -> String {
-    format!("http://{}{path}", s.addr)
-}
-
-/// (status, JSON body) of a request, 4xx and 5xx included.
-fn call(method: &str, url: &str, body: Option<&str>, token: Option<&str>) -> (u16, Value) {
-    let mut req = ureq::request(method, url).timeout(Duration::from_secs(20));
-    if let Some(t) = token {
-        req = req.set("Authorization", &format!("Bearer {t}"));
-    }
-    let r = match body {
-        Some(b) => req.set("Content-Type", "application/json").send_string(b),
-        None => req.call(),
-    };
-    let resp = match r {
-        Ok(r) => r,
-        Err(ureq::Error::Status(_, r)) => r,
-        Err(e) => panic!("{method} {url}: {e}"),
-    };
-    let code = resp.status();
-    let text = resp.into_string().unwrap();
-    (code, serde_json::from_str(&text).unwrap_or(Value::String(text)))
-}
-
-const OB: &str = r#"{"mode":"lifu","ob_id":11,"field":{"ra_deg":165,"dec_deg":35,"sky_pa_deg":40},"exposures":1,"exposure_s":900,"readout_s":0}"#;
-
-struct Events {
-    ws: tungstenite::WebSocket<TcpStream>,
-    seen: Vec<Value>,
-}
-
-impl Events {
-    fn connect(s: &Service, since: u64) -> Events {
-        let stream = TcpStream::connect(s.addr).unwrap();
-        stream.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
-        let (ws, _) = tungstenite::client(format!("ws://{}/api/v1/events?since={since}", s.addr), stream).unwrap();
-        Events { ws, seen: Vec::new() }
-    }
-
-    /// Read events until one satisfies `want`; returns it.
-    fn until(&mut self, what: &str, want: impl Fn(&Value) -> bool) -> Value {
-        let t0 = Instant::now();
-        loop {
-            assert!(t0.elapsed() < Duration::from_secs(60), "no event {what} within 60 s");
-            let msg = self.ws.read().unwrap_or_else(|e| panic!("waiting for {what}: {e}"));
-            let Ok(text) = msg.to_text() else { continue };
-            let v: Value = serde_json::from_str(text).unwrap();
-            if let (Some(last), Some(seq)) = (self.seen.last().and_then(|e| e["seq"].as_u64()), v["seq"].as_u64()) {
-                assert_eq!(seq, last + 1, "events arrive in order without gaps");
-            }
-            self.seen.push(v.clone());
-            if want(&v) {
-                return v;
-            }
-        }
-    }
-}
-
-fn state_to(to: &'static str) -> impl Fn(&Value) -> bool {
-    move |v| v["kind"] == "state_changed" && v["to"] == to
-}
 
 #[test]
 fn a_lifu_ob_is_driven_through_the_api_with_commands_while_it_runs() {
@@ -212,6 +134,8 @@ fn a_lifu_ob_is_driven_through_the_api_with_commands_while_it_runs() {
         assert_eq!(state["state"], "aborted");
     }
     assert_eq!(st["frames"].as_u64().unwrap() as usize, rows.len());
+    // The abort's operation ends last.
+    ev.until("abort done", |v| v["kind"] == "operation_done" && v["name"] == "abort");
     // A client that reconnects from a sequence number gets what it missed, and nothing else.
     let from = ev.seen[ev.seen.len() / 2]["seq"].as_u64().unwrap();
     let (_, poll) = call("GET", &url(&s, &format!("/api/v1/events?since={from}")), None, None);

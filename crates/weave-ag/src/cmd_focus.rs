@@ -16,12 +16,7 @@ use crate::plot::{init_fonts, FONT_FAMILY};
 
 /// The element and the stars of a `--mode` (mos, lifu or internal): (element, MOS fibres).
 pub fn mode_of(mode: &str) -> Result<(FocusElement, bool)> {
-    Ok(match mode {
-        "mos" => (FocusElement::Telescope, true),
-        "lifu" => (FocusElement::Telescope, false),
-        "internal" => (FocusElement::Internal, true),
-        other => bail!("--mode {other:?}: expected mos, lifu or internal"),
-    })
+    ag_harness::focus::focus_mode(mode).map_err(|e| anyhow::anyhow!("--mode {e}"))
 }
 
 /// Run it: `mode` is the command line's word for `o.element` and `o.mos`.
