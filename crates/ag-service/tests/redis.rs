@@ -4,84 +4,19 @@
 //! killed and restarted mid-OB without a row lost or duplicated. A test whose Redis cannot
 //! start fails.
 
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use ag_astrometry::UtcTime;
 use ag_service::{Service, ServiceConfig, SimSetup};
 
-struct Redis {
-    child: Option<Child>,
-    port: u16,
-    dir: PathBuf,
-}
+use ag_testkit::Redis;
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-impl Redis {
-    fn start(name: &str) -> Redis {
-        let dir = std::env::temp_dir().join(format!("ag-service-redis-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let mut r = Redis { child: None, port: free_port(), dir };
-        r.spawn();
-        r
-    }
-
-    /// (Re)start on the same port and directory; the append-only file (fsync always) keeps
-    /// what was written before a kill.
-    fn spawn(&mut self) {
-        let child = Command::new("redis-server")
-            .args(["--port", &self.port.to_string(), "--bind", "127.0.0.1", "--dir"])
-            .arg(&self.dir)
-            .args(["--save", "", "--appendonly", "yes", "--appendfsync", "always", "--daemonize", "no"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("redis-server must be installed (the test command installs Debian's redis-server)");
-        self.child = Some(child);
-        let t0 = Instant::now();
-        while self.cli(&["PING"]).trim() != "PONG" {
-            assert!(t0.elapsed() < Duration::from_secs(10), "redis-server did not start on port {}", self.port);
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-
-    fn cli(&self, args: &[&str]) -> String {
-        let o = Command::new("redis-cli").args(["-p", &self.port.to_string(), "--raw"]).args(args).output();
-        match o {
-            Ok(o) => String::from_utf8_lossy(&o.stdout).to_string(),
-            Err(e) => panic!("redis-cli: {e}"),
-        }
-    }
-
-    fn url(&self) -> String {
-        format!("redis://127.0.0.1:{}/", self.port)
-    }
-
-    /// The `frame` field of every stream entry, in stream order.
-    fn frames(&self) -> Vec<u64> {
-        let out = self.cli(&["XRANGE", "weave:ag:telemetry", "-", "+"]);
-        let lines: Vec<&str> = out.lines().collect();
-        lines.windows(2).filter(|w| w[0] == "frame").map(|w| w[1].parse().unwrap()).collect()
-    }
-}
-
-impl Drop for Redis {
-    fn drop(&mut self) {
-        self.kill();
-        let _ = std::fs::remove_dir_all(&self.dir);
-    }
+/// The `frame` field of every stream entry, in stream order.
+fn stream_frames(r: &Redis) -> Vec<u64> {
+    r.stream("weave:ag:telemetry")
+        .iter()
+        .map(|(_, f)| f.iter().find(|(k, _)| k == "frame").map(|(_, v)| v.parse().unwrap()).unwrap())
+        .collect()
 }
 
 fn service(redis: &str) -> Service {
@@ -124,7 +59,7 @@ fn ob(id: u64, exposure_s: f64) -> String {
 }
 
 fn check_stream(r: &Redis, frames: u64) {
-    let got = r.frames();
+    let got = stream_frames(r);
     let want: Vec<u64> = (1..=frames).collect();
     assert_eq!(got, want, "every frame once, in order");
 }

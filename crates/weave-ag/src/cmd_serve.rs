@@ -7,9 +7,11 @@ pub struct ServeArgs {
     /// Where to listen (loopback unless told otherwise; port 0: any free port).
     #[arg(long, default_value = "127.0.0.1:8470")]
     pub listen: String,
-    /// Simulated time runs this many times faster than real time.
-    #[arg(long, default_value_t = 1.0)]
-    pub speed: f64,
+    /// Simulated time runs this many times faster than real time (the simulator's own work,
+    /// rendering frames, then costs K times its wall time in simulated time), or `max`: as fast
+    /// as the work allows, simulated time moving only when a device waits (deterministic).
+    #[arg(long, default_value = "1", value_parser = parse_speed)]
+    pub speed: Speed,
     /// Seed of the simulated telescope's errors and noise.
     #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = crate::parse_seed)]
     pub seed: u64,
@@ -28,12 +30,23 @@ pub struct ServeArgs {
     pub redis: Option<String>,
 }
 
+/// A real-time multiple, or none (`max`).
+#[derive(Debug, Clone, Copy)]
+pub struct Speed(pub Option<f64>);
+
+fn parse_speed(s: &str) -> Result<Speed, String> {
+    if s == "max" {
+        return Ok(Speed(None));
+    }
+    match s.parse::<f64>() {
+        Ok(k) if k.is_finite() && k > 0.0 && k <= 10_000.0 => Ok(Speed(Some(k))),
+        _ => Err(format!("{s:?}: a multiple of real time in (0, 10000], or max")),
+    }
+}
+
 /// `serve`: start the service and run until killed.
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
     use anyhow::Context;
-    if !(a.speed.is_finite() && a.speed > 0.0 && a.speed <= 10_000.0) {
-        anyhow::bail!("--speed {} is not in (0, 10000]", a.speed);
-    }
     let start = match &a.start {
         Some(s) => ag_astrometry::UtcTime::parse_iso(s).with_context(|| format!("--start {s:?}"))?,
         None => ag_devices::Clock::now(&ag_devices::SystemClock),
@@ -52,7 +65,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
     let service = ag_service::Service::start(ag_service::ServiceConfig {
         listen: a.listen.clone(),
         token,
-        sim: ag_service::SimSetup { start, speed: Some(a.speed), seed: a.seed, out: a.out.clone() },
+        sim: ag_service::SimSetup { start, speed: a.speed.0, seed: a.seed, out: a.out.clone() },
         event_history: 100_000,
         telemetry_history: 1_000_000,
         redis: a.redis.clone(),

@@ -12,6 +12,7 @@ mod cmd_focus;
 mod cmd_match;
 mod cmd_predict;
 mod cmd_report;
+mod cmd_sequencer;
 mod cmd_serve;
 mod cmd_sim;
 mod cmd_simulate;
@@ -158,6 +159,10 @@ enum Command {
     /// control API under /api/v1 (described at /api/v1/openapi.json) and a WebSocket event
     /// stream (/api/v1/events). Prints `listening on http://ADDR` and runs until killed.
     Serve(cmd_serve::ServeArgs),
+    /// A simulated OCS sequencer: runs a night's queue (NIGHT.toml: focus runs, calibrations,
+    /// OBs) through a running service's control API, a line per step; exits non-zero when a
+    /// step failed.
+    Sequencer(cmd_sequencer::SequencerArgs),
     /// Many simulated OBs (seeds S, S+1, ...) in parallel, then their statistics.
     ///
     /// Writes DIR/telemetry.csv (every OB's frames), DIR/obs.json (each OB's summary) and
@@ -477,6 +482,7 @@ fn main() -> ExitCode {
         Command::Campaign(a) => run_campaign(a),
         Command::Simulate(a) => run_simulate(a),
         Command::Serve(a) => cmd_serve::run(a),
+        Command::Sequencer(a) => cmd_sequencer::run(a),
         Command::Profile { check } => run_profile(check),
     };
     match result {

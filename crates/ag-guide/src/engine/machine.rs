@@ -362,6 +362,12 @@ impl<M: ModeLogic> Engine<M> {
                 }
             };
             if (target.ra_deg - now_field.ra_deg).abs() > 1e-12 || (target.dec_deg - now_field.dec_deg).abs() > 1e-12 {
+                // Watchers see a planned dither as any other: dithering, then guiding again.
+                self.set_state(
+                    AgState::Dithering,
+                    format!("planned dither of exposure {k}: ({dx:+.2}, {dy:+.2}) arcsec"),
+                    out,
+                );
                 return self.request(Pending::DitherOpen { dx, dy, planned: true }, Request::SetGuiding(false), out);
             }
         }

@@ -6,10 +6,7 @@ use std::process::{Command, Output};
 
 /// A fresh, empty temporary directory for one test.
 pub fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("weave-ag-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    ag_testkit::scratch_dir(name)
 }
 
 /// The weave-ag binary under test.
