@@ -25,7 +25,7 @@ pub const MAX_EVENT_CLIENTS: usize = 16;
 
 /// The routes: method, path, whether it changes anything (token-protected), what it does.
 pub const ROUTES: &[(&str, &str, bool, &str)] = &[
-    ("GET", "/api/v1/status", false, "The AG's state, the OB loaded, the last frame, the last event's number."),
+    ("GET", "/api/v1/status", false, "The AG's state, the OB loaded, the last frame, the last event's number, and the observatory's state as read from the noticeboard (weave:tcs:state, weave:tcs:weather)."),
     ("GET", "/api/v1/openapi.json", false, "This API described as OpenAPI 3.0."),
     ("GET", "/api/v1/telemetry", false, "Telemetry rows kept: after row `after` (query; 0 = all), and with `since` (query, ISO 8601 UTC) only frames at mid-exposure after that time."),
     ("GET", "/api/v1/frame.fits", false, "The latest AG frame as FITS, with its header (404 before the first)."),
@@ -142,7 +142,16 @@ impl Api {
             "/api/v1/status" => {
                 let mut s = self.shared.status.lock().unwrap_or_else(|p| p.into_inner()).clone();
                 s.frame_latency_ms.refresh();
-                reply_json(req, 200, &json!(s))
+                let mut body = json!(s);
+                let o = self.shared.observatory.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                body["observatory"] = json!({
+                    "tcs_state": o.tcs_state,
+                    "weather": o.weather.map(|w| json!({"utc": w.utc.to_iso(), "temperature_c": w.temperature_c,
+                        "pressure_hpa": w.pressure_hpa, "relative_humidity": w.relative_humidity, "wind_m_s": w.wind_m_s})),
+                    "weather_error": o.weather_error,
+                    "source": "noticeboard",
+                });
+                reply_json(req, 200, &body)
             }
             "/api/v1/openapi.json" => reply_json(req, 200, &openapi()),
             "/api/v1/telemetry" => {

@@ -15,9 +15,11 @@
 #![deny(missing_docs)]
 
 pub mod api;
+pub mod devices;
 pub mod events;
 pub mod noticeboard;
 pub mod ob;
+pub mod observatory;
 pub mod operations;
 pub mod runner;
 
@@ -105,9 +107,11 @@ impl Service {
         };
         let events = Arc::new(events::EventLog::new(config.event_history));
         let board_events = events.clone();
+        let observatory = Arc::new(Mutex::new(observatory::Observatory::default()));
+        let board_observatory = observatory.clone();
         std::thread::Builder::new()
             .name("ag-noticeboard".into())
-            .spawn(move || noticeboard::run_board(board, board_rx, board_events))
+            .spawn(move || noticeboard::run_board(board, board_rx, board_events, board_observatory))
             .map_err(|e| ServiceError::Start(e.to_string()))?;
         let shared = Arc::new(runner::Shared {
             status: Mutex::new(runner::Status {
@@ -127,6 +131,7 @@ impl Service {
             board: Mutex::new(board_tx),
             latest_frame: Mutex::new(None),
             operations: Mutex::new(Default::default()),
+            observatory,
         });
         let (inbox, guide) = runner::spawn(config.sim.clone(), shared.clone()).map_err(ServiceError::Start)?;
         let api = Arc::new(api::Api {

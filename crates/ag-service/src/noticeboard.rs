@@ -47,6 +47,8 @@ pub enum BoardMsg {
     Publish(&'static str, String),
     /// Append a telemetry row.
     Row(Box<TelemetryRow>),
+    /// Read the observatory's keys now (after the messages before this one), then answer.
+    ReadNow(std::sync::mpsc::Sender<()>),
 }
 
 /// What an append found.
@@ -72,6 +74,8 @@ pub trait Board: Send {
     fn last_id(&mut self, stream: &str) -> Result<u64, String>;
     /// Append to `stream` with id `id-0`.
     fn append(&mut self, stream: &str, id: u64, fields: &[(&'static str, String)]) -> Result<Appended, String>;
+    /// The value of `key`, if set.
+    fn get(&mut self, key: &str) -> Result<Option<String>, String>;
 }
 
 /// The in-process noticeboard (no Redis needed): the same interface, inspectable.
@@ -124,6 +128,9 @@ impl Board for MemoryBoard {
             s.stream.remove(0);
         }
         Ok(Appended::Added)
+    }
+    fn get(&mut self, key: &str) -> Result<Option<String>, String> {
+        Ok(self.state.lock().unwrap_or_else(|p| p.into_inner()).keys.get(key).cloned())
     }
 }
 
@@ -205,6 +212,9 @@ impl Board for RedisBoard {
             Err(e) => Err(e),
         }
     }
+    fn get(&mut self, key: &str) -> Result<Option<String>, String> {
+        self.with(|c| redis::cmd("GET").arg(key).query(c))
+    }
 }
 
 /// The row as stream fields: every telemetry column, as the CSV writes it.
@@ -230,8 +240,15 @@ fn unix_ms() -> u64 {
 }
 
 /// The board thread: apply messages, keep what could not be applied, retry with backoff, beat
-/// the heart every second. Ends when every sender is gone.
-pub fn run_board(mut board: Box<dyn Board>, rx: Receiver<BoardMsg>, events: Arc<EventLog>) {
+/// the heart every second, read the observatory's state (the TCS's keys) every 250 ms. Ends
+/// when every sender is gone.
+pub fn run_board(
+    mut board: Box<dyn Board>,
+    rx: Receiver<BoardMsg>,
+    events: Arc<EventLog>,
+    observatory: Arc<Mutex<crate::observatory::Observatory>>,
+) {
+    let mut read_at = Instant::now();
     let mut latest: BTreeMap<&'static str, String> = BTreeMap::new();
     let mut pending: VecDeque<(u64, Vec<(&'static str, String)>)> = VecDeque::new();
     let mut next_id = unix_ms();
@@ -244,6 +261,11 @@ pub fn run_board(mut board: Box<dyn Board>, rx: Receiver<BoardMsg>, events: Arc<
     loop {
         match rx.recv_timeout(Duration::from_millis(200)) {
             Ok(BoardMsg::Set(k, v)) => {
+                if k.starts_with("weave:tcs:") {
+                    // The in-process TCS published: read it back now, not in 250 ms (at high
+                    // simulation speeds that is minutes of simulated time).
+                    read_at = Instant::now();
+                }
                 latest.insert(k, v.clone());
                 if up && board.set(k, &v).is_err() {
                     up = lost(&events, &*board, pending.len(), dropped);
@@ -263,6 +285,13 @@ pub fn run_board(mut board: Box<dyn Board>, rx: Receiver<BoardMsg>, events: Arc<
                 }
                 pending.push_back((next_id, row_fields(&row)));
                 next_id += 1;
+            }
+            Ok(BoardMsg::ReadNow(done)) => {
+                if up && !read_observatory(&mut *board, &observatory) {
+                    up = lost(&events, &*board, pending.len(), dropped);
+                    retry_at = Instant::now() + backoff;
+                }
+                let _ = done.send(());
             }
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => {
@@ -290,6 +319,14 @@ pub fn run_board(mut board: Box<dyn Board>, rx: Receiver<BoardMsg>, events: Arc<
             retry_at = Instant::now() + backoff;
             continue;
         }
+        if read_at <= Instant::now() {
+            read_at = Instant::now() + Duration::from_millis(250);
+            if !read_observatory(&mut *board, &observatory) {
+                up = lost(&events, &*board, pending.len(), dropped);
+                retry_at = Instant::now() + backoff;
+                continue;
+            }
+        }
         if beat_at <= Instant::now() {
             beat_at = Instant::now() + Duration::from_secs(1);
             let now = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
@@ -299,6 +336,26 @@ pub fn run_board(mut board: Box<dyn Board>, rx: Receiver<BoardMsg>, events: Arc<
             }
         }
     }
+}
+
+/// Read the TCS's keys into the cache; false when the board failed.
+fn read_observatory(board: &mut dyn Board, observatory: &Mutex<crate::observatory::Observatory>) -> bool {
+    use crate::observatory::{BoardWeather, TCS_STATE, TCS_WEATHER};
+    let (Ok(state), Ok(weather)) = (board.get(TCS_STATE), board.get(TCS_WEATHER)) else { return false };
+    let mut o = observatory.lock().unwrap_or_else(|p| p.into_inner());
+    o.tcs_state = state.and_then(|t| serde_json::from_str(&t).ok());
+    match weather.map(|t| BoardWeather::parse(&t)) {
+        Some(Ok(w)) => {
+            o.weather = Some(w);
+            o.weather_error = None;
+        }
+        Some(Err(e)) => {
+            o.weather = None;
+            o.weather_error = Some(e);
+        }
+        None => o.weather = None,
+    }
+    true
 }
 
 /// Say that the board was lost (an event and the AG log); the new "up" (false).

@@ -13,18 +13,14 @@ use std::sync::{Arc, Mutex};
 
 use ag_astrometry::{InstrumentProfile, Pointing, UtcTime};
 use ag_devices::{SimulatedClock, Tcs};
-use ag_guide::engine::{perform, AgState, Command, Engine, Event, Notice, Output, Request};
+use ag_guide::engine::{AgState, Command, Engine, Event, Notice, Output, Request};
 use ag_guide::lifu::{LifuConfig, LifuGuider};
 use ag_guide::mos::{FibreTarget, MosConfig, MosGuider};
-use ag_sim::camera::{CameraConfig, Seeing};
-use ag_sim::device::{CameraMode, SimCamera};
-use ag_sim::sky::SyntheticSky;
-use ag_sim::tcs::{SimTcs, SimTcsConfig};
 use ag_telemetry::{CsvWriter, TelemetryRow};
-use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use serde_json::json;
 
+use crate::devices::{device_worker, DeviceMsg, ReadTcs, SetupRequest};
 use crate::events::EventLog;
 use crate::ob::ObRequest;
 
@@ -174,10 +170,12 @@ pub struct Shared {
     pub latest_frame: Mutex<Option<Arc<ag_imaging::Image>>>,
     /// The operations in flight.
     pub operations: Mutex<crate::operations::Operations>,
+    /// The observatory's state as last read from the noticeboard.
+    pub observatory: Arc<Mutex<crate::observatory::Observatory>>,
 }
 
 impl Shared {
-    fn board(&self, msg: crate::noticeboard::BoardMsg) {
+    pub(crate) fn board(&self, msg: crate::noticeboard::BoardMsg) {
         // The board thread may be gone (it ends only when the service does): nothing to do then.
         let _ = self.board.lock().unwrap_or_else(|p| p.into_inner()).send(msg);
     }
@@ -194,33 +192,8 @@ pub struct SimSetup {
     pub seed: u64,
     /// Where per-OB telemetry is written (`DIR/ob_N/telemetry.csv`), if anywhere.
     pub out: Option<PathBuf>,
-}
-
-/// The fields of an OB in observing order, each with its MOS fibres (one field, except for a
-/// WEAVE-Tumble-Less plate's three).
-type Fields = Vec<(Pointing, Vec<FibreTarget>)>;
-
-/// What a set-up found: the TCS handle for reads, and the fields with the MOS fibres in use.
-type SetupResult = Result<(SimTcs, Fields), String>;
-
-/// What the device worker sets up for an OB.
-struct SetupRequest {
-    field: Pointing,
-    ob_id: u64,
-    /// MOS fibres (none: LIFU; empty: allocate).
-    fibres: Option<Vec<FibreTarget>>,
-    /// A WEAVE-Tumble-Less plate planned around the field.
-    wtl: bool,
-}
-
-enum DeviceMsg {
-    /// Set the rig up for an OB.
-    Setup(SetupRequest, Sender<SetupResult>),
-    /// A blind slew to the next field of a WTL plate.
-    Slew(Pointing, Sender<Result<(), String>>),
-    Perform(Request),
-    Operation(u64, Operation),
-    Stop,
+    /// The devices: simulated in-process, or remote servers.
+    pub devices: crate::devices::Devices,
 }
 
 /// Start the two threads; the inbox's sender is the API's way in.
@@ -232,9 +205,10 @@ pub fn spawn(setup: SimSetup, shared: Arc<Shared>) -> Result<(Sender<Inbox>, std
     let worker_clock = clock.clone();
     let seed = setup.seed;
     let worker_shared = shared.clone();
+    let devices = setup.devices.clone();
     std::thread::Builder::new()
         .name("ag-devices".into())
-        .spawn(move || device_worker(dev_rx, answers, worker_clock, seed, worker_shared))
+        .spawn(move || device_worker(dev_rx, answers, worker_clock, seed, worker_shared, devices))
         .map_err(|e| e.to_string())?;
     let guide = std::thread::Builder::new()
         .name("ag-guide".into())
@@ -243,167 +217,31 @@ pub fn spawn(setup: SimSetup, shared: Arc<Shared>) -> Result<(Sender<Inbox>, std
     Ok((inbox_tx, guide))
 }
 
-fn device_worker(
-    rx: Receiver<DeviceMsg>,
-    answers: Sender<Inbox>,
-    clock: Arc<SimulatedClock>,
-    seed: u64,
-    shared: Arc<Shared>,
-) {
-    let profile = InstrumentProfile::weave();
-    let sky = SyntheticSky::default();
-    let mut rig: Option<(SimTcs, SimCamera)> = None;
-    while let Ok(msg) = rx.recv() {
-        match msg {
-            DeviceMsg::Setup(request, reply) => {
-                let r = set_up(&profile, &sky, &clock, seed, request).map(|(tcs, camera, fields)| {
-                    rig = Some((tcs.clone(), camera));
-                    (tcs, fields)
-                });
-                let _ = reply.send(r);
-            }
-            DeviceMsg::Slew(field, reply) => {
-                let r = match rig.as_mut() {
-                    Some((tcs, _)) => tcs.slew(field).map_err(|e| e.to_string()),
-                    None => Err("no OB is set up on the devices".into()),
-                };
-                let _ = reply.send(r);
-            }
-            DeviceMsg::Perform(request) => {
-                let event = match rig.as_mut() {
-                    Some((tcs, camera)) => perform(request, tcs, camera, clock.as_ref(), Some(&sky)),
-                    None => Event::DeviceError(ag_devices::DeviceError {
-                        device: "service",
-                        reason: "no OB is set up on the devices".into(),
-                    }),
-                };
-                if let Event::Frame(f) = &event {
-                    // Kept for the display: a copy made here, off the guide thread (the engine
-                    // takes the frame itself).
-                    let image = Arc::new(ag_guide::frame::to_image(f));
-                    *shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()) = Some(image);
+/// Step the engine with the TCS seen through the noticeboard; say when the weather's source
+/// changes (the noticeboard's missing or stale: the TCS's own).
+fn step_engine(shared: &Shared, o: &mut Ob<'_>, ev: Event) -> Vec<Output> {
+    use crate::observatory::{BoardTcs, WeatherSource};
+    let weather = shared.observatory.lock().unwrap_or_else(|p| p.into_inner()).weather;
+    let view = BoardTcs { inner: &*o.tcs, weather, source: Default::default() };
+    let outs = o.engine.step(ev, &view);
+    if let Some(src) = view.source.get() {
+        if o.weather_source != Some(src) {
+            let why = match src {
+                WeatherSource::Noticeboard => "the weather comes from the noticeboard (weave:tcs:weather)".to_string(),
+                WeatherSource::Tcs => {
+                    let e = shared.observatory.lock().unwrap_or_else(|p| p.into_inner()).weather_error.clone();
+                    format!(
+                        "the noticeboard's weather is missing or stale{}: the TCS's own is used",
+                        e.map(|e| format!(" ({e})")).unwrap_or_default()
+                    )
                 }
-                if answers.send(Inbox::Device(event)).is_err() {
-                    return;
-                }
-            }
-            DeviceMsg::Operation(id, op) => {
-                let result = run_operation(&op, &clock, seed ^ id.wrapping_mul(0x5851_F42D));
-                if answers.send(Inbox::OperationResult(id, result)).is_err() {
-                    return;
-                }
-            }
-            DeviceMsg::Stop => return,
+            };
+            let kind = if src == WeatherSource::Tcs { "warning" } else { "info" };
+            emit(shared, json!({"kind": kind, "message": why, "weather_source": format!("{src:?}").to_lowercase()}));
+            o.weather_source = Some(src);
         }
     }
-}
-
-/// A focus run or calibration on the service's clock, on a field near the zenith; its result as
-/// JSON beside the simulator's truth.
-fn run_operation(op: &Operation, clock: &Arc<SimulatedClock>, seed: u64) -> Result<serde_json::Value, String> {
-    use ag_devices::Clock;
-    let field = ag_harness::scenario::zenith_field(&clock.now());
-    match op {
-        Operation::Focus(o) => {
-            let o = ag_harness::focus::FocusRunOptions { seed, ..*o };
-            let run = ag_harness::focus::run_focus_at(&o, clock.clone(), field).map_err(|e| e.to_string())?;
-            Ok(json!({"positions_mm": run.positions, "result": run.result, "field": [field.ra_deg, field.dec_deg],
-                      "simulator_truth": {"best_focus_mm": run.truth.best_focus_mm, "tilt_deg": run.truth.tilt_deg,
-                                          "tilt_direction_deg": run.truth.tilt_direction_deg}}))
-        }
-        Operation::Calibrate(kind) => {
-            let run = ag_harness::calibration::run_calibration_at(*kind, seed, clock.clone(), field)
-                .map_err(|e| e.to_string())?;
-            let fibres: Vec<_> = run
-                .fibres
-                .iter()
-                .map(|f| json!({"update": f.update, "simulator_truth_error": f.truth_error}))
-                .collect();
-            Ok(json!({"calibration": kind.as_str(), "accepted": run.accepted, "fibres": fibres,
-                      "measured": run.fibres.len(), "of": run.new_calibration.len()}))
-        }
-    }
-}
-
-/// A fresh simulated telescope and camera for an OB. Each OB meets the telescope after a slew:
-/// pointing error 2-30 arcsec (LIFU) or 0.5-5 arcsec (MOS, after a pointing model) in a random
-/// direction, rotator error up to 0.3 deg (LIFU) or 0.03 deg (MOS), drifts and wind, drawn from
-/// the seed and the OB id. MOS fibres given as "auto" are allocated on the synthetic sky; a WTL
-/// plate is planned around the field (three fields, `ag_harness::wtl::plan_wtl`).
-fn set_up(
-    profile: &InstrumentProfile,
-    sky: &SyntheticSky,
-    clock: &Arc<SimulatedClock>,
-    seed: u64,
-    request: SetupRequest,
-) -> Result<(SimTcs, SimCamera, Fields), String> {
-    use ag_catalog::CatalogueSource;
-    let SetupRequest { field, ob_id, fibres, wtl } = request;
-    let mos = fibres.is_some();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ob_id.wrapping_mul(0x9E37_79B9));
-    let (pointing_error, rot) = ag_harness::scenario::slew_errors(&mut rng, mos, None, None);
-    let config = SimTcsConfig {
-        pointing_error_arcsec: pointing_error,
-        rotator_error_deg: rot,
-        drift_arcsec_per_hour: (rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0)),
-        wind_speed_m_s: rng.gen_range(0.0..10.0),
-        seed: seed ^ ob_id,
-        ..SimTcsConfig::default()
-    };
-    let mut tcs = SimTcs::new(config, clock.clone());
-    tcs.slew(field).map_err(|e| e.to_string())?;
-    let c = tcs.config();
-    let conditions = |utc| ag_astrometry::ObservingConditions { utc, site: c.site, eop: c.eop, weather: c.weather };
-    let (mode, fields) = match fibres {
-        None => (CameraMode::Lifu, vec![(field, Vec::new())]),
-        Some(_) if wtl => {
-            // Planned for ten minutes ahead, as the harness's WTL OBs are.
-            let planned = conditions(tcs.time().plus_seconds(600.0).map_err(|e| e.to_string())?);
-            let plan = ag_harness::wtl::plan_wtl(profile, sky, &field, &planned).map_err(|e| e.to_string())?;
-            tcs.slew(plan.fields[0]).map_err(|e| e.to_string())?;
-            let mode = CameraMode::Mos(ag_sim::setup::fibre_setups(profile, &plan.setups));
-            (mode, plan.fields.into_iter().zip(plan.sets).collect())
-        }
-        Some(mut targets) => {
-            let catalogue = sky.cone(field.ra_deg, field.dec_deg, 1.0, None).map_err(|e| e.to_string())?;
-            if targets.is_empty() {
-                let guides = ag_sim::setup::allocate_guide_fibres(
-                    profile,
-                    &conditions(tcs.time()),
-                    &field,
-                    &catalogue,
-                    (13.0, 17.0),
-                    0.9,
-                )
-                .map_err(|e| e.to_string())?;
-                targets = ag_harness::run::fibre_targets(&guides, &catalogue);
-                if targets.is_empty() {
-                    return Err("no guide star of G 13-17 can be allocated in this field".into());
-                }
-            }
-            let guides: Vec<ag_sim::setup::GuideFibre> = targets
-                .iter()
-                .map(|t| ag_sim::setup::GuideFibre {
-                    fibre_id: t.fibre_id,
-                    source_id: t.source_id,
-                    plate: t.plate,
-                    g_mag: t.g_mag,
-                })
-                .collect();
-            (CameraMode::Mos(ag_sim::setup::fibre_setups(profile, &guides)), vec![(field, targets)])
-        }
-    };
-    let mut camera = SimCamera::new(
-        tcs.clone(),
-        profile.clone(),
-        CameraConfig::default(),
-        mode,
-        Vec::new(),
-        Seeing::Range(0.7, 0.9),
-        seed ^ ob_id,
-    );
-    camera.follow_sky(*sky);
-    Ok((tcs, camera, fields))
+    outs
 }
 
 /// The engine of either mode.
@@ -440,7 +278,8 @@ impl AnyEngine<'_> {
 /// One OB on the guide thread.
 struct Ob<'p> {
     engine: AnyEngine<'p>,
-    tcs: SimTcs,
+    /// The TCS for the engine's reads (commands go to the device worker).
+    tcs: ReadTcs,
     csv: Option<CsvWriter<std::io::BufWriter<std::fs::File>>>,
     /// Where the OB's files go (`--out DIR/ob_N`), its AG log, and its rows for the FITS table.
     files: Option<(PathBuf, std::fs::File, Vec<TelemetryRow>)>,
@@ -452,6 +291,8 @@ struct Ob<'p> {
     /// A WTL plate: the field being observed (from 1; its rows' `exposure`), the fields still to
     /// come, and the OB to make their engines from.
     wtl: Option<Wtl>,
+    /// Where the engine last took the weather from.
+    weather_source: Option<crate::observatory::WeatherSource>,
 }
 
 /// The rest of a WEAVE-Tumble-Less plate.
@@ -504,7 +345,7 @@ fn next_wtl_field<'p>(
         emit(shared, json!({"kind": "warning", "message": format!("WTL field {}: slew failed: {e}", w.field)}));
     }
     o.engine = engine_for(profile, &w.request, field, fibres, &o.tcs.time());
-    o.engine.step(Event::Start, &o.tcs)
+    step_engine(shared, o, Event::Start)
 }
 
 /// A settling in progress: when it began, since when the error has stayed below the limit.
@@ -591,6 +432,11 @@ fn load<'p>(
         .recv()
         .unwrap_or_else(|_| Err("the device worker is gone".into()))
         .map_err(|e| format!("the simulated telescope cannot observe the field: {e}"))?;
+    // The TCS has published its state and weather: let the board thread read them back before
+    // the engine first looks (a board that is down does not hold the OB up for long).
+    let (read_tx, read_rx) = std::sync::mpsc::channel();
+    shared.board(crate::noticeboard::BoardMsg::ReadNow(read_tx));
+    let _ = read_rx.recv_timeout(std::time::Duration::from_secs(1));
     {
         {
             let mut fields: std::collections::VecDeque<_> = fields.into();
@@ -615,8 +461,18 @@ fn load<'p>(
                 }
                 None => (None, None),
             };
-            let ob =
-                Ob { engine, tcs, csv, files, started: false, settle: req.settle, settling: None, frame_ms: None, wtl };
+            let ob = Ob {
+                engine,
+                tcs,
+                csv,
+                files,
+                started: false,
+                settle: req.settle,
+                settling: None,
+                frame_ms: None,
+                wtl,
+                weather_source: None,
+            };
             {
                 let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
                 s.state = ServiceState::Ob(AgState::Idle);
@@ -790,7 +646,7 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
             Inbox::Control(Control::Shutdown) => match ob.as_mut() {
                 Some(o) if o.started && !o.engine.state().is_final() => {
                     shutting_down = true;
-                    o.engine.step(Event::Command(Command::Abort), &o.tcs)
+                    step_engine(&shared, o, Event::Command(Command::Abort))
                 }
                 _ => {
                     let _ = devices.send(DeviceMsg::Stop);
@@ -844,7 +700,7 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                 Some(o) if !o.started => {
                     o.started = true;
                     let _ = reply.send(Ok(begin(&shared, "acquire", Until::Acquired)));
-                    o.engine.step(Event::Start, &o.tcs)
+                    step_engine(&shared, o, Event::Start)
                 }
                 Some(o) => {
                     let s = ServiceState::Ob(o.engine.state());
@@ -859,7 +715,7 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
             Inbox::Control(Control::Command(c, reply)) => match ob.as_mut() {
                 Some(o) => {
                     let name = c.name();
-                    let outs = o.engine.step(Event::Command(c), &o.tcs);
+                    let outs = step_engine(&shared, o, Event::Command(c));
                     let verdict = outs.iter().find_map(|x| match x {
                         Output::Notice(Notice::CommandAccepted { .. }) => Some(Ok(())),
                         Output::Notice(Notice::CommandRefused { reason, .. }) => {
@@ -882,7 +738,7 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                     // readout) the step that dispatches its correction.
                     let (is_frame, is_timer) = (matches!(ev, Event::Frame(_)), matches!(ev, Event::Timer));
                     let t = std::time::Instant::now();
-                    let outs = o.engine.step(ev, &o.tcs);
+                    let outs = step_engine(&shared, o, ev);
                     let ms = t.elapsed().as_secs_f64() * 1e3;
                     let guiding = o.engine.state() == AgState::Guiding;
                     if is_frame && guiding {

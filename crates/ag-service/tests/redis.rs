@@ -28,6 +28,7 @@ fn service(redis: &str) -> Service {
             speed: Some(200.0),
             seed: 3,
             out: None,
+            devices: Default::default(),
         },
         event_history: 100_000,
         telemetry_history: 100_000,
@@ -92,6 +93,20 @@ fn every_row_reaches_the_stream_and_the_keys_say_the_state() {
     assert!(correction["dx_arcsec"].is_number(), "{correction}");
     let ttl: i64 = r.cli(&["TTL", "weave:ag:heartbeat"]).trim().parse().unwrap();
     assert!((1..=5).contains(&ttl), "the heartbeat expires: TTL {ttl}");
+    // The AG read the observatory's state from the noticeboard: its weather is what the TCS
+    // put there (redis-cli's view), and it never had to fall back on the TCS's own.
+    let published: serde_json::Value = serde_json::from_str(&r.cli(&["GET", "weave:tcs:weather"])).unwrap();
+    let read = &status(&s)["observatory"]["weather"];
+    for k in ["temperature_c", "pressure_hpa", "relative_humidity"] {
+        assert_eq!(read[k].as_f64(), published[k].as_f64(), "{k}: read {read}, published {published}");
+    }
+    let tcs: serde_json::Value = serde_json::from_str(&r.cli(&["GET", "weave:tcs:state"])).unwrap();
+    assert_eq!(tcs["field"]["dec_deg"].as_f64(), Some(35.0), "{tcs}");
+    let events: serde_json::Value =
+        ureq::get(&format!("http://{}/api/v1/events?since=0", s.addr)).call().unwrap().into_json().unwrap();
+    let sources: Vec<&serde_json::Value> =
+        events["events"].as_array().unwrap().iter().filter(|e| e.get("weather_source").is_some()).collect();
+    assert!(!sources.is_empty() && sources.iter().all(|e| e["weather_source"] == "noticeboard"), "{sources:?}");
     // A row's fields are the telemetry columns.
     let out = r.cli(&["XRANGE", "weave:ag:telemetry", "-", "+", "COUNT", "1"]);
     for col in ["ob_id", "time_utc", "phase", "dx_arcsec", "status", "true_dx_arcsec"] {

@@ -4,17 +4,22 @@ use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
 pub struct ServeArgs {
-    /// Where to listen (loopback unless told otherwise; port 0: any free port).
-    #[arg(long, default_value = "127.0.0.1:8470")]
-    pub listen: String,
-    /// Simulated time runs this many times faster than real time (the simulator's own work,
-    /// rendering frames, then costs K times its wall time in simulated time), or `max`: as fast
-    /// as the work allows, simulated time moving only when a device waits (deterministic).
-    #[arg(long, default_value = "1", value_parser = parse_speed)]
-    pub speed: Speed,
-    /// Seed of the simulated telescope's errors and noise.
-    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = crate::parse_seed)]
-    pub seed: u64,
+    /// A TOML file holding any of the options below (keys as their long names with `_` for
+    /// `-`; e.g. examples/serve.toml); an option given on the command line wins.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where to listen (default 127.0.0.1:8470; loopback unless told otherwise; port 0: any
+    /// free port).
+    #[arg(long)]
+    pub listen: Option<String>,
+    /// Simulated time runs this many times faster than real time (default 1; the simulator's
+    /// own work, rendering frames, then costs K times its wall time in simulated time), or
+    /// `max`: as fast as the work allows, simulated time moving only when a device waits.
+    #[arg(long, value_parser = parse_speed)]
+    pub speed: Option<Speed>,
+    /// Seed of the simulated telescope's errors and noise (default 1).
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::parse_seed)]
+    pub seed: Option<u64>,
     /// Simulated UTC at start (ISO 8601; default: now).
     #[arg(long)]
     pub start: Option<String>,
@@ -28,6 +33,102 @@ pub struct ServeArgs {
     /// is unreachable and appends what it kept once it is back.
     #[arg(long)]
     pub redis: Option<String>,
+    /// The devices: sim (in-process, the default) or remote (the `sim tcs` and `sim camera`
+    /// servers given by --tcs and --camera; LIFU OBs).
+    #[arg(long, value_parser = ["sim", "remote"])]
+    pub devices: Option<String>,
+    /// Remote devices: the TCS server (host:port).
+    #[arg(long)]
+    pub tcs: Option<String>,
+    /// Remote devices: the camera server (host:port).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Remote devices: send guide corrections as packets on this tty (`sim tcs --pty`'s guide
+    /// link) instead of the TCS's line protocol.
+    #[arg(long)]
+    pub guide_link: Option<String>,
+}
+
+/// The same options in a TOML file.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ServeFile {
+    listen: Option<String>,
+    speed: Option<SpeedValue>,
+    seed: Option<u64>,
+    start: Option<String>,
+    token_file: Option<PathBuf>,
+    out: Option<PathBuf>,
+    redis: Option<String>,
+    devices: Option<String>,
+    tcs: Option<String>,
+    camera: Option<String>,
+    guide_link: Option<String>,
+}
+
+/// `speed = 50` or `speed = "max"`.
+#[derive(Debug, serde::Deserialize)]
+#[serde(untagged)]
+enum SpeedValue {
+    Number(f64),
+    Word(String),
+}
+
+impl ServeArgs {
+    /// The command line over the config file.
+    fn merged(self) -> anyhow::Result<ServeArgs> {
+        use anyhow::Context;
+        let Some(path) = &self.config else { return Ok(self) };
+        let text = std::fs::read_to_string(path).with_context(|| format!("--config {}", path.display()))?;
+        let f: ServeFile = toml::from_str(&text).with_context(|| format!("--config {}", path.display()))?;
+        let speed = match f.speed {
+            None => None,
+            Some(SpeedValue::Number(k)) => Some(parse_speed(&k.to_string())),
+            Some(SpeedValue::Word(w)) => Some(parse_speed(&w)),
+        }
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("--config {}: speed {e}", path.display()))?;
+        if let Some(d) = &f.devices {
+            if d != "sim" && d != "remote" {
+                anyhow::bail!("--config {}: devices {d:?}: sim or remote", path.display());
+            }
+        }
+        Ok(ServeArgs {
+            config: self.config.clone(),
+            listen: self.listen.or(f.listen),
+            speed: self.speed.or(speed),
+            seed: self.seed.or(f.seed),
+            start: self.start.or(f.start),
+            token_file: self.token_file.or(f.token_file),
+            out: self.out.or(f.out),
+            redis: self.redis.or(f.redis),
+            devices: self.devices.or(f.devices),
+            tcs: self.tcs.or(f.tcs),
+            camera: self.camera.or(f.camera),
+            guide_link: self.guide_link.or(f.guide_link),
+        })
+    }
+
+    /// The devices asked for.
+    fn devices(&self) -> anyhow::Result<ag_service::devices::Devices> {
+        use ag_service::devices::Devices;
+        match self.devices.as_deref().unwrap_or("sim") {
+            "remote" => match (&self.tcs, &self.camera) {
+                (Some(tcs), Some(camera)) => Ok(Devices::Remote {
+                    tcs: tcs.clone(),
+                    camera: camera.clone(),
+                    guide_link: self.guide_link.clone(),
+                }),
+                _ => anyhow::bail!("--devices remote needs --tcs HOST:PORT and --camera HOST:PORT"),
+            },
+            _ => {
+                if self.tcs.is_some() || self.camera.is_some() || self.guide_link.is_some() {
+                    anyhow::bail!("--tcs, --camera and --guide-link need --devices remote");
+                }
+                Ok(Devices::Sim)
+            }
+        }
+    }
 }
 
 /// A real-time multiple, or none (`max`).
@@ -47,6 +148,11 @@ fn parse_speed(s: &str) -> Result<Speed, String> {
 /// `serve`: start the service and run until killed.
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
     use anyhow::Context;
+    let a = a.merged()?;
+    let devices = a.devices()?;
+    let speed = a.speed.unwrap_or(Speed(Some(1.0)));
+    let seed = a.seed.unwrap_or(1);
+    let listen = a.listen.clone().unwrap_or_else(|| "127.0.0.1:8470".into());
     let start = match &a.start {
         Some(s) => ag_astrometry::UtcTime::parse_iso(s).with_context(|| format!("--start {s:?}"))?,
         None => ag_devices::Clock::now(&ag_devices::SystemClock),
@@ -63,9 +169,9 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         None => None,
     };
     let service = ag_service::Service::start(ag_service::ServiceConfig {
-        listen: a.listen.clone(),
+        listen,
         token,
-        sim: ag_service::SimSetup { start, speed: a.speed.0, seed: a.seed, out: a.out.clone() },
+        sim: ag_service::SimSetup { start, speed: speed.0, seed, out: a.out.clone(), devices },
         event_history: 100_000,
         telemetry_history: 1_000_000,
         redis: a.redis.clone(),

@@ -155,15 +155,20 @@ pub fn catalog(field: (f64, f64), radius: f64, mag_limit: Option<f64>, output: &
 }
 
 /// Run `sim tcs`: serve a simulated TCS (and optionally its pty guide link) until killed.
-pub fn serve_tcs(
-    listen: &str,
-    start: &str,
-    speed: Option<f64>,
-    pointing_error: &str,
-    rotation_error: f64,
-    seed: u64,
-    pty: bool,
-) -> Result<()> {
+/// What `sim tcs` is asked for.
+pub struct TcsServer<'a> {
+    pub listen: &'a str,
+    pub start: &'a str,
+    pub speed: Option<f64>,
+    pub pointing_error: &'a str,
+    pub rotation_error: f64,
+    pub seed: u64,
+    pub pty: bool,
+    pub redis: Option<&'a str>,
+}
+
+pub fn serve_tcs(o: &TcsServer<'_>) -> Result<()> {
+    let TcsServer { listen, start, speed, pointing_error, rotation_error, seed, pty, redis } = *o;
     let t0 = UtcTime::parse_iso(start).with_context(|| format!("--start {start:?}"))?;
     let pe: Vec<f64> = pointing_error
         .split(',')
@@ -186,6 +191,12 @@ pub fn serve_tcs(
         println!("guide link on {}", link.path().display());
         let t = tcs.clone();
         std::thread::spawn(move || link.serve(t));
+    }
+    if let Some(url) = redis {
+        let mut board = ag_service::noticeboard::RedisBoard::new(url).map_err(|e| anyhow::anyhow!("--redis {e}"))?;
+        println!("publishing on {url}");
+        let t = tcs.clone();
+        std::thread::spawn(move || publish_tcs(&mut board, &t));
     }
     std::io::Write::flush(&mut std::io::stdout())?;
     ag_sim::server::serve_tcs(listener, tcs);
@@ -210,4 +221,18 @@ pub fn serve_camera(listen: &str, tcs_addr: &str, seeing: f64, seed: u64) -> Res
     std::io::Write::flush(&mut std::io::stdout())?;
     ag_sim::server::serve_camera(listener, cam);
     Ok(())
+}
+
+/// The TCS's state and weather on the noticeboard every 100 ms (a Redis that is down is tried
+/// again each time; the TCS serves on regardless).
+fn publish_tcs(board: &mut dyn ag_service::noticeboard::Board, tcs: &SimTcs) {
+    use ag_devices::Tcs;
+    use ag_service::observatory::{state_json, weather_json, TCS_STATE, TCS_WEATHER};
+    loop {
+        if let Ok(s) = tcs.state() {
+            let _ = board.set(TCS_STATE, &state_json(&s).to_string());
+        }
+        let _ = board.set(TCS_WEATHER, &weather_json(&tcs.time(), &tcs.weather(), tcs.wind_m_s()).to_string());
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
 }

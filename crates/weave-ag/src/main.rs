@@ -381,6 +381,10 @@ enum SimCommand {
         /// Also receive guide packets on an emulated serial line (a pty).
         #[arg(long)]
         pty: bool,
+        /// Publish the TCS's state and weather on this Redis noticeboard (redis://HOST:PORT;
+        /// keys weave:tcs:state and weave:tcs:weather, every 100 ms), where the AG reads them.
+        #[arg(long)]
+        redis: Option<String>,
     },
     /// Serve a simulated LIFU AG camera on the network, looking through a TCS server at the
     /// synthetic sky around wherever the telescope points.
@@ -715,8 +719,17 @@ fn run_sim(command: SimCommand) -> anyhow::Result<()> {
             fibres: fibres.as_deref(),
             calibration: calibration.as_deref(),
         }),
-        SimCommand::Tcs { listen, start, speed, pointing_error, rotation_error, seed, pty } => {
-            cmd_sim::serve_tcs(&listen, &start, speed, &pointing_error, rotation_error, seed, pty)
+        SimCommand::Tcs { listen, start, speed, pointing_error, rotation_error, seed, pty, redis } => {
+            cmd_sim::serve_tcs(&cmd_sim::TcsServer {
+                listen: &listen,
+                start: &start,
+                speed,
+                pointing_error: &pointing_error,
+                rotation_error,
+                seed,
+                pty,
+                redis: redis.as_deref(),
+            })
         }
         SimCommand::Camera { listen, tcs, seeing, seed } => cmd_sim::serve_camera(&listen, &tcs, seeing, seed),
         SimCommand::Catalog { field, radius, mag_limit, output } => {

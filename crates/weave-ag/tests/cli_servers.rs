@@ -184,3 +184,77 @@ fn sigterm_ends_serve_cleanly_with_whole_telemetry_rows() {
     assert!(csv.lines().count() > 10);
     assert!(csv.lines().all(|l| l.split(',').count() == width), "every row whole");
 }
+
+/// The AG on remote devices: `serve --config` (devices remote: the `sim tcs` server with its pty
+/// guide link, the `sim camera` server; a Redis noticeboard) runs a LIFU OB end to end; the
+/// weather it uses is the one the TCS server publishes on Redis; MOS OBs are refused by name.
+#[test]
+fn serve_on_remote_devices_from_a_config_file_reads_the_tcs_from_the_noticeboard() {
+    let redis = ag_testkit::Redis::start("remote");
+    let (_tcs, l) = start(
+        &["sim", "tcs", "--listen", "127.0.0.1:0", "--pointing-error", "9,-6", "--pty", "--redis", &redis.url()],
+        3,
+    );
+    let tcs_addr = addr(&l[0]);
+    let pty = l[1].strip_prefix("guide link on ").unwrap().to_string();
+    assert!(l[2].starts_with("publishing on redis://"), "{l:?}");
+    let (_cam, l) = start(&["sim", "camera", "--listen", "127.0.0.1:0", "--tcs", &tcs_addr], 1);
+    let cam_addr = addr(&l[0]);
+    let dir = tmpdir("remote");
+    let config = dir.join("serve.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "devices = \"remote\"\ntcs = \"{tcs_addr}\"\ncamera = \"{cam_addr}\"\nguide_link = \"{pty}\"\nredis = \"{}\"\nlisten = \"127.0.0.1:9\"\n",
+            redis.url()
+        ),
+    )
+    .unwrap();
+    // A bad key in the file is refused by name.
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "devices = \"remote\"\ncolour = 3\n").unwrap();
+    let o = run(&["serve", "--config", bad.to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("colour"));
+    let o = run(&["serve", "--devices", "remote", "--tcs", &tcs_addr]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--camera"));
+    // The command line wins over the file (its listen address would be refused).
+    let (_s, l) = start(&["serve", "--config", config.to_str().unwrap(), "--listen", "127.0.0.1:0"], 1);
+    let base = addr(&l[0]);
+    let post = |path: &str, body: &str| match ureq::post(&format!("{base}{path}")).send_string(body) {
+        Ok(r) => (r.status(), r.into_json::<serde_json::Value>().unwrap()),
+        Err(ureq::Error::Status(c, r)) => (c, r.into_json::<serde_json::Value>().unwrap()),
+        Err(e) => panic!("{path}: {e}"),
+    };
+    let mos = r#"{"mode":"mos","ob_id":8,"fibres":"auto","field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":120}"#;
+    let (code, v) = post("/api/v1/ob", mos);
+    assert_eq!(code, 409, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("LIFU frames only"), "{v}");
+    let ob = r#"{"mode":"lifu","ob_id":7,"field":{"ra_deg":165,"dec_deg":35,"sky_pa_deg":40},"exposures":1,"exposure_s":200,"readout_s":0}"#;
+    assert_eq!(post("/api/v1/ob", ob).0, 201);
+    assert_eq!(post("/api/v1/acquire", "{}").0, 202);
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        let s: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
+        if s["outcome"].is_object() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "the OB did not end: {s}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(status["state"], "done", "{status}");
+    let outcome = &status["outcome"]["outcome"];
+    assert_eq!(outcome["acquisition"]["success"], true, "blind acquisition from (9, -6) arcsec: {outcome}");
+    assert!(outcome["guiding"]["n_frames"].as_u64().unwrap() >= 10, "{outcome}");
+    assert_eq!(outcome["guiding"]["n_lost"], 0);
+    let events: serde_json::Value =
+        ureq::get(&format!("{base}/api/v1/events?since=0")).call().unwrap().into_json().unwrap();
+    let events = events["events"].as_array().unwrap();
+    // Every correction went over the pty link and was acknowledged (a NAK or a silent link is a
+    // device error, which would fail the OB).
+    assert!(events.iter().filter(|e| e["kind"] == "correction").count() >= 10);
+    let sources: Vec<&serde_json::Value> = events.iter().filter(|e| e.get("weather_source").is_some()).collect();
+    assert!(!sources.is_empty() && sources.iter().all(|e| e["weather_source"] == "noticeboard"), "{sources:?}");
+    let published: serde_json::Value = serde_json::from_str(&redis.cli(&["GET", "weave:tcs:state"])).unwrap();
+    assert_eq!(published["field"]["dec_deg"].as_f64(), Some(35.0), "the TCS server published where it points");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -18,6 +18,7 @@ pub fn service(token: Option<&str>, speed: f64) -> Service {
             speed: Some(speed),
             seed: 7,
             out: None,
+            devices: Default::default(),
         },
         event_history: 100_000,
         telemetry_history: 100_000,
