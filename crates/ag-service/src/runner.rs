@@ -293,6 +293,22 @@ struct Ob<'p> {
     wtl: Option<Wtl>,
     /// Where the engine last took the weather from.
     weather_source: Option<crate::observatory::WeatherSource>,
+    /// Guide frames in a row without the guide star.
+    lost_run: u32,
+}
+
+/// A guide frame's news: the star lost (the first frame without it) or found again.
+fn star_news(lost_run: &mut u32, row: &TelemetryRow) -> Option<serde_json::Value> {
+    use ag_telemetry::{FrameStatus, Phase};
+    if row.phase != Phase::Guiding {
+        return None;
+    }
+    if row.status == FrameStatus::Lost {
+        *lost_run += 1;
+        return (*lost_run == 1).then(|| json!({"kind": "star_lost", "frame": row.frame, "time_utc": row.time_utc}));
+    }
+    let was = std::mem::take(lost_run);
+    (was > 0).then(|| json!({"kind": "star_found", "frame": row.frame, "time_utc": row.time_utc, "frames_lost": was}))
 }
 
 /// The rest of a WEAVE-Tumble-Less plate.
@@ -472,6 +488,7 @@ fn load<'p>(
                 frame_ms: None,
                 wtl,
                 weather_source: None,
+                lost_run: 0,
             };
             {
                 let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
@@ -541,6 +558,9 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
                 }
                 shared.board(crate::noticeboard::BoardMsg::Row(row.clone()));
                 event(json!({"kind": "frame", "row": *row}));
+                if let Some(news) = star_news(&mut o.lost_run, &row) {
+                    event(news);
+                }
                 if row.phase == ag_telemetry::Phase::Guiding {
                     if let Some(st) = o.settling.as_mut() {
                         if let Some((body, done)) = settle_step(st, &o.settle, &row) {
@@ -788,6 +808,30 @@ mod tests {
         r.dx_arcsec = err;
         r.dy_arcsec = 0.0;
         r
+    }
+
+    #[test]
+    fn the_star_is_lost_once_and_found_once() {
+        use ag_telemetry::FrameStatus;
+        let t0 = UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap();
+        let mut run = 0;
+        let mut news = Vec::new();
+        let statuses =
+            [FrameStatus::Guiding, FrameStatus::Lost, FrameStatus::Lost, FrameStatus::Guiding, FrameStatus::Guiding];
+        for (k, st) in statuses.into_iter().enumerate() {
+            let mut r = row(&t0, k as f64 * 10.0, 0.1);
+            r.frame = k as u32 + 1;
+            r.status = st;
+            news.extend(star_news(&mut run, &r));
+        }
+        assert_eq!(news.len(), 2, "{news:?}");
+        assert_eq!((news[0]["kind"].as_str(), news[0]["frame"].as_u64()), (Some("star_lost"), Some(2)));
+        assert_eq!((news[1]["kind"].as_str(), news[1]["frames_lost"].as_u64()), (Some("star_found"), Some(2)));
+        // Acquisition frames say nothing.
+        let mut a = row(&t0, 0.0, 0.1);
+        a.phase = ag_telemetry::Phase::Acquisition;
+        a.status = FrameStatus::Lost;
+        assert!(star_news(&mut run, &a).is_none());
     }
 
     #[test]

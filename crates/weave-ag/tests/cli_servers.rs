@@ -258,3 +258,40 @@ fn serve_on_remote_devices_from_a_config_file_reads_the_tcs_from_the_noticeboard
     assert_eq!(published["field"]["dec_deg"].as_f64(), Some(35.0), "the TCS server published where it points");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// SIGKILL mid-OB: no flush, no goodbye; every row on disk is whole (each is written and
+/// flushed in one piece as its frame is done), and the file reads back.
+#[test]
+fn serve_killed_with_sigkill_leaves_whole_rows() {
+    let dir = tmpdir("sigkill");
+    let (mut s, l) = start(
+        &["serve", "--listen", "127.0.0.1:0", "--speed", "200", "--start", "2026-03-10T23:30:00Z", "--out"]
+            .into_iter()
+            .chain([dir.to_str().unwrap()])
+            .collect::<Vec<_>>(),
+        1,
+    );
+    let base = addr(&l[0]);
+    let ob = r#"{"mode":"lifu","ob_id":6,"field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":3600,"readout_s":0}"#;
+    ureq::post(&format!("{base}/api/v1/ob")).send_string(ob).unwrap();
+    ureq::post(&format!("{base}/api/v1/acquire")).send_string("{}").unwrap();
+    let t0 = std::time::Instant::now();
+    loop {
+        let st: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
+        if st["frames"].as_u64().unwrap_or(0) >= 15 {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "no frames: {st}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    s.0.kill().unwrap();
+    s.0.wait().unwrap();
+    let path = dir.join("ob_6").join("telemetry.csv");
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(text.ends_with('\n'), "the last row is whole");
+    let read = ag_telemetry::read_csv(&path).unwrap();
+    assert!(read.warnings.is_empty(), "{:?}", read.warnings);
+    assert!(read.rows.len() >= 15, "{} rows", read.rows.len());
+    assert_eq!(read.rows.len(), text.lines().count() - 1, "every line a row");
+    let _ = std::fs::remove_dir_all(&dir);
+}
