@@ -309,3 +309,40 @@ fn stop_while_acquired_waiting_ends_the_ob_and_start_guiding_is_refused_elsewher
     assert_eq!(outcome.state, AgState::Done);
     assert!(outcome.acquisition.success && outcome.guiding.is_none());
 }
+
+#[test]
+fn acquisition_warnings_come_out_as_notices_when_they_arise() {
+    // The rig's rotator is 0.12 deg off; a fault threshold below it makes the first solved
+    // acquisition frame warn of a possible rotator-encoder fault, long before the OB ends.
+    let mut r = rig();
+    let profile = r.profile.clone();
+    let mut config = LifuConfig::new(&profile);
+    config.encoder_fault_deg = 0.05;
+    let mut guider = LifuGuider::new(&profile, config);
+    let mut engine = guider.engine(&plan(), true);
+    let mut request = step(&mut engine, Event::Start, &r.tcs).request.unwrap();
+    let mut warned_at = None;
+    for _ in 0..500 {
+        let ev = perform(request, &mut r.tcs, &mut r.camera, r.clock.as_ref(), Some(&r.sky));
+        let a = step(&mut engine, ev, &r.tcs);
+        let warnings: Vec<&String> = a
+            .notices
+            .iter()
+            .filter_map(|n| match n {
+                Notice::Warning { message } => Some(message),
+                _ => None,
+            })
+            .collect();
+        if let Some(w) = warnings.iter().find(|w| w.contains("rotator-encoder fault")) {
+            assert!(warned_at.is_none(), "told once: {w}");
+            warned_at = Some(engine.state());
+        }
+        if let Some(end) = a.finished {
+            let told = end.acquisition.warnings.iter().filter(|w| w.contains("rotator-encoder")).count();
+            assert_eq!(told, 1, "and kept in the result: {:?}", end.acquisition.warnings);
+            break;
+        }
+        request = a.request.expect("a request while running");
+    }
+    assert_eq!(warned_at, Some(AgState::Acquiring), "warned during the acquisition");
+}

@@ -57,6 +57,8 @@ pub struct Engine<M: ModeLogic> {
     pub(super) frame: Option<GuideFrame>,
     pub(super) error: Option<GuideError>,
     pub(super) finished: bool,
+    /// Acquisition warnings already told as notices.
+    pub(super) warned: usize,
 }
 
 /// Guiding bookkeeping.
@@ -96,6 +98,7 @@ impl<M: ModeLogic> Engine<M> {
             frame: None,
             error: None,
             finished: false,
+            warned: 0,
         }
     }
 
@@ -126,14 +129,15 @@ impl<M: ModeLogic> Engine<M> {
         match event {
             Event::Command(c) => self.command(c, tcs, &mut out),
             Event::Start if self.state == AgState::Idle => self.start(tcs, &mut out),
-            Event::Start => out.push(Output::Notice(Notice::Warning("Start ignored: the OB has begun".into()))),
+            Event::Start => {
+                out.push(Output::Notice(Notice::Warning { message: "Start ignored: the OB has begun".into() }))
+            }
             answer => {
                 let pending = std::mem::replace(&mut self.pending, Pending::None);
                 if pending == Pending::None {
-                    out.push(Output::Notice(Notice::Warning(format!(
-                        "an answer ({}) came with no action in flight: ignored",
-                        event_name(&answer)
-                    ))));
+                    out.push(Output::Notice(Notice::Warning {
+                        message: format!("an answer ({}) came with no action in flight: ignored", event_name(&answer)),
+                    }));
                 } else {
                     self.answer(pending, answer, tcs, &mut out);
                 }
@@ -173,6 +177,15 @@ impl<M: ModeLogic> Engine<M> {
         for r in rows {
             out.push(Output::Telemetry(Box::new(r)));
         }
+        // The acquisition's warnings as they arise (the result keeps them all too).
+        let warnings = match &step {
+            AcqStep::Finished(a) => a.warnings.as_slice(),
+            _ => self.mode.warnings(),
+        };
+        for w in warnings.iter().skip(self.warned) {
+            out.push(Output::Notice(Notice::Warning { message: w.clone() }));
+        }
+        self.warned = self.warned.max(warnings.len());
         if (self.abort || self.stop) && !matches!(step, AcqStep::Finished(_)) {
             return self.cancel_acquisition(tcs, out);
         }
@@ -431,7 +444,7 @@ impl<M: ModeLogic> Engine<M> {
                 self.guiding.lost_run += 1;
                 if self.guiding.lost_run >= self.mode.max_lost_frames() {
                     self.guiding.failure = self.mode.lost_message(self.guiding.lost_run);
-                    out.push(Output::Notice(Notice::Warning(self.guiding.failure.clone())));
+                    out.push(Output::Notice(Notice::Warning { message: self.guiding.failure.clone() }));
                     return self.end(tcs, out);
                 }
             }

@@ -224,8 +224,12 @@ pub enum Notice {
         /// Why.
         reason: String,
     },
-    /// A warning (sparse field, encoder fault, cloud, star lost).
-    Warning(String),
+    /// A warning (sparse field, encoder fault, cloud, mispositioned fibre, star lost): the
+    /// acquisition's warnings as they arise, not only in its result.
+    Warning {
+        /// What.
+        message: String,
+    },
 }
 
 /// How an OB ended.

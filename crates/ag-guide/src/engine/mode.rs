@@ -148,9 +148,14 @@ pub trait ModeLogic {
     fn set_guide_star(&mut self, source_id: i64) -> std::result::Result<(), String>;
     /// Exclude fibres (MOS); `Err` with the reason when not possible.
     fn exclude_fibres(&mut self, fibres: &[u32]) -> std::result::Result<(), String>;
+    /// The acquisition's warnings so far.
+    fn warnings(&self) -> &[String];
 }
 
 impl<T: ModeLogic + ?Sized> ModeLogic for &mut T {
+    fn warnings(&self) -> &[String] {
+        (**self).warnings()
+    }
     fn prepare(&mut self, tcs: &dyn Tcs) -> Result<Option<ConeQuery>> {
         (**self).prepare(tcs)
     }

@@ -540,6 +540,9 @@ impl<'a> LifuGuider<'a> {
 }
 
 impl ModeLogic for LifuGuider<'_> {
+    fn warnings(&self) -> &[String] {
+        &self.acq.log.warnings
+    }
     fn prepare(&mut self, tcs: &dyn Tcs) -> Result<Option<ConeQuery>> {
         let (fa, q) = self.catalogue_query(tcs)?;
         self.query_fa = Some(fa);

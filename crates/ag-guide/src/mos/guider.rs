@@ -343,6 +343,9 @@ impl<'a> MosGuider<'a> {
 }
 
 impl ModeLogic for MosGuider<'_> {
+    fn warnings(&self) -> &[String] {
+        &self.acq.log.warnings
+    }
     fn prepare(&mut self, _tcs: &dyn Tcs) -> Result<Option<ConeQuery>> {
         // The fibre set-up carries the guide stars' astrometry: nothing to look up.
         Ok(None)
