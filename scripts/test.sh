@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The test command (README): every test of the workspace. Needs only the Rust toolchain and a C
 # compiler (erfars builds ERFA from source as the independent reference for the astrometry).
-# Servers the tests need are installed here when missing (Redis now; Chromium and INDI later)
+# Servers and programs the tests need are installed here when missing (Redis, Chromium; INDI later)
 # and started by the tests themselves on free loopback ports in temporary directories. Ends with one
 # summary line, "tests: N passed, M failed".
 #
@@ -18,6 +18,15 @@ if ! command -v redis-server >/dev/null 2>&1 || ! command -v redis-cli >/dev/nul
     if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
     export DEBIAN_FRONTEND=noninteractive
     $sudo apt-get install -y redis-server >/dev/null 2>&1 || { $sudo apt-get update >/dev/null && $sudo apt-get install -y redis-server >/dev/null; }
+fi
+# The display's tests drive Debian's Chromium (headless, off the network) over the DevTools
+# protocol. Installed when missing, as Redis is.
+if [ ! -x /usr/bin/chromium ]; then
+    echo "installing Debian's chromium for the display tests"
+    sudo=""
+    if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
+    export DEBIAN_FRONTEND=noninteractive
+    $sudo apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 || { $sudo apt-get update >/dev/null && $sudo apt-get install -y --no-install-recommends chromium >/dev/null; }
 fi
 log=$(mktemp)
 trap 'rm -f "$log"' EXIT

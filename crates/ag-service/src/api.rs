@@ -3,7 +3,7 @@
 //!
 //! Requests are served by a few worker threads; each only parses, checks and sends a message to
 //! the guide thread, so no client can slow the guide loop. Bodies are limited to 64 KiB,
-//! WebSocket clients to 16 at once (each on its own thread, dropped when it stops reading).
+//! WebSocket clients to 128 at once (each on its own thread, which blocks only itself when its client stops reading).
 
 use std::io::Read;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -21,7 +21,7 @@ use crate::runner::{Control, Inbox, Operation, ServiceState, Shared};
 /// Largest request body (bytes).
 pub const MAX_BODY: usize = 64 * 1024;
 /// WebSocket clients at once.
-pub const MAX_EVENT_CLIENTS: usize = 16;
+pub const MAX_EVENT_CLIENTS: usize = 128;
 
 /// The routes: method, path, whether it changes anything (token-protected), what it does.
 pub const ROUTES: &[(&str, &str, bool, &str)] = &[
@@ -78,6 +78,8 @@ pub struct Api {
     pub(crate) inbox: Mutex<Sender<Inbox>>,
     pub(crate) token: Option<String>,
     pub(crate) ws_clients: AtomicUsize,
+    /// The service is stopping: event clients are closed.
+    pub(crate) closing: std::sync::atomic::AtomicBool,
 }
 
 use std::sync::Mutex;
@@ -110,6 +112,14 @@ impl Api {
         let url = req.url().to_string();
         let path = url.split('?').next().unwrap_or("").to_string();
         let method = req.method().as_str().to_ascii_uppercase();
+        if method == "GET" {
+            if let Some((body, kind)) = crate::web::asset(&path) {
+                let header = Header::from_bytes("Content-Type", kind).expect("a valid header");
+                let cache = Header::from_bytes("Cache-Control", "no-cache").expect("a valid header");
+                let _ = req.respond(Response::from_string(body).with_header(header).with_header(cache));
+                return;
+            }
+        }
         let Some(&(_, _, mutating, _)) = ROUTES.iter().find(|(m, p, _, _)| *p == path && *m == method) else {
             if ROUTES.iter().any(|(_, p, _, _)| *p == path) {
                 return error(req, 405, &format!("{method} is not allowed on {path}"), json!({}));
@@ -143,6 +153,7 @@ impl Api {
                 let mut s = self.shared.status.lock().unwrap_or_else(|p| p.into_inner()).clone();
                 s.frame_latency_ms.refresh();
                 let mut body = json!(s);
+                body["auth_required"] = json!(self.token.is_some());
                 let o = self.shared.observatory.lock().unwrap_or_else(|p| p.into_inner()).clone();
                 body["observatory"] = json!({
                     "tcs_state": o.tcs_state,
@@ -193,6 +204,17 @@ impl Api {
                 let Some(image) = self.shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()).clone() else {
                     return error(req, 404, "no frame yet", json!({}));
                 };
+                if path.ends_with(".fits") {
+                    // Made once per frame on the device worker; every viewer reads the same bytes.
+                    let fits = self.shared.latest_fits.lock().unwrap_or_else(|p| p.into_inner()).clone();
+                    if let Some(bytes) = fits {
+                        let header = Header::from_bytes("Content-Type", "application/fits").expect("a valid header");
+                        let n = bytes.len();
+                        let r = Response::new(200.into(), vec![header], std::io::Cursor::new(bytes), Some(n), None);
+                        let _ = req.respond(r);
+                        return;
+                    }
+                }
                 let (bytes, kind) = if path.ends_with(".fits") {
                     (ag_imaging::write_fits(&image, ag_imaging::Storage::Float32, &[]), "application/fits")
                 } else {
@@ -283,6 +305,11 @@ impl Api {
             let mut ws = tungstenite::WebSocket::from_raw_socket(stream, tungstenite::protocol::Role::Server, None);
             let mut last = since;
             'serve: loop {
+                if api.closing.load(Ordering::SeqCst) {
+                    let _ = ws.close(None);
+                    let _ = ws.flush();
+                    break;
+                }
                 let (events, lost) = api.shared.events.since(last, Duration::from_secs(1));
                 if lost {
                     let note = json!({"kind": "events_lost", "after": last}).to_string();

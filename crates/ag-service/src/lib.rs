@@ -22,6 +22,7 @@ pub mod ob;
 pub mod observatory;
 pub mod operations;
 pub mod runner;
+pub mod web;
 
 use std::net::SocketAddr;
 use std::sync::atomic::AtomicUsize;
@@ -57,6 +58,8 @@ pub struct Service {
     guide: Option<std::thread::JoinHandle<()>>,
     /// The in-process noticeboard, when no Redis was given.
     pub memory_board: Option<noticeboard::MemoryBoard>,
+    api: Arc<api::Api>,
+    workers: Vec<std::thread::JoinHandle<()>>,
 }
 
 /// Asks a running service to end: the OB in flight is aborted at once (the frame being taken
@@ -130,6 +133,7 @@ impl Service {
             telemetry_capacity: config.telemetry_history,
             board: Mutex::new(board_tx),
             latest_frame: Mutex::new(None),
+            latest_fits: Mutex::new(None),
             operations: Mutex::new(Default::default()),
             observatory,
         });
@@ -139,15 +143,25 @@ impl Service {
             inbox: Mutex::new(inbox.clone()),
             token: config.token.clone(),
             ws_clients: AtomicUsize::new(0),
+            closing: std::sync::atomic::AtomicBool::new(false),
         });
-        api::serve(server.clone(), api, 4);
-        Ok(Service { addr, server, inbox, guide: Some(guide), memory_board })
+        let workers = api::serve(server.clone(), api.clone(), 4);
+        Ok(Service { addr, server, inbox, guide: Some(guide), memory_board, api, workers })
     }
 
     /// Stop: the guide thread ends (after the device answer in flight), the server closes.
     pub fn stop(mut self) {
         let _ = self.inbox.send(runner::Inbox::Control(runner::Control::Shutdown));
-        self.server.unblock();
+        // Event clients are closed too (within a second), as a process that ends closes them.
+        self.api.closing.store(true, std::sync::atomic::Ordering::SeqCst);
+        // Each API worker is unblocked and joined, so the listening socket is closed when this
+        // returns (the address can be bound again).
+        for _ in 0..self.workers.len() {
+            self.server.unblock();
+        }
+        for w in self.workers.drain(..) {
+            let _ = w.join();
+        }
         if let Some(g) = self.guide.take() {
             let _ = g.join();
         }

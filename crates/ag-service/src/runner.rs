@@ -168,6 +168,8 @@ pub struct Shared {
     pub board: Mutex<Sender<crate::noticeboard::BoardMsg>>,
     /// The latest AG frame (FITS image with its header), for `/api/v1/frame.fits` and `.png`.
     pub latest_frame: Mutex<Option<Arc<ag_imaging::Image>>>,
+    /// The same frame as FITS bytes, made once for every viewer.
+    pub latest_fits: Mutex<Option<Arc<[u8]>>>,
     /// The operations in flight.
     pub operations: Mutex<crate::operations::Operations>,
     /// The observatory's state as last read from the noticeboard.
@@ -224,6 +226,9 @@ fn step_engine(shared: &Shared, o: &mut Ob<'_>, ev: Event) -> Vec<Output> {
     let weather = shared.observatory.lock().unwrap_or_else(|p| p.into_inner()).weather;
     let view = BoardTcs { inner: &*o.tcs, weather, source: Default::default() };
     let outs = o.engine.step(ev, &view);
+    if let Some(d) = o.engine.take_detail() {
+        o.detail = Some(d);
+    }
     if let Some(src) = view.source.get() {
         if o.weather_source != Some(src) {
             let why = match src {
@@ -265,6 +270,15 @@ impl AnyEngine<'_> {
         }
     }
 
+    /// The last frame's detail for the display, taken.
+    fn take_detail(&mut self) -> Option<ag_guide::engine::FrameDetail> {
+        use ag_guide::engine::ModeLogic;
+        match self {
+            AnyEngine::Lifu(x) => x.mode.take_detail(),
+            AnyEngine::Mos(x) => x.mode.take_detail(),
+        }
+    }
+
     /// The guide star (LIFU) or the first fibre's star (MOS).
     fn guide_star_id(&self) -> i64 {
         use ag_guide::engine::ModeLogic;
@@ -295,6 +309,8 @@ struct Ob<'p> {
     weather_source: Option<crate::observatory::WeatherSource>,
     /// Guide frames in a row without the guide star.
     lost_run: u32,
+    /// The last frame's detail (stars, guide pixel, fibres), for its frame event.
+    detail: Option<ag_guide::engine::FrameDetail>,
 }
 
 /// A guide frame's news: the star lost (the first frame without it) or found again.
@@ -489,6 +505,7 @@ fn load<'p>(
                 wtl,
                 weather_source: None,
                 lost_run: 0,
+                detail: None,
             };
             {
                 let mut s = shared.status.lock().unwrap_or_else(|p| p.into_inner());
@@ -557,7 +574,9 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
                     }
                 }
                 shared.board(crate::noticeboard::BoardMsg::Row(row.clone()));
-                event(json!({"kind": "frame", "row": *row}));
+                // The frame's detail goes with it when it is this frame's.
+                let detail = o.detail.take().filter(|d| d.frame == row.frame);
+                event(json!({"kind": "frame", "row": *row, "detail": detail}));
                 if let Some(news) = star_news(&mut o.lost_run, &row) {
                     event(news);
                 }

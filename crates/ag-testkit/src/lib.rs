@@ -3,6 +3,8 @@
 //! nothing is skipped. The test command (`scripts/test.sh`) installs the Debian packages.
 #![deny(missing_docs)]
 
+pub mod chromium;
+
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};

@@ -35,7 +35,9 @@ mod mode;
 
 pub use driver::{drive, perform};
 pub use machine::Engine;
-pub use mode::{AcqInput, AcqStep, AcquisitionLog, GuideFrame, GuideFrameKind, ModeLogic};
+pub use mode::{
+    AcqInput, AcqStep, AcquisitionLog, FibreMark, FrameDetail, GuideFrame, GuideFrameKind, GuideMark, ModeLogic, StarMark,
+};
 
 use ag_astrometry::Pointing;
 use ag_catalog::{CatalogError, GaiaStar};

@@ -112,6 +112,77 @@ pub enum GuideFrameKind {
     Refused,
 }
 
+/// What the last frame showed, for a display (pixels 0-based on the frame as taken: the LIFU AG
+/// detector, or the MOS CCD).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct FrameDetail {
+    /// The frame it belongs to.
+    pub frame: u32,
+    /// Catalogue stars at their expected pixel, with the measured pixel when matched.
+    pub stars: Vec<StarMark>,
+    /// LIFU guiding: the guide star and the guide pixel it is kept on.
+    pub guide: Option<GuideMark>,
+    /// MOS: the fibres.
+    pub fibres: Vec<FibreMark>,
+}
+
+/// A catalogue star on a frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct StarMark {
+    /// Gaia source id.
+    pub source_id: i64,
+    /// Measured pixel (none: not found).
+    pub x_px: Option<f64>,
+    /// See `x_px`.
+    pub y_px: Option<f64>,
+    /// Expected pixel for the demanded pointing.
+    pub expected_x_px: f64,
+    /// See `expected_x_px`.
+    pub expected_y_px: f64,
+}
+
+/// The LIFU guide star on a guide frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct GuideMark {
+    /// Gaia source id.
+    pub source_id: i64,
+    /// Measured pixel (none: lost).
+    pub x_px: Option<f64>,
+    /// See `x_px`.
+    pub y_px: Option<f64>,
+    /// The guide pixel: where the star belongs when the target is on the central fibre.
+    pub guide_x_px: f64,
+    /// See `guide_x_px`.
+    pub guide_y_px: f64,
+}
+
+/// A MOS guide fibre on a frame.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct FibreMark {
+    /// Fibre number.
+    pub fibre_id: u32,
+    /// Its guide star.
+    pub source_id: i64,
+    /// The fibre image's centre on the CCD (calibration, px).
+    pub ccd_x_px: f64,
+    /// See `ccd_x_px`.
+    pub ccd_y_px: f64,
+    /// The fibre core's diameter on the CCD (px).
+    pub diameter_px: f64,
+    /// The fibre's star on the sky from the field centre (arcsec East, North; tangent plane).
+    pub east_arcsec: f64,
+    /// See `east_arcsec`.
+    pub north_arcsec: f64,
+    /// Measured centroid (none: no star found).
+    pub x_px: Option<f64>,
+    /// See `x_px`.
+    pub y_px: Option<f64>,
+    /// Where the star should be for the demanded pointing (px).
+    pub expected_x_px: f64,
+    /// See `expected_x_px`.
+    pub expected_y_px: f64,
+}
+
 /// What a mode (LIFU, MOS) contributes to the engine.
 pub trait ModeLogic {
     /// Before acquisition: the catalogue query the mode needs, if any.
@@ -150,11 +221,18 @@ pub trait ModeLogic {
     fn exclude_fibres(&mut self, fibres: &[u32]) -> std::result::Result<(), String>;
     /// The acquisition's warnings so far.
     fn warnings(&self) -> &[String];
+    /// The last frame's detail for a display, taken (none when the mode keeps none).
+    fn take_detail(&mut self) -> Option<FrameDetail> {
+        None
+    }
 }
 
 impl<T: ModeLogic + ?Sized> ModeLogic for &mut T {
     fn warnings(&self) -> &[String] {
         (**self).warnings()
+    }
+    fn take_detail(&mut self) -> Option<FrameDetail> {
+        (**self).take_detail()
     }
     fn prepare(&mut self, tcs: &dyn Tcs) -> Result<Option<ConeQuery>> {
         (**self).prepare(tcs)

@@ -97,6 +97,21 @@ impl LifuGuider<'_> {
         }
         let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t_exp };
         let sol = self.solver.solve(self.profile, view, &ctx, &self.prepared.refs);
+        self.detail = Some(crate::engine::FrameDetail {
+            frame: self.frame,
+            stars: sol
+                .matches
+                .iter()
+                .map(|m| crate::engine::StarMark {
+                    source_id: m.source_id,
+                    x_px: Some(m.x_px),
+                    y_px: Some(m.y_px),
+                    expected_x_px: m.expected_x_px,
+                    expected_y_px: m.expected_y_px,
+                })
+                .collect(),
+            ..Default::default()
+        });
         if self.acq.log.first.is_none() {
             self.acq.log.first = Some((ctx.clone(), sol.clone()));
         }

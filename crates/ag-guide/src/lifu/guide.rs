@@ -113,6 +113,32 @@ impl LifuGuider<'_> {
         let refs = &self.prepared.refs;
         let guide = self.prepared.guide;
         let (pairs, found_any) = measure_stars(profile, &g, fa, refs, guide, &frame);
+        let det = &profile.lifu.detector;
+        let mark = |p: &StarPair| {
+            let m = det.pixel(p.measured);
+            crate::engine::StarMark {
+                source_id: refs[p.index].source_id,
+                x_px: Some(m.x),
+                y_px: Some(m.y),
+                expected_x_px: p.expected_px.x,
+                expected_y_px: p.expected_px.y,
+            }
+        };
+        self.detail = Some(crate::engine::FrameDetail {
+            frame: self.frame,
+            stars: pairs.iter().map(mark).collect(),
+            guide: pairs.iter().find(|p| p.index == guide).map(|p| {
+                let m = mark(p);
+                crate::engine::GuideMark {
+                    source_id: m.source_id,
+                    x_px: m.x_px,
+                    y_px: m.y_px,
+                    guide_x_px: m.expected_x_px,
+                    guide_y_px: m.expected_y_px,
+                }
+            }),
+            ..Default::default()
+        });
         let c = &g.c;
         let mut row = self.row(exposure, Phase::Guiding, &ctx, "guiding");
         row.n_stars = pairs.len();
@@ -134,7 +160,6 @@ impl LifuGuider<'_> {
             return Ok(GuideFrame { row, correction: None, kind: GuideFrameKind::Lost });
         }
         // Shift for the next frame's search.
-        let det = &profile.lifu.detector;
         let n = pairs.len() as f64;
         g.shift_px = (
             pairs.iter().map(|p| det.pixel(p.measured).x - p.expected_px.x).sum::<f64>() / n,

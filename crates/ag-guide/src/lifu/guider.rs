@@ -355,6 +355,8 @@ pub struct LifuGuider<'a> {
     /// The field's astrometry when the catalogue was asked for.
     query_fa: Option<FrameAstrometry>,
     pub(super) guide: Option<super::guide::GuideState>,
+    /// The last frame's detail, for a display.
+    pub(super) detail: Option<crate::engine::FrameDetail>,
 }
 
 impl<'a> LifuGuider<'a> {
@@ -371,6 +373,7 @@ impl<'a> LifuGuider<'a> {
             acq: Default::default(),
             query_fa: None,
             guide: None,
+            detail: None,
         }
     }
 
@@ -542,6 +545,9 @@ impl<'a> LifuGuider<'a> {
 impl ModeLogic for LifuGuider<'_> {
     fn warnings(&self) -> &[String] {
         &self.acq.log.warnings
+    }
+    fn take_detail(&mut self) -> Option<crate::engine::FrameDetail> {
+        self.detail.take()
     }
     fn prepare(&mut self, tcs: &dyn Tcs) -> Result<Option<ConeQuery>> {
         let (fa, q) = self.catalogue_query(tcs)?;

@@ -52,6 +52,8 @@ pub struct MosGuider<'a> {
     acq: Acquisition,
     /// Guiding: the settings of this OB, the drift integral, the gate.
     guide: Option<(MosConfig, DriftIntegral, CorrectionLimits)>,
+    /// The last frame's detail, for a display.
+    detail: Option<crate::engine::FrameDetail>,
 }
 
 impl<'a> MosGuider<'a> {
@@ -65,6 +67,7 @@ impl<'a> MosGuider<'a> {
             plan: None,
             acq: Acquisition::default(),
             guide: None,
+            detail: None,
         }
     }
 
@@ -137,9 +140,47 @@ impl<'a> MosGuider<'a> {
         r
     }
 
-    fn solve(&self, frame: &Frame, ctx: &FrameContext, t: f64, config: &MosConfig) -> MosSolution {
+    fn solve(&mut self, frame: &Frame, ctx: &FrameContext, t: f64, config: &MosConfig) -> MosSolution {
         let view = crate::lifu::FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t };
-        solve_mos(self.profile, view, ctx, &self.plan().fibres, &self.calibration, config)
+        let sol = solve_mos(self.profile, view, ctx, &self.plan().fibres, &self.calibration, config);
+        self.detail = Some(self.detail_of(&sol));
+        sol
+    }
+
+    /// Every fibre of the OB for a display: its calibrated image, its star's place on the sky
+    /// about the field centre, and the measurement when there is one (else the expected place
+    /// is the fibre's centre).
+    fn detail_of(&self, sol: &MosSolution) -> crate::engine::FrameDetail {
+        let plan = self.plan();
+        let (a0, d0) = (plan.field.ra_deg.to_radians(), plan.field.dec_deg.to_radians());
+        let diameter = self.profile.mos.fibre_diameter_px();
+        let fibres = plan
+            .fibres
+            .iter()
+            .filter_map(|f| {
+                let cal = self.calibration.iter().find(|c| c.fibre_id == f.fibre_id)?;
+                let m = sol.matches.iter().find(|m| m.fibre_id == f.fibre_id);
+                // The gnomonic projection about the field centre, North up, East left.
+                let (a, d) = (f.star.ra_deg.to_radians(), f.star.dec_deg.to_radians());
+                let den = d.sin() * d0.sin() + d.cos() * d0.cos() * (a - a0).cos();
+                let xi = d.cos() * (a - a0).sin() / den;
+                let eta = (d.sin() * d0.cos() - d.cos() * d0.sin() * (a - a0).cos()) / den;
+                Some(crate::engine::FibreMark {
+                    fibre_id: f.fibre_id,
+                    source_id: f.source_id,
+                    ccd_x_px: cal.ccd.x,
+                    ccd_y_px: cal.ccd.y,
+                    diameter_px: diameter,
+                    east_arcsec: xi.to_degrees() * 3600.0,
+                    north_arcsec: eta.to_degrees() * 3600.0,
+                    x_px: m.map(|m| m.x_px),
+                    y_px: m.map(|m| m.y_px),
+                    expected_x_px: m.map_or(cal.ccd.x, |m| m.expected_x_px),
+                    expected_y_px: m.map_or(cal.ccd.y, |m| m.expected_y_px),
+                })
+            })
+            .collect();
+        crate::engine::FrameDetail { frame: self.frame, fibres, ..Default::default() }
     }
 
     fn result(&mut self, success: bool, iterations: usize, failure: String, tcs: &dyn Tcs) -> AcqStep {
@@ -345,6 +386,9 @@ impl<'a> MosGuider<'a> {
 impl ModeLogic for MosGuider<'_> {
     fn warnings(&self) -> &[String] {
         &self.acq.log.warnings
+    }
+    fn take_detail(&mut self) -> Option<crate::engine::FrameDetail> {
+        self.detail.take()
     }
     fn prepare(&mut self, _tcs: &dyn Tcs) -> Result<Option<ConeQuery>> {
         // The fibre set-up carries the guide stars' astrometry: nothing to look up.

@@ -1,0 +1,206 @@
+//! The operator's display in a real browser (Debian's Chromium, headless, off the network),
+//! against a running service: the page loads without console errors; a viewer without the token
+//! sees no enabled control; with it, a LIFU OB run from the page's own buttons reaches guiding;
+//! the banner, the strip chart's last point and the overlays agree with the API and the frame's
+//! solution; the frame shows a star where the solution puts the guide star; pause and dither
+//! clicked in the page change the state; a MOS OB shows its fibres; a failed OB shows failed;
+//! the page recovers when the service restarts. Screenshots of each state go to
+//! `target/screenshots/` (copied into `docs/display/` for the README).
+
+mod common;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use ag_astrometry::UtcTime;
+use ag_service::{Service, ServiceConfig, SimSetup};
+use ag_testkit::chromium::{Chromium, Page};
+use common::call;
+use serde_json::Value;
+
+fn start(listen: &str, token: Option<&str>) -> Service {
+    Service::start(ServiceConfig {
+        listen: listen.into(),
+        token: token.map(String::from),
+        sim: SimSetup {
+            start: UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap(),
+            speed: Some(60.0),
+            seed: 9,
+            out: None,
+            devices: Default::default(),
+        },
+        event_history: 100_000,
+        telemetry_history: 100_000,
+        redis: None,
+    })
+    .unwrap()
+}
+
+fn shots() -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../target/screenshots");
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn status(s: &Service) -> Value {
+    call("GET", &format!("http://{}/api/v1/status", s.addr), None, None).1
+}
+
+fn state(p: &mut Page) -> String {
+    p.eval("window.agDisplay.state").as_str().unwrap_or("").to_string()
+}
+
+fn set_token(p: &mut Page, t: &str) {
+    p.eval(&format!(
+        "(() => {{ const e = document.getElementById('token'); e.value = {t:?}; e.dispatchEvent(new Event('input')); return 1; }})()"
+    ));
+}
+
+fn enabled(p: &mut Page) -> Vec<String> {
+    let v = p.eval("[...document.querySelectorAll('#controls button')].filter(b => !b.disabled).map(b => b.dataset.cmd)");
+    v.as_array().unwrap().iter().map(|x| x.as_str().unwrap().to_string()).collect()
+}
+
+#[test]
+fn the_page_runs_an_ob_and_shows_what_the_api_says() {
+    let s = start("127.0.0.1:0", Some("s3cret"));
+    let base = format!("http://{}", s.addr);
+    let browser = Chromium::start("display", 1280, 800);
+    let mut p = browser.page();
+    p.navigate(&format!("{base}/"));
+    p.wait_for("the event stream", "window.agDisplay.connected", 10);
+    assert_eq!(state(&mut p), "idle");
+    assert_eq!(p.eval("document.getElementById('state').textContent"), "idle");
+    // Read-only without the token: every control disabled.
+    assert!(enabled(&mut p).is_empty(), "a viewer without the token controls nothing: {:?}", enabled(&mut p));
+    set_token(&mut p, "s3cret");
+    assert!(enabled(&mut p).contains(&"ob-lifu".to_string()), "{:?}", enabled(&mut p));
+
+    // The OB from the page's own buttons.
+    p.click("button[data-cmd=\"ob-lifu\"]");
+    p.wait_for("the OB loaded", "window.agDisplay.status && window.agDisplay.status.ob_id === 1001", 10);
+    p.wait_for("acquire enabled", "!document.querySelector('button[data-cmd=\"acquire\"]').disabled", 10);
+    p.click("button[data-cmd=\"acquire\"]");
+    p.wait_for("acquiring", "['preparing','acquiring'].includes(window.agDisplay.state)", 20);
+    p.wait_for("an acquisition frame shown", "window.agDisplay.frameShown != null", 30);
+    p.screenshot(&shots().join("acquiring.png"));
+    p.wait_for("guiding", "window.agDisplay.state === 'guiding'", 60);
+    p.wait_for(
+        "a guide frame shown with its guide star",
+        "window.agDisplay.row.phase === 'guiding' && window.agDisplay.overlays.guide != null && window.agDisplay.frameShown === window.agDisplay.row.frame",
+        60,
+    );
+    p.wait_for("settled", "window.agDisplay.settling === null", 60);
+    p.screenshot(&shots().join("guiding-lifu.png"));
+
+    // The banner says what the API says.
+    let api_state = status(&s)["state"].as_str().unwrap().to_string();
+    assert_eq!(state(&mut p), api_state);
+    // The strip chart's last point is the last guide row's error, as the API has it.
+    let last = p.eval("window.agDisplay.rows.filter(r => r.phase === 'guiding').slice(-1)[0]");
+    let chart = p.eval("window.agDisplay.chartLast.xy");
+    let rows = call("GET", &format!("{base}/api/v1/telemetry"), None, None).1;
+    let api_row =
+        rows["rows"].as_array().unwrap().iter().find(|r| r["frame"] == last["frame"] && r["phase"] == "guiding").unwrap().clone();
+    assert_eq!(chart["E"].as_f64(), api_row["dx_arcsec"].as_f64(), "chart {chart}, API row {api_row}");
+    assert_eq!(chart["N"].as_f64(), api_row["dy_arcsec"].as_f64());
+    // The overlays are the frame's solution: the guide star where its frame event (read from the
+    // API's long poll, not the page) put it.
+    // One snapshot of what is drawn: the overlays and the frame they belong to.
+    let drawn = p.eval("JSON.parse(JSON.stringify(window.agDisplay.overlays))");
+    let (frame_no, guide_overlay) = (drawn["frame"].clone(), drawn["guide"].clone());
+    let events = call("GET", &format!("{base}/api/v1/events?since=0"), None, None).1;
+    let ev = events["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .rev()
+        .find(|e| e["kind"] == "frame" && e["row"]["frame"] == frame_no && e["row"]["phase"] == "guiding")
+        .unwrap()
+        .clone();
+    let g = &ev["detail"]["guide"];
+    assert_eq!(guide_overlay[0].as_f64(), g["x_px"].as_f64(), "overlay {guide_overlay}, solution {g}");
+    assert_eq!(guide_overlay[1].as_f64(), g["y_px"].as_f64());
+    let matched = drawn["matched"].as_array().unwrap().len();
+    assert_eq!(matched, ev["detail"]["stars"].as_array().unwrap().len(), "one circle per measured star");
+    // The frame is not blank, and the guide star is bright where the solution says.
+    let (gx, gy) = (g["x_px"].as_f64().unwrap(), g["y_px"].as_f64().unwrap());
+    let star = p.eval(&format!("window.agDisplay.pixelAt({gx}, {gy})")).as_f64().unwrap();
+    let sky = p.eval("window.agDisplay.medianGrey()").as_f64().unwrap();
+    assert!(star > sky + 60.0, "the guide star's pixel {star} against the median {sky} (0-255)");
+    // Pause and dither from the page change the state.
+    p.wait_for("pause enabled", "!document.querySelector('button[data-cmd=\"pause\"]').disabled", 10);
+    p.click("button[data-cmd=\"pause\"]");
+    p.wait_for("paused", "window.agDisplay.state === 'paused'", 30);
+    assert_eq!(status(&s)["state"], "paused");
+    p.click("button[data-cmd=\"resume\"]");
+    p.wait_for("guiding again", "window.agDisplay.state === 'guiding'", 30);
+    p.wait_for("dither enabled", "!document.querySelector('button[data-cmd=\"dither\"]').disabled", 10);
+    p.click("button[data-cmd=\"dither\"]");
+    p.wait_for("dithered and settling", "window.agDisplay.settling !== null || window.agDisplay.state === 'dithering'", 30);
+    let evs = call("GET", &format!("{base}/api/v1/events?since=0"), None, None).1;
+    assert!(evs["events"].as_array().unwrap().iter().any(|e| e["kind"] == "state_changed" && e["to"] == "dithering"));
+    p.click("button[data-cmd=\"abort\"]");
+    p.wait_for("aborted", "window.agDisplay.state === 'aborted'", 30);
+    assert!(p.console_errors.is_empty(), "console errors: {:?}", p.console_errors);
+
+    // The service restarts on the same address: the page finds it again.
+    let addr = s.addr.to_string();
+    s.stop();
+    p.wait_for("the outage seen", "!window.agDisplay.connected", 15);
+    assert_eq!(p.eval("document.getElementById('state').textContent"), "disconnected");
+    let s2 = start(&addr, Some("s3cret"));
+    p.wait_for("reconnected", "window.agDisplay.connected && window.agDisplay.state === 'idle'", 30);
+    assert_eq!(p.eval("document.getElementById('state').textContent"), "idle");
+    assert!(p.eval("window.agDisplay.reconnects").as_u64().unwrap() >= 1);
+    s2.stop();
+}
+
+#[test]
+fn a_mos_ob_shows_its_fibres_and_a_failed_ob_shows_failed() {
+    let s = start("127.0.0.1:0", None);
+    let base = format!("http://{}", s.addr);
+    let browser = Chromium::start("display-mos", 1280, 800);
+    let mut p = browser.page();
+    p.navigate(&format!("{base}/"));
+    p.wait_for("the event stream", "window.agDisplay.connected", 10);
+    // No token configured: the controls are on.
+    assert!(enabled(&mut p).contains(&"ob-mos".to_string()), "{:?}", enabled(&mut p));
+    p.click("button[data-cmd=\"ob-mos\"]");
+    p.wait_for("acquire enabled", "!document.querySelector('button[data-cmd=\"acquire\"]').disabled", 10);
+    p.click("button[data-cmd=\"acquire\"]");
+    p.wait_for("guiding", "window.agDisplay.state === 'guiding'", 60);
+    p.wait_for(
+        "a guide frame shown with its fibres",
+        "window.agDisplay.row.phase === 'guiding' && window.agDisplay.overlays.fibres.length > 0 && window.agDisplay.frameShown === window.agDisplay.row.frame",
+        60,
+    );
+    let n = p.eval("window.agDisplay.detail.fibres.length").as_u64().unwrap();
+    assert!(n >= 3, "{n} fibres");
+    assert_eq!(p.eval("window.agDisplay.overlays.fibres.length").as_u64(), Some(n));
+    assert_eq!(p.eval("window.agDisplay.status.mode"), "MOS");
+    // The remapped image: one patch per fibre.
+    assert_eq!(p.eval("window.agDisplay.shown.tiles.length").as_u64(), Some(n));
+    p.screenshot(&shots().join("guiding-mos.png"));
+    call("POST", &format!("{base}/api/v1/abort"), Some("{}"), None);
+    p.wait_for("aborted", "window.agDisplay.state === 'aborted'", 30);
+    // A focus run's curves appear when it ends: one series per star of the result.
+    assert_eq!(call("POST", &format!("{base}/api/v1/focus"), Some("{}"), None).0, 202);
+    p.wait_for("focusing", "window.agDisplay.state === 'focusing'", 10);
+    p.wait_for("the focus curves", "window.agDisplay.focus != null && !document.getElementById('focuspanel').hidden", 60);
+    let stars = p.eval("window.agDisplay.focus.result.per_star.length").as_u64().unwrap();
+    assert!(stars >= 3);
+    assert_eq!(p.eval("Object.keys(window.agDisplay.chartLast.focus).length").as_u64(), Some(stars));
+    p.wait_for("idle again", "window.agDisplay.state === 'idle'", 10);
+    // An OB that cannot be guided (a guide star not in the catalogue) fails, and the page says so.
+    let ob = r#"{"mode":"lifu","ob_id":77,"guide_star":12345,"field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":600}"#;
+    assert_eq!(call("POST", &format!("{base}/api/v1/ob"), Some(ob), None).0, 201);
+    call("POST", &format!("{base}/api/v1/acquire"), Some("{}"), None);
+    p.wait_for("failed", "window.agDisplay.state === 'failed'", 30);
+    assert_eq!(p.eval("document.getElementById('banner').dataset.state"), "failed");
+    assert!(p.eval("window.agDisplay.alerts.some(a => a.kind === 'error')") == Value::Bool(true));
+    std::thread::sleep(Duration::from_millis(300));
+    p.screenshot(&shots().join("failed.png"));
+    assert!(p.console_errors.is_empty(), "console errors: {:?}", p.console_errors);
+    s.stop();
+}
