@@ -63,7 +63,9 @@ fn run(seconds: f64, viewers: usize) -> Value {
     ureq::post(&format!("{base}/api/v1/acquire")).send_string("{}").unwrap();
     // Guiding first, then the page opened: its first frame is a guide frame.
     let t0 = Instant::now();
-    while ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json::<Value>().unwrap()["state"] != "guiding" {
+    while ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json::<Value>().unwrap()["state"]
+        != "guiding"
+    {
         assert!(t0.elapsed() < Duration::from_secs(120), "no guiding");
         std::thread::sleep(Duration::from_millis(100));
     }

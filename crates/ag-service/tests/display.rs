@@ -57,7 +57,8 @@ fn set_token(p: &mut Page, t: &str) {
 }
 
 fn enabled(p: &mut Page) -> Vec<String> {
-    let v = p.eval("[...document.querySelectorAll('#controls button')].filter(b => !b.disabled).map(b => b.dataset.cmd)");
+    let v =
+        p.eval("[...document.querySelectorAll('#controls button')].filter(b => !b.disabled).map(b => b.dataset.cmd)");
     v.as_array().unwrap().iter().map(|x| x.as_str().unwrap().to_string()).collect()
 }
 
@@ -100,8 +101,13 @@ fn the_page_runs_an_ob_and_shows_what_the_api_says() {
     let last = p.eval("window.agDisplay.rows.filter(r => r.phase === 'guiding').slice(-1)[0]");
     let chart = p.eval("window.agDisplay.chartLast.xy");
     let rows = call("GET", &format!("{base}/api/v1/telemetry"), None, None).1;
-    let api_row =
-        rows["rows"].as_array().unwrap().iter().find(|r| r["frame"] == last["frame"] && r["phase"] == "guiding").unwrap().clone();
+    let api_row = rows["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["frame"] == last["frame"] && r["phase"] == "guiding")
+        .unwrap()
+        .clone();
     assert_eq!(chart["E"].as_f64(), api_row["dx_arcsec"].as_f64(), "chart {chart}, API row {api_row}");
     assert_eq!(chart["N"].as_f64(), api_row["dy_arcsec"].as_f64());
     // The overlays are the frame's solution: the guide star where its frame event (read from the
@@ -137,7 +143,11 @@ fn the_page_runs_an_ob_and_shows_what_the_api_says() {
     p.wait_for("guiding again", "window.agDisplay.state === 'guiding'", 30);
     p.wait_for("dither enabled", "!document.querySelector('button[data-cmd=\"dither\"]').disabled", 10);
     p.click("button[data-cmd=\"dither\"]");
-    p.wait_for("dithered and settling", "window.agDisplay.settling !== null || window.agDisplay.state === 'dithering'", 30);
+    p.wait_for(
+        "dithered and settling",
+        "window.agDisplay.settling !== null || window.agDisplay.state === 'dithering'",
+        30,
+    );
     let evs = call("GET", &format!("{base}/api/v1/events?since=0"), None, None).1;
     assert!(evs["events"].as_array().unwrap().iter().any(|e| e["kind"] == "state_changed" && e["to"] == "dithering"));
     p.click("button[data-cmd=\"abort\"]");
@@ -187,10 +197,18 @@ fn a_mos_ob_shows_its_fibres_and_a_failed_ob_shows_failed() {
     // A focus run's curves appear when it ends: one series per star of the result.
     assert_eq!(call("POST", &format!("{base}/api/v1/focus"), Some("{}"), None).0, 202);
     p.wait_for("focusing", "window.agDisplay.state === 'focusing'", 10);
-    p.wait_for("the focus curves", "window.agDisplay.focus != null && !document.getElementById('focuspanel').hidden", 60);
+    p.wait_for(
+        "the focus curves",
+        "window.agDisplay.focus != null && !document.getElementById('focuspanel').hidden",
+        60,
+    );
     let stars = p.eval("window.agDisplay.focus.result.per_star.length").as_u64().unwrap();
     assert!(stars >= 3);
     assert_eq!(p.eval("Object.keys(window.agDisplay.chartLast.focus).length").as_u64(), Some(stars));
+    // The focal plane: every fibre with a fitted curve at its plate position.
+    let fitted = p.eval("window.agDisplay.focus.result.per_star.filter(s => s.fit && s.plate_mm).length").as_u64();
+    assert_eq!(p.eval("window.agDisplay.plane.points").as_u64(), fitted);
+    assert!(fitted.unwrap() >= 3);
     p.wait_for("idle again", "window.agDisplay.state === 'idle'", 10);
     // An OB that cannot be guided (a guide star not in the catalogue) fails, and the page says so.
     let ob = r#"{"mode":"lifu","ob_id":77,"guide_star":12345,"field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":600}"#;

@@ -576,6 +576,7 @@ function drawFocus() {
   const colors = ['#58a6ff', '#3fb950', '#ffd479', '#ff7b72', '#d2a8ff', '#79c0ff', '#ffa657', '#8b949e'];
   (r.per_star || []).forEach((c, i) => series.push({ name: c.id, color: colors[i % colors.length], pts: c.points.map((p) => [p[0] * 60, p[1]]) }));
   chart($('focus'), 'FWHM (arcsec) against focus (mm x 60)', series, { key: 'focus' });
+  drawPlane(r);
   $('focusnote').textContent = `best focus ${r.best_focus_mm == null ? '-' : r.best_focus_mm.toFixed(4)} mm` +
     (r.tilt_deg == null ? '' : `, plane tilt ${r.tilt_deg.toFixed(4)} deg`) + (r.warnings && r.warnings.length ? ' | ' + r.warnings.join('; ') : '');
 }
@@ -593,6 +594,30 @@ S.medianGrey = () => {
   v.sort((a, b) => a - b);
   return v[v.length >> 1];
 };
+
+// The focal plane: each fibre's best focus at its plate position (colour: blue low, red
+// high, about the median), the fitted tilt's direction as an arrow.
+function drawPlane(r) {
+  const c = $('plane'); sizeCanvas(c);
+  const ctx = c.getContext('2d'), W = c.width, H = c.height;
+  ctx.fillStyle = '#0d1117'; ctx.fillRect(0, 0, W, H);
+  const pts = (r.per_star || []).filter((p) => p.plate_mm && p.fit).map((p) => [p.plate_mm[0], p.plate_mm[1], p.fit.vertex_mm, p.id]);
+  S.plane = { points: pts.length };
+  if (!pts.length) { ctx.fillStyle = '#8a96a3'; ctx.fillText('no focal plane (LIFU or internal focus)', 8, 16); return; }
+  const ext = Math.max(...pts.map((p) => Math.max(Math.abs(p[0]), Math.abs(p[1])))) * 1.15 || 1;
+  const f = pts.map((p) => p[2]).sort((a, b) => a - b), med = f[f.length >> 1], span = Math.max(1e-4, ...f.map((v) => Math.abs(v - med)));
+  ctx.fillStyle = '#8a96a3'; ctx.fillText('plate (mm), best focus', 6, 12);
+  for (const [x, y, v, id] of pts) {
+    const t = (v - med) / span, px = W / 2 + (x / ext) * (W / 2), py = H / 2 - (y / ext) * (H / 2);
+    ctx.fillStyle = t > 0 ? `rgb(${150 + 100 * t | 0},80,80)` : `rgb(80,80,${150 - 100 * t | 0})`;
+    ctx.beginPath(); ctx.arc(px, py, 7, 0, 2 * Math.PI); ctx.fill();
+    ctx.fillStyle = '#dfe6ee'; ctx.fillText(`${id} ${(v * 1000).toFixed(0)}um`, px + 9, py + 4);
+  }
+  if (r.tilt_direction_deg != null) {
+    const a = r.tilt_direction_deg * Math.PI / 180;
+    ctx.strokeStyle = '#ffd479'; line(ctx, W / 2, H / 2, W / 2 + Math.cos(a) * W / 3, H / 2 - Math.sin(a) * H / 3);
+  }
+}
 
 // ---------- start ----------
 $('token').addEventListener('input', updateControls);

@@ -134,7 +134,9 @@ impl Page {
             self.events.remove(0);
         }
         match m {
-            "Runtime.exceptionThrown" => self.console_errors.push(format!("exception: {}", v["params"]["exceptionDetails"])),
+            "Runtime.exceptionThrown" => {
+                self.console_errors.push(format!("exception: {}", v["params"]["exceptionDetails"]))
+            }
             "Runtime.consoleAPICalled" if v["params"]["type"] == "error" => {
                 self.console_errors.push(format!("console.error: {}", v["params"]["args"]))
             }
@@ -149,7 +151,9 @@ impl Page {
     pub fn call(&mut self, method: &str, params: Value) -> Value {
         self.next += 1;
         let id = self.next;
-        self.ws.send(tungstenite::Message::text(json!({"id": id, "method": method, "params": params}).to_string())).expect("sending to chromium");
+        self.ws
+            .send(tungstenite::Message::text(json!({"id": id, "method": method, "params": params}).to_string()))
+            .expect("sending to chromium");
         loop {
             let msg = self.ws.read().unwrap_or_else(|e| panic!("{method}: {e}"));
             let Ok(text) = msg.to_text() else { continue };
@@ -189,9 +193,7 @@ impl Page {
         let t0 = Instant::now();
         loop {
             let v = self.eval(expr);
-            let truthy = !matches!(&v, Value::Null | Value::Bool(false))
-                && v != json!(0)
-                && v != json!("");
+            let truthy = !matches!(&v, Value::Null | Value::Bool(false)) && v != json!(0) && v != json!("");
             if truthy {
                 return v;
             }
@@ -208,7 +210,10 @@ impl Page {
         ));
         let (x, y) = (r[0].as_f64().unwrap_or_else(|| panic!("no element {selector}")), r[1].as_f64().unwrap());
         for t in ["mousePressed", "mouseReleased"] {
-            self.call("Input.dispatchMouseEvent", json!({"type": t, "x": x, "y": y, "button": "left", "clickCount": 1}));
+            self.call(
+                "Input.dispatchMouseEvent",
+                json!({"type": t, "x": x, "y": y, "button": "left", "clickCount": 1}),
+            );
         }
     }
 
@@ -218,8 +223,10 @@ impl Page {
         // The whole page, not only the viewport.
         let size = self.eval("[document.documentElement.scrollWidth, document.documentElement.scrollHeight]");
         let clip = json!({"x": 0, "y": 0, "width": size[0], "height": size[1], "scale": 1});
-        let r = self.call("Page.captureScreenshot", json!({"format": "png", "captureBeyondViewport": true, "clip": clip}));
-        let bytes = base64::engine::general_purpose::STANDARD.decode(r["data"].as_str().expect("image data")).expect("base64");
+        let r =
+            self.call("Page.captureScreenshot", json!({"format": "png", "captureBeyondViewport": true, "clip": clip}));
+        let bytes =
+            base64::engine::general_purpose::STANDARD.decode(r["data"].as_str().expect("image data")).expect("base64");
         std::fs::write(path, bytes).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     }
 }

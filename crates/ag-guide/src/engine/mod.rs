@@ -36,7 +36,8 @@ mod mode;
 pub use driver::{drive, perform};
 pub use machine::Engine;
 pub use mode::{
-    AcqInput, AcqStep, AcquisitionLog, FibreMark, FrameDetail, GuideFrame, GuideFrameKind, GuideMark, ModeLogic, StarMark,
+    AcqInput, AcqStep, AcquisitionLog, FibreMark, FrameDetail, GuideFrame, GuideFrameKind, GuideMark, ModeLogic,
+    StarMark,
 };
 
 use ag_astrometry::Pointing;
