@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The test command (README): every test of the workspace. Needs only the Rust toolchain and a C
 # compiler (erfars builds ERFA from source as the independent reference for the astrometry).
-# Servers and programs the tests need are installed here when missing (Redis, Chromium; INDI later)
+# Servers and programs the tests need are installed here when missing (Redis, Chromium, Firefox; INDI later)
 # and started by the tests themselves on free loopback ports in temporary directories. Ends with one
 # summary line, "tests: N passed, M failed".
 #
@@ -27,6 +27,14 @@ if [ ! -x /usr/bin/chromium ]; then
     if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
     export DEBIAN_FRONTEND=noninteractive
     $sudo apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 || { $sudo apt-get update >/dev/null && $sudo apt-get install -y --no-install-recommends chromium >/dev/null; }
+fi
+# and the same page is checked in Firefox (Debian's ESR, over Marionette).
+if [ ! -x /usr/bin/firefox-esr ]; then
+    echo "installing Debian's firefox-esr for the display tests"
+    sudo=""
+    if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
+    export DEBIAN_FRONTEND=noninteractive
+    $sudo apt-get install -y --no-install-recommends firefox-esr >/dev/null 2>&1 || { $sudo apt-get update >/dev/null && $sudo apt-get install -y --no-install-recommends firefox-esr >/dev/null; }
 fi
 log=$(mktemp)
 trap 'rm -f "$log"' EXIT

@@ -5,7 +5,8 @@
 //! solution; the frame shows a star where the solution puts the guide star; pause and dither
 //! clicked in the page change the state; a MOS OB shows its fibres; a failed OB shows failed;
 //! the page recovers when the service restarts. Screenshots of each state go to
-//! `target/screenshots/` (copied into `docs/display/` for the README).
+//! `target/screenshots/` (copied into `docs/display/` for the README). The same page is then
+//! checked in Firefox (Debian's ESR, over Marionette).
 
 mod common;
 
@@ -15,6 +16,7 @@ use std::time::Duration;
 use ag_astrometry::UtcTime;
 use ag_service::{Service, ServiceConfig, SimSetup};
 use ag_testkit::chromium::{Chromium, Page};
+use ag_testkit::firefox::Firefox;
 use common::call;
 use serde_json::Value;
 
@@ -124,6 +126,17 @@ fn the_page_runs_an_ob_and_shows_what_the_api_says() {
         .find(|e| e["kind"] == "frame" && e["row"]["frame"] == frame_no && e["row"]["phase"] == "guiding")
         .unwrap()
         .clone();
+    // Acquisition frames carry every detection and every expected catalogue star too.
+    let acq = events["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["kind"] == "frame" && e["row"]["phase"] == "acquisition" && e["row"]["status"] == "matched")
+        .unwrap();
+    let (detected, stars) = (acq["detail"]["detected"].as_array().unwrap(), acq["detail"]["stars"].as_array().unwrap());
+    let matched_acq = stars.iter().filter(|s| s["x_px"].is_number()).count();
+    assert!(detected.len() >= matched_acq && matched_acq >= 5, "{} detected, {matched_acq} matched", detected.len());
+    assert!(stars.len() > matched_acq, "expected but unmatched stars are listed: {}", stars.len());
     let g = &ev["detail"]["guide"];
     assert_eq!(guide_overlay[0].as_f64(), g["x_px"].as_f64(), "overlay {guide_overlay}, solution {g}");
     assert_eq!(guide_overlay[1].as_f64(), g["y_px"].as_f64());
@@ -153,6 +166,7 @@ fn the_page_runs_an_ob_and_shows_what_the_api_says() {
     p.click("button[data-cmd=\"abort\"]");
     p.wait_for("aborted", "window.agDisplay.state === 'aborted'", 30);
     assert!(p.console_errors.is_empty(), "console errors: {:?}", p.console_errors);
+    assert_eq!(p.eval("window.agDisplay.errors.length"), 0, "{}", p.eval("window.agDisplay.errors"));
 
     // The service restarts on the same address: the page finds it again.
     let addr = s.addr.to_string();
@@ -192,6 +206,20 @@ fn a_mos_ob_shows_its_fibres_and_a_failed_ob_shows_failed() {
     // The remapped image: one patch per fibre.
     assert_eq!(p.eval("window.agDisplay.shown.tiles.length").as_u64(), Some(n));
     p.screenshot(&shots().join("guiding-mos.png"));
+    // Usable at 1280 x 800 and on a 4K screen: nothing wider than the window, and at 4K the
+    // frame gets the room (its canvas over 2000 px wide).
+    let overflow = "document.documentElement.scrollWidth <= window.innerWidth";
+    assert_eq!(p.eval(overflow), Value::Bool(true), "no horizontal scrolling at 1280 x 800");
+    let big = Chromium::start("display-4k", 3840, 2160);
+    let mut q = big.page();
+    q.navigate(&format!("{base}/"));
+    q.wait_for("a frame at 4K", "window.agDisplay.frameShown != null", 30);
+    assert_eq!(q.eval(overflow), Value::Bool(true), "no horizontal scrolling at 3840 x 2160");
+    let w = q.eval("document.getElementById('frame').width").as_u64().unwrap();
+    assert!(w > 2000, "the frame canvas is {w} px wide at 4K");
+    q.screenshot(&shots().join("guiding-mos-4k.png"));
+    assert!(q.console_errors.is_empty(), "{:?}", q.console_errors);
+    drop(big);
     call("POST", &format!("{base}/api/v1/abort"), Some("{}"), None);
     p.wait_for("aborted", "window.agDisplay.state === 'aborted'", 30);
     // A focus run's curves appear when it ends: one series per star of the result.
@@ -220,5 +248,36 @@ fn a_mos_ob_shows_its_fibres_and_a_failed_ob_shows_failed() {
     std::thread::sleep(Duration::from_millis(300));
     p.screenshot(&shots().join("failed.png"));
     assert!(p.console_errors.is_empty(), "console errors: {:?}", p.console_errors);
+    assert_eq!(p.eval("window.agDisplay.errors.length"), 0, "{}", p.eval("window.agDisplay.errors"));
+    s.stop();
+}
+
+#[test]
+fn the_page_works_in_firefox_too() {
+    let s = start("127.0.0.1:0", None);
+    let base = format!("http://{}", s.addr);
+    assert_eq!(call("POST", &format!("{base}/api/v1/ob"), Some(common::OB), None).0, 201);
+    call("POST", &format!("{base}/api/v1/acquire"), Some("{}"), None);
+    let mut f = Firefox::start("display", 1280, 800);
+    f.navigate(&format!("{base}/"));
+    f.wait_for("the event stream", "window.agDisplay && window.agDisplay.connected", 20);
+    f.wait_for("guiding", "window.agDisplay.state === 'guiding'", 60);
+    f.wait_for(
+        "a guide frame shown with its guide star",
+        "window.agDisplay.row && window.agDisplay.row.phase === 'guiding' && window.agDisplay.overlays.guide != null && window.agDisplay.frameShown === window.agDisplay.row.frame",
+        60,
+    );
+    // The same checks as in Chromium: the banner is the API's state, the guide star is bright.
+    let api_state = status(&s)["state"].as_str().unwrap().to_string();
+    assert_eq!(f.eval("window.agDisplay.state"), Value::String(api_state));
+    let g = f.eval("window.agDisplay.overlays.guide");
+    let star = f.eval(&format!("window.agDisplay.pixelAt({}, {})", g[0], g[1])).as_f64().unwrap();
+    let sky = f.eval("window.agDisplay.medianGrey()").as_f64().unwrap();
+    assert!(star > sky + 60.0, "the guide star's pixel {star} against the median {sky}");
+    f.eval("document.querySelector('button[data-cmd=\"pause\"]').click(), 1");
+    f.wait_for("paused", "window.agDisplay.state === 'paused'", 30);
+    assert_eq!(status(&s)["state"], "paused");
+    f.screenshot(&shots().join("firefox-paused.png"));
+    assert_eq!(f.eval("window.agDisplay.errors.length"), 0, "{}", f.eval("window.agDisplay.errors"));
     s.stop();
 }

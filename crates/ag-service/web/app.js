@@ -3,12 +3,16 @@
 'use strict';
 
 const $ = (id) => document.getElementById(id);
+// Script errors kept for whoever looks (and the tests, in either browser).
+const pageErrors = [];
+window.addEventListener('error', (e) => pageErrors.push(String(e.message || e)));
+window.addEventListener('unhandledrejection', (e) => pageErrors.push('unhandled: ' + String(e.reason)));
 // Everything the page knows, for the operator and for the browser tests (window.agDisplay).
 const S = (window.agDisplay = {
   status: null, state: 'unknown', settling: null, lastSeq: 0, connected: false,
   authRequired: false, rows: [], corrections: [], alerts: [], detail: null, row: null,
   image: null, header: {}, view: null, painted: [], overlays: {}, chartLast: {}, focus: null,
-  lastFrameWall: null, reconnects: 0,
+  lastFrameWall: null, reconnects: 0, errors: pageErrors,
 });
 
 // ---------- API ----------
@@ -355,6 +359,11 @@ function drawOverlays(ctx) {
   const r = Math.max(6, 4 * (S.view.scale || 1));
   const vs = Number($('vscale').textContent);
   ctx.lineWidth = Math.max(1, (window.devicePixelRatio || 1));
+  if (d && d.detected && overlayOn('detected')) {
+    ctx.strokeStyle = '#d2a8ff';
+    for (const [x, y] of d.detected) { const [cx, cy] = toCanvas(x, y); ctx.strokeRect(cx - r * 0.7, cy - r * 0.7, 1.4 * r, 1.4 * r); }
+    o.detected = d.detected.length;
+  }
   if (d && d.stars) {
     for (const s of d.stars) {
       const [ex, ey] = toCanvas(s.expected_x_px, s.expected_y_px);

@@ -4,6 +4,7 @@
 #![deny(missing_docs)]
 
 pub mod chromium;
+pub mod firefox;
 
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};

@@ -120,6 +120,8 @@ pub struct FrameDetail {
     pub frame: u32,
     /// Catalogue stars at their expected pixel, with the measured pixel when matched.
     pub stars: Vec<StarMark>,
+    /// Every detection on the frame (x, y px), matched or not (LIFU acquisition frames).
+    pub detected: Vec<(f64, f64)>,
     /// LIFU guiding: the guide star and the guide pixel it is kept on.
     pub guide: Option<GuideMark>,
     /// MOS: the fibres.

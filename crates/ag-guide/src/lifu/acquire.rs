@@ -97,19 +97,34 @@ impl LifuGuider<'_> {
         }
         let view = FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: t_exp };
         let sol = self.solver.solve(self.profile, view, &ctx, &self.prepared.refs);
+        let seen = self.solver.seen.take().unwrap_or_default();
+        let mut stars: Vec<crate::engine::StarMark> = sol
+            .matches
+            .iter()
+            .map(|m| crate::engine::StarMark {
+                source_id: m.source_id,
+                x_px: Some(m.x_px),
+                y_px: Some(m.y_px),
+                expected_x_px: m.expected_x_px,
+                expected_y_px: m.expected_y_px,
+            })
+            .collect();
+        // The catalogue stars expected but not matched, at their expected places.
+        for &(source_id, x, y) in &seen.expected {
+            if !stars.iter().any(|s| s.source_id == source_id) {
+                stars.push(crate::engine::StarMark {
+                    source_id,
+                    x_px: None,
+                    y_px: None,
+                    expected_x_px: x,
+                    expected_y_px: y,
+                });
+            }
+        }
         self.detail = Some(crate::engine::FrameDetail {
             frame: self.frame,
-            stars: sol
-                .matches
-                .iter()
-                .map(|m| crate::engine::StarMark {
-                    source_id: m.source_id,
-                    x_px: Some(m.x_px),
-                    y_px: Some(m.y_px),
-                    expected_x_px: m.expected_x_px,
-                    expected_y_px: m.expected_y_px,
-                })
-                .collect(),
+            stars,
+            detected: seen.detected,
             ..Default::default()
         });
         if self.acq.log.first.is_none() {

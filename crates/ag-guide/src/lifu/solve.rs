@@ -368,6 +368,18 @@ pub struct Solver {
     /// Settings.
     pub config: SolveConfig,
     detector: Detector,
+    /// What the last frame showed: every detection (px) and every catalogue star expected on
+    /// the detector (source id, px), for a display.
+    pub seen: Option<Seen>,
+}
+
+/// What a solved frame showed, beyond its matches.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Seen {
+    /// Detections (x, y px).
+    pub detected: Vec<(f64, f64)>,
+    /// Catalogue stars expected on the detector (source id, x, y px).
+    pub expected: Vec<(i64, f64, f64)>,
 }
 
 /// Usable for matching: not saturated, not on a bad column, not a hot pixel, fit converged.
@@ -379,7 +391,7 @@ impl Solver {
     /// A solver with these settings.
     pub fn new(config: SolveConfig) -> Self {
         let detector = Detector::new(config.detect.clone());
-        Solver { config, detector }
+        Solver { config, detector, seen: None }
     }
 
     /// Set the expected FWHM (px) of the matched filter (and the edge margin with it).
@@ -491,6 +503,14 @@ impl Solver {
         let detection = self.detect_following_seeing(data, nx, ny);
         let expected = expected_positions(profile, &fa, refs, &self.config);
         let n_ref = expected.iter().filter(|e| det.contains(e.pixel)).count();
+        self.seen = Some(Seen {
+            detected: detection.sources.iter().map(|s| (s.x, s.y)).collect(),
+            expected: expected
+                .iter()
+                .filter(|e| det.contains(e.pixel))
+                .map(|e| (refs[e.index].source_id, e.pixel.x, e.pixel.y))
+                .collect(),
+        });
         if let Some(reason) = detection.empty {
             return Solution::failed("no_stars", format!("no stars: {}", reason.describe()), 0, n_ref, t0);
         }
