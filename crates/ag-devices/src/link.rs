@@ -13,8 +13,10 @@
 //! | 15 | ETX, 0x03 |
 //!
 //! The receiver answers one byte, ACK (0x06), or two, NAK (0x15) and a reason: 1 bad framing,
-//! 2 bad checksum, 3 refused by the TCS (guide loop open, limits). A receiver that loses sync
-//! discards bytes up to the next STX. Values beyond the i32 range (2147 arcsec, 2147 deg) are
+//! 2 bad checksum, 3 refused by the TCS (guide loop open, limits): exactly one answer per 16
+//! bytes from an STX (a bad packet is dropped whole). A receiver that loses sync discards bytes
+//! up to the next STX; the sender discards unread input before each packet, so a late answer is
+//! never taken for the next packet's. Values beyond the i32 range (2147 arcsec, 2147 deg) are
 //! refused by the encoder, never clipped.
 
 use std::io::{Read, Write};
@@ -117,6 +119,13 @@ impl SerialGuideLink {
     pub fn send(&mut self, c: &GuideCorrection) -> Result<(), DeviceError> {
         let e = |r: String| DeviceError { device: "guide link", reason: format!("{}: {r}", self.path) };
         let packet = encode(c)?;
+        // Resynchronise: whatever is waiting unread is a late answer to an earlier packet (one
+        // that timed out), never this one's; discard it so this packet's answer is the next byte.
+        {
+            use std::os::fd::AsRawFd;
+            // SAFETY: tcflush on a descriptor we own; it only discards queued input.
+            unsafe { libc::tcflush(self.port.as_raw_fd(), libc::TCIFLUSH) };
+        }
         self.port.write_all(&packet).map_err(|x| e(format!("sending: {x}")))?;
         let mut b = [0u8; 1];
         let n = self.port.read(&mut b).map_err(|x| e(format!("no answer: {x}")))?;

@@ -330,11 +330,41 @@ impl Camera for RemoteCamera {
 
 /// Parse a window from the wire (`[x0, y0, nx, ny]`).
 pub fn window_from(v: &Value) -> Option<Window> {
-    let a = v.as_array()?;
-    Some(Window {
-        x0: a.first()?.as_u64()? as usize,
-        y0: a.get(1)?.as_u64()? as usize,
-        nx: a.get(2)?.as_u64()? as usize,
-        ny: a.get(3)?.as_u64()? as usize,
-    })
+    window_checked(v).ok()
+}
+
+/// A window `[x0, y0, nx, ny]` as a request gives it; why not, when it is not four
+/// non-negative integers below 2^31 (a window never silently becomes the full frame).
+pub fn window_checked(v: &Value) -> Result<Window, String> {
+    let bad = || format!("window {v}: expected [x0, y0, nx, ny], non-negative integers");
+    let a = v.as_array().filter(|a| a.len() == 4).ok_or_else(bad)?;
+    let n = |i: usize| a[i].as_u64().filter(|n| *n < 1 << 31).map(|n| n as usize).ok_or_else(bad);
+    Ok(Window { x0: n(0)?, y0: n(1)?, nx: n(2)?, ny: n(3)? })
+}
+
+/// Longest request line a server takes (bytes, newline excluded).
+pub const MAX_LINE: usize = 64 * 1024;
+
+/// Read one line of at most `max` bytes: `Ok(None)` at the end of the stream, an error (naming
+/// the limit) for a longer line, which is not buffered beyond the limit.
+pub fn read_line_bounded<R: BufRead>(r: &mut R, max: usize) -> std::io::Result<Option<String>> {
+    let mut line = Vec::new();
+    loop {
+        let buf = r.fill_buf()?;
+        if buf.is_empty() {
+            return Ok(if line.is_empty() { None } else { Some(String::from_utf8_lossy(&line).into_owned()) });
+        }
+        let (take, done) = match buf.iter().position(|&b| b == b'\n') {
+            Some(i) => (i, true),
+            None => (buf.len(), false),
+        };
+        if line.len() + take > max {
+            return Err(std::io::Error::new(std::io::ErrorKind::InvalidData, format!("request line over {max} bytes")));
+        }
+        line.extend_from_slice(&buf[..take]);
+        r.consume(take + usize::from(done));
+        if done {
+            return Ok(Some(String::from_utf8_lossy(&line).into_owned()));
+        }
+    }
 }

@@ -13,29 +13,14 @@ mod common;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use ag_astrometry::UtcTime;
-use ag_service::{Service, ServiceConfig, SimSetup};
+use ag_service::Service;
 use ag_testkit::chromium::{Chromium, Page};
 use ag_testkit::firefox::Firefox;
 use common::call;
 use serde_json::Value;
 
 fn start(listen: &str, token: Option<&str>) -> Service {
-    Service::start(ServiceConfig {
-        listen: listen.into(),
-        token: token.map(String::from),
-        sim: SimSetup {
-            start: UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap(),
-            speed: Some(60.0),
-            seed: 9,
-            out: None,
-            devices: Default::default(),
-        },
-        event_history: 100_000,
-        telemetry_history: 100_000,
-        redis: None,
-    })
-    .unwrap()
+    common::service_on(listen, token, 60.0, 9)
 }
 
 fn shots() -> PathBuf {
@@ -137,6 +122,9 @@ fn the_page_runs_an_ob_and_shows_what_the_api_says() {
     let matched_acq = stars.iter().filter(|s| s["x_px"].is_number()).count();
     assert!(detected.len() >= matched_acq && matched_acq >= 5, "{} detected, {matched_acq} matched", detected.len());
     assert!(stars.len() > matched_acq, "expected but unmatched stars are listed: {}", stars.len());
+    // The detector outline: the light-sensitive region, the overscan columns outside it.
+    let valid = ev["detail"]["valid"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect::<Vec<_>>();
+    assert!(valid.len() == 4 && valid[0] > 0.0 && valid[2] < 1072.0 && valid[3] == 977.0, "{valid:?}");
     let g = &ev["detail"]["guide"];
     assert_eq!(guide_overlay[0].as_f64(), g["x_px"].as_f64(), "overlay {guide_overlay}, solution {g}");
     assert_eq!(guide_overlay[1].as_f64(), g["y_px"].as_f64());

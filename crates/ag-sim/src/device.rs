@@ -349,7 +349,8 @@ impl Camera for SimCamera {
         match request.window {
             None => Ok(frame),
             Some(w) => {
-                if w.nx == 0 || w.ny == 0 || w.x0 + w.nx > nx || w.y0 + w.ny > ny {
+                let fits = |o: usize, n: usize, max: usize| n > 0 && o.checked_add(n).is_some_and(|e| e <= max);
+                if !fits(w.x0, w.nx, nx) || !fits(w.y0, w.ny, ny) {
                     return Err(err(format!(
                         "window {}x{} at ({}, {}) does not fit the {nx}x{ny} detector",
                         w.nx, w.ny, w.x0, w.y0

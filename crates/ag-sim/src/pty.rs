@@ -83,13 +83,9 @@ impl PtyLink {
                     },
                     Err(e) => vec![NAK, e.code()],
                 };
-                // A bad packet: drop its STX only, so a packet starting inside it is found.
-                let used = if answer[0] == ACK || answer.get(1) == Some(&PacketError::Refused.code()) {
-                    PACKET_LEN
-                } else {
-                    1
-                };
-                buf.drain(..used);
+                // One answer per packet: a bad one is dropped whole (16 bytes), so the sender,
+                // which reads one answer per packet, never meets a second answer to it.
+                buf.drain(..PACKET_LEN);
                 if self.master.write_all(&answer).is_err() {
                     return applied;
                 }

@@ -6,13 +6,16 @@
 //! Beyond the TCS commands, the TCS server answers the simulator-only `site`, `config` and
 //! `truth {t0, t1}` (what the camera needs) and `sleep {s}` (the shared clock).
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufReader, Write};
 use std::net::{TcpListener, TcpStream};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use ag_astrometry::{EarthOrientation, Pointing, Site, UtcTime, Weather};
-use ag_devices::net::{cards_from, cards_json, state_from, state_json, time_from, time_json, window_from, Connection};
+use ag_devices::net::{
+    cards_from, cards_json, read_line_bounded, state_from, state_json, time_from, time_json, window_checked,
+    Connection, MAX_LINE,
+};
 use ag_devices::{Camera, CardValue, DeviceError, ExposeRequest, GuideCorrection, Plate, Tcs, TcsState};
 use serde_json::{json, Value};
 
@@ -148,75 +151,141 @@ fn reply(w: &mut TcpStream, r: Result<Value, String>) -> std::io::Result<()> {
     w.write_all(line.as_bytes())
 }
 
-/// Serve `tcs` on `listener` until the process ends: one thread per connection, all sharing the
-/// telescope (a `SimTcs` clone shares its state).
-pub fn serve_tcs(listener: TcpListener, tcs: SimTcs) {
+/// Clients a server takes at once; more are told so and closed.
+pub const MAX_CLIENTS: usize = 32;
+/// A client silent this long is dropped (s); a frame not read within this long is abandoned.
+pub const CLIENT_TIMEOUT_S: u64 = 600;
+
+/// Accept clients on `listener`, each on its own thread running `serve(reader, writer)`, at most
+/// [`MAX_CLIENTS`] at once, with read and write timeouts: an idle client or one that never reads
+/// holds only its own thread.
+fn accept<F>(listener: TcpListener, serve: F)
+where
+    F: Fn(BufReader<TcpStream>, TcpStream) + Send + Sync + 'static,
+{
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let serve = Arc::new(serve);
+    let clients = Arc::new(AtomicUsize::new(0));
     for stream in listener.incoming().flatten() {
-        let mut tcs = tcs.clone();
+        let timeout = Some(Duration::from_secs(CLIENT_TIMEOUT_S));
+        let _ = stream.set_read_timeout(timeout);
+        let _ = stream.set_write_timeout(timeout);
+        let Ok(mut writer) = stream.try_clone() else { continue };
+        if clients.fetch_add(1, Ordering::SeqCst) >= MAX_CLIENTS {
+            clients.fetch_sub(1, Ordering::SeqCst);
+            let _ = reply(&mut writer, Err(format!("at most {MAX_CLIENTS} clients at once")));
+            continue;
+        }
+        let (serve, clients) = (serve.clone(), clients.clone());
         std::thread::spawn(move || {
-            let Ok(mut writer) = stream.try_clone() else { return };
-            for line in BufReader::new(stream).lines() {
-                let Ok(line) = line else { return };
-                let r = serde_json::from_str::<Value>(&line)
-                    .map_err(|e| format!("malformed request ({e})"))
-                    .and_then(|req| tcs_request(&mut tcs, &req));
-                if reply(&mut writer, r).is_err() {
-                    return;
-                }
-            }
+            serve(BufReader::new(stream), writer);
+            clients.fetch_sub(1, Ordering::SeqCst);
         });
     }
 }
 
-/// Serve `camera` on `listener` (one client at a time: a camera has one controller).
+/// The next request line; `None` when the client is gone, timed out, or sent a line over
+/// [`MAX_LINE`] (it is told so first).
+fn next_request(reader: &mut BufReader<TcpStream>, writer: &mut TcpStream) -> Option<String> {
+    match read_line_bounded(reader, MAX_LINE) {
+        Ok(Some(line)) => Some(line),
+        Ok(None) => None,
+        Err(e) => {
+            if e.kind() == std::io::ErrorKind::InvalidData {
+                let _ = reply(writer, Err(format!("{e}: closing the connection")));
+            }
+            None
+        }
+    }
+}
+
+/// Serve `tcs` on `listener` until the process ends: one thread per connection, all sharing the
+/// telescope (a `SimTcs` clone shares its state).
+pub fn serve_tcs(listener: TcpListener, tcs: SimTcs) {
+    accept(listener, move |mut reader, mut writer| {
+        let mut tcs = tcs.clone();
+        while let Some(line) = next_request(&mut reader, &mut writer) {
+            let r = serde_json::from_str::<Value>(&line)
+                .map_err(|e| format!("malformed request ({e})"))
+                .and_then(|req| tcs_request(&mut tcs, &req));
+            if reply(&mut writer, r).is_err() {
+                return;
+            }
+        }
+    });
+}
+
+/// Serve `camera` on `listener`: clients on their own threads, one exposure at a time (the
+/// camera is locked for the exposure only; a frame is written to its client after the lock is
+/// released, so a client that does not read blocks nobody else).
 pub fn serve_camera(listener: TcpListener, camera: SimCamera) {
     let camera = Arc::new(Mutex::new(camera));
-    for stream in listener.incoming().flatten() {
-        let camera = camera.clone();
-        let Ok(mut writer) = stream.try_clone() else { continue };
-        for line in BufReader::new(stream).lines() {
-            let Ok(line) = line else { break };
-            let mut cam = camera.lock().unwrap_or_else(|p| p.into_inner());
+    accept(listener, move |mut reader, mut writer| {
+        while let Some(line) = next_request(&mut reader, &mut writer) {
             let req: Value = match serde_json::from_str(&line) {
                 Ok(v) => v,
                 Err(e) => {
-                    let _ = reply(&mut writer, Err(format!("malformed request ({e})")));
+                    if reply(&mut writer, Err(format!("malformed request ({e})"))).is_err() {
+                        return;
+                    }
                     continue;
                 }
             };
-            let r = match req["cmd"].as_str().unwrap_or("") {
-                "expose" => {
-                    let t = req["t"].as_f64().unwrap_or(f64::NAN);
-                    let window = if req["window"].is_null() { None } else { window_from(&req["window"]) };
-                    match cam.expose(&ExposeRequest { exposure_s: t, window }) {
-                        Ok(frame) => {
-                            let head = json!({"ok": true, "nx": frame.nx, "ny": frame.ny, "bytes": frame.data.len() * 4,
-                                              "header": cards_json(&frame.header)});
-                            let mut bytes = head.to_string().into_bytes();
-                            bytes.push(b'\n');
-                            bytes.extend(frame.data.iter().flat_map(|v| v.to_le_bytes()));
-                            if writer.write_all(&bytes).is_err() {
-                                break;
-                            }
-                            continue;
-                        }
-                        Err(e) => Err(e.reason),
+            let r = match camera_request(&camera, &req) {
+                Ok(CameraAnswer::Frame(bytes)) => {
+                    if writer.write_all(&bytes).is_err() {
+                        return;
                     }
+                    continue;
                 }
-                "lamp" => cam
-                    .set_lamp(req["on"].as_bool().unwrap_or(false))
-                    .map(|_| json!({"ok": true}))
-                    .map_err(|e| e.reason),
-                "plate" => {
-                    let p = if req["p"] == json!("B") { Plate::B } else { Plate::A };
-                    cam.select_plate(p).map(|_| json!({"ok": true})).map_err(|e| e.reason)
-                }
-                other => Err(format!("unknown command {other:?}")),
+                Ok(CameraAnswer::Json(v)) => Ok(v),
+                Err(e) => Err(e),
             };
             if reply(&mut writer, r).is_err() {
-                break;
+                return;
             }
         }
+    });
+}
+
+enum CameraAnswer {
+    /// The answer line and the pixels, ready to write.
+    Frame(Vec<u8>),
+    Json(Value),
+}
+
+/// One camera request, the camera locked only while it is carried out.
+fn camera_request(camera: &Mutex<SimCamera>, req: &Value) -> Result<CameraAnswer, String> {
+    let mut cam = camera.lock().unwrap_or_else(|p| p.into_inner());
+    match req["cmd"].as_str().unwrap_or("") {
+        "expose" => {
+            let t = match req["t"].as_f64() {
+                Some(t) => t,
+                None => return Err(format!("expose: t = {} is not a number of seconds", req["t"])),
+            };
+            let window = if req["window"].is_null() { None } else { Some(window_checked(&req["window"])?) };
+            let frame = cam.expose(&ExposeRequest { exposure_s: t, window }).map_err(|e| e.reason)?;
+            drop(cam);
+            let head = json!({"ok": true, "nx": frame.nx, "ny": frame.ny, "bytes": frame.data.len() * 4,
+                              "header": cards_json(&frame.header)});
+            let mut bytes = head.to_string().into_bytes();
+            bytes.push(b'\n');
+            bytes.extend(frame.data.iter().flat_map(|v| v.to_le_bytes()));
+            Ok(CameraAnswer::Frame(bytes))
+        }
+        "lamp" => match req["on"].as_bool() {
+            Some(on) => cam.set_lamp(on).map(|_| CameraAnswer::Json(json!({"ok": true}))).map_err(|e| e.reason),
+            None => Err(format!("lamp: on = {} is not true or false", req["on"])),
+        },
+        "plate" => {
+            let p = match req["p"].as_str() {
+                Some("A") => Plate::A,
+                Some("B") => Plate::B,
+                _ => return Err(format!("plate: p = {} is not \"A\" or \"B\"", req["p"])),
+            };
+            cam.select_plate(p).map(|_| CameraAnswer::Json(json!({"ok": true}))).map_err(|e| e.reason)
+        }
+        other => Err(format!("unknown command {other:?}")),
     }
 }
 

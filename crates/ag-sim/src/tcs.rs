@@ -32,6 +32,12 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::tracking::Tracker;
 
+/// Largest guide correction the simulated TCS takes, per axis (arcsec): a real TCS refuses
+/// guide trims that are really offsets.
+pub const GUIDE_LIMIT_ARCSEC: f64 = 10.0;
+/// Largest guide rotation it takes (deg).
+pub const GUIDE_LIMIT_DEG: f64 = 0.5;
+
 /// The controller that turns guide corrections into telescope motion (velocity form: each
 /// correction `c_n` changes the response by `-(kp (c_n - c_{n-1}) + ki c_n + kd (c_n - 2 c_{n-1} +
 /// c_{n-2}))`). `kp = kd = 0, ki = 0.3` is the WHT's fixed-gain integrator.
@@ -500,7 +506,14 @@ impl Tcs for SimTcs {
         }
         let mut g = Inner::lock(&self.inner);
         let s = g.slewed.as_mut().ok_or_else(|| err("offset before any slew"))?;
-        s.offset = (s.offset.0 + dx_arcsec, s.offset.1 + dy_arcsec);
+        let total = (s.offset.0 + dx_arcsec, s.offset.1 + dy_arcsec);
+        if total.0.hypot(total.1) > 3600.0 {
+            return Err(err(format!(
+                "offsets would total {:.0} arcsec from the slew position, beyond the 1 deg limit",
+                total.0.hypot(total.1)
+            )));
+        }
+        s.offset = total;
         Ok(())
     }
 
@@ -511,6 +524,12 @@ impl Tcs for SimTcs {
         }
         let mut g = Inner::lock(&self.inner);
         let s = g.slewed.as_mut().ok_or_else(|| err("rotator offset before any slew"))?;
+        if (s.rotator_offset + ddeg).abs() > 10.0 {
+            return Err(err(format!(
+                "rotator offsets would total {:.3} deg since the slew, beyond the 10 deg limit",
+                s.rotator_offset + ddeg
+            )));
+        }
         s.rotator_offset += ddeg;
         Ok(())
     }
@@ -531,6 +550,16 @@ impl Tcs for SimTcs {
         finite("guide dx (arcsec)", c.dx_arcsec)?;
         finite("guide dy (arcsec)", c.dy_arcsec)?;
         finite("guide drot (deg)", c.drot_deg)?;
+        // A guide correction is a small trim; anything larger is an offset's job.
+        if c.dx_arcsec.abs() > GUIDE_LIMIT_ARCSEC || c.dy_arcsec.abs() > GUIDE_LIMIT_ARCSEC {
+            return Err(err(format!(
+                "guide correction ({:.2}, {:.2}) arcsec exceeds the {GUIDE_LIMIT_ARCSEC} arcsec limit per axis",
+                c.dx_arcsec, c.dy_arcsec
+            )));
+        }
+        if c.drot_deg.abs() > GUIDE_LIMIT_DEG {
+            return Err(err(format!("guide rotation {:.3} deg exceeds the {GUIDE_LIMIT_DEG} deg limit", c.drot_deg)));
+        }
         let mut g = Inner::lock(&self.inner);
         if !g.guiding {
             return Err(err("guide correction while the guide loop is open"));

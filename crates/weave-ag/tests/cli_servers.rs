@@ -34,6 +34,19 @@ fn start(args: &[&str], lines: usize) -> (Server, Vec<String>) {
     (Server(child), got)
 }
 
+/// Wait (up to a minute) until the service at `base` has recorded `n` frames.
+fn wait_frames(base: &str, n: u64) {
+    let t0 = std::time::Instant::now();
+    loop {
+        let st: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
+        if st["frames"].as_u64().unwrap_or(0) >= n {
+            return;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "not {n} frames: {st}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 fn addr(line: &str) -> String {
     line.strip_prefix("listening on ").unwrap_or_else(|| panic!("unexpected first line {line:?}")).to_string()
 }
@@ -158,15 +171,7 @@ fn sigterm_ends_serve_cleanly_with_whole_telemetry_rows() {
     let ob = r#"{"mode":"lifu","ob_id":8,"field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":3600,"readout_s":0}"#;
     ureq::post(&format!("{base}/api/v1/ob")).send_string(ob).unwrap();
     ureq::post(&format!("{base}/api/v1/acquire")).send_string("{}").unwrap();
-    let t0 = std::time::Instant::now();
-    loop {
-        let st: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
-        if st["frames"].as_u64().unwrap_or(0) >= 10 {
-            break;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(60), "no frames: {st}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_frames(&base, 10);
     let pid = s.0.id().to_string();
     assert!(std::process::Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
     let t0 = std::time::Instant::now();
@@ -275,15 +280,7 @@ fn serve_killed_with_sigkill_leaves_whole_rows() {
     let ob = r#"{"mode":"lifu","ob_id":6,"field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":3600,"readout_s":0}"#;
     ureq::post(&format!("{base}/api/v1/ob")).send_string(ob).unwrap();
     ureq::post(&format!("{base}/api/v1/acquire")).send_string("{}").unwrap();
-    let t0 = std::time::Instant::now();
-    loop {
-        let st: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
-        if st["frames"].as_u64().unwrap_or(0) >= 15 {
-            break;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(60), "no frames: {st}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_frames(&base, 15);
     s.0.kill().unwrap();
     s.0.wait().unwrap();
     let path = dir.join("ob_6").join("telemetry.csv");

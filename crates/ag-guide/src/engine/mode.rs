@@ -126,6 +126,8 @@ pub struct FrameDetail {
     pub guide: Option<GuideMark>,
     /// MOS: the fibres.
     pub fibres: Vec<FibreMark>,
+    /// LIFU: the detector's light-sensitive region [x0, y0, x1, y1) px (the overscan outside).
+    pub valid: Option<[f64; 4]>,
 }
 
 /// A catalogue star on a frame.

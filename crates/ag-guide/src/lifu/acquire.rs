@@ -125,6 +125,7 @@ impl LifuGuider<'_> {
             frame: self.frame,
             stars,
             detected: seen.detected,
+            valid: self.valid_region(),
             ..Default::default()
         });
         if self.acq.log.first.is_none() {

@@ -124,8 +124,10 @@ impl LifuGuider<'_> {
                 expected_y_px: p.expected_px.y,
             }
         };
+        let valid = self.valid_region();
         self.detail = Some(crate::engine::FrameDetail {
             frame: self.frame,
+            valid,
             stars: pairs.iter().map(mark).collect(),
             guide: pairs.iter().find(|p| p.index == guide).map(|p| {
                 let m = mark(p);

@@ -420,6 +420,12 @@ impl<'a> LifuGuider<'a> {
         Ok(Prepared { refs, guide })
     }
 
+    /// The detector's light-sensitive region [x0, y0, x1, y1) (the detection region), for a
+    /// display.
+    pub(super) fn valid_region(&self) -> Option<[f64; 4]> {
+        self.config.solve.detect.region.map(|[x0, x1, y0, y1]| [x0 as f64, y0 as f64, x1 as f64, y1 as f64])
+    }
+
     pub(super) fn on_detector(&self, p: PixelXY) -> bool {
         let det = &self.profile.lifu.detector;
         let m = self.config.guide_star_margin_px;

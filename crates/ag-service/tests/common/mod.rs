@@ -10,13 +10,18 @@ use ag_service::{Service, ServiceConfig, SimSetup};
 use serde_json::Value;
 
 pub fn service(token: Option<&str>, speed: f64) -> Service {
+    service_on("127.0.0.1:0", token, speed, 7)
+}
+
+/// A service on a given address (to restart one where it was), speed and seed.
+pub fn service_on(listen: &str, token: Option<&str>, speed: f64, seed: u64) -> Service {
     Service::start(ServiceConfig {
-        listen: "127.0.0.1:0".into(),
+        listen: listen.into(),
         token: token.map(String::from),
         sim: SimSetup {
             start: UtcTime::parse_iso("2026-03-10T23:30:00Z").unwrap(),
             speed: Some(speed),
-            seed: 7,
+            seed,
             out: None,
             devices: Default::default(),
         },

@@ -1,0 +1,179 @@
+//! The device servers tried as an attacker would (issue 18's reproducers): hostile windows,
+//! clients that stall or never read, endless lines, absurd telescope commands, damaged guide
+//! packets. Every one is answered or refused by name; the servers stay up and keep serving
+//! everyone else; nothing absurd reaches the telescope.
+
+mod common;
+use common::*;
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::process::{Child, Stdio};
+use std::time::Duration;
+
+use ag_devices::link::{encode, SerialGuideLink, ACK, NAK, PACKET_LEN, STX};
+use ag_devices::net::RemoteTcs;
+use ag_devices::{GuideCorrection, Tcs};
+
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn start(args: &[&str], lines: usize) -> (Server, Vec<String>) {
+    let mut child = bin().args(args).stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let got = (0..lines)
+        .map(|_| {
+            let mut l = String::new();
+            out.read_line(&mut l).unwrap();
+            l.trim().to_string()
+        })
+        .collect();
+    (Server(child), got)
+}
+
+/// A raw client: send a line, read the answer line (a frame's pixels follow an `ok` expose).
+struct Raw(BufReader<TcpStream>, TcpStream);
+
+impl Raw {
+    fn connect(addr: &str) -> Raw {
+        let s = TcpStream::connect(addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+        Raw(BufReader::new(s.try_clone().unwrap()), s)
+    }
+    fn ask(&mut self, line: &str) -> serde_json::Value {
+        self.1.write_all(line.as_bytes()).unwrap();
+        self.1.write_all(b"\n").unwrap();
+        let mut answer = String::new();
+        self.0.read_line(&mut answer).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&answer).unwrap_or_else(|e| panic!("{e}: {answer:?}"));
+        if v["ok"] == true && v["bytes"].is_u64() {
+            let mut px = vec![0u8; v["bytes"].as_u64().unwrap() as usize];
+            self.0.read_exact(&mut px).unwrap();
+        }
+        v
+    }
+}
+
+fn servers() -> (Server, Server, String, String, String) {
+    let (tcs, l) = start(&["sim", "tcs", "--listen", "127.0.0.1:0", "--pty"], 2);
+    let tcs_addr = l[0].strip_prefix("listening on ").unwrap().to_string();
+    let pty = l[1].strip_prefix("guide link on ").unwrap().to_string();
+    let (cam, l) = start(&["sim", "camera", "--listen", "127.0.0.1:0", "--tcs", &tcs_addr], 1);
+    let cam_addr = l[0].strip_prefix("listening on ").unwrap().to_string();
+    let mut t = RemoteTcs::connect(&tcs_addr).unwrap();
+    t.slew(ag_astrometry::Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 40.0 }).unwrap();
+    (tcs, cam, tcs_addr, cam_addr, pty)
+}
+
+#[test]
+fn hostile_windows_stalled_clients_and_endless_lines_are_refused_and_others_still_served() {
+    let (_t, _c, _tcs, cam, _pty) = servers();
+    let mut a = Raw::connect(&cam);
+    // The line that killed the camera server: a window whose end wraps.
+    let v = a.ask(r#"{"cmd":"expose","t":1,"window":[18446744073709551615,0,2,2]}"#);
+    assert_eq!(v["ok"], false, "{v}");
+    for w in ["[-1,0,2,2]", "[\"a\",0,2,2]", "[1,2]", "[0.5,0,2,2]", "{}", "[0,0,0,5]", "[1070,0,5,5]"] {
+        let v = a.ask(&format!(r#"{{"cmd":"expose","t":1,"window":{w}}}"#));
+        assert_eq!(v["ok"], false, "window {w} is refused, not a full frame: {v}");
+        assert!(v["error"].as_str().unwrap().contains("window"), "{v}");
+    }
+    assert_eq!(a.ask(r#"{"cmd":"expose","t":"long"}"#)["ok"], false);
+    let v = a.ask(r#"{"cmd":"expose","t":1,"window":[10,20,30,40]}"#);
+    assert_eq!((v["ok"].as_bool(), v["nx"].as_u64(), v["ny"].as_u64()), (Some(true), Some(30), Some(40)), "{v}");
+    // Clients that hold the camera's connection idle, or ask for a frame and never read it,
+    // block nobody: 200 more connections each get their answer.
+    let _idle = TcpStream::connect(&cam).unwrap();
+    let mut stuck = TcpStream::connect(&cam).unwrap();
+    for _ in 0..3 {
+        stuck.write_all(b"{\"cmd\":\"expose\",\"t\":1}\n").unwrap();
+    }
+    for k in 0..200 {
+        let mut c = Raw::connect(&cam);
+        let v = c.ask(r#"{"cmd":"lamp","on":false}"#);
+        assert_eq!(v["ok"], true, "connection {k}: {v}");
+    }
+    // A line without end is cut at the limit and the connection closed; the server lives on.
+    let mut long = TcpStream::connect(&cam).unwrap();
+    long.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let junk = vec![b'x'; 200_000];
+    let _ = long.write_all(&junk);
+    let mut answer = String::new();
+    BufReader::new(long).read_line(&mut answer).unwrap();
+    assert!(answer.contains("request line over 65536 bytes"), "{answer}");
+    assert_eq!(Raw::connect(&cam).ask(r#"{"cmd":"lamp","on":false}"#)["ok"], true);
+}
+
+#[test]
+fn absurd_telescope_commands_are_refused_and_the_pointing_stays_put() {
+    let (_t, _c, tcs_addr, _cam, pty) = servers();
+    let mut tcs = RemoteTcs::connect(&tcs_addr).unwrap();
+    let before = tcs.state().unwrap().field;
+    tcs.set_guiding(true).unwrap();
+    let e = tcs.guide(GuideCorrection { dx_arcsec: 1e300, dy_arcsec: 0.0, drot_deg: 0.0 }).unwrap_err().to_string();
+    assert!(e.contains("limit"), "{e}");
+    assert!(tcs.guide(GuideCorrection { dx_arcsec: 0.0, dy_arcsec: 0.0, drot_deg: 5.0 }).is_err());
+    // Cumulative offsets: 3500 arcsec is allowed once, not a hundred times.
+    tcs.offset(3500.0, 0.0).unwrap();
+    let e = tcs.offset(3500.0, 0.0).unwrap_err().to_string();
+    assert!(e.contains("would total"), "{e}");
+    // Rotator offsets: 10 deg in all since the slew.
+    for _ in 0..9 {
+        tcs.rotator_offset(1.0).unwrap();
+    }
+    assert!(tcs.rotator_offset(2.0).unwrap_err().to_string().contains("10 deg"));
+    let s = tcs.state().unwrap();
+    assert!((s.rotator_offset_deg - 9.0).abs() < 1e-9 && (s.offset_arcsec.0 - 3500.0).abs() < 1e-9);
+    // Guide packets at the i32 limit over the pty: refused, nothing applied.
+    let mut link = SerialGuideLink::open(&pty, Duration::from_secs(2)).unwrap();
+    let huge = GuideCorrection { dx_arcsec: 2147.0, dy_arcsec: -2147.0, drot_deg: 0.0 };
+    assert!(link.send(&huge).unwrap_err().to_string().contains("Refused"));
+    let after = tcs.state().unwrap();
+    assert_eq!((after.field.ra_deg, after.field.dec_deg), (before.ra_deg, before.dec_deg));
+}
+
+#[test]
+fn a_damaged_packet_gets_one_answer_and_the_next_packet_its_own() {
+    let (_t, _c, tcs_addr, _cam, pty) = servers();
+    let mut tcs = RemoteTcs::connect(&tcs_addr).unwrap();
+    tcs.set_guiding(true).unwrap();
+    // A packet damaged in flight, with STX bytes inside it: one NAK (and its reason), no more.
+    let mut port = std::fs::OpenOptions::new().read(true).write(true).open(&pty).unwrap();
+    ag_devices::link::raw_mode(&port, Duration::from_millis(500)).unwrap();
+    let mut bad = encode(&GuideCorrection { dx_arcsec: 0.2, dy_arcsec: 0.1, drot_deg: 0.0 }).unwrap();
+    bad[3] = STX;
+    bad[7] = STX;
+    bad[14] ^= 0x55;
+    port.write_all(&bad).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut got = Vec::new();
+    let mut b = [0u8; 64];
+    loop {
+        match port.read(&mut b) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => got.extend_from_slice(&b[..n]),
+        }
+    }
+    assert_eq!(got.iter().filter(|&&x| x == NAK).count(), 1, "one answer to one packet: {got:?}");
+    assert!(!got.contains(&ACK));
+    let good = encode(&GuideCorrection { dx_arcsec: 0.2, dy_arcsec: 0.1, drot_deg: 0.0 }).unwrap();
+    assert_eq!(good.len(), PACKET_LEN);
+    port.write_all(&good).unwrap();
+    let mut a = [0u8; 1];
+    port.read_exact(&mut a).unwrap();
+    assert_eq!(a[0], ACK, "the next packet's answer is its own");
+    drop(port);
+    // The AG's sender discards a late answer before its next packet.
+    let mut link = SerialGuideLink::open(&pty, Duration::from_secs(2)).unwrap();
+    {
+        let mut raw = std::fs::OpenOptions::new().write(true).open(&pty).unwrap();
+        raw.write_all(&bad).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    link.send(&GuideCorrection { dx_arcsec: 0.1, dy_arcsec: 0.0, drot_deg: 0.0 }).unwrap();
+}
