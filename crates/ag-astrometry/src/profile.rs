@@ -225,12 +225,23 @@ fn profile_err(msg: impl Into<String>) -> AstrometryError {
     AstrometryError::Profile(msg.into())
 }
 
-fn positive(name: &str, v: f64) -> Result<f64, AstrometryError> {
-    if v.is_finite() && v > 0.0 {
+/// `v` within a physical range [lo, hi] (the profile's field named when not).
+fn within(name: &str, v: f64, lo: f64, hi: f64, unit: &str) -> Result<f64, AstrometryError> {
+    if v.is_finite() && (lo..=hi).contains(&v) {
         Ok(v)
     } else {
-        Err(profile_err(format!("{name} must be a positive number, got {v}")))
+        Err(profile_err(format!("{name} = {v} is outside the physical range {lo}..{hi} {unit}")))
     }
+}
+
+/// A detector size within 16..16384 px a side.
+fn detector_size(name: &str, nx: usize, ny: usize) -> Result<(), AstrometryError> {
+    for (axis, n) in [("nx", nx), ("ny", ny)] {
+        if !(16..=16384).contains(&n) {
+            return Err(profile_err(format!("{name}.{axis} = {n} is outside 16..16384 px")));
+        }
+    }
+    Ok(())
 }
 
 fn finite(name: &str, v: f64) -> Result<f64, AstrometryError> {
@@ -254,10 +265,12 @@ impl InstrumentProfile {
     pub fn from_toml_str(text: &str) -> Result<Self, AstrometryError> {
         let raw: RawProfile = toml::from_str(text).map_err(|e| profile_err(e.to_string()))?;
         let o = &raw.optics;
-        positive("optics.focal_plane_scale_um_per_arcsec", o.focal_plane_scale_um_per_arcsec)?;
-        finite("optics.distortion_d2", o.distortion_d2)?;
-        finite("optics.distortion_d4", o.distortion_d4)?;
-        positive("optics.wavelength_um", o.wavelength_um)?;
+        // Ranges: wide enough for any telescope an AG of this kind serves, narrow enough that a
+        // typing error (a missing decimal point, a value in the wrong unit) is caught.
+        within("optics.focal_plane_scale_um_per_arcsec", o.focal_plane_scale_um_per_arcsec, 1.0, 1000.0, "um/arcsec")?;
+        within("optics.distortion_d2", o.distortion_d2, -1e4, 1e4, "")?;
+        within("optics.distortion_d4", o.distortion_d4, -1e8, 1e8, "")?;
+        within("optics.wavelength_um", o.wavelength_um, 0.3, 2.5, "um")?;
         let optics = OpticsProfile {
             focal_plane_scale_um_per_arcsec: o.focal_plane_scale_um_per_arcsec,
             distortion_d2: o.distortion_d2,
@@ -274,11 +287,9 @@ impl InstrumentProfile {
         }
 
         let d = &raw.lifu.detector;
-        positive("lifu.detector.pixel_size_um", d.pixel_size_um)?;
-        positive("lifu.detector.pixel_scale_arcsec", d.pixel_scale_arcsec)?;
-        if d.nx == 0 || d.ny == 0 {
-            return Err(profile_err("lifu.detector.nx and ny must be positive"));
-        }
+        within("lifu.detector.pixel_size_um", d.pixel_size_um, 1.0, 100.0, "um")?;
+        within("lifu.detector.pixel_scale_arcsec", d.pixel_scale_arcsec, 0.01, 10.0, "arcsec")?;
+        detector_size("lifu.detector", d.nx, d.ny)?;
         let derived = d.pixel_size_um / o.focal_plane_scale_um_per_arcsec;
         if (derived / d.pixel_scale_arcsec - 1.0).abs() > 0.01 {
             return Err(profile_err(format!(
@@ -327,18 +338,24 @@ impl InstrumentProfile {
         };
 
         let m = &raw.mos;
-        positive("mos.fibre_core_um", m.fibre_core_um)?;
-        positive("mos.relay_magnification", m.relay_magnification)?;
-        positive("mos.detector.pixel_size_um", m.detector.pixel_size_um)?;
-        if m.detector.nx == 0 || m.detector.ny == 0 {
-            return Err(profile_err("mos.detector.nx and ny must be positive"));
+        within("mos.fibre_core_um", m.fibre_core_um, 10.0, 2000.0, "um")?;
+        within("mos.relay_magnification", m.relay_magnification, 0.05, 20.0, "")?;
+        within("mos.detector.pixel_size_um", m.detector.pixel_size_um, 1.0, 100.0, "um")?;
+        detector_size("mos.detector", m.detector.nx, m.detector.ny)?;
+        if m.fibres.is_empty() {
+            return Err(profile_err("mos.fibres: no guide fibres (1 to 16 expected)"));
         }
-        for f in &m.fibres {
-            for (name, v) in
-                [("ccd_x_px", f.ccd_x_px), ("ccd_y_px", f.ccd_y_px), ("orientation_deg", f.orientation_deg)]
-            {
-                finite(&format!("mos.fibres[id={}].{name}", f.id), v)?;
+        if m.fibres.len() > 16 {
+            return Err(profile_err(format!("mos.fibres: {} guide fibres (1 to 16 expected)", m.fibres.len())));
+        }
+        for (k, f) in m.fibres.iter().enumerate() {
+            if m.fibres[..k].iter().any(|g| g.id == f.id) {
+                return Err(profile_err(format!("mos.fibres: fibre id {} appears twice", f.id)));
             }
+            let name = |n: &str| format!("mos.fibres[id={}].{n}", f.id);
+            within(&name("ccd_x_px"), f.ccd_x_px, 0.0, m.detector.nx as f64 - 1.0, "px (on the CCD)")?;
+            within(&name("ccd_y_px"), f.ccd_y_px, 0.0, m.detector.ny as f64 - 1.0, "px (on the CCD)")?;
+            within(&name("orientation_deg"), f.orientation_deg, -360.0, 360.0, "deg")?;
         }
         let mos = MosProfile {
             r0_deg: m.r0_deg,
@@ -398,5 +415,35 @@ mod tests {
         let bad = WEAVE_PROFILE_TOML.replace("distortion_d4 = 0.0", "");
         let e = InstrumentProfile::from_toml_str(&bad).unwrap_err().to_string();
         assert!(e.contains("distortion_d4"), "{e}");
+    }
+
+    #[test]
+    fn absurd_profiles_are_refused_by_field() {
+        let text = include_str!("../../../profiles/weave.toml");
+        let refused = |from: &str, to: &str, field: &str| {
+            assert!(text.contains(from), "{from}");
+            let e = InstrumentProfile::from_toml_str(&text.replacen(from, to, 1)).unwrap_err().to_string();
+            assert!(e.contains(field), "{to}: {e}");
+        };
+        // The reproducers of issue 18: a 2e9 x 2e9 detector, distortion 1e300, a fibre at
+        // ccd_x 1e12, a 1e9 um fibre core, duplicate fibre ids.
+        refused("nx = 1072", "nx = 2000000000", "lifu.detector.nx");
+        refused("distortion_d2 = 15.0", "distortion_d2 = 1e300", "optics.distortion_d2");
+        refused("fibre_core_um = 270.0", "fibre_core_um = 1e9", "mos.fibre_core_um");
+        refused("pixel_size_um = 13.0", "pixel_size_um = 13000.0", "lifu.detector.pixel_size_um");
+        let first_x = text.find("ccd_x_px").unwrap();
+        let line_end = first_x + text[first_x..].find('\n').unwrap();
+        let mutated = format!("{}ccd_x_px = 1e12{}", &text[..first_x], &text[line_end..]);
+        let e = InstrumentProfile::from_toml_str(&mutated).unwrap_err().to_string();
+        assert!(e.contains("ccd_x_px"), "{e}");
+        let second_id = text.match_indices("id = ").nth(1).unwrap().0;
+        let id_end = second_id + text[second_id..].find('\n').unwrap();
+        let first_id_line = &text[text.match_indices("id = ").next().unwrap().0..];
+        let first_id_line = &first_id_line[..first_id_line.find('\n').unwrap()];
+        let dup = format!("{}{}{}", &text[..second_id], first_id_line, &text[id_end..]);
+        let e = InstrumentProfile::from_toml_str(&dup).unwrap_err().to_string();
+        assert!(e.contains("appears twice"), "{e}");
+        // And the embedded profile itself passes.
+        assert!(InstrumentProfile::from_toml_str(text).is_ok());
     }
 }

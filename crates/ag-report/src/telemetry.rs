@@ -68,11 +68,46 @@ fn iso_seconds(t: &str) -> Option<f64> {
     Some(days as f64 * 86400.0 + tm.first()? * 3600.0 + tm.get(1)? * 60.0 + tm.get(2)? - 43200.0)
 }
 
+/// Longest an OB may last (s): a row further than this from its OB's median time is refused.
+pub const MAX_OB_SPAN_S: f64 = 2.0 * 86400.0;
+
+/// Every row within [`MAX_OB_SPAN_S`] of its OB's median time: a far-future (or far-past)
+/// timestamp would otherwise make the per-OB time grids years long.
+fn check_times(path: &Path, rows: &[(u64, ag_telemetry::TelemetryRow)]) -> Result<(), String> {
+    let mut by: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    for (_, r) in rows {
+        if let Some(t) = iso_seconds(&r.time_utc) {
+            by.entry(r.ob_id).or_default().push(t);
+        }
+    }
+    let medians: BTreeMap<u64, f64> = by
+        .into_iter()
+        .map(|(ob, mut t)| {
+            t.sort_by(f64::total_cmp);
+            (ob, t[t.len() / 2])
+        })
+        .collect();
+    for (line, r) in rows {
+        let (Some(t), Some(m)) = (iso_seconds(&r.time_utc), medians.get(&r.ob_id)) else { continue };
+        if (t - m).abs() > MAX_OB_SPAN_S {
+            return Err(format!(
+                "{} line {line}: time_utc {} is {:.1} days from the rest of OB {}: a timestamp outside its OB",
+                path.display(),
+                r.time_utc,
+                (t - m).abs() / 86400.0,
+                r.ob_id
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Read a telemetry CSV (rows tagged with `source`) through the telemetry schema
 /// ([`ag_telemetry::read_csv`]). A malformed file is an error naming it and the line. A last
 /// line cut short (the writer was interrupted) is left out with a warning.
 pub fn read_csv(path: &Path, source: usize) -> Result<(Vec<Row>, Vec<String>), String> {
     let outcome = ag_telemetry::read_csv(path).map_err(|e| e.to_string())?;
+    check_times(path, &outcome.rows)?;
     let mut out = Vec::with_capacity(outcome.rows.len());
     for (line, r) in outcome.rows {
         let t_s = iso_seconds(&r.time_utc)
@@ -301,6 +336,33 @@ pub fn ob_stats(rows: &[Row]) -> Vec<ObStats> {
 #[cfg(test)]
 mod tests {
     use super::psd;
+
+    #[test]
+    fn a_timestamp_far_outside_its_ob_is_refused_with_its_line() {
+        use ag_telemetry::{CsvWriter, Mode, Phase, TelemetryRow};
+        let dir = std::env::temp_dir().join(format!("ag-report-times-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("t.csv");
+        let mut w = CsvWriter::new(std::fs::File::create(&path).unwrap()).unwrap();
+        for (k, t) in [
+            "2026-03-10T23:00:00.000Z",
+            "2026-03-10T23:00:10.000Z",
+            "99999-03-10T23:00:20.000Z",
+            "2026-03-10T23:00:30.000Z",
+        ]
+        .iter()
+        .enumerate()
+        {
+            let mut r = TelemetryRow::blank(4, Mode::Lifu, Phase::Guiding);
+            r.frame = k as u32 + 1;
+            r.time_utc = t.to_string();
+            w.write(&r).unwrap();
+        }
+        drop(w);
+        let e = super::read_csv(&path, 0).unwrap_err();
+        assert!(e.contains("line 4") && e.contains("outside its OB"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn the_psd_integrates_to_the_mean_square_parseval() {

@@ -239,8 +239,8 @@ pub fn write_atomic(
     guide_star: Option<i64>,
     hips: Option<&Hips2Fits>,
 ) -> Result<Background> {
-    let tmp = path.with_extension("partial.png");
+    let tmp = crate::output::TempPath::for_png(path)?;
     let bg = write(&tmp, profile, fa, refs, solution, guide_star, hips)?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    tmp.persist()?;
     Ok(bg)
 }

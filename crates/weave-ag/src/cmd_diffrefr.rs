@@ -69,6 +69,12 @@ pub fn run(dir: &Path, wavelength_um: f64, radius_deg: f64) -> Result<()> {
 type Curve = (f64, Vec<ag_astrometry::refraction::DifferentialRefraction>);
 
 fn draw(path: &Path, curves: &[Curve], wavelength_um: f64, radius_deg: f64) -> Result<()> {
+    let tmp = crate::output::TempPath::for_png(path)?;
+    draw_into(&tmp, curves, wavelength_um, radius_deg)?;
+    tmp.persist()
+}
+
+fn draw_into(path: &Path, curves: &[Curve], wavelength_um: f64, radius_deg: f64) -> Result<()> {
     init_fonts();
     let ymax = curves.iter().flat_map(|(_, c)| c.iter().map(|p| p.chain_arcsec.abs())).fold(0.0f64, f64::max) * 1.1;
     let root = BitMapBackend::new(path, (900, 640)).into_drawing_area();

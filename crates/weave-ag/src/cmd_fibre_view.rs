@@ -67,7 +67,7 @@ pub fn run(
         let s = (cw as f64 / 2.0 - 60.0) / field_mm;
         ((cw as f64 / 2.0 + x_mm * s) as i32, (ch as f64 / 2.0 - y_mm * s) as i32)
     };
-    let tmp = representation.with_extension("partial.png");
+    let tmp = crate::output::TempPath::for_png(representation)?;
     {
         let root = BitMapBackend::new(&tmp, (cw, ch)).into_drawing_area();
         root.fill(&WHITE)?;
@@ -132,6 +132,6 @@ pub fn run(
         root.draw(&Text::new("red: measured centroid; green: expected position", (8, ch as i32 - 22), font))?;
         root.present().with_context(|| format!("writing {}", representation.display()))?;
     }
-    std::fs::rename(&tmp, representation).with_context(|| format!("writing {}", representation.display()))?;
+    tmp.persist()?;
     Ok(())
 }

@@ -124,7 +124,7 @@ fn fmt(v: Option<f64>, d: usize) -> String {
 
 fn plot_curves(path: &Path, r: &FocusResult) -> Result<()> {
     init_fonts();
-    let tmp = path.with_extension("partial.png");
+    let tmp = crate::output::TempPath::for_png(path)?;
     {
         let root = BitMapBackend::new(&tmp, (900, 600)).into_drawing_area();
         root.fill(&WHITE)?;
@@ -165,13 +165,13 @@ fn plot_curves(path: &Path, r: &FocusResult) -> Result<()> {
         }
         root.present()?;
     }
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    tmp.persist()?;
     Ok(())
 }
 
 fn plot_plane(path: &Path, r: &FocusResult) -> Result<()> {
     init_fonts();
-    let tmp = path.with_extension("partial.png");
+    let tmp = crate::output::TempPath::for_png(path)?;
     {
         let root = BitMapBackend::new(&tmp, (700, 700)).into_drawing_area();
         root.fill(&WHITE)?;
@@ -210,6 +210,6 @@ fn plot_plane(path: &Path, r: &FocusResult) -> Result<()> {
         }
         root.present()?;
     }
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    tmp.persist()?;
     Ok(())
 }

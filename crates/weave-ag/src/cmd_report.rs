@@ -263,7 +263,7 @@ pub mod figures {
     use std::path::Path;
 
     use ag_report::telemetry::{ObStats, Row};
-    use anyhow::{Context, Result};
+    use anyhow::Result;
     use plotters::prelude::*;
 
     use crate::plot::{init_fonts, FONT_FAMILY};
@@ -283,10 +283,6 @@ pub mod figures {
                 })
                 .collect(),
         )
-    }
-
-    fn save(tmp: &Path, path: &Path) -> Result<()> {
-        std::fs::rename(tmp, path).with_context(|| format!("writing {}", path.display()))
     }
 
     /// Series per OB: (time since the first guiding frame s, dx, dy) of the guiding phase.
@@ -313,7 +309,7 @@ pub mod figures {
         init_fonts();
         let s = series(rows, mode);
         let tmax = s.iter().flat_map(|v| v.last().map(|p| p.0)).fold(120.0, f64::max);
-        let tmp = path.with_extension("partial.png");
+        let tmp = crate::output::TempPath::for_png(path)?;
         {
             let root = BitMapBackend::new(&tmp, (1000, 500)).into_drawing_area();
             root.fill(&WHITE)?;
@@ -366,13 +362,13 @@ pub mod figures {
             c.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
             root.present()?;
         }
-        save(&tmp, path)
+        tmp.persist()
     }
 
     /// Fig. 9: box plots of the per-OB rms (x, y, xy) per mode.
     pub fn boxes(path: &Path, stats: &[ObStats]) -> Result<()> {
         init_fonts();
-        let tmp = path.with_extension("partial.png");
+        let tmp = crate::output::TempPath::for_png(path)?;
         {
             let root = BitMapBackend::new(&tmp, (800, 500)).into_drawing_area();
             root.fill(&WHITE)?;
@@ -429,14 +425,14 @@ pub mod figures {
                 .draw()?;
             root.present()?;
         }
-        save(&tmp, path)
+        tmp.persist()
     }
 
     /// Fig. 10: PSD of x against period, median and 16/84 % envelopes over the OBs of a mode.
     pub fn psds(path: &Path, stats: &[ObStats], mode: &str) -> Result<()> {
         init_fonts();
         let m: Vec<&ObStats> = stats.iter().filter(|s| s.mode.as_str() == mode && s.psd.1.len() > 2).collect();
-        let tmp = path.with_extension("partial.png");
+        let tmp = crate::output::TempPath::for_png(path)?;
         {
             let root = BitMapBackend::new(&tmp, (900, 500)).into_drawing_area();
             root.fill(&WHITE)?;
@@ -489,7 +485,7 @@ pub mod figures {
             c.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
             root.present()?;
         }
-        save(&tmp, path)
+        tmp.persist()
     }
 
     /// Fig. 13: the rms of each OB against its seeing, wind, zenith distance and rotator angle,
@@ -497,7 +493,7 @@ pub mod figures {
     /// in the legend.
     pub fn conditions(path: &Path, stats: &[ObStats], labels: &[String]) -> Result<()> {
         init_fonts();
-        let tmp = path.with_extension("partial.png");
+        let tmp = crate::output::TempPath::for_png(path)?;
         {
             let root = BitMapBackend::new(&tmp, (1100, 850)).into_drawing_area();
             root.fill(&WHITE)?;
@@ -562,7 +558,7 @@ pub mod figures {
             }
             root.present()?;
         }
-        save(&tmp, path)
+        tmp.persist()
     }
 
     /// Fig. 11: cumulative x corrections (equation 8) against time for every OB of a mode.
@@ -593,7 +589,7 @@ pub mod figures {
             .collect();
         let tmax = cums.iter().flat_map(|v| v.last().map(|p| p.0)).fold(120.0, f64::max);
         let ymax = cums.iter().flatten().map(|p| p.1.abs().max(p.2.abs())).fold(1.0, f64::max);
-        let tmp = path.with_extension("partial.png");
+        let tmp = crate::output::TempPath::for_png(path)?;
         {
             let root = BitMapBackend::new(&tmp, (900, 500)).into_drawing_area();
             root.fill(&WHITE)?;
@@ -630,6 +626,6 @@ pub mod figures {
                 .draw()?;
             root.present()?;
         }
-        save(&tmp, path)
+        tmp.persist()
     }
 }

@@ -123,3 +123,37 @@ fn mos_render_writes_the_fibre_set_up_and_bad_arguments_are_named() {
         assert!(!dir.join("bad.fits").exists(), "no output left behind");
     }
 }
+
+/// An output path that is a directory is refused by name, and nothing half-written is left
+/// beside it (a CSV through the atomic writer, a PNG through its temporary path).
+#[test]
+fn an_output_path_that_is_a_directory_is_refused_and_leaves_nothing_behind() {
+    let dir = tmpdir("outdir");
+    std::fs::create_dir_all(dir.join("cat.csv")).unwrap();
+    let o = run(&[
+        "sim",
+        "catalog",
+        "--field",
+        "165,35",
+        "--radius",
+        "0.05",
+        "--output",
+        dir.join("cat.csv").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("is a directory"), "{}", String::from_utf8_lossy(&o.stderr));
+    let d2 = dir.join("refr");
+    std::fs::create_dir_all(d2.join("diffrefr.png")).unwrap();
+    let o = run(&["diffrefr", "--output", d2.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("is a directory"), "{}", String::from_utf8_lossy(&o.stderr));
+    for d in [&dir, &d2] {
+        let left: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .filter(|n| n.contains("partial"))
+            .collect();
+        assert!(left.is_empty(), "left behind in {}: {left:?}", d.display());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
