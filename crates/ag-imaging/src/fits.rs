@@ -37,6 +37,80 @@ pub enum FitsError {
     /// Not FITS at all.
     #[error("not a FITS file: {0}")]
     NotFits(String),
+    /// The file could not be read.
+    #[error("reading: {0}")]
+    Io(String),
+}
+
+/// Most header blocks read before a file is refused (2.9 MB of cards: no AG frame has more).
+pub const MAX_HEADER_BLOCKS: usize = 1000;
+
+/// Read a file's primary header only, block by block: a file that is not FITS is refused on
+/// its first block, one without END after [`MAX_HEADER_BLOCKS`], and the pixels are never read.
+/// Returns the header blocks and the file's size.
+fn read_header_blocks(path: &std::path::Path) -> Result<(Vec<u8>, u64), FitsError> {
+    use std::io::Read;
+    let io = |e: std::io::Error| FitsError::Io(e.to_string());
+    let meta = std::fs::metadata(path).map_err(io)?;
+    if !meta.is_file() {
+        return Err(FitsError::NotFits("not a regular file".into()));
+    }
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let mut head = Vec::new();
+    let mut block = [0u8; BLOCK];
+    for k in 0..MAX_HEADER_BLOCKS {
+        if let Err(e) = f.read_exact(&mut block) {
+            return Err(if e.kind() == std::io::ErrorKind::UnexpectedEof {
+                FitsError::Truncated(format!("{} bytes, the header has no END card", meta.len()))
+            } else {
+                io(e)
+            });
+        }
+        if k == 0 && &block[..9] != b"SIMPLE  =" {
+            return Err(FitsError::NotFits("the first card is not SIMPLE".into()));
+        }
+        head.extend_from_slice(&block);
+        if block.chunks(CARD).any(|c| &c[..8] == b"END     ") {
+            return Ok((head, meta.len()));
+        }
+    }
+    Err(FitsError::Unsupported(format!("no END card in the first {MAX_HEADER_BLOCKS} header blocks")))
+}
+
+/// The primary header of a FITS file, read without its data.
+pub fn read_header_file(path: &std::path::Path) -> Result<Header, FitsError> {
+    let (head, _) = read_header_blocks(path)?;
+    Ok(read_header(&head, 0)?.0)
+}
+
+/// The primary image of a FITS file: the header first (refused before any pixel is read when it
+/// is not FITS, too large, or the file too short for the data it declares), then exactly the
+/// bytes the image needs.
+pub fn read_image_file(path: &std::path::Path) -> Result<Image, FitsError> {
+    use std::io::{Read, Seek};
+    let (head, size) = read_header_blocks(path)?;
+    let (header, start) = read_header(&head, 0)?;
+    let int = |k: &str| int_key(&header, k);
+    let (nx, ny, bitpix) = (int("NAXIS1")?, int("NAXIS2")?, int("BITPIX")?);
+    let width = (bitpix.unsigned_abs() / 8).max(1) as u64;
+    let n = (nx.max(0) as u64).checked_mul(ny.max(0) as u64).filter(|n| *n <= MAX_PIXELS as u64).ok_or_else(|| {
+        FitsError::Unsupported(format!("image of {nx} x {ny} pixels is too large (at most {MAX_PIXELS})"))
+    })?;
+    let need = start as u64 + n * width;
+    if size < need {
+        return Err(FitsError::Truncated(format!(
+            "the header declares {need} bytes of header and data, the file has {size}"
+        )));
+    }
+    let mut f = std::fs::File::open(path).map_err(|e| FitsError::Io(e.to_string()))?;
+    f.seek(std::io::SeekFrom::Start(0)).map_err(|e| FitsError::Io(e.to_string()))?;
+    let mut bytes = Vec::with_capacity(need as usize);
+    f.take(need).read_to_end(&mut bytes).map_err(|e| FitsError::Io(e.to_string()))?;
+    // The image needs its data padded to a whole block only on disk; the parser wants a block.
+    if bytes.len() < BLOCK {
+        bytes.resize(BLOCK, 0);
+    }
+    read_image(&bytes)
 }
 
 /// A header value.

@@ -27,4 +27,7 @@ pub use detect::{
     detect, flags, measure_fibres, DetectConfig, Detection, Detector, EmptyReason, FibreMeasurement, FibreRegion,
     Source,
 };
-pub use fits::{read_image, read_tables, write_fits, Column, FitsError, Header, Image, Storage, Table, Value};
+pub use fits::{
+    read_header_file, read_image, read_image_file, read_tables, write_fits, Column, FitsError, Header, Image, Storage,
+    Table, Value,
+};

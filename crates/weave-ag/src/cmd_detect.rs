@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use ag_astrometry::InstrumentProfile;
-use ag_imaging::{measure_fibres, read_image, DetectConfig, Detector, FibreRegion, Image, Source};
+use ag_imaging::{measure_fibres, DetectConfig, Detector, FibreRegion, Image, Source};
 use anyhow::{bail, Context, Result};
 
 use crate::output::AtomicFile;
@@ -13,8 +13,7 @@ pub const COLUMNS: [&str; 10] =
     ["frame", "x_px", "y_px", "x_err_px", "y_err_px", "flux", "peak", "fwhm_px", "snr", "flags"];
 
 fn read(path: &Path) -> Result<Image> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    read_image(&bytes).with_context(|| format!("{}", path.display()))
+    ag_imaging::read_image_file(path).with_context(|| format!("{}", path.display()))
 }
 
 /// Run the command.

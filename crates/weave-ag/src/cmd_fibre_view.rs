@@ -32,8 +32,7 @@ pub fn run(
     representation: &Path,
 ) -> Result<()> {
     let profile = InstrumentProfile::weave();
-    let bytes = std::fs::read(frame).with_context(|| format!("reading {}", frame.display()))?;
-    let image = ag_imaging::read_image(&bytes).with_context(|| format!("{}", frame.display()))?;
+    let image = ag_imaging::read_image_file(frame).with_context(|| format!("{}", frame.display()))?;
     let origin = frame.display().to_string();
     let ctx = frame_context(&image.header, &profile, &origin)?;
     if ctx.mode != Mode::Mos {

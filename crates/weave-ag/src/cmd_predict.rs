@@ -16,10 +16,10 @@ pub const COLUMNS: [&str; 6] = ["source_id", "plate_x_mm", "plate_y_mm", "x_px",
 /// pixels on the LIFU AG detector; MOS frames give plate coordinates only (which fibre sees a
 /// star needs the fibre set-up, which `solve` and `simulate` take), with empty pixel columns.
 pub fn run(frame: &Path, catalog: &Path, output: &Path) -> Result<()> {
-    let bytes = std::fs::read(frame).with_context(|| format!("reading {}", frame.display()))?;
-    let image = ag_imaging::read_image(&bytes).with_context(|| format!("{}", frame.display()))?;
+    // The header is all it needs: the pixels are never read.
+    let header = ag_imaging::read_header_file(frame).with_context(|| format!("{}", frame.display()))?;
     let profile = InstrumentProfile::weave();
-    let ctx = frame_context(&image.header, &profile, &frame.display().to_string())?;
+    let ctx = frame_context(&header, &profile, &frame.display().to_string())?;
     let geometry = match ctx.mode {
         Mode::Lifu => profile.lifu.plate_geometry(&profile.optics),
         Mode::Mos => profile.mos.plate_geometry(&profile.optics),

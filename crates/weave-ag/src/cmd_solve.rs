@@ -42,8 +42,7 @@ pub fn run(o: &SolveOptions) -> Result<()> {
         }
         None => InstrumentProfile::weave(),
     };
-    let bytes = std::fs::read(o.frame).with_context(|| format!("reading {}", o.frame.display()))?;
-    let image = ag_imaging::read_image(&bytes).with_context(|| format!("{}", o.frame.display()))?;
+    let image = ag_imaging::read_image_file(o.frame).with_context(|| format!("{}", o.frame.display()))?;
     let origin = o.frame.display().to_string();
     let ctx = frame_context(&image.header, &profile, &origin)?;
     let exptime = image.header.require_f64("EXPTIME").with_context(|| format!("{origin}: EXPTIME"))?;
