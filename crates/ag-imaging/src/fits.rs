@@ -92,7 +92,7 @@ pub fn read_image_file(path: &std::path::Path) -> Result<Image, FitsError> {
     let (header, start) = read_header(&head, 0)?;
     let int = |k: &str| int_key(&header, k);
     let (nx, ny, bitpix) = (int("NAXIS1")?, int("NAXIS2")?, int("BITPIX")?);
-    let width = (bitpix.unsigned_abs() / 8).max(1) as u64;
+    let width = (bitpix.unsigned_abs() / 8).max(1);
     let n = (nx.max(0) as u64).checked_mul(ny.max(0) as u64).filter(|n| *n <= MAX_PIXELS as u64).ok_or_else(|| {
         FitsError::Unsupported(format!("image of {nx} x {ny} pixels is too large (at most {MAX_PIXELS})"))
     })?;
