@@ -65,7 +65,7 @@ fn what_is_not_fits_is_refused_at_once() {
     endless.resize(2880, b' ');
     let p = d.join("endless.fits");
     let mut body = endless.clone();
-    body.extend(std::iter::repeat(b' ').take(2880 * 1200));
+    body.extend(std::iter::repeat_n(b' ', 2880 * 1200));
     std::fs::write(&p, &body).unwrap();
     assert!(matches!(read_header_file(&p), Err(FitsError::Unsupported(_))));
     assert!(matches!(read_image_file(std::path::Path::new("/nonexistent.fits")), Err(FitsError::Io(_))));
