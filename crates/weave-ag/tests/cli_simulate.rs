@@ -342,3 +342,42 @@ fn a_seed_is_the_same_ob_in_simulate_and_campaign() {
     let obs: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(c.join("obs.json")).unwrap()).unwrap();
     assert_eq!(obs[0]["replay"].as_str().unwrap(), replay.trim());
 }
+
+/// The issue-18 reproducer: a 3 deg rotator error was corrected by 2998 mdeg with only a
+/// warning. Every correction now passes one gate (2 deg a step): the move is refused, the
+/// acquisition fails saying why, and nothing beyond the gate is ever applied.
+#[test]
+fn a_rotation_beyond_the_gate_is_refused_not_sent() {
+    let dir = tmpdir("gate");
+    let out = dir.join("o");
+    let o = run(&[
+        "simulate",
+        "--rotation-error",
+        "3",
+        "--seed",
+        "2",
+        "--exposures",
+        "1",
+        "--exposure-time",
+        "300",
+        "--survey",
+        "none",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["acquisition"]["success"], false);
+    let why = s["acquisition"]["failure"].as_str().unwrap();
+    assert!(why.contains("correction gate") && why.contains("rotation step"), "{why}");
+    let csv = std::fs::read_to_string(out.join("telemetry.csv")).unwrap();
+    let mut lines = csv.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let k = head.iter().position(|c| *c == "applied_drot_mdeg").unwrap();
+    for l in lines {
+        let v: f64 = l.split(',').nth(k).unwrap().parse().unwrap_or(0.0);
+        assert!(v.abs() <= 2000.0, "applied {v} mdeg");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

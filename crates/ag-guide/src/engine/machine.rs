@@ -59,6 +59,10 @@ pub struct Engine<M: ModeLogic> {
     pub(super) finished: bool,
     /// Acquisition warnings already told as notices.
     pub(super) warned: usize,
+    /// The gate every correction passes ([`super::CorrectionGate`]).
+    pub gate: super::CorrectionGate,
+    /// What has passed it in this OB.
+    pub(super) sent: super::Sent,
 }
 
 /// Guiding bookkeeping.
@@ -99,6 +103,8 @@ impl<M: ModeLogic> Engine<M> {
             error: None,
             finished: false,
             warned: 0,
+            gate: super::CorrectionGate::default(),
+            sent: super::Sent::default(),
         }
     }
 
@@ -198,7 +204,20 @@ impl<M: ModeLogic> Engine<M> {
                 }
             }
             AcqStep::Move { dx_arcsec, dy_arcsec, drot_deg } => {
-                self.request(Pending::AcqOffset { drot_deg }, Request::Offset { dx_arcsec, dy_arcsec }, out)
+                match self.gate.pass(&mut self.sent, dx_arcsec, dy_arcsec, drot_deg) {
+                    Ok(()) => {
+                        self.request(Pending::AcqOffset { drot_deg }, Request::Offset { dx_arcsec, dy_arcsec }, out)
+                    }
+                    Err(why) => {
+                        // Never sent: the mode hears it as a refused move.
+                        out.push(Output::Notice(Notice::Warning {
+                            message: format!("correction gate refused an acquisition move: {why}"),
+                        }));
+                        let refused = ag_devices::DeviceError { device: "correction gate", reason: why };
+                        let step = self.mode.acquisition(AcqInput::Moved(Err(refused)), tcs);
+                        self.acq_step(step, tcs, out);
+                    }
+                }
             }
             AcqStep::Finished(acq) => {
                 let success = acq.success;
@@ -323,7 +342,24 @@ impl<M: ModeLogic> Engine<M> {
             (Pending::GuideWait, Event::Timer) => {
                 let Some(g) = self.frame.as_ref() else { return self.next_guide_frame(tcs, out) };
                 match g.correction {
-                    Some(c) => self.request(Pending::GuideSend, Request::Guide(c), out),
+                    Some(c) => match self.gate.pass(&mut self.sent, c.dx_arcsec, c.dy_arcsec, c.drot_deg) {
+                        Ok(()) => self.request(Pending::GuideSend, Request::Guide(c), out),
+                        Err(why) => {
+                            // Never sent, and recorded so: nothing applied, the frame refused.
+                            if let Some(g) = self.frame.as_mut() {
+                                g.correction = None;
+                                g.kind = super::GuideFrameKind::Refused;
+                                g.row.status = ag_telemetry::FrameStatus::RefusedWild;
+                                g.row.applied_dx_arcsec = 0.0;
+                                g.row.applied_dy_arcsec = 0.0;
+                                g.row.applied_drot_mdeg = 0.0;
+                            }
+                            out.push(Output::Notice(Notice::Warning {
+                                message: format!("correction gate refused a guide correction: {why}"),
+                            }));
+                            self.guide_frame_done(tcs, out)
+                        }
+                    },
                     None => self.guide_frame_done(tcs, out),
                 }
             }

@@ -30,10 +30,12 @@
 
 mod commands;
 mod driver;
+mod gate;
 mod machine;
 mod mode;
 
 pub use driver::{drive, perform};
+pub use gate::{CorrectionGate, Sent};
 pub use machine::Engine;
 pub use mode::{
     AcqInput, AcqStep, AcquisitionLog, FibreMark, FrameDetail, GuideFrame, GuideFrameKind, GuideMark, ModeLogic,
