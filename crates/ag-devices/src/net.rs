@@ -53,6 +53,21 @@ impl Connection {
         Ok(Connection { device, addr: addr.to_string(), reader: BufReader::new(sock), writer })
     }
 
+    /// Connect and authenticate with the server's shared secret (`{"cmd": "auth", "token": T}`
+    /// first), when it has one.
+    pub fn connect_auth(
+        device: &'static str,
+        addr: &str,
+        timeout: Duration,
+        token: Option<&str>,
+    ) -> Result<Self, DeviceError> {
+        let mut c = Connection::connect(device, addr, timeout)?;
+        if let Some(t) = token {
+            c.call(json!({"cmd": "auth", "token": t}))?;
+        }
+        Ok(c)
+    }
+
     /// Send a request and read the answer line (an `ok: false` answer becomes an error).
     pub fn call(&mut self, request: Value) -> Result<Value, DeviceError> {
         let mut line = request.to_string();
@@ -183,7 +198,12 @@ const TCS: &str = "remote TCS";
 impl RemoteTcs {
     /// Connect (10 s timeout per call).
     pub fn connect(addr: &str) -> Result<Self, DeviceError> {
-        Ok(RemoteTcs { conn: Mutex::new(Connection::connect(TCS, addr, Duration::from_secs(10))?) })
+        Self::connect_auth(addr, None)
+    }
+
+    /// Connect to a server that wants its shared secret.
+    pub fn connect_auth(addr: &str, token: Option<&str>) -> Result<Self, DeviceError> {
+        Ok(RemoteTcs { conn: Mutex::new(Connection::connect_auth(TCS, addr, Duration::from_secs(10), token)?) })
     }
 
     fn call(&self, v: Value) -> Result<Value, DeviceError> {
@@ -272,7 +292,13 @@ pub struct RemoteClock {
 impl RemoteClock {
     /// Connect (a sleep may take as long as the server's clock takes: 1 h timeout).
     pub fn connect(addr: &str) -> Result<Self, DeviceError> {
-        Ok(RemoteClock { conn: Mutex::new(Connection::connect("time server", addr, Duration::from_secs(3600))?) })
+        Self::connect_auth(addr, None)
+    }
+
+    /// Connect to a server that wants its shared secret.
+    pub fn connect_auth(addr: &str, token: Option<&str>) -> Result<Self, DeviceError> {
+        let c = Connection::connect_auth("time server", addr, Duration::from_secs(3600), token)?;
+        Ok(RemoteClock { conn: Mutex::new(c) })
     }
 }
 
@@ -299,7 +325,12 @@ const CAM: &str = "remote camera";
 impl RemoteCamera {
     /// Connect (an exposure may take as long as it takes: 1 h timeout).
     pub fn connect(addr: &str) -> Result<Self, DeviceError> {
-        Ok(RemoteCamera { conn: Connection::connect(CAM, addr, Duration::from_secs(3600))? })
+        Self::connect_auth(addr, None)
+    }
+
+    /// Connect to a server that wants its shared secret.
+    pub fn connect_auth(addr: &str, token: Option<&str>) -> Result<Self, DeviceError> {
+        Ok(RemoteCamera { conn: Connection::connect_auth(CAM, addr, Duration::from_secs(3600), token)? })
     }
 }
 

@@ -24,7 +24,7 @@ fn the_ag_acquires_through_tcs_and_camera_servers() {
     let tcs_listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let tcs_addr = tcs_listener.local_addr().unwrap().to_string();
     let served = truth_tcs.clone();
-    std::thread::spawn(move || serve_tcs(tcs_listener, served));
+    std::thread::spawn(move || serve_tcs(tcs_listener, served, None));
     // The AG slews through the network.
     let mut tcs = RemoteTcs::connect(&tcs_addr).unwrap();
     tcs.slew(field).unwrap();
@@ -40,7 +40,7 @@ fn the_ag_acquires_through_tcs_and_camera_servers() {
     );
     let cam_listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let cam_addr = cam_listener.local_addr().unwrap().to_string();
-    std::thread::spawn(move || serve_camera(cam_listener, camera));
+    std::thread::spawn(move || serve_camera(cam_listener, camera, None));
     let mut cam = RemoteCamera::connect(&cam_addr).unwrap();
     let clock = RemoteClock::connect(&tcs_addr).unwrap();
     let profile = InstrumentProfile::weave();

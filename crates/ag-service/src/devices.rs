@@ -39,6 +39,8 @@ pub enum Devices {
         camera: String,
         /// The guide link's tty, if corrections go that way.
         guide_link: Option<String>,
+        /// The servers' shared secret, if they want one.
+        token: Option<String>,
     },
 }
 
@@ -159,8 +161,9 @@ pub fn device_worker(
                         rig = Some(Rig { tcs: Box::new(tcs.clone()), camera: Box::new(camera), clock: sim_clock });
                         (Box::new(tcs) as ReadTcs, fields)
                     }),
-                    Devices::Remote { tcs, camera, guide_link } => {
-                        set_up_remote(tcs, camera, guide_link.as_deref(), request).map(|(r, reads, fields)| {
+                    Devices::Remote { tcs, camera, guide_link, token } => {
+                        let servers = (tcs.as_str(), camera.as_str(), token.as_deref());
+                        set_up_remote(servers, guide_link.as_deref(), request).map(|(r, reads, fields)| {
                             rig = Some(r);
                             (reads, fields)
                         })
@@ -236,8 +239,7 @@ fn publish_tcs(shared: &Shared, tcs: &dyn Tcs) {
 /// The remote devices for an OB: connected afresh (a server restarted between OBs is found
 /// again), the telescope slewed to the field. LIFU only: the camera server renders LIFU frames.
 fn set_up_remote(
-    tcs_addr: &str,
-    camera_addr: &str,
+    (tcs_addr, camera_addr, token): (&str, &str, Option<&str>),
     guide_link: Option<&str>,
     request: SetupRequest,
 ) -> Result<(Rig, ReadTcs, Fields), String> {
@@ -247,11 +249,11 @@ fn set_up_remote(
         );
     }
     let e = |d: DeviceError| d.to_string();
-    let mut tcs = RemoteTcs::connect(tcs_addr).map_err(e)?;
+    let mut tcs = RemoteTcs::connect_auth(tcs_addr, token).map_err(e)?;
     tcs.slew(request.field).map_err(e)?;
-    let reads: ReadTcs = Box::new(RemoteTcs::connect(tcs_addr).map_err(e)?);
-    let camera = Box::new(RemoteCamera::connect(camera_addr).map_err(e)?);
-    let clock: Arc<dyn Clock> = Arc::new(RemoteClock::connect(tcs_addr).map_err(e)?);
+    let reads: ReadTcs = Box::new(RemoteTcs::connect_auth(tcs_addr, token).map_err(e)?);
+    let camera = Box::new(RemoteCamera::connect_auth(camera_addr, token).map_err(e)?);
+    let clock: Arc<dyn Clock> = Arc::new(RemoteClock::connect_auth(tcs_addr, token).map_err(e)?);
     let tcs: Box<dyn Tcs> = match guide_link {
         Some(path) => {
             Box::new(LinkedTcs { tcs, link: SerialGuideLink::open(path, Duration::from_secs(2)).map_err(e)? })

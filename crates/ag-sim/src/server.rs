@@ -159,10 +159,11 @@ pub const CLIENT_TIMEOUT_S: u64 = 600;
 /// Accept clients on `listener`, each on its own thread running `serve(reader, writer)`, at most
 /// [`MAX_CLIENTS`] at once, with read and write timeouts: an idle client or one that never reads
 /// holds only its own thread.
-fn accept<F>(listener: TcpListener, serve: F)
+fn accept<F>(listener: TcpListener, token: Option<String>, serve: F)
 where
     F: Fn(BufReader<TcpStream>, TcpStream) + Send + Sync + 'static,
 {
+    let token = Arc::new(token);
     use std::sync::atomic::{AtomicUsize, Ordering};
     let serve = Arc::new(serve);
     let clients = Arc::new(AtomicUsize::new(0));
@@ -176,12 +177,41 @@ where
             let _ = reply(&mut writer, Err(format!("at most {MAX_CLIENTS} clients at once")));
             continue;
         }
-        let (serve, clients) = (serve.clone(), clients.clone());
+        let (serve, clients, token) = (serve.clone(), clients.clone(), token.clone());
         std::thread::spawn(move || {
-            serve(BufReader::new(stream), writer);
+            let mut reader = BufReader::new(stream);
+            if authenticated(&mut reader, &mut writer, token.as_deref()) {
+                serve(reader, writer);
+            }
             clients.fetch_sub(1, Ordering::SeqCst);
         });
     }
+}
+
+/// A server with a shared secret takes commands only after `{"cmd": "auth", "token": T}`; three
+/// wrong or missing tokens close the connection.
+fn authenticated(reader: &mut BufReader<TcpStream>, writer: &mut TcpStream, token: Option<&str>) -> bool {
+    let Some(token) = token else { return true };
+    for _ in 0..3 {
+        let Some(line) = next_request(reader, writer) else { return false };
+        let req: Value = serde_json::from_str(&line).unwrap_or(Value::Null);
+        let given = req["token"].as_str().unwrap_or("");
+        // Compared in full whatever the first difference (no early exit to time).
+        let same =
+            given.len() == token.len() && given.bytes().zip(token.bytes()).fold(0u8, |a, (x, y)| a | (x ^ y)) == 0;
+        if req["cmd"] == "auth" && same {
+            return reply(writer, Ok(json!({"ok": true}))).is_ok();
+        }
+        let why = if req["cmd"] == "auth" {
+            "wrong token"
+        } else {
+            "authenticate first: {\"cmd\": \"auth\", \"token\": ...}"
+        };
+        if reply(writer, Err(why.into())).is_err() {
+            return false;
+        }
+    }
+    false
 }
 
 /// The next request line; `None` when the client is gone, timed out, or sent a line over
@@ -201,8 +231,8 @@ fn next_request(reader: &mut BufReader<TcpStream>, writer: &mut TcpStream) -> Op
 
 /// Serve `tcs` on `listener` until the process ends: one thread per connection, all sharing the
 /// telescope (a `SimTcs` clone shares its state).
-pub fn serve_tcs(listener: TcpListener, tcs: SimTcs) {
-    accept(listener, move |mut reader, mut writer| {
+pub fn serve_tcs(listener: TcpListener, tcs: SimTcs, token: Option<String>) {
+    accept(listener, token, move |mut reader, mut writer| {
         let mut tcs = tcs.clone();
         while let Some(line) = next_request(&mut reader, &mut writer) {
             let r = serde_json::from_str::<Value>(&line)
@@ -218,9 +248,9 @@ pub fn serve_tcs(listener: TcpListener, tcs: SimTcs) {
 /// Serve `camera` on `listener`: clients on their own threads, one exposure at a time (the
 /// camera is locked for the exposure only; a frame is written to its client after the lock is
 /// released, so a client that does not read blocks nobody else).
-pub fn serve_camera(listener: TcpListener, camera: SimCamera) {
+pub fn serve_camera(listener: TcpListener, camera: SimCamera, token: Option<String>) {
     let camera = Arc::new(Mutex::new(camera));
-    accept(listener, move |mut reader, mut writer| {
+    accept(listener, token, move |mut reader, mut writer| {
         while let Some(line) = next_request(&mut reader, &mut writer) {
             let req: Value = match serde_json::from_str(&line) {
                 Ok(v) => v,
@@ -297,7 +327,13 @@ pub struct RemoteTelescope {
 impl RemoteTelescope {
     /// Connect to a TCS server.
     pub fn connect(addr: &str) -> Result<Self, DeviceError> {
-        Ok(RemoteTelescope { conn: Mutex::new(Connection::connect("TCS server", addr, Duration::from_secs(3600))?) })
+        Self::connect_auth(addr, None)
+    }
+
+    /// Connect to a TCS server that wants its shared secret.
+    pub fn connect_auth(addr: &str, token: Option<&str>) -> Result<Self, DeviceError> {
+        let c = Connection::connect_auth("TCS server", addr, Duration::from_secs(3600), token)?;
+        Ok(RemoteTelescope { conn: Mutex::new(c) })
     }
 
     fn call(&self, v: Value) -> Result<Value, DeviceError> {

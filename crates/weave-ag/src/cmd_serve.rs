@@ -47,6 +47,9 @@ pub struct ServeArgs {
     /// link) instead of the TCS's line protocol.
     #[arg(long)]
     pub guide_link: Option<String>,
+    /// Remote devices: a file holding the servers' shared secret (their `--token-file`).
+    #[arg(long)]
+    pub device_token_file: Option<PathBuf>,
 }
 
 /// The same options in a TOML file.
@@ -64,6 +67,7 @@ struct ServeFile {
     tcs: Option<String>,
     camera: Option<String>,
     guide_link: Option<String>,
+    device_token_file: Option<PathBuf>,
 }
 
 /// `speed = 50` or `speed = "max"`.
@@ -106,6 +110,7 @@ impl ServeArgs {
             tcs: self.tcs.or(f.tcs),
             camera: self.camera.or(f.camera),
             guide_link: self.guide_link.or(f.guide_link),
+            device_token_file: self.device_token_file.or(f.device_token_file),
         })
     }
 
@@ -114,16 +119,29 @@ impl ServeArgs {
         use ag_service::devices::Devices;
         match self.devices.as_deref().unwrap_or("sim") {
             "remote" => match (&self.tcs, &self.camera) {
-                (Some(tcs), Some(camera)) => Ok(Devices::Remote {
-                    tcs: tcs.clone(),
-                    camera: camera.clone(),
-                    guide_link: self.guide_link.clone(),
-                }),
+                (Some(tcs), Some(camera)) => {
+                    let token = match &self.device_token_file {
+                        Some(p) => Some(
+                            std::fs::read_to_string(p)
+                                .map_err(|e| anyhow::anyhow!("--device-token-file {}: {e}", p.display()))?
+                                .trim()
+                                .to_string(),
+                        ),
+                        None => None,
+                    };
+                    Ok(Devices::Remote {
+                        tcs: tcs.clone(),
+                        camera: camera.clone(),
+                        guide_link: self.guide_link.clone(),
+                        token,
+                    })
+                }
                 _ => anyhow::bail!("--devices remote needs --tcs HOST:PORT and --camera HOST:PORT"),
             },
             _ => {
-                if self.tcs.is_some() || self.camera.is_some() || self.guide_link.is_some() {
-                    anyhow::bail!("--tcs, --camera and --guide-link need --devices remote");
+                let remote_only = [self.tcs.is_some(), self.camera.is_some(), self.guide_link.is_some()];
+                if remote_only.contains(&true) || self.device_token_file.is_some() {
+                    anyhow::bail!("--tcs, --camera, --guide-link and --device-token-file need --devices remote");
                 }
                 Ok(Devices::Sim)
             }

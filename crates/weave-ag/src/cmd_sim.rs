@@ -165,10 +165,36 @@ pub struct TcsServer<'a> {
     pub seed: u64,
     pub pty: bool,
     pub redis: Option<&'a str>,
+    pub token_file: Option<&'a Path>,
+}
+
+/// The shared secret from `--token-file`; refused when a server would listen beyond loopback
+/// without one (anyone on the network could slew the telescope).
+pub fn device_token(listen: &str, token_file: Option<&Path>) -> Result<Option<String>> {
+    let token = match token_file {
+        Some(p) => {
+            let t = std::fs::read_to_string(p).with_context(|| format!("--token-file {}", p.display()))?;
+            let t = t.trim().to_string();
+            if t.is_empty() {
+                bail!("--token-file {}: the file is empty", p.display());
+            }
+            Some(t)
+        }
+        None => None,
+    };
+    let loopback = listen
+        .parse::<std::net::SocketAddr>()
+        .map(|a| a.ip().is_loopback())
+        .unwrap_or_else(|_| listen.starts_with("localhost:"));
+    if !loopback && token.is_none() {
+        bail!("--listen {listen} is not a loopback address: give a shared secret with --token-file");
+    }
+    Ok(token)
 }
 
 pub fn serve_tcs(o: &TcsServer<'_>) -> Result<()> {
-    let TcsServer { listen, start, speed, pointing_error, rotation_error, seed, pty, redis } = *o;
+    let TcsServer { listen, start, speed, pointing_error, rotation_error, seed, pty, redis, token_file } = *o;
+    let token = device_token(listen, token_file)?;
     let t0 = UtcTime::parse_iso(start).with_context(|| format!("--start {start:?}"))?;
     let pe: Vec<f64> = pointing_error
         .split(',')
@@ -199,13 +225,16 @@ pub fn serve_tcs(o: &TcsServer<'_>) -> Result<()> {
         std::thread::spawn(move || publish_tcs(&mut board, &t));
     }
     std::io::Write::flush(&mut std::io::stdout())?;
-    ag_sim::server::serve_tcs(listener, tcs);
+    ag_sim::server::serve_tcs(listener, tcs, token);
     Ok(())
 }
 
-/// Run `sim camera`: serve a simulated LIFU camera looking through a TCS server.
-pub fn serve_camera(listen: &str, tcs_addr: &str, seeing: f64, seed: u64) -> Result<()> {
-    let telescope = ag_sim::server::RemoteTelescope::connect(tcs_addr).with_context(|| format!("--tcs {tcs_addr}"))?;
+/// Run `sim camera`: serve a simulated LIFU camera looking through a TCS server (the same
+/// shared secret, when given, for its clients and for the TCS server).
+pub fn serve_camera(listen: &str, tcs_addr: &str, seeing: f64, seed: u64, token_file: Option<&Path>) -> Result<()> {
+    let token = device_token(listen, token_file)?;
+    let telescope = ag_sim::server::RemoteTelescope::connect_auth(tcs_addr, token.as_deref())
+        .with_context(|| format!("--tcs {tcs_addr}"))?;
     let mut cam = SimCamera::new(
         telescope,
         InstrumentProfile::weave(),
@@ -219,7 +248,7 @@ pub fn serve_camera(listen: &str, tcs_addr: &str, seeing: f64, seed: u64) -> Res
     let listener = std::net::TcpListener::bind(listen).with_context(|| format!("--listen {listen}"))?;
     println!("listening on {}", listener.local_addr()?);
     std::io::Write::flush(&mut std::io::stdout())?;
-    ag_sim::server::serve_camera(listener, cam);
+    ag_sim::server::serve_camera(listener, cam, token);
     Ok(())
 }
 

@@ -385,6 +385,10 @@ enum SimCommand {
         /// keys weave:tcs:state and weave:tcs:weather, every 100 ms), where the AG reads them.
         #[arg(long)]
         redis: Option<String>,
+        /// A file holding a shared secret clients must give first (`{"cmd":"auth","token":T}`);
+        /// required when --listen is not a loopback address.
+        #[arg(long)]
+        token_file: Option<PathBuf>,
     },
     /// Serve a simulated LIFU AG camera on the network, looking through a TCS server at the
     /// synthetic sky around wherever the telescope points.
@@ -401,6 +405,9 @@ enum SimCommand {
         /// Noise seed.
         #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = parse_seed)]
         seed: u64,
+        /// The shared secret for this server's clients and for the TCS server (as `sim tcs`).
+        #[arg(long)]
+        token_file: Option<PathBuf>,
     },
     /// Export the synthetic sky's catalogue (what the AG sees) as Gaia CSV.
     Catalog {
@@ -719,7 +726,7 @@ fn run_sim(command: SimCommand) -> anyhow::Result<()> {
             fibres: fibres.as_deref(),
             calibration: calibration.as_deref(),
         }),
-        SimCommand::Tcs { listen, start, speed, pointing_error, rotation_error, seed, pty, redis } => {
+        SimCommand::Tcs { listen, start, speed, pointing_error, rotation_error, seed, pty, redis, token_file } => {
             cmd_sim::serve_tcs(&cmd_sim::TcsServer {
                 listen: &listen,
                 start: &start,
@@ -729,9 +736,12 @@ fn run_sim(command: SimCommand) -> anyhow::Result<()> {
                 seed,
                 pty,
                 redis: redis.as_deref(),
+                token_file: token_file.as_deref(),
             })
         }
-        SimCommand::Camera { listen, tcs, seeing, seed } => cmd_sim::serve_camera(&listen, &tcs, seeing, seed),
+        SimCommand::Camera { listen, tcs, seeing, seed, token_file } => {
+            cmd_sim::serve_camera(&listen, &tcs, seeing, seed, token_file.as_deref())
+        }
         SimCommand::Catalog { field, radius, mag_limit, output } => {
             cmd_sim::catalog(cmd_sim::parse_field(&field)?, radius, mag_limit, &output)
         }

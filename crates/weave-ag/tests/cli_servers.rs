@@ -196,21 +196,46 @@ fn sigterm_ends_serve_cleanly_with_whole_telemetry_rows() {
 #[test]
 fn serve_on_remote_devices_from_a_config_file_reads_the_tcs_from_the_noticeboard() {
     let redis = ag_testkit::Redis::start("remote");
+    let dir = tmpdir("remote");
+    // The device servers want a shared secret; the AG gives it.
+    let secret = dir.join("devices.token");
+    std::fs::write(&secret, "d3v1ce\n").unwrap();
+    let secret = secret.to_str().unwrap().to_string();
     let (_tcs, l) = start(
-        &["sim", "tcs", "--listen", "127.0.0.1:0", "--pointing-error", "9,-6", "--pty", "--redis", &redis.url()],
+        &[
+            "sim",
+            "tcs",
+            "--listen",
+            "127.0.0.1:0",
+            "--pointing-error",
+            "9,-6",
+            "--pty",
+            "--redis",
+            &redis.url(),
+            "--token-file",
+            &secret,
+        ],
         3,
     );
     let tcs_addr = addr(&l[0]);
     let pty = l[1].strip_prefix("guide link on ").unwrap().to_string();
     assert!(l[2].starts_with("publishing on redis://"), "{l:?}");
-    let (_cam, l) = start(&["sim", "camera", "--listen", "127.0.0.1:0", "--tcs", &tcs_addr], 1);
+    let (_cam, l) =
+        start(&["sim", "camera", "--listen", "127.0.0.1:0", "--tcs", &tcs_addr, "--token-file", &secret], 1);
     let cam_addr = addr(&l[0]);
-    let dir = tmpdir("remote");
+    // Without the secret, nothing is served; with a wrong one, neither.
+    let e = RemoteTcs::connect(&tcs_addr).and_then(|t| t.state()).unwrap_err().to_string();
+    assert!(e.contains("authenticate first"), "{e}");
+    assert!(RemoteTcs::connect_auth(&tcs_addr, Some("guess")).is_err());
+    assert!(RemoteCamera::connect_auth(&cam_addr, Some("d3v1ce")).is_ok());
+    // A server beyond loopback needs a secret.
+    let o = run(&["sim", "tcs", "--listen", "0.0.0.0:0"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("not a loopback address"));
     let config = dir.join("serve.toml");
     std::fs::write(
         &config,
         format!(
-            "devices = \"remote\"\ntcs = \"{tcs_addr}\"\ncamera = \"{cam_addr}\"\nguide_link = \"{pty}\"\nredis = \"{}\"\nlisten = \"127.0.0.1:9\"\n",
+            "devices = \"remote\"\ntcs = \"{tcs_addr}\"\ncamera = \"{cam_addr}\"\nguide_link = \"{pty}\"\nredis = \"{}\"\nlisten = \"127.0.0.1:9\"\ndevice_token_file = \"{secret}\"\n",
             redis.url()
         ),
     )
