@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::{draw, run_scenario, Conditions, Context, ObSummary, Result, SimulateOptions};
 
 /// Options of a campaign.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CampaignOptions {
     /// OBs.
     pub obs: usize,
@@ -93,11 +93,21 @@ pub struct CampaignStats {
 /// One OB of a campaign: its summary and rows, or why it could not be run.
 pub type ObRun = Result<(ObSummary, Vec<TelemetryRow>), String>;
 
-/// Run the OBs in parallel (on rayon's pool); `done` is called as each finishes (progress).
-pub fn run_obs(o: &CampaignOptions, done: &(dyn Fn() + Sync)) -> Vec<ObRun> {
+/// Run the OBs in parallel (on rayon's pool), taking those `kept` already has (OB index from 0) instead of running them
+/// again, and telling `finished` of each as it ends (to keep it: a campaign killed midway
+/// resumes from what it kept).
+pub fn run_obs_kept(
+    o: &CampaignOptions,
+    kept: &(dyn Fn(usize) -> Option<ObRun> + Sync),
+    finished: &(dyn Fn(usize, &ObRun) + Sync),
+) -> Vec<ObRun> {
     (0..o.obs)
         .into_par_iter()
         .map(|k| {
+            if let Some(r) = kept(k) {
+                finished(k, &r);
+                return r;
+            }
             let seed = o.seed + k as u64;
             let r = (|| -> Result<(ObSummary, Vec<TelemetryRow>)> {
                 let sc = draw(&SimulateOptions {
@@ -113,8 +123,9 @@ pub fn run_obs(o: &CampaignOptions, done: &(dyn Fn() + Sync)) -> Vec<ObRun> {
                     .with_context(|| format!("OB {} (seed {seed}): {}", k + 1, sc.to_line()))?;
                 Ok((outcome.summary, outcome.rows))
             })();
-            done();
-            r.map_err(|e| e.to_string())
+            let r = r.map_err(|e| e.to_string());
+            finished(k, &r);
+            r
         })
         .collect()
 }

@@ -200,7 +200,8 @@ impl Scenario {
 }
 
 /// How conditions are drawn.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Conditions {
     /// Good conditions: seeing 0.5-1.5 arcsec, altitude above 35 deg, the AG's own guide star.
     Nominal,

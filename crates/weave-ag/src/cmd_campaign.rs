@@ -7,7 +7,7 @@ use std::io::Write;
 use std::path::Path;
 
 use ag_guide::telemetry::CsvWriter;
-use ag_harness::campaign::{run_obs, statistics, CampaignOptions, CampaignStats};
+use ag_harness::campaign::{run_obs_kept, statistics, CampaignOptions, CampaignStats, ObRun};
 use anyhow::{Context, Result};
 use serde_json::json;
 
@@ -15,10 +15,10 @@ use crate::output::AtomicFile;
 
 /// Both algorithms on the same seeds: DIR/improved and DIR/baseline (each a whole campaign with
 /// its report), then DIR/report with the two side by side and the paper's Table 2 beside them.
-pub fn compare(o: &CampaignOptions, progress: bool, out: &Path) -> Result<()> {
+pub fn compare(o: &CampaignOptions, progress: bool, resume: bool, out: &Path) -> Result<()> {
     let mut both = serde_json::Map::new();
     for (name, baseline) in [("improved", false), ("baseline", true)] {
-        let stats = run_quiet(&CampaignOptions { baseline, ..*o }, progress, &out.join(name))?;
+        let stats = run_quiet(&CampaignOptions { baseline, ..*o }, progress, resume, &out.join(name))?;
         both.insert(name.to_string(), serde_json::to_value(stats)?);
     }
     let inputs = [out.join("improved").join("telemetry.csv"), out.join("baseline").join("telemetry.csv")];
@@ -29,16 +29,17 @@ pub fn compare(o: &CampaignOptions, progress: bool, out: &Path) -> Result<()> {
 }
 
 /// Run the campaign into `out` and print its statistics (campaign.json).
-pub fn run(o: &CampaignOptions, progress: bool, out: &Path) -> Result<CampaignStats> {
-    let stats = run_quiet(o, progress, out)?;
+pub fn run(o: &CampaignOptions, progress: bool, resume: bool, out: &Path) -> Result<CampaignStats> {
+    let stats = run_quiet(o, progress, resume, out)?;
     crate::output::print_line(&serde_json::to_string_pretty(&stats)?)?;
     Ok(stats)
 }
 
 /// Run the campaign into `out`: telemetry.csv (all OBs), obs.json (each OB's summary),
 /// campaign.json (the statistics) and report/ (`weave-ag report` of the telemetry).
-fn run_quiet(o: &CampaignOptions, progress: bool, out: &Path) -> Result<CampaignStats> {
+fn run_quiet(o: &CampaignOptions, progress: bool, resume: bool, out: &Path) -> Result<CampaignStats> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let kept = Checkpoint::open(out, o, resume)?;
     let wall = std::time::Instant::now();
     let bar = if progress { indicatif::ProgressBar::new(o.obs as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
@@ -52,8 +53,14 @@ fn run_quiet(o: &CampaignOptions, progress: bool, out: &Path) -> Result<Campaign
         if o.mos { "MOS" } else { "LIFU" },
         if o.baseline { "baseline" } else { "improved" }
     ));
-    let results = run_obs(o, &|| bar.inc(1));
+    let results = run_obs_kept(o, &|k| kept.get(k), &|k, r| {
+        kept.put(k, r);
+        bar.inc(1)
+    });
     bar.finish_and_clear();
+    if let Some(e) = kept.error() {
+        anyhow::bail!("keeping finished OBs in {}: {e}", kept.dir.display());
+    }
     if progress {
         eprintln!(
             "campaign: {} OBs in {:.1} s ({} failed to run)",
@@ -102,5 +109,75 @@ fn run_quiet(o: &CampaignOptions, progress: bool, out: &Path) -> Result<Campaign
     drop(csv);
     // The report of the whole campaign, from its telemetry.
     crate::cmd_report::write_report(&[out.join("telemetry.csv")], &out.join("report"))?;
+    // Everything is in the campaign's files now: the checkpoint has served.
+    let _ = std::fs::remove_dir_all(&kept.dir);
     Ok(stats)
 }
+
+/// The OBs finished so far, each in `DIR/done/ob_K.json` (its summary and telemetry, written
+/// whole as it ends), with the options they were run with: a campaign killed midway resumes
+/// from them (`--resume`), running only the OBs not yet kept.
+struct Checkpoint {
+    dir: std::path::PathBuf,
+    resume: bool,
+    failed: std::sync::Mutex<Option<String>>,
+}
+
+impl Checkpoint {
+    fn open(out: &Path, o: &CampaignOptions, resume: bool) -> Result<Checkpoint> {
+        let dir = out.join("done");
+        let options = dir.join("options.json");
+        if resume {
+            let text = std::fs::read_to_string(&options)
+                .with_context(|| format!("--resume: nothing to resume in {} ({})", out.display(), options.display()))?;
+            let was: CampaignOptions = serde_json::from_str(&text).with_context(|| format!("{}", options.display()))?;
+            if was != *o {
+                anyhow::bail!(
+                    "--resume: {} was run with other options ({text}); run it without --resume",
+                    out.display()
+                );
+            }
+        } else {
+            let _ = std::fs::remove_dir_all(&dir);
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            std::fs::write(&options, serde_json::to_string(o)?).with_context(|| format!("{}", options.display()))?;
+        }
+        Ok(Checkpoint { dir, resume, failed: std::sync::Mutex::new(None) })
+    }
+
+    fn path(&self, k: usize) -> std::path::PathBuf {
+        self.dir.join(format!("ob_{}.json", k + 1))
+    }
+
+    /// A kept OB (resuming only; an unreadable file is run again).
+    fn get(&self, k: usize) -> Option<ObRun> {
+        if !self.resume {
+            return None;
+        }
+        let text = std::fs::read_to_string(self.path(k)).ok()?;
+        serde_json::from_str::<KeptOb>(&text).ok().map(|o| o.0)
+    }
+
+    /// Keep a finished OB, whole or not at all (written beside, then renamed).
+    fn put(&self, k: usize, r: &ObRun) {
+        let (path, tmp) = (self.path(k), self.dir.join(format!(".ob_{}.json.partial", k + 1)));
+        let written = serde_json::to_vec(&KeptObRef(r))
+            .map_err(|e| e.to_string())
+            .and_then(|b| std::fs::write(&tmp, b).map_err(|e| e.to_string()))
+            .and_then(|_| std::fs::rename(&tmp, &path).map_err(|e| e.to_string()));
+        if let Err(e) = written {
+            let _ = std::fs::remove_file(&tmp);
+            self.failed.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert(e);
+        }
+    }
+
+    fn error(&self) -> Option<String> {
+        self.failed.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+}
+
+#[derive(serde::Deserialize)]
+struct KeptOb(ObRun);
+
+#[derive(serde::Serialize)]
+struct KeptObRef<'a>(&'a ObRun);

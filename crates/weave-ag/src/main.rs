@@ -600,6 +600,10 @@ struct CampaignArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Go on with a campaign that was killed: the OBs it had finished (kept in DIR/done, one
+    /// file each as it ends) are taken as they are, the rest run. The options must be the same.
+    #[arg(long)]
+    resume: bool,
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
@@ -644,7 +648,8 @@ fn run_flux_loss(a: &FluxLossArgs) -> anyhow::Result<()> {
 
 /// `campaign`: parse, then run (or compare) through ag-harness.
 fn run_campaign(a: CampaignArgs) -> anyhow::Result<()> {
-    let CampaignArgs { mode, obs, seed, baseline, exposures, exposure_time, conditions, compare, quiet, out } = a;
+    let CampaignArgs { mode, obs, seed, baseline, exposures, exposure_time, conditions, compare, quiet, resume, out } =
+        a;
     let mos = parse_mos_mode(&mode)?;
     if obs == 0 {
         anyhow::bail!("--obs 0: a campaign needs at least one OB");
@@ -659,9 +664,9 @@ fn run_campaign(a: CampaignArgs) -> anyhow::Result<()> {
         conditions: conditions.parse::<ag_harness::Conditions>()?,
     };
     if compare {
-        cmd_campaign::compare(&o, !quiet, &out)
+        cmd_campaign::compare(&o, !quiet, resume, &out)
     } else {
-        cmd_campaign::run(&o, !quiet, &out).map(|_| ())
+        cmd_campaign::run(&o, !quiet, resume, &out).map(|_| ())
     }
 }
 

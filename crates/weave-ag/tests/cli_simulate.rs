@@ -381,3 +381,56 @@ fn a_rotation_beyond_the_gate_is_refused_not_sent() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A campaign killed midway keeps every OB it had finished (DIR/done, one file each), and
+/// `--resume` runs only the rest: the result is the uninterrupted campaign's, OB for OB.
+#[test]
+fn a_killed_campaign_resumes_from_the_obs_it_finished() {
+    let dir = tmpdir("resume");
+    let args = |out: &std::path::Path| -> Vec<String> {
+        ["campaign", "--obs", "6", "--seed", "40", "--exposures", "1", "--exposure-time", "300", "--quiet", "--out"]
+            .iter()
+            .map(|s| s.to_string())
+            .chain([out.display().to_string()])
+            .collect()
+    };
+    let whole = dir.join("whole");
+    let o = run(&args(&whole).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!whole.join("done").exists(), "the checkpoint is removed once the campaign is whole");
+    // Killed once some OBs are kept.
+    let cut = dir.join("cut");
+    let mut child =
+        bin().args(args(&cut)).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let t0 = std::time::Instant::now();
+    let kept = |d: &std::path::Path| {
+        std::fs::read_dir(d.join("done"))
+            .map(|r| r.filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("ob_")).count())
+            .unwrap_or(0)
+    };
+    while kept(&cut) < 1 {
+        assert!(t0.elapsed() < std::time::Duration::from_secs(120), "no OB finished");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let n = kept(&cut);
+    assert!(n >= 1, "{n} OBs kept");
+    // Other options: refused.
+    let mut other = args(&cut);
+    other[4] = "41".into();
+    other.push("--resume".into());
+    let o = run(&other.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("other options"));
+    let mut again = args(&cut);
+    again.push("--resume".into());
+    let o = run(&again.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let obs = |d: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("obs.json")).unwrap()).unwrap()
+    };
+    assert_eq!(obs(&cut), obs(&whole), "resumed ({n} kept) and uninterrupted campaigns agree OB for OB");
+    let csv = |d: &std::path::Path| std::fs::read_to_string(d.join("telemetry.csv")).unwrap();
+    assert_eq!(csv(&cut), csv(&whole));
+    let _ = std::fs::remove_dir_all(&dir);
+}
