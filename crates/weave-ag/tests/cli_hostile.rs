@@ -177,3 +177,63 @@ fn a_damaged_packet_gets_one_answer_and_the_next_packet_its_own() {
     std::thread::sleep(Duration::from_millis(300));
     link.send(&GuideCorrection { dx_arcsec: 0.1, dy_arcsec: 0.0, drot_deg: 0.0 }).unwrap();
 }
+
+/// Wrong but confident MOS solutions (issue 18): another field's fibre table was "matched" with
+/// a 30 608 arcsec error, plate positions of 1e12 mm likewise, and a fibre moved by 0.5 mm
+/// pulled the solution 1.36 arcsec off. Now the first two are refused, saying why, and the
+/// moved fibre is rejected by name while the others give the right answer.
+#[test]
+fn a_fibre_table_that_does_not_fit_is_refused_and_a_moved_fibre_rejected() {
+    let dir = tmpdir("mos-wrong");
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    for (field, frame, fibres) in [("165,35", "f.fits", "fib.csv"), ("120,40", "g.fits", "other.csv")] {
+        let o = run(&[
+            "sim",
+            "render",
+            "--mode",
+            "mos",
+            "--field",
+            field,
+            "--time",
+            "2026-03-10T23:30:00Z",
+            "--output",
+            &p(frame),
+            "--fibres",
+            &p(fibres),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let table = std::fs::read_to_string(dir.join("fib.csv")).unwrap();
+    let mut lines: Vec<Vec<String>> = table.lines().map(|l| l.split(',').map(String::from).collect()).collect();
+    let xi = lines[0].iter().position(|c| c == "plate_x_mm").unwrap();
+    let mut moved = lines.clone();
+    moved[3][xi] = format!("{}", moved[3][xi].parse::<f64>().unwrap() + 0.5);
+    for l in lines.iter_mut().skip(1) {
+        l[xi] = "1e12".into();
+    }
+    let write = |name: &str, rows: &[Vec<String>]| {
+        std::fs::write(dir.join(name), rows.iter().map(|r| r.join(",")).collect::<Vec<_>>().join("\n") + "\n").unwrap();
+    };
+    write("moved.csv", &moved);
+    write("huge.csv", &lines);
+    let solve = |fibres: &str| -> serde_json::Value {
+        let o = run(&["solve", &p("f.fits"), "--fibres", &p(fibres), "--output", &p("sol.json")]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sol.json")).unwrap()).unwrap()
+    };
+    for t in ["other.csv", "huge.csv"] {
+        let s = solve(t);
+        assert_eq!(s["status"], "no_match", "{t}: {s}");
+        assert!(s["message"].as_str().unwrap().contains("does not fit this field"), "{s}");
+        assert!(s["pointing_error"].is_null());
+    }
+    let good = solve("fib.csv");
+    let s = solve("moved.csv");
+    assert_eq!(s["status"], "matched");
+    assert!(s["message"].as_str().unwrap().contains("rejected as inconsistent with the others: fibre 3"), "{s}");
+    for k in ["east_arcsec", "north_arcsec"] {
+        let (a, b) = (s["pointing_error"][k].as_f64().unwrap(), good["pointing_error"][k].as_f64().unwrap());
+        assert!((a - b).abs() < 0.05, "{k}: {a} with the moved fibre left out, {b} with the right table");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

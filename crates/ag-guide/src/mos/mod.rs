@@ -88,6 +88,12 @@ pub struct MosConfig {
     pub converge_rms_arcsec: f64,
     /// Never offset by more than this (arcsec).
     pub max_offset_arcsec: f64,
+    /// A fibre whose star is expected farther than this from the fibre (arcsec) cannot be
+    /// seeing it: the fibre table does not fit the field (or its plate position is wrong).
+    pub max_expected_offset_arcsec: f64,
+    /// Fits with an rms above this (arcsec) lose their worst fibre (refitted) until they do not,
+    /// or are refused: a mispositioned fibre or a wrong table, never a confident answer.
+    pub max_rms_arcsec: f64,
     /// Spiral search step (arcsec, larger than the fibre's 4.8); 0 disables the search.
     pub spiral_step_arcsec: f64,
     /// Spiral search radius (arcsec).
@@ -134,6 +140,8 @@ impl MosConfig {
             converge_rot_deg: 0.01,
             converge_rms_arcsec: 0.5,
             max_offset_arcsec: 60.0,
+            max_expected_offset_arcsec: 60.0,
+            max_rms_arcsec: 1.5,
             spiral_step_arcsec: 4.0,
             spiral_max_arcsec: 40.0,
             edge_fraction: 0.7,

@@ -54,13 +54,21 @@ pub fn solve_mos(
         return fail("no_stars", "no usable pixels outside the fibres for the bias level".into(), used.len());
     };
     let tt = fa.sky().tt();
+    let px_arcsec = 1.0 / (profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * mos.px_per_mm());
     let mut matches = Vec::new();
     let mut pairs = Vec::new();
+    // Fibres whose star is expected far outside them: (fibre, arcsec).
+    let mut misfit: Vec<(u32, f64)> = Vec::new();
     for ((t, cal), m) in used.iter().zip(&measured) {
         let map = mos.fibre_mapping(t.plate, 0.0, cal.ccd, cal.orientation_deg);
         let Ok(prepared) = PreparedStar::propagate(&t.star, tt) else { continue };
         let Some(expected_plate) = fa.plate(&prepared) else { continue };
         let expected_px = map.pixel(expected_plate);
+        let expected_off = (expected_px.x - cal.ccd.x).hypot(expected_px.y - cal.ccd.y) * px_arcsec;
+        if expected_off.is_nan() || expected_off > config.max_expected_offset_arcsec {
+            misfit.push((t.fibre_id, expected_off));
+            continue;
+        }
         let Some(s) = m.source.as_ref().filter(|s| s.snr >= config.min_snr && s.flags & (1 | 32) == 0) else {
             continue;
         };
@@ -98,6 +106,22 @@ pub fn solve_mos(
         });
     }
     let n_ref = used.len();
+    if pairs.is_empty() && !misfit.is_empty() {
+        let (id, off) = misfit.iter().copied().fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+        return MosSolution {
+            n_reference: n_ref,
+            ..fail(
+                "no_match",
+                format!(
+                    "{} of {n_ref} fibres expect their star beyond {} arcsec of the fibre (fibre {id}: {off:.0} arcsec): \
+                     the fibre table does not fit this field, or its plate positions are wrong",
+                    misfit.len(),
+                    config.max_expected_offset_arcsec
+                ),
+                n_ref,
+            )
+        };
+    }
     if pairs.is_empty() {
         return MosSolution {
             n_reference: n_ref,
@@ -112,15 +136,47 @@ pub fn solve_mos(
         };
     }
     let rc = RigidConfig { weights_are_inverse_variances: true, clip_sigma: Some(4.0), ..RigidConfig::default() };
-    let fit = match fit_rigid(&pairs, &rc) {
-        Ok(f) => f,
-        Err(e) => return fail("error", format!("rigid fit: {e}"), n_ref),
-    };
     let scale = profile.optics.focal_plane_scale_um_per_arcsec * 1e-3;
+    // Fit; while the residuals are far above what centroids allow, drop the worst fibre and fit
+    // again (keeping two at least); if that does not cure it, refuse.
+    let mut rejected: Vec<(u32, f64)> = Vec::new();
+    let fit = loop {
+        let fit = match fit_rigid(&pairs, &rc) {
+            Ok(f) => f,
+            Err(e) => return fail("error", format!("rigid fit: {e}"), n_ref),
+        };
+        let rms = fit.rms / scale;
+        if rms <= config.max_rms_arcsec {
+            break fit;
+        }
+        if pairs.len() <= 2 {
+            return MosSolution {
+                n_reference: n_ref,
+                ..fail(
+                    "no_match",
+                    format!(
+                        "residuals of {rms:.2} arcsec rms, far above the centroid errors, with {} fibres left{}: \
+                         mispositioned fibres or a wrong fibre table",
+                        pairs.len(),
+                        rejected_note(&rejected)
+                    ),
+                    n_ref,
+                )
+            };
+        }
+        let (sn, cs) = fit.rotation_rad.sin_cos();
+        let resid = |p: &PointPair| {
+            let (ex, ey) = (cs * p.rx - sn * p.ry + fit.tx, sn * p.rx + cs * p.ry + fit.ty);
+            (p.mx - ex).hypot(p.my - ey) / scale
+        };
+        let worst = (0..pairs.len()).max_by(|&a, &b| resid(&pairs[a]).total_cmp(&resid(&pairs[b]))).unwrap_or(0);
+        rejected.push((matches[worst].fibre_id, resid(&pairs[worst])));
+        pairs.remove(worst);
+        matches.remove(worst);
+    };
     let sign = pa_rotation_sign(&fa, &ctx.pointing, &geometry);
     // The error at the optical axis (the field centre).
     let pe = pointing_error_at(&fa, mos.axis_plate, fit.rotation_rad, (fit.tx, fit.ty), sign, fit.covariance[0][0]);
-    let px_arcsec = 1.0 / (profile.optics.focal_plane_scale_um_per_arcsec * 1e-3 * mos.px_per_mm());
     let n = matches.len();
     let transparency = median(
         matches.iter().map(|m| m.flux / (10f64.powf(-0.4 * (m.g_mag - config.zero_point_g)) * frame.exposure_s)),
@@ -141,9 +197,10 @@ pub fn solve_mos(
         method: "fibres",
         elapsed_ms: t0.elapsed().as_secs_f64() * 1e3,
         message: format!(
-            "{n} of {n_ref} fibres show their star{}{}",
+            "{n} of {n_ref} fibres show their star{}{}{}",
             if fit.rotation_solved { "" } else { " (one star: translation only)" },
-            if edges > 0 { format!("; {edges} off-centre (flagged)") } else { String::new() }
+            if edges > 0 { format!("; {edges} off-centre (flagged)") } else { String::new() },
+            rejected_note(&rejected)
         ),
         fwhm_arcsec: seeing_estimate(matches.iter().map(|m| (m.snr, m.fwhm_px * px_arcsec))),
         transparency,
@@ -151,4 +208,13 @@ pub fn solve_mos(
         pointing_error: Some(pe),
         rotation_vif: Some(fit.rotation_vif),
     }
+}
+
+/// The fibres a fit left out, in words ("" when none).
+fn rejected_note(rejected: &[(u32, f64)]) -> String {
+    if rejected.is_empty() {
+        return String::new();
+    }
+    let list: Vec<String> = rejected.iter().map(|(id, r)| format!("fibre {id} ({r:.1} arcsec)")).collect();
+    format!("; rejected as inconsistent with the others: {}", list.join(", "))
 }
