@@ -237,3 +237,50 @@ fn a_fibre_table_that_does_not_fit_is_refused_and_a_moved_fibre_rejected() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A LIFU catalogue scaled by 1 % was "matched" with a 16 arcsec wrong pointing error (rms 0.73
+/// arcsec). The free-scale check refuses it, saying what it found; the right catalogue passes.
+#[test]
+fn a_catalogue_at_the_wrong_scale_is_refused() {
+    let dir = tmpdir("lifu-scale");
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    assert!(run(&["sim", "catalog", "--field", "165,35", "--radius", "0.7", "--output", &p("cat.csv")])
+        .status
+        .success());
+    let o = run(&[
+        "sim",
+        "render",
+        "--mode",
+        "lifu",
+        "--field",
+        "165,35",
+        "--time",
+        "2026-03-10T23:30:00Z",
+        "--output",
+        &p("f.fits"),
+    ]);
+    assert!(o.status.success());
+    let text = std::fs::read_to_string(dir.join("cat.csv")).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let (ra, dec) = (head.iter().position(|c| *c == "ra").unwrap(), head.iter().position(|c| *c == "dec").unwrap());
+    let mut scaled = vec![head.join(",")];
+    for l in lines {
+        let mut f: Vec<String> = l.split(',').map(String::from).collect();
+        f[ra] = format!("{:.9}", 165.0 + (f[ra].parse::<f64>().unwrap() - 165.0) * 1.01);
+        f[dec] = format!("{:.9}", 35.0 + (f[dec].parse::<f64>().unwrap() - 35.0) * 1.01);
+        scaled.push(f.join(","));
+    }
+    std::fs::write(dir.join("scaled.csv"), scaled.join("\n") + "\n").unwrap();
+    let solve = |cat: &str| -> serde_json::Value {
+        let o = run(&["solve", &p("f.fits"), "--catalog", &p(cat), "--output", &p("sol.json")]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sol.json")).unwrap()).unwrap()
+    };
+    let good = solve("cat.csv");
+    assert_eq!(good["status"], "matched", "{good}");
+    let bad = solve("scaled.csv");
+    assert_eq!(bad["status"], "no_match", "{bad}");
+    assert!(bad["message"].as_str().unwrap().contains("free-scale fit gives scale 0.99"), "{bad}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

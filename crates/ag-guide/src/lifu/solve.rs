@@ -54,6 +54,10 @@ pub struct SolveConfig {
     /// Re-detect with the measured FWHM when it differs from the expected one by more than
     /// this fraction (0 disables): the AG follows the seeing instead of being told it.
     pub adapt_fwhm: f64,
+    /// A matched solution whose free-scale fit (measured against expected pixels, rotation and
+    /// scale free) departs from scale 1 by more than this fraction is refused: the catalogue,
+    /// the plate scale or the identification is wrong, however small the rigid fit's rms.
+    pub max_scale_error: f64,
 }
 
 impl SolveConfig {
@@ -78,6 +82,9 @@ impl SolveConfig {
             gain: 1.0,
             base_edge_px: DetectConfig::default().edge_px,
             adapt_fwhm: 0.3,
+            // 0.2 %: 20 times what centroids of 0.1 px allow over the detector for 6 stars,
+            // 20 times the field's differential refraction; a 1 % wrong catalogue is 5 times it.
+            max_scale_error: 0.002,
         }
     }
 }
@@ -597,6 +604,15 @@ impl Solver {
                 }
             })
             .collect();
+        if let Some(s) = free_scale(&matches).filter(|s| (s - 1.0).abs() > self.config.max_scale_error) {
+            let msg = format!(
+                "{} stars matched, but a free-scale fit gives scale {s:.4} (1 within {} %): the catalogue, the plate \
+                 scale or the identification does not fit the frame",
+                matches.len(),
+                self.config.max_scale_error * 100.0
+            );
+            return Solution::failed("no_match", msg, n_det, n_ref, t0);
+        }
         let sign = pa_rotation_sign(&fa, &ctx.pointing, &geometry);
         let pe = pointing_error_at_target(profile, &fa, fit.rotation_rad, (tx_mm, ty_mm), sign, fit.covariance[0][0]);
         let pixel_scale = profile.lifu.pixel_scale_arcsec;
@@ -691,6 +707,31 @@ pub fn pointing_error_at(
         pa_deg: pa_sign * rot_rad.to_degrees(),
         pa_sigma_deg: rot_variance.max(0.0).sqrt().to_degrees(),
     }
+}
+
+/// The scale of the similarity (rotation, scale, shift) that best maps the expected pixels on
+/// the measured ones (least squares, as complex numbers: m = a e + b, scale |a|); none for fewer
+/// than six stars or stars within 100 px of their centre (the scale is then poorly known).
+pub fn free_scale(matches: &[MatchRow]) -> Option<f64> {
+    let n = matches.len() as f64;
+    if matches.len() < 6 {
+        return None;
+    }
+    let (mx, my) = (matches.iter().map(|m| m.x_px).sum::<f64>() / n, matches.iter().map(|m| m.y_px).sum::<f64>() / n);
+    let (ex, ey) = (
+        matches.iter().map(|m| m.expected_x_px).sum::<f64>() / n,
+        matches.iter().map(|m| m.expected_y_px).sum::<f64>() / n,
+    );
+    let (mut re, mut im, mut norm) = (0.0, 0.0, 0.0);
+    for m in matches {
+        let (a, b) = (m.x_px - mx, m.y_px - my);
+        let (c, d) = (m.expected_x_px - ex, m.expected_y_px - ey);
+        // (a + ib)(c - id)
+        re += a * c + b * d;
+        im += b * c - a * d;
+        norm += c * c + d * d;
+    }
+    (norm / n >= 100.0 * 100.0).then(|| re.hypot(im) / norm)
 }
 
 /// Median of an iterator (None if empty).
