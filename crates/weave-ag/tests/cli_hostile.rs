@@ -8,34 +8,11 @@ use common::*;
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
-use std::process::{Child, Stdio};
 use std::time::Duration;
 
 use ag_devices::link::{encode, SerialGuideLink, ACK, NAK, PACKET_LEN, STX};
 use ag_devices::net::RemoteTcs;
 use ag_devices::{GuideCorrection, Tcs};
-
-struct Server(Child);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn start(args: &[&str], lines: usize) -> (Server, Vec<String>) {
-    let mut child = bin().args(args).stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let got = (0..lines)
-        .map(|_| {
-            let mut l = String::new();
-            out.read_line(&mut l).unwrap();
-            l.trim().to_string()
-        })
-        .collect();
-    (Server(child), got)
-}
 
 /// A raw client: send a line, read the answer line (a frame's pixels follow an `ok` expose).
 struct Raw(BufReader<TcpStream>, TcpStream);

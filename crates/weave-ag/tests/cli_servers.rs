@@ -4,35 +4,11 @@
 mod common;
 use common::*;
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Stdio};
 use std::time::Duration;
 
 use ag_devices::link::SerialGuideLink;
 use ag_devices::net::{RemoteCamera, RemoteTcs};
 use ag_devices::{Camera, CardValue, ExposeRequest, GuideCorrection, Tcs};
-
-struct Server(Child);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Start a server and read the lines it prints before serving.
-fn start(args: &[&str], lines: usize) -> (Server, Vec<String>) {
-    let mut child = bin().args(args).stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut got = Vec::new();
-    for _ in 0..lines {
-        let mut l = String::new();
-        out.read_line(&mut l).unwrap();
-        got.push(l.trim().to_string());
-    }
-    (Server(child), got)
-}
 
 /// Wait (up to a minute) until the service at `base` has recorded `n` frames.
 fn wait_frames(base: &str, n: u64) {

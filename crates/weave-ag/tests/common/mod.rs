@@ -1,8 +1,9 @@
 //! Helpers shared by the command-line tests.
 #![allow(dead_code)]
 
+use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output, Stdio};
 
 /// A fresh, empty temporary directory for one test.
 pub fn tmpdir(name: &str) -> PathBuf {
@@ -17,4 +18,28 @@ pub fn bin() -> Command {
 /// Run weave-ag with these arguments.
 pub fn run(args: &[&str]) -> Output {
     bin().args(args).output().unwrap()
+}
+
+/// A server process, killed when dropped.
+pub struct Server(pub Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Start weave-ag as a server and read the `lines` it prints before serving.
+pub fn start(args: &[&str], lines: usize) -> (Server, Vec<String>) {
+    let mut child = bin().args(args).stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let got = (0..lines)
+        .map(|_| {
+            let mut l = String::new();
+            out.read_line(&mut l).unwrap();
+            l.trim().to_string()
+        })
+        .collect();
+    (Server(child), got)
 }
