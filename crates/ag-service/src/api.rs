@@ -165,67 +165,9 @@ impl Api {
                 reply_json(req, 200, &body)
             }
             "/api/v1/openapi.json" => reply_json(req, 200, &openapi()),
-            "/api/v1/telemetry" => {
-                let after: usize = match query(&url, "after").map(|v| v.parse()) {
-                    None => 0,
-                    Some(Ok(n)) => n,
-                    Some(Err(_)) => {
-                        return error(req, 400, "after: not a row count", json!({"field": "after"}));
-                    }
-                };
-                let since = match query(&url, "since").map(|v| ag_astrometry::UtcTime::parse_iso(&v)) {
-                    None => None,
-                    Some(Ok(t)) => Some(t),
-                    Some(Err(e)) => {
-                        return error(req, 400, &format!("since: {e}"), json!({"field": "since"}));
-                    }
-                };
-                let later = |r: &ag_telemetry::TelemetryRow| match &since {
-                    None => true,
-                    Some(t) => ag_astrometry::UtcTime::parse_iso(&r.time_utc)
-                        .ok()
-                        .and_then(|u| u.seconds_since(t).ok())
-                        .is_some_and(|d| d > 0.0),
-                };
-                let rows: Vec<_> = self
-                    .shared
-                    .telemetry
-                    .lock()
-                    .unwrap_or_else(|p| p.into_inner())
-                    .iter()
-                    .skip(after)
-                    .filter(|r| later(r))
-                    .cloned()
-                    .collect();
-                reply_json(req, 200, &json!({"after": after, "rows": rows}))
-            }
+            "/api/v1/telemetry" => self.telemetry(req, &url),
             "/api/v1/events" => self.events(req, &url),
-            "/api/v1/frame.fits" | "/api/v1/frame.png" => {
-                let Some(image) = self.shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()).clone() else {
-                    return error(req, 404, "no frame yet", json!({}));
-                };
-                if path.ends_with(".fits") {
-                    // Made once per frame on the device worker; every viewer reads the same bytes.
-                    let fits = self.shared.latest_fits.lock().unwrap_or_else(|p| p.into_inner()).clone();
-                    if let Some(bytes) = fits {
-                        let header = Header::from_bytes("Content-Type", "application/fits").expect("a valid header");
-                        let n = bytes.len();
-                        let r = Response::new(200.into(), vec![header], std::io::Cursor::new(bytes), Some(n), None);
-                        let _ = req.respond(r);
-                        return;
-                    }
-                }
-                let (bytes, kind) = if path.ends_with(".fits") {
-                    (ag_imaging::write_fits(&image, ag_imaging::Storage::Float32, &[]), "application/fits")
-                } else {
-                    match png_of(&image) {
-                        Ok(b) => (b, "image/png"),
-                        Err(e) => return error(req, 500, &format!("PNG: {e}"), json!({})),
-                    }
-                };
-                let header = Header::from_bytes("Content-Type", kind).expect("a valid header");
-                let _ = req.respond(Response::from_data(bytes).with_header(header));
-            }
+            "/api/v1/frame.fits" | "/api/v1/frame.png" => self.frame(req, &path),
             "/api/v1/ob" => match ObRequest::parse(&body) {
                 Ok(ob) => {
                     let (tx, rx) = std::sync::mpsc::channel();
@@ -272,6 +214,70 @@ impl Api {
                 }
             },
         }
+    }
+
+    /// `GET /api/v1/telemetry?after=N&since=ISO`.
+    fn telemetry(&self, req: Request, url: &str) {
+        let after: usize = match query(url, "after").map(|v| v.parse()) {
+            None => 0,
+            Some(Ok(n)) => n,
+            Some(Err(_)) => {
+                return error(req, 400, "after: not a row count", json!({"field": "after"}));
+            }
+        };
+        let since = match query(url, "since").map(|v| ag_astrometry::UtcTime::parse_iso(&v)) {
+            None => None,
+            Some(Ok(t)) => Some(t),
+            Some(Err(e)) => {
+                return error(req, 400, &format!("since: {e}"), json!({"field": "since"}));
+            }
+        };
+        let later = |r: &ag_telemetry::TelemetryRow| match &since {
+            None => true,
+            Some(t) => ag_astrometry::UtcTime::parse_iso(&r.time_utc)
+                .ok()
+                .and_then(|u| u.seconds_since(t).ok())
+                .is_some_and(|d| d > 0.0),
+        };
+        let rows: Vec<_> = self
+            .shared
+            .telemetry
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .skip(after)
+            .filter(|r| later(r))
+            .cloned()
+            .collect();
+        reply_json(req, 200, &json!({"after": after, "rows": rows}))
+    }
+
+    /// `GET /api/v1/frame.fits` or `.png`.
+    fn frame(&self, req: Request, path: &str) {
+        let Some(image) = self.shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()).clone() else {
+            return error(req, 404, "no frame yet", json!({}));
+        };
+        if path.ends_with(".fits") {
+            // Made once per frame on the device worker; every viewer reads the same bytes.
+            let fits = self.shared.latest_fits.lock().unwrap_or_else(|p| p.into_inner()).clone();
+            if let Some(bytes) = fits {
+                let header = Header::from_bytes("Content-Type", "application/fits").expect("a valid header");
+                let n = bytes.len();
+                let r = Response::new(200.into(), vec![header], std::io::Cursor::new(bytes), Some(n), None);
+                let _ = req.respond(r);
+                return;
+            }
+        }
+        let (bytes, kind) = if path.ends_with(".fits") {
+            (ag_imaging::write_fits(&image, ag_imaging::Storage::Float32, &[]), "application/fits")
+        } else {
+            match png_of(&image) {
+                Ok(b) => (b, "image/png"),
+                Err(e) => return error(req, 500, &format!("PNG: {e}"), json!({})),
+            }
+        };
+        let header = Header::from_bytes("Content-Type", kind).expect("a valid header");
+        let _ = req.respond(Response::from_data(bytes).with_header(header));
     }
 
     fn verdict(&self, req: Request, rx: std::sync::mpsc::Receiver<Result<u64, (String, ServiceState)>>, name: &str) {

@@ -710,28 +710,34 @@ pub fn pointing_error_at(
 }
 
 /// The scale of the similarity (rotation, scale, shift) that best maps the expected pixels on
-/// the measured ones (least squares, as complex numbers: m = a e + b, scale |a|); none for fewer
-/// than six stars or stars within 100 px of their centre (the scale is then poorly known).
+/// the measured ones (`ag_match::fit_similarity`, unit weights); none for fewer than six stars or
+/// stars within 100 px of their centre (the scale is then poorly known).
 pub fn free_scale(matches: &[MatchRow]) -> Option<f64> {
-    let n = matches.len() as f64;
     if matches.len() < 6 {
         return None;
     }
-    let (mx, my) = (matches.iter().map(|m| m.x_px).sum::<f64>() / n, matches.iter().map(|m| m.y_px).sum::<f64>() / n);
+    let n = matches.len() as f64;
     let (ex, ey) = (
         matches.iter().map(|m| m.expected_x_px).sum::<f64>() / n,
         matches.iter().map(|m| m.expected_y_px).sum::<f64>() / n,
     );
-    let (mut re, mut im, mut norm) = (0.0, 0.0, 0.0);
-    for m in matches {
-        let (a, b) = (m.x_px - mx, m.y_px - my);
-        let (c, d) = (m.expected_x_px - ex, m.expected_y_px - ey);
-        // (a + ib)(c - id)
-        re += a * c + b * d;
-        im += b * c - a * d;
-        norm += c * c + d * d;
+    let spread =
+        matches.iter().map(|m| (m.expected_x_px - ex).powi(2) + (m.expected_y_px - ey).powi(2)).sum::<f64>() / n;
+    if spread < 100.0 * 100.0 {
+        return None;
     }
-    (norm / n >= 100.0 * 100.0).then(|| re.hypot(im) / norm)
+    let pairs: Vec<ag_match::PointPair> = matches
+        .iter()
+        .map(|m| ag_match::PointPair {
+            rx: m.expected_x_px,
+            ry: m.expected_y_px,
+            mx: m.x_px,
+            my: m.y_px,
+            wx: 1.0,
+            wy: 1.0,
+        })
+        .collect();
+    ag_match::fit_similarity(&pairs).ok().map(|f| f.scale)
 }
 
 /// Median of an iterator (None if empty).

@@ -4,7 +4,7 @@ use std::time::Instant;
 
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, PixelXY, PreparedStar};
 use ag_imaging::{measure_fibres, FibreRegion};
-use ag_match::{fit_rigid, PointPair, RigidConfig};
+use ag_match::{fit_rigid, PointPair, RigidConfig, RigidFit};
 
 use super::{FibreCalibration, FibreMatch, FibreTarget, MosConfig, MosSolution};
 use crate::context::FrameContext;
@@ -137,42 +137,9 @@ pub fn solve_mos(
     }
     let rc = RigidConfig { weights_are_inverse_variances: true, clip_sigma: Some(4.0), ..RigidConfig::default() };
     let scale = profile.optics.focal_plane_scale_um_per_arcsec * 1e-3;
-    // Fit; while the residuals are far above what centroids allow, drop the worst fibre and fit
-    // again (keeping two at least); if that does not cure it, refuse.
-    let mut rejected: Vec<(u32, f64)> = Vec::new();
-    let fit = loop {
-        let fit = match fit_rigid(&pairs, &rc) {
-            Ok(f) => f,
-            Err(e) => return fail("error", format!("rigid fit: {e}"), n_ref),
-        };
-        let rms = fit.rms / scale;
-        if rms <= config.max_rms_arcsec {
-            break fit;
-        }
-        if pairs.len() <= 2 {
-            return MosSolution {
-                n_reference: n_ref,
-                ..fail(
-                    "no_match",
-                    format!(
-                        "residuals of {rms:.2} arcsec rms, far above the centroid errors, with {} fibres left{}: \
-                         mispositioned fibres or a wrong fibre table",
-                        pairs.len(),
-                        rejected_note(&rejected)
-                    ),
-                    n_ref,
-                )
-            };
-        }
-        let (sn, cs) = fit.rotation_rad.sin_cos();
-        let resid = |p: &PointPair| {
-            let (ex, ey) = (cs * p.rx - sn * p.ry + fit.tx, sn * p.rx + cs * p.ry + fit.ty);
-            (p.mx - ex).hypot(p.my - ey) / scale
-        };
-        let worst = (0..pairs.len()).max_by(|&a, &b| resid(&pairs[a]).total_cmp(&resid(&pairs[b]))).unwrap_or(0);
-        rejected.push((matches[worst].fibre_id, resid(&pairs[worst])));
-        pairs.remove(worst);
-        matches.remove(worst);
+    let (fit, rejected) = match consistent_fit(&mut pairs, &mut matches, &rc, scale, config.max_rms_arcsec) {
+        Ok(f) => f,
+        Err((status, why)) => return MosSolution { n_reference: n_ref, ..fail(status, why, n_ref) },
     };
     let sign = pa_rotation_sign(&fa, &ctx.pointing, &geometry);
     // The error at the optical axis (the field centre).
@@ -207,6 +174,49 @@ pub fn solve_mos(
         matches,
         pointing_error: Some(pe),
         rotation_vif: Some(fit.rotation_vif),
+    }
+}
+
+/// A solution refused: its status and why.
+type Refused = (&'static str, String);
+
+/// Fit; while the residuals are far above what centroids allow (`max_rms` arcsec), drop the
+/// worst fibre (from `pairs` and `matches` alike) and fit again, keeping two at least. The fit
+/// and the fibres dropped (id, residual arcsec), or the status and why it was refused.
+fn consistent_fit(
+    pairs: &mut Vec<PointPair>,
+    matches: &mut Vec<FibreMatch>,
+    rc: &RigidConfig,
+    scale: f64,
+    max_rms: f64,
+) -> Result<(RigidFit, Vec<(u32, f64)>), Refused> {
+    let mut rejected: Vec<(u32, f64)> = Vec::new();
+    loop {
+        let fit = fit_rigid(pairs, rc).map_err(|e| ("error", format!("rigid fit: {e}")))?;
+        let rms = fit.rms / scale;
+        if rms <= max_rms {
+            return Ok((fit, rejected));
+        }
+        if pairs.len() <= 2 {
+            return Err((
+                "no_match",
+                format!(
+                    "residuals of {rms:.2} arcsec rms, far above the centroid errors, with {} fibres left{}: \
+                     mispositioned fibres or a wrong fibre table",
+                    pairs.len(),
+                    rejected_note(&rejected)
+                ),
+            ));
+        }
+        let (sn, cs) = fit.rotation_rad.sin_cos();
+        let resid = |p: &PointPair| {
+            let (ex, ey) = (cs * p.rx - sn * p.ry + fit.tx, sn * p.rx + cs * p.ry + fit.ty);
+            (p.mx - ex).hypot(p.my - ey) / scale
+        };
+        let worst = (0..pairs.len()).max_by(|&a, &b| resid(&pairs[a]).total_cmp(&resid(&pairs[b]))).unwrap_or(0);
+        rejected.push((matches[worst].fibre_id, resid(&pairs[worst])));
+        pairs.remove(worst);
+        matches.remove(worst);
     }
 }
 
