@@ -19,6 +19,14 @@ use ag_testkit::firefox::Firefox;
 use common::call;
 use serde_json::Value;
 
+/// One browser test at a time: each starts browsers and a service at 60 x real time, and on
+/// two cores three at once starve each other (a page once took over 30 s to load).
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 fn start(listen: &str, token: Option<&str>) -> Service {
     common::service_on(listen, token, 60.0, 9)
 }
@@ -51,14 +59,16 @@ fn enabled(p: &mut Page) -> Vec<String> {
 
 #[test]
 fn the_page_runs_an_ob_and_shows_what_the_api_says() {
+    let _serial = serial();
     let s = start("127.0.0.1:0", Some("s3cret"));
     let base = format!("http://{}", s.addr);
     let browser = Chromium::start("display", 1280, 800);
     let mut p = browser.page();
     p.navigate(&format!("{base}/"));
     p.wait_for("the event stream", "window.agDisplay.connected", 10);
+    // The banner follows once the status has been read after connecting.
+    p.wait_for("the banner", "document.getElementById('state').textContent === 'idle'", 10);
     assert_eq!(state(&mut p), "idle");
-    assert_eq!(p.eval("document.getElementById('state').textContent"), "idle");
     // Read-only without the token: every control disabled.
     assert!(enabled(&mut p).is_empty(), "a viewer without the token controls nothing: {:?}", enabled(&mut p));
     set_token(&mut p, "s3cret");
@@ -170,6 +180,7 @@ fn the_page_runs_an_ob_and_shows_what_the_api_says() {
 
 #[test]
 fn a_mos_ob_shows_its_fibres_and_a_failed_ob_shows_failed() {
+    let _serial = serial();
     let s = start("127.0.0.1:0", None);
     let base = format!("http://{}", s.addr);
     let browser = Chromium::start("display-mos", 1280, 800);
@@ -242,6 +253,7 @@ fn a_mos_ob_shows_its_fibres_and_a_failed_ob_shows_failed() {
 
 #[test]
 fn the_page_works_in_firefox_too() {
+    let _serial = serial();
     let s = start("127.0.0.1:0", None);
     let base = format!("http://{}", s.addr);
     assert_eq!(call("POST", &format!("{base}/api/v1/ob"), Some(common::OB), None).0, 201);

@@ -168,15 +168,19 @@ impl Page {
         }
     }
 
-    /// Go to `url` and wait for its load event.
+    /// Go to `url` and wait until the document there has loaded (asked of the page itself, so
+    /// an early or missed load event does not matter).
     pub fn navigate(&mut self, url: &str) {
         self.call("Page.navigate", json!({"url": url}));
         let t0 = Instant::now();
-        while !self.events.iter().any(|e| e == "Page.loadEventFired") {
-            assert!(t0.elapsed() < Duration::from_secs(30), "{url} did not load");
-            self.eval("1");
+        loop {
+            let v = self.eval("[location.href, document.readyState]");
+            if v[0].as_str().is_some_and(|h| h.starts_with(url)) && v[1] == "complete" {
+                return;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(60), "{url} did not load within 60 s (last {v})");
+            std::thread::sleep(Duration::from_millis(50));
         }
-        self.events.retain(|e| e != "Page.loadEventFired");
     }
 
     /// Evaluate an expression in the page (promises awaited); its value.
