@@ -254,29 +254,34 @@ impl Api {
 
     /// `GET /api/v1/frame.fits` or `.png`.
     fn frame(&self, req: Request, path: &str) {
-        let Some(image) = self.shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()).clone() else {
+        let Some(latest) = self.shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()).clone() else {
             return error(req, 404, "no frame yet", json!({}));
         };
         if path.ends_with(".fits") {
-            // Made once per frame on the device worker; every viewer reads the same bytes.
-            let fits = self.shared.latest_fits.lock().unwrap_or_else(|p| p.into_inner()).clone();
-            if let Some(bytes) = fits {
-                let header = Header::from_bytes("Content-Type", "application/fits").expect("a valid header");
-                let n = bytes.len();
-                let r = Response::new(200.into(), vec![header], std::io::Cursor::new(bytes), Some(n), None);
-                let _ = req.respond(r);
-                return;
-            }
+            // Encoded once per frame, by the first viewer's request (outside the lock), and kept
+            // for the others unless a newer frame has come meanwhile.
+            let bytes = match latest.fits {
+                Some(b) => b,
+                None => {
+                    let b: Arc<[u8]> = ag_imaging::write_fits(&latest.image, ag_imaging::Storage::Float32, &[]).into();
+                    let mut slot = self.shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner());
+                    if let Some(l) = slot.as_mut().filter(|l| Arc::ptr_eq(&l.image, &latest.image)) {
+                        l.fits = Some(b.clone());
+                    }
+                    b
+                }
+            };
+            let header = Header::from_bytes("Content-Type", "application/fits").expect("a valid header");
+            let n = bytes.len();
+            let r = Response::new(200.into(), vec![header], std::io::Cursor::new(bytes), Some(n), None);
+            let _ = req.respond(r);
+            return;
         }
-        let (bytes, kind) = if path.ends_with(".fits") {
-            (ag_imaging::write_fits(&image, ag_imaging::Storage::Float32, &[]), "application/fits")
-        } else {
-            match png_of(&image) {
-                Ok(b) => (b, "image/png"),
-                Err(e) => return error(req, 500, &format!("PNG: {e}"), json!({})),
-            }
+        let bytes = match png_of(&latest.image) {
+            Ok(b) => b,
+            Err(e) => return error(req, 500, &format!("PNG: {e}"), json!({})),
         };
-        let header = Header::from_bytes("Content-Type", kind).expect("a valid header");
+        let header = Header::from_bytes("Content-Type", "image/png").expect("a valid header");
         let _ = req.respond(Response::from_data(bytes).with_header(header));
     }
 

@@ -201,9 +201,8 @@ pub fn device_worker(
                     // Kept for the display: a copy made here, off the guide thread (the engine
                     // takes the frame itself).
                     let image = Arc::new(ag_guide::frame::to_image(f));
-                    let fits: Arc<[u8]> = ag_imaging::write_fits(&image, ag_imaging::Storage::Float32, &[]).into();
-                    *shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()) = Some(image);
-                    *shared.latest_fits.lock().unwrap_or_else(|p| p.into_inner()) = Some(fits);
+                    let latest = crate::runner::LatestFrame { image, fits: None };
+                    *shared.latest_frame.lock().unwrap_or_else(|p| p.into_inner()) = Some(latest);
                 }
                 if answers.send(Inbox::Device(event)).is_err() {
                     return;

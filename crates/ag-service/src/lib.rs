@@ -133,7 +133,6 @@ impl Service {
             telemetry_capacity: config.telemetry_history,
             board: Mutex::new(board_tx),
             latest_frame: Mutex::new(None),
-            latest_fits: Mutex::new(None),
             operations: Mutex::new(Default::default()),
             observatory,
         });

@@ -219,13 +219,7 @@ impl ObRequest {
                     range("ephemeris.rate_arcsec_s[1]", d, -10.0, 10.0, "arcsec/s")?;
                 }
                 (false, None) => {
-                    for (k, (t, _, _)) in e.rows.iter().enumerate() {
-                        ag_astrometry::UtcTime::parse_iso(t)
-                            .map_err(|err| bad(&format!("ephemeris.rows[{k}][0]"), err.to_string()))?;
-                    }
-                    self.ephemeris_at(
-                        &ag_astrometry::UtcTime::parse_iso(&e.rows[0].0).map_err(|_| bad("ephemeris", "?"))?,
-                    )?;
+                    ephemeris_from_rows(&e.rows)?;
                 }
                 _ => return Err(bad("ephemeris", "give rows or rate_arcsec_s, one of them")),
             }
@@ -315,15 +309,7 @@ impl ObRequest {
                 let hours = (self.exposures as f64 * (self.exposure_s + self.readout_s)) / 3600.0 + 2.0;
                 ag_guide::lifu::Ephemeris::uniform(now, self.field.ra_deg, self.field.dec_deg, a, d, hours)
             }
-            None => {
-                let mut rows = Vec::with_capacity(e.rows.len());
-                for (k, (t, ra, dec)) in e.rows.iter().enumerate() {
-                    let t = ag_astrometry::UtcTime::parse_iso(t)
-                        .map_err(|err| bad(&format!("ephemeris.rows[{k}][0]"), err.to_string()))?;
-                    rows.push((t, *ra, *dec));
-                }
-                ag_guide::lifu::Ephemeris::new(&rows)
-            }
+            None => return ephemeris_from_rows(&e.rows).map(Some),
         };
         made.map(Some).map_err(|err| bad("ephemeris", err.to_string()))
     }
@@ -342,6 +328,18 @@ impl ObRequest {
             ephemeris: self.ephemeris_at(now).ok().flatten(),
         }
     }
+}
+
+/// An ephemeris table from its rows (UTC, RA, Dec): each time parsed, the table checked (two or
+/// more rows in increasing time, each a sky position), the row or field at fault named.
+fn ephemeris_from_rows(rows: &[(String, f64, f64)]) -> Result<ag_guide::lifu::Ephemeris, ObError> {
+    let mut parsed = Vec::with_capacity(rows.len());
+    for (k, (t, ra, dec)) in rows.iter().enumerate() {
+        let t = ag_astrometry::UtcTime::parse_iso(t)
+            .map_err(|err| bad(&format!("ephemeris.rows[{k}][0]"), err.to_string()))?;
+        parsed.push((t, *ra, *dec));
+    }
+    ag_guide::lifu::Ephemeris::new(&parsed).map_err(|err| bad("ephemeris", err.to_string()))
 }
 
 /// A focus run as `POST /api/v1/focus` asks for it: `{mode (mos, lifu, internal), steps,
@@ -452,5 +450,17 @@ mod tests {
             r#"[{"fibre_id":1,"source_id":5,"plate_x_mm":10,"plate_y_mm":900,"ra":165,"dec":35,"phot_g_mean_mag":15}]"#;
         let e = ObRequest::parse(&OK.replace("\"lifu\"", &format!("\"mos\",\"fibres\":{one}"))).unwrap_err();
         assert_eq!(e.field, "fibres[0].plate_y_mm");
+        // Ephemeris rows: a bad time named by its row, a table out of order refused.
+        let eph = |rows: &str| {
+            OK.replace("\"exposure_s\":300", &format!("\"exposure_s\":300,\"ephemeris\":{{\"rows\":{rows}}}"))
+        };
+        let e = ObRequest::parse(&eph(r#"[["2026-03-10T23:00:00Z",165,35],["noon",165,35]]"#)).unwrap_err();
+        assert_eq!(e.field, "ephemeris.rows[1][0]", "{e}");
+        let e =
+            ObRequest::parse(&eph(r#"[["2026-03-10T23:00:00Z",165,35],["2026-03-10T22:00:00Z",165,35]]"#)).unwrap_err();
+        assert_eq!(e.field, "ephemeris", "{e}");
+        assert!(
+            ObRequest::parse(&eph(r#"[["2026-03-10T23:00:00Z",165,35],["2026-03-11T00:00:00Z",165.01,35]]"#)).is_ok()
+        );
     }
 }

@@ -154,6 +154,16 @@ impl Latency {
     }
 }
 
+/// The latest AG frame (image with its header) and, once a viewer has asked, its FITS bytes:
+/// encoded on the first request for the frame, then shared by every viewer (no cost without one).
+#[derive(Clone)]
+pub struct LatestFrame {
+    /// The frame.
+    pub image: Arc<ag_imaging::Image>,
+    /// Its FITS file, when made.
+    pub fits: Option<Arc<[u8]>>,
+}
+
 /// What the threads share with the API.
 pub struct Shared {
     /// The status.
@@ -166,10 +176,8 @@ pub struct Shared {
     pub telemetry_capacity: usize,
     /// The noticeboard thread's inbox.
     pub board: Mutex<Sender<crate::noticeboard::BoardMsg>>,
-    /// The latest AG frame (FITS image with its header), for `/api/v1/frame.fits` and `.png`.
-    pub latest_frame: Mutex<Option<Arc<ag_imaging::Image>>>,
-    /// The same frame as FITS bytes, made once for every viewer.
-    pub latest_fits: Mutex<Option<Arc<[u8]>>>,
+    /// The latest AG frame, for `/api/v1/frame.fits` and `.png`.
+    pub latest_frame: Mutex<Option<LatestFrame>>,
     /// The operations in flight.
     pub operations: Mutex<crate::operations::Operations>,
     /// The observatory's state as last read from the noticeboard.

@@ -79,8 +79,8 @@ fn a_focus_run_and_a_calibration_run_as_operations_and_find_the_simulated_truth(
     let best = result["result"]["result"]["best_focus_mm"].as_f64().unwrap_or_else(|| panic!("{result}"));
     let err = result["result"]["result"]["best_focus_err_mm"].as_f64().unwrap();
     let truth = result["result"]["simulator_truth"]["best_focus_mm"].as_f64().unwrap();
-    // The CLI's focus tests hold the same sweep to 0.02 mm (a tenth of the 0.2 mm depth of
-    // focus's tolerance); here the same: the run is `ag_harness::focus` on the service's clock.
+    // 0.02 mm: about the sweep's own 1-sigma (best_focus_err_mm 0.013-0.023 in the 9-step
+    // MOS sweeps at 0.05 mm steps); the run is `ag_harness::focus` on the service's clock.
     assert!((best - truth).abs() < 0.02, "best focus {best} +- {err} mm against the truth {truth}");
     assert!(result["result"]["result"]["tilt_deg"].as_f64().is_some(), "MOS fibres give the plane");
     assert_eq!(ev.until("focus done", op_end(focus))["kind"], "operation_done");

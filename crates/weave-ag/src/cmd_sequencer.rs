@@ -29,12 +29,7 @@ pub fn run(a: SequencerArgs) -> anyhow::Result<()> {
     if !(a.stall_s.is_finite() && a.stall_s > 0.0) {
         anyhow::bail!("--stall-s {}: a positive number of seconds", a.stall_s);
     }
-    let token = match &a.token_file {
-        Some(p) => Some(
-            std::fs::read_to_string(p).with_context(|| format!("--token-file {}", p.display()))?.trim().to_string(),
-        ),
-        None => None,
-    };
+    let token = crate::output::read_token("--token-file", a.token_file.as_deref())?;
     let client = ag_ocs::Client::new(&a.server, token);
     let mut failed_line = None;
     let reports = ag_ocs::run_night(&client, &night, ag_ocs::sequencer::Patience { stall_s: a.stall_s }, &mut |l| {

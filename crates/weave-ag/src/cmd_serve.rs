@@ -120,15 +120,7 @@ impl ServeArgs {
         match self.devices.as_deref().unwrap_or("sim") {
             "remote" => match (&self.tcs, &self.camera) {
                 (Some(tcs), Some(camera)) => {
-                    let token = match &self.device_token_file {
-                        Some(p) => Some(
-                            std::fs::read_to_string(p)
-                                .map_err(|e| anyhow::anyhow!("--device-token-file {}: {e}", p.display()))?
-                                .trim()
-                                .to_string(),
-                        ),
-                        None => None,
-                    };
+                    let token = crate::output::read_token("--device-token-file", self.device_token_file.as_deref())?;
                     Ok(Devices::Remote {
                         tcs: tcs.clone(),
                         camera: camera.clone(),
@@ -175,17 +167,7 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         Some(s) => ag_astrometry::UtcTime::parse_iso(s).with_context(|| format!("--start {s:?}"))?,
         None => ag_devices::Clock::now(&ag_devices::SystemClock),
     };
-    let token = match &a.token_file {
-        Some(p) => {
-            let t = std::fs::read_to_string(p).with_context(|| format!("--token-file {}", p.display()))?;
-            let t = t.trim().to_string();
-            if t.is_empty() {
-                anyhow::bail!("--token-file {}: the file is empty", p.display());
-            }
-            Some(t)
-        }
-        None => None,
-    };
+    let token = crate::output::read_token("--token-file", a.token_file.as_deref())?;
     let service = ag_service::Service::start(ag_service::ServiceConfig {
         listen,
         token,

@@ -171,17 +171,7 @@ pub struct TcsServer<'a> {
 /// The shared secret from `--token-file`; refused when a server would listen beyond loopback
 /// without one (anyone on the network could slew the telescope).
 pub fn device_token(listen: &str, token_file: Option<&Path>) -> Result<Option<String>> {
-    let token = match token_file {
-        Some(p) => {
-            let t = std::fs::read_to_string(p).with_context(|| format!("--token-file {}", p.display()))?;
-            let t = t.trim().to_string();
-            if t.is_empty() {
-                bail!("--token-file {}: the file is empty", p.display());
-            }
-            Some(t)
-        }
-        None => None,
-    };
+    let token = crate::output::read_token("--token-file", token_file)?;
     let loopback = listen
         .parse::<std::net::SocketAddr>()
         .map(|a| a.ip().is_loopback())

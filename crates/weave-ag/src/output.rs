@@ -122,3 +122,15 @@ pub fn print_line(text: &str) -> Result<()> {
         _ => Ok(()),
     }
 }
+
+/// A secret from a file named by option `flag` (trimmed): none when no file is given, an error
+/// naming the option when the file cannot be read or is empty.
+pub fn read_token(flag: &str, path: Option<&Path>) -> Result<Option<String>> {
+    let Some(p) = path else { return Ok(None) };
+    let t = std::fs::read_to_string(p).with_context(|| format!("{flag} {}", p.display()))?;
+    let t = t.trim().to_string();
+    if t.is_empty() {
+        anyhow::bail!("{flag} {}: the file is empty", p.display());
+    }
+    Ok(Some(t))
+}
