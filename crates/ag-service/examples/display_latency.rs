@@ -45,8 +45,11 @@ fn run(seconds: f64, viewers: usize) -> Value {
         let (addr, stop) = (s.addr, stop.clone());
         threads.push(std::thread::spawn(move || {
             let stream = TcpStream::connect(addr).unwrap();
-            stream.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+            // A long handshake timeout (100 at once on 2 cores), then a short read timeout so
+            // the viewer sees the stop flag.
+            stream.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
             let (mut ws, _) = tungstenite::client(format!("ws://{addr}/api/v1/events?since=0"), stream).unwrap();
+            ws.get_ref().set_read_timeout(Some(Duration::from_secs(2))).unwrap();
             let mut n = 0u64;
             while !stop.load(std::sync::atomic::Ordering::SeqCst) {
                 if ws.read().is_ok() {
