@@ -65,7 +65,7 @@ fn the_page_runs_an_ob_and_shows_what_the_api_says() {
     let browser = Chromium::start("display", 1280, 800);
     let mut p = browser.page();
     p.navigate(&format!("{base}/"));
-    p.wait_for("the event stream", "window.agDisplay.connected", 10);
+    p.wait_for("the event stream", "window.agDisplay.connected", 30);
     // The banner follows once the status has been read after connecting.
     p.wait_for("the banner", "document.getElementById('state').textContent === 'idle'", 10);
     assert_eq!(state(&mut p), "idle");
@@ -186,8 +186,10 @@ fn a_mos_ob_shows_its_fibres_and_a_failed_ob_shows_failed() {
     let browser = Chromium::start("display-mos", 1280, 800);
     let mut p = browser.page();
     p.navigate(&format!("{base}/"));
-    p.wait_for("the event stream", "window.agDisplay.connected", 10);
-    // No token configured: the controls are on.
+    p.wait_for("the event stream", "window.agDisplay.connected", 30);
+    // No token configured: the controls are on once the status has been read after connecting
+    // (the stream opens first; asserting at that moment failed once in CI with every button off).
+    p.wait_for("the banner", "document.getElementById('state').textContent === 'idle'", 10);
     assert!(enabled(&mut p).contains(&"ob-mos".to_string()), "{:?}", enabled(&mut p));
     p.click("button[data-cmd=\"ob-mos\"]");
     p.wait_for("acquire enabled", "!document.querySelector('button[data-cmd=\"acquire\"]').disabled", 10);
