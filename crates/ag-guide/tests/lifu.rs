@@ -291,3 +291,35 @@ fn a_moving_target_is_followed_through_its_ephemeris() {
     assert!(dx.hypot(dy) < 0.5, "true error ({dx:.2}, {dy:.2})");
     assert!(ag_guide::lifu::Ephemeris::new(&[(t0, 1.0, 2.0)]).is_err());
 }
+
+#[test]
+fn the_free_scale_fit_sees_a_catalogue_one_per_cent_too_large() {
+    use ag_guide::lifu::{free_scale, MatchRow};
+    // Stars over the detector; measured where a catalogue scaled by 1 % about the centre (and
+    // turned by 0.1 deg, shifted by 3 px) puts them.
+    let (c, s) = (0.1f64.to_radians().cos(), 0.1f64.to_radians().sin());
+    let rows = |scale: f64| -> Vec<MatchRow> {
+        (0..12)
+            .map(|k| {
+                let (ex, ey) = (100.0 + 73.0 * k as f64, 900.0 - 61.0 * ((k * 7) % 12) as f64);
+                let (u, v) = (ex - 536.0, ey - 488.0);
+                MatchRow {
+                    source_id: k,
+                    x_px: 536.0 + 3.0 + (c * u - s * v) / scale,
+                    y_px: 488.0 + (s * u + c * v) / scale,
+                    expected_x_px: ex,
+                    expected_y_px: ey,
+                    err_px: (0.05, 0.05),
+                    flux: 1e5,
+                    g_mag: 15.0,
+                    fwhm_px: 3.5,
+                    snr: 100.0,
+                }
+            })
+            .collect()
+    };
+    let s1 = free_scale(&rows(1.01)).unwrap();
+    assert!((s1 - 1.0 / 1.01).abs() < 1e-9, "{s1}");
+    assert!((free_scale(&rows(1.0)).unwrap() - 1.0).abs() < 1e-9);
+    assert_eq!(free_scale(&rows(1.01)[..5]), None, "fewer than six stars: unknown");
+}

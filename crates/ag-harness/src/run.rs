@@ -48,6 +48,7 @@ pub fn run_scenario(
         rotator_error_deg: sc.rotation_error,
         drift_arcsec_per_hour: sc.drift,
         rotator_drift_deg_per_hour: sc.rotator_drift,
+        moves: ag_sim::twin::WHT_MOVES,
         seed: sc.seed,
         ..SimTcsConfig::default()
     };

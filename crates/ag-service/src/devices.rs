@@ -311,6 +311,7 @@ fn set_up_sim(
         rotator_error_deg: rot,
         drift_arcsec_per_hour: (rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0)),
         wind_speed_m_s: rng.gen_range(0.0..10.0),
+        moves: ag_sim::twin::WHT_MOVES,
         seed: seed ^ ob_id,
         ..SimTcsConfig::default()
     };

@@ -8,6 +8,7 @@
 
 pub mod camera;
 pub mod device;
+pub mod galaxy;
 pub mod noise;
 pub mod pty;
 pub mod server;
@@ -15,3 +16,4 @@ pub mod setup;
 pub mod sky;
 pub mod tcs;
 pub mod tracking;
+pub mod twin;

@@ -1,27 +1,15 @@
 //! An embedded synthetic sky: deterministic per sky position (the sky is cut into cells of about
 //! 0.1 deg; each cell's stars come from its own seed, so any cone anywhere gives the same stars
-//! every time), with star counts that follow magnitude and Galactic latitude, binaries and
+//! every time), with star counts from a Galactic model (`crate::galaxy`), binaries and
 //! realistic proper motions and parallaxes.
 //!
 //! # The count model
-//! Stars per square degree brighter than G at Galactic latitude b:
-//!
-//! `N(<G, b) = Nbar(G) x L(b, G)`,  `L = (1 / (sin|b| + eps(G))) / ln((1 + eps) / eps)`,
-//!
-//! - `Nbar(G)`, the sky average, interpolates (in log N) two published figures: the cumulative
-//!   counts of the combined Tycho-2 and UCAC4 catalogues to magnitude 16 (HNSKY, "Counting stars",
-//!   <http://hnsky.com/star_count.htm>, Table 1: 0.129 per deg^2 to 6, 1.18 to 8, 9.28 to 10, 71.7 to 12, 417 to 14, 2155 to 16) and
-//!   the Gaia DR3 total of 1 811 709 771 sources (Gaia Collaboration, Vallenari et al. 2023,
-//!   A&A 674, A1), i.e. 43 900 per deg^2 to G = 20.7; beyond, the last slope continues. The
-//!   Tycho/UCAC magnitudes are V-like, a few tenths fainter than G for typical stars.
-//! - `L`, a disc seen from inside: to a depth d(G) the counts grow as `1 / (sin|b| + h/d)`, so
-//!   the contrast between plane and pole grows with depth. The denominator `ln((1+eps)/eps)` is
-//!   the sphere average (uniform in sin b), so that `L` averages to one and `Nbar` stays the sky
-//!   average. `eps(G) = max(0.03, 0.5 x 10^(-0.2 (G - 8)))`: 0.5 at G = 8 reproduces the
-//!   Hipparcos counts by latitude (plane / pole = 2.2 at Hp < 8, `tests/data/hipparcos_counts.csv`,
-//!   made by `scripts/hipparcos_counts.py`); the floor 0.03 stands for extinction in the plane,
-//!   and the faint-end contrast (about 10 between |b| < 10 and |b| > 50 at G = 20) is the model's
-//!   assumption, NOT checked against published per-latitude counts (none available here).
+//! Stars per square degree brighter than G towards Galactic (l, b) come from the Galactic model
+//! of [`crate::galaxy`] (thin and thick disc, halo, a published luminosity function, dust),
+//! checked against Gaia DR3 counts from the poles to |b| = 5 deg (`tests/galaxy_counts.rs`).
+//! Each cell takes the counts at its centre (cells are 0.1 deg: the counts change by a few per
+//! cent across one only in the plane). The counts of a cell are kept once computed
+//! ([`CELL_CACHE_MAX`] cells), since every cone of a field asks for the same cells.
 //!
 //! # Stars
 //! Positions uniform within a cell; magnitudes by inverting the cell's own `N(<G, b)`;
@@ -36,20 +24,19 @@
 //! merged into one entry at the photocentre with the combined magnitude, and small position
 //! errors (0.02 mas x 10^(0.2 (G - 13)) per axis).
 
+use crate::galaxy;
 use ag_astrometry::CatalogueStar;
 use ag_catalog::{CatalogError, CatalogueSource, GaiaStar};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, Poisson};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// Cell height in declination (deg).
 const CELL_DEG: f64 = 0.1;
 /// Brightest magnitude generated.
 const G_MIN: f64 = 4.0;
-
-/// Sky-average cumulative counts (G, per deg^2), the published figures `Nbar` interpolates.
-const NBAR: [(f64, f64); 7] =
-    [(6.0, 0.1291), (8.0, 1.177), (10.0, 9.28), (12.0, 71.65), (14.0, 417.3), (16.0, 2155.0), (20.7, 43_900.0)];
 
 /// The synthetic sky.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -70,38 +57,35 @@ impl Default for SyntheticSky {
     }
 }
 
-/// Sky-average stars per square degree brighter than `g`.
-pub fn nbar(g: f64) -> f64 {
-    let l: Vec<(f64, f64)> = NBAR.iter().map(|&(m, n)| (m, n.log10())).collect();
-    let (i, j) = if g <= l[0].0 {
-        (0, 1)
-    } else if g >= l[l.len() - 1].0 {
-        (l.len() - 2, l.len() - 1)
-    } else {
-        let k = l.iter().position(|p| p.0 >= g).unwrap_or(l.len() - 1);
-        (k - 1, k)
-    };
-    let slope = (l[j].1 - l[i].1) / (l[j].0 - l[i].0);
-    10f64.powf(l[i].1 + slope * (g - l[i].0))
-}
-
-fn eps(g: f64) -> f64 {
-    (0.5 * 10f64.powf(-0.2 * (g - 8.0))).max(0.03)
-}
-
-/// Stars per square degree brighter than `g` at Galactic latitude `b_deg` (the model above).
-pub fn density_per_deg2(b_deg: f64, g: f64) -> f64 {
-    let e = eps(g);
-    let l = 1.0 / (b_deg.to_radians().sin().abs() + e) / ((1.0 + e) / e).ln();
-    nbar(g) * l
+/// Stars per square degree brighter than `g` at the ICRS position (deg), from the Galactic model.
+pub fn density_per_deg2(ra_deg: f64, dec_deg: f64, g: f64) -> f64 {
+    let (l, b) = galaxy::galactic_deg(ra_deg, dec_deg);
+    galaxy::density_lb(l, b, g)
 }
 
 /// Galactic latitude (deg) of an ICRS direction (deg), with the IAU rotation (as SOFA icrs2g).
 pub fn galactic_latitude_deg(ra_deg: f64, dec_deg: f64) -> f64 {
-    let (a, d) = (ra_deg.to_radians(), dec_deg.to_radians());
-    let v = [d.cos() * a.cos(), d.cos() * a.sin(), d.sin()];
-    let r = [-0.867_666_149_019_004_7, -0.198_076_373_431_201_53, 0.455_983_776_175_066_9];
-    (r[0] * v[0] + r[1] * v[1] + r[2] * v[2]).clamp(-1.0, 1.0).asin().to_degrees()
+    galaxy::galactic_deg(ra_deg, dec_deg).1
+}
+
+/// How many cells' count grids are kept.
+pub const CELL_CACHE_MAX: usize = 8192;
+
+/// The cumulative count grid of the cell centred at (ra, dec), kept for the next cone.
+fn cell_counts(key: u64, ra_deg: f64, dec_deg: f64) -> Arc<Vec<f64>> {
+    static CACHE: OnceLock<Mutex<HashMap<u64, Arc<Vec<f64>>>>> = OnceLock::new();
+    let cache = CACHE.get_or_init(|| Mutex::new(HashMap::new()));
+    if let Some(g) = cache.lock().unwrap_or_else(|p| p.into_inner()).get(&key) {
+        return g.clone();
+    }
+    let (l, b) = galaxy::galactic_deg(ra_deg, dec_deg);
+    let grid = Arc::new(galaxy::cumulative_counts(l, b));
+    let mut c = cache.lock().unwrap_or_else(|p| p.into_inner());
+    if c.len() >= CELL_CACHE_MAX {
+        c.clear();
+    }
+    c.insert(key, grid.clone());
+    grid
 }
 
 fn mix(mut z: u64) -> u64 {
@@ -186,14 +170,14 @@ impl SyntheticSky {
         let (dlo, dhi) = Cell::dec_range(cell.i);
         let w = 360.0 / cell.n as f64;
         let (ra_mid, dec_mid) = ((cell.j as f64 + 0.5) * w, (dlo + dhi) / 2.0);
-        let b = galactic_latitude_deg(ra_mid, dec_mid);
-        let limit = self.truth_limit_g;
+        let counts = cell_counts(cell.id(), ra_mid, dec_mid);
+        let limit = self.truth_limit_g.min(galaxy::G_GRID_MAX);
         // Cumulative counts on a grid, for inverting; always to the truth limit so that the
         // stars of a cell do not depend on the magnitude asked for.
         let grid: Vec<(f64, f64)> = (0..=((limit - G_MIN) / 0.1).ceil() as usize)
             .map(|k| {
                 let g = (G_MIN + k as f64 * 0.1).min(limit);
-                (g, density_per_deg2(b, g))
+                (g, galaxy::interpolate(&counts, g))
             })
             .collect();
         let total = grid.last().map(|p| p.1).unwrap_or(0.0) * cell.area_deg2();

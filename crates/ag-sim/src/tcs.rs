@@ -97,8 +97,39 @@ pub struct SimTcsConfig {
     pub best_focus_mm: f64,
     /// Drift of the best focus (um per hour; temperature changes).
     pub focus_drift_um_per_hour: f64,
+    /// How long acquisition offsets and rotator moves take (the defaults: no time at all).
+    pub moves: MoveTimes,
     /// Seed for windshake phases and glitch times.
     pub seed: u64,
+}
+
+/// How long the telescope takes to carry out an acquisition offset or a rotator move and settle:
+/// `offset` and `rotator_offset` return when it is done (the telescope's time passes). Guide
+/// corrections are trims made while tracking and take none.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MoveTimes {
+    /// Fixed part of an offset: command, move and settle (s).
+    pub offset_settle_s: f64,
+    /// Offset rate (arcsec per s) for the size-dependent part; 0 = none.
+    pub offset_rate_arcsec_s: f64,
+    /// Fixed part of a rotator move (s).
+    pub rotator_settle_s: f64,
+    /// Rotator rate (deg per s); 0 = none.
+    pub rotator_rate_deg_s: f64,
+}
+
+impl MoveTimes {
+    /// Seconds for an offset of `size_arcsec`.
+    pub fn offset_s(&self, size_arcsec: f64) -> f64 {
+        let rate = if self.offset_rate_arcsec_s > 0.0 { size_arcsec / self.offset_rate_arcsec_s } else { 0.0 };
+        self.offset_settle_s + rate
+    }
+
+    /// Seconds for a rotator move of `ddeg`.
+    pub fn rotator_s(&self, ddeg: f64) -> f64 {
+        let rate = if self.rotator_rate_deg_s > 0.0 { ddeg.abs() / self.rotator_rate_deg_s } else { 0.0 };
+        self.rotator_settle_s + rate
+    }
 }
 
 impl Default for SimTcsConfig {
@@ -119,6 +150,7 @@ impl Default for SimTcsConfig {
             glitch_deg: 1.5,
             best_focus_mm: 0.0,
             focus_drift_um_per_hour: 0.0,
+            moves: MoveTimes::default(),
             seed: 0,
         }
     }
@@ -514,6 +546,11 @@ impl Tcs for SimTcs {
             )));
         }
         s.offset = total;
+        let wait = g.config.moves.offset_s(dx_arcsec.hypot(dy_arcsec));
+        drop(g);
+        if wait > 0.0 {
+            self.clock.sleep(wait);
+        }
         Ok(())
     }
 
@@ -531,6 +568,11 @@ impl Tcs for SimTcs {
             )));
         }
         s.rotator_offset += ddeg;
+        let wait = g.config.moves.rotator_s(ddeg);
+        drop(g);
+        if wait > 0.0 {
+            self.clock.sleep(wait);
+        }
         Ok(())
     }
 

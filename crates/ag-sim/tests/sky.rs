@@ -2,7 +2,8 @@
 //! shows it at the bright end, and the catalogue view merges unresolved pairs.
 
 use ag_catalog::CatalogueSource;
-use ag_sim::sky::{density_per_deg2, galactic_latitude_deg, nbar, SyntheticSky};
+use ag_sim::galaxy::density_lb;
+use ag_sim::sky::{density_per_deg2, galactic_latitude_deg, SyntheticSky};
 
 #[test]
 fn the_same_cone_gives_the_same_stars_and_overlapping_cones_share_them() {
@@ -35,7 +36,7 @@ fn generated_counts_follow_the_model_in_the_plane_and_at_the_pole() {
         let area = std::f64::consts::TAU * (1.0 - r.to_radians().cos()) * (180.0 / std::f64::consts::PI).powi(2);
         for g in [16.0, 20.0] {
             let n = sky.truth_cone(ra, dec, r, Some(g)).unwrap().iter().filter(|s| s.source_id & 1 == 0).count() as f64;
-            let expected = density_per_deg2(b, g) * area;
+            let expected = density_per_deg2(ra, dec, g) * area;
             // Poisson, 5 sigma, and the model varies across the cone by a few per cent.
             let tol = 5.0 * expected.sqrt() + 0.05 * expected;
             eprintln!("b = {b:.1}, G < {g}: {n} generated in the cone, model {expected:.0}");
@@ -44,22 +45,32 @@ fn generated_counts_follow_the_model_in_the_plane_and_at_the_pole() {
     }
 }
 
+/// The model's mean over the sphere (uniform in sin b, longitudes by the golden angle) or over
+/// the part of it with |b| in [lo, hi].
+fn sphere_mean(g: f64, lo: f64, hi: f64) -> f64 {
+    let n = 4000;
+    let (slo, shi) = (lo.to_radians().sin(), hi.to_radians().sin());
+    (0..n)
+        .map(|k| {
+            let sinb = slo + (shi - slo) * (k as f64 + 0.5) / n as f64;
+            let b = sinb.asin().to_degrees() * if k % 2 == 0 { 1.0 } else { -1.0 };
+            density_lb((k as f64 * 137.507_764) % 360.0, b, g)
+        })
+        .sum::<f64>()
+        / n as f64
+}
+
 #[test]
 fn the_sky_average_reproduces_the_published_counts() {
-    // The sphere average of the latitude factor is one, so the mean over latitude (uniform in
-    // sin b) must equal the sky-average figures: Tycho-2 + UCAC4 (HNSKY) and Gaia DR3's total.
-    for (g, published) in [(10.0, 9.28), (14.0, 417.3), (16.0, 2155.0), (20.7, 1_811_709_771.0 / 41_252.96)] {
-        let n = 20_000;
-        let mean: f64 = (0..n)
-            .map(|k| {
-                let sinb = -1.0 + 2.0 * (k as f64 + 0.5) / n as f64;
-                density_per_deg2(sinb.asin().to_degrees(), g)
-            })
-            .sum::<f64>()
-            / n as f64;
+    // Sky averages published: Tycho-2 + UCAC4 to 16 (HNSKY, "Counting stars",
+    // <http://hnsky.com/star_count.htm>, Table 1; V-like magnitudes, a few tenths fainter than G
+    // for typical stars) and Gaia DR3's total of 1 811 709 771 sources (Vallenari et al. 2023).
+    for (g, published, tol) in
+        [(10.0, 9.28, 0.3), (14.0, 417.3, 0.3), (16.0, 2155.0, 0.3), (20.7, 1_811_709_771.0 / 41_252.96, 0.1)]
+    {
+        let mean = sphere_mean(g, 0.0, 90.0);
         eprintln!("sky average G < {g}: model {mean:.2} per deg2, published {published:.2}");
-        assert!((mean / published - 1.0).abs() < 0.3, "G < {g}: {mean:.1} per deg2 vs {published:.1}");
-        assert!((nbar(g) / published - 1.0).abs() < 0.01);
+        assert!((mean / published - 1.0).abs() < tol, "G < {g}: {mean:.1} per deg2 vs {published:.1}");
     }
 }
 
@@ -78,16 +89,10 @@ fn the_latitude_dependence_matches_hipparcos_at_the_bright_end() {
         let bands: Vec<&Vec<f64>> = rows.iter().filter(|r| r[0] == m).collect();
         let total: f64 = bands.iter().map(|r| r[3]).sum();
         let avg = total / 41_252.96;
+        let model_avg = sphere_mean(m, 0.0, 90.0);
         for r in &bands {
             let (lo, hi) = (r[1], r[2]);
-            // Band mean of the model (uniform in sin b).
-            let k = 200;
-            let (slo, shi) = (lo.to_radians().sin(), hi.to_radians().sin());
-            let model: f64 = (0..k)
-                .map(|i| density_per_deg2((slo + (shi - slo) * (i as f64 + 0.5) / k as f64).asin().to_degrees(), m))
-                .sum::<f64>()
-                / k as f64;
-            let (shape_model, shape_hip) = (model / nbar(m), r[4] / avg);
+            let (shape_model, shape_hip) = (sphere_mean(m, lo, hi) / model_avg, r[4] / avg);
             eprintln!("Hp < {m}, |b| {lo}-{hi}: model {shape_model:.3} x sky average, Hipparcos {shape_hip:.3}");
             assert!(
                 (shape_model / shape_hip - 1.0).abs() < 0.3,

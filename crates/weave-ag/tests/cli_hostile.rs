@@ -216,7 +216,7 @@ fn a_fibre_table_that_does_not_fit_is_refused_and_a_moved_fibre_rejected() {
 }
 
 /// A LIFU catalogue scaled by 1 % was "matched" with a 16 arcsec wrong pointing error (rms 0.73
-/// arcsec). The free-scale check refuses it, saying what it found; the right catalogue passes.
+/// arcsec). Now it is refused, saying why; the right catalogue passes.
 #[test]
 fn a_catalogue_at_the_wrong_scale_is_refused() {
     let dir = tmpdir("lifu-scale");
@@ -256,8 +256,15 @@ fn a_catalogue_at_the_wrong_scale_is_refused() {
     };
     let good = solve("cat.csv");
     assert_eq!(good["status"], "matched", "{good}");
+    // Refused either by the free-scale check or, where the scaled catalogue fits two ways about
+    // equally well (this field since the sky model of issue 17), as ambiguous. The free-scale
+    // check itself is tested in ag-guide (tests/lifu.rs).
     let bad = solve("scaled.csv");
-    assert_eq!(bad["status"], "no_match", "{bad}");
-    assert!(bad["message"].as_str().unwrap().contains("free-scale fit gives scale 0.99"), "{bad}");
+    let msg = bad["message"].as_str().unwrap();
+    match bad["status"].as_str().unwrap() {
+        "no_match" => assert!(msg.contains("free-scale fit gives scale 0.99"), "{bad}"),
+        "ambiguous" => assert!(msg.contains("two distinct solutions"), "{bad}"),
+        other => panic!("the scaled catalogue gave {other}: {bad}"),
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -55,13 +55,25 @@ fn noise_free_stars_land_where_predict_says() {
         let mut n = 0;
         for p in read_csv(&pred).iter().filter(|p| p["on_detector"] == "1") {
             let (x, y) = (f(p, "x_px"), f(p, "y_px"));
-            // Isolated: nothing else rendered within 15 px (doubles and faint neighbours bias centroids).
-            let crowd = truth.iter().filter(|t| (f(t, "x_px") - x).hypot(f(t, "y_px") - y) < 15.0).count();
-            if crowd != 1 || x < 40.0 || y < 15.0 || x > 1032.0 || y > 962.0 {
+            // Isolated: nothing else rendered within 15 px, no star of a tenth of its flux within
+            // 30 px and none brighter within 60 px (doubles, faint neighbours and the Moffat wings
+            // of bright ones bias centroids: at (280.5, -5), 7 deg from the plane, a star of ten
+            // times the flux 54 px away moved one by 0.03 px).
+            let me = truth.iter().find(|t| (f(t, "x_px") - x).hypot(f(t, "y_px") - y) < 0.5).map(|t| f(t, "flux"));
+            let crowd = truth
+                .iter()
+                .filter(|t| {
+                    let d = (f(t, "x_px") - x).hypot(f(t, "y_px") - y);
+                    let flux = f(t, "flux") / me.unwrap_or(f64::INFINITY);
+                    d < 15.0 || (d < 30.0 && flux > 0.1) || (d < 60.0 && flux > 1.0)
+                })
+                .count();
+            if me.is_none() || crowd != 1 || x < 40.0 || y < 15.0 || x > 1032.0 || y > 962.0 {
                 continue;
             }
             if let Some(d) = detections.iter().find(|d| (f(d, "x_px") - x).hypot(f(d, "y_px") - y) < 1.0) {
-                worst = worst.max((f(d, "x_px") - x).hypot(f(d, "y_px") - y));
+                let e = (f(d, "x_px") - x).hypot(f(d, "y_px") - y);
+                worst = worst.max(e);
                 n += 1;
             }
         }

@@ -537,6 +537,18 @@ impl Solver {
             );
             return Solution::failed("no_stars", msg, n_det, n_ref, t0);
         }
+        // A star or two where the catalogue promises many: most of the light is missing (cloud;
+        // a bright star can shine through thick cloud), not a field the matcher could confirm.
+        if sources.len() < 3 && n_ref >= 8 {
+            let msg = format!(
+                "only {} usable star{} detected where {} were expected ({} sources in all)",
+                sources.len(),
+                if sources.len() == 1 { "" } else { "s" },
+                n_ref,
+                n_det
+            );
+            return Solution::failed("no_stars", msg, n_det, n_ref, t0);
+        }
         if expected.is_empty() {
             return Solution::failed("sparse", no_reference_message(profile, &fa, &ctx.pointing), n_det, 0, t0);
         }
