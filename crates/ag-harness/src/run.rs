@@ -6,7 +6,7 @@ use std::sync::Arc;
 use ag_astrometry::{FrameAstrometry, InstrumentProfile, Pointing, PreparedStar, UtcTime, Weather};
 use ag_catalog::GaiaStar;
 use ag_devices::{Clock, SimulatedClock, Tcs};
-use ag_guide::lifu::{LifuConfig, LifuGuider, ObPlan, Strategy};
+use ag_guide::lifu::{AcquisitionResult, LifuConfig, LifuGuider, ObPlan, Strategy};
 use ag_guide::mos::FibreTarget;
 use ag_sim::camera::{CameraConfig, Seeing};
 use ag_sim::device::{CameraMode, SimCamera};
@@ -145,10 +145,15 @@ fn run_mos(
     );
     let mut config = MosConfig::new(&profile);
     if sc.baseline {
-        // The paper's MOS loop: every measured error sent as it is, the TCS integrating at 0.3.
+        // The paper's MOS loop: every measured error sent as it is, the TCS integrating at 0.3;
+        // no spiral search (never used in operations: with no star in any fibre the operator
+        // acquires with the FPI, below).
         config.drift_gain = 0.0;
+        config.spiral_step_arcsec = 0.0;
+        // Let it run on (Table 2: 13 iterations at the 90th percentile).
+        config.max_iterations = 30;
     }
-    let mut guider = MosGuider::new(&profile, config);
+    let mut guider = MosGuider::new(&profile, config.clone());
     // The MOS AG's filter starts from the site monitor's (DIMM) seeing, which the simulator knows
     // as the scenario's median seeing. (Measuring it from the first frames was tried: with the
     // stars outside their fibres, a wide filter takes a star's wing light at a fibre edge for a
@@ -165,11 +170,37 @@ fn run_mos(
     let truth_tcs = tcs.clone();
     let mut rec = Recorder::new(sink);
     let t0 = clock.now();
-    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut |row, t| {
+    let (mut acq, mut guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut |row, t| {
         rec.record(row, truth_tcs.pointing_error_at(&t.time()))
     })?;
+    let mut fpi_s = None;
+    if sc.baseline && !acq.success && acq.failure.starts_with("no stars in the fibres") {
+        // The operator deploys the FPI, puts a star or two in their fibres and hands back to the
+        // automatic acquisition, which starts again (its frames numbered on from the first try's).
+        let seconds = fpi_acquisition(&mut tcs, clock.as_ref(), sc.seed)?;
+        fpi_s = Some(seconds);
+        let first = acq.clone();
+        let frames = rec.rows.last().map(|r| r.frame).unwrap_or(0);
+        let mut again = MosGuider::new(&profile, config);
+        let (a, g) = again.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut |mut row, t| {
+            row.frame += frames;
+            rec.record(row, truth_tcs.pointing_error_at(&t.time()))
+        })?;
+        acq = AcquisitionResult {
+            iterations: first.iterations + a.iterations,
+            duration_s: first.duration_s + seconds + a.duration_s,
+            warnings: first
+                .warnings
+                .into_iter()
+                .chain(std::iter::once(format!("FPI acquisition by the operator: {seconds:.0} s")))
+                .chain(a.warnings.clone())
+                .collect(),
+            ..a
+        };
+        guiding = g;
+    }
     let rows = rec.finish()?;
-    let summary = ObSummary::new(
+    let mut summary = ObSummary::new(
         sc,
         Mode::Mos,
         &acq,
@@ -177,7 +208,28 @@ fn run_mos(
         &rows,
         clock.now().seconds_since(&t0).unwrap_or(f64::NAN),
     );
+    summary.acquisition.fpi_s = fpi_s;
     Ok(Outcome { summary, rows, first: None })
+}
+
+/// The operator's manual acquisition with the focal plane imager (paper section 3.5): time
+/// passes ([`ag_sim::twin::FPI_MEDIAN_S`], log-normal), then the telescope is offset and the
+/// rotator turned so that the errors left are those of placing a star or two by eye
+/// ([`ag_sim::twin::FPI_RESIDUAL_ARCSEC`] per axis, [`ag_sim::twin::FPI_RESIDUAL_DEG`]). The
+/// seconds it took.
+fn fpi_acquisition(tcs: &mut SimTcs, clock: &dyn Clock, seed: u64) -> Result<f64> {
+    use ag_sim::twin::{FPI_MEDIAN_S, FPI_RESIDUAL_ARCSEC, FPI_RESIDUAL_DEG, FPI_SIGMA_LN};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xF1_F1F1);
+    let n = |s: f64| Normal::new(0.0, s).map_err(|e| HarnessError::Invalid(e.to_string()));
+    let seconds = (FPI_MEDIAN_S.ln() + n(FPI_SIGMA_LN)?.sample(&mut rng)).exp();
+    clock.sleep(seconds);
+    let (dx, dy, drot) = tcs.pointing_error().context("FPI acquisition: the telescope has not slewed")?;
+    let (ex, ey, er) = (n(FPI_RESIDUAL_ARCSEC)?, n(FPI_RESIDUAL_ARCSEC)?, n(FPI_RESIDUAL_DEG)?);
+    tcs.offset(-dx + ex.sample(&mut rng), -dy + ey.sample(&mut rng)).context("FPI acquisition: offset")?;
+    tcs.rotator_offset(-drot + er.sample(&mut rng)).context("FPI acquisition: rotator")?;
+    Ok(seconds)
 }
 
 /// Collects an OB's telemetry rows: the simulator's truth (East arcsec, North arcsec, rotation

@@ -286,14 +286,36 @@ pub fn zenith_field(utc: &UtcTime) -> ag_astrometry::Pointing {
 
 /// The telescope's errors after a slew, as drawn for a simulated OB: the pointing error (arcsec
 /// East, North) of `size` arcsec (drawn when not given) in a random direction, and the rotator
-/// error (deg, drawn when not given). LIFU acquisition is blind over tens of arcsec (2-30);
-/// MOS fibres see 4.8 arcsec, after a pointing model good to a few (0.5-5). The rotator: within
-/// 0.3 deg for the LIFU's blind acquisition, 0.03 deg for MOS (issue 7's range: the stars then
-/// sit partly or wholly outside their fibres). Draws in the order size, direction, rotator.
-pub fn slew_errors<R: Rng>(rng: &mut R, mos: bool, size: Option<f64>, rot: Option<f64>) -> ((f64, f64), f64) {
-    let size = size.unwrap_or_else(|| if mos { rng.gen_range(0.5..5.0) } else { rng.gen_range(2.0..30.0) });
+/// error (deg, drawn when not given). LIFU acquisition is blind over tens of arcsec (2-30).
+/// MOS, nominal: a pointing model good to a few arcsec (0.5-5) and the rotator within 0.03 deg
+/// (issue 7's range: the stars then sit partly or wholly outside their 4.8-arcsec fibres). MOS,
+/// `paper`: the twin's calibrated distributions ([`ag_sim::twin::MOS_POINTING_SIGMA_ARCSEC`]
+/// per axis, [`ag_sim::twin::MOS_ROTATOR_SIGMA_DEG`]), which leave no star in any fibre at the
+/// first frame in 28 % of OBs as on sky. Draws in the order size, direction, rotator.
+pub fn slew_errors<R: Rng>(
+    rng: &mut R,
+    mos: bool,
+    paper: bool,
+    size: Option<f64>,
+    rot: Option<f64>,
+) -> ((f64, f64), f64) {
+    use ag_sim::twin::{MOS_POINTING_SIGMA_ARCSEC, MOS_ROTATOR_SIGMA_DEG};
+    let size = size.unwrap_or_else(|| match (mos, paper) {
+        // Rayleigh: the size of a two-axis normal error.
+        (true, true) => MOS_POINTING_SIGMA_ARCSEC * (-2.0 * rng.gen_range(f64::EPSILON..1.0f64).ln()).sqrt(),
+        (true, false) => rng.gen_range(0.5..5.0),
+        (false, _) => rng.gen_range(2.0..30.0),
+    });
     let dir: f64 = rng.gen_range(0.0..std::f64::consts::TAU);
-    let rot = rot.unwrap_or_else(|| if mos { rng.gen_range(-0.03..0.03) } else { rng.gen_range(-0.3..0.3) });
+    let rot = rot.unwrap_or_else(|| match (mos, paper) {
+        (true, true) => {
+            let n =
+                rand_distr::Normal::new(0.0, MOS_ROTATOR_SIGMA_DEG).unwrap_or_else(|_| unreachable!("positive sigma"));
+            rand_distr::Distribution::sample(&n, rng).clamp(-0.1, 0.1)
+        }
+        (true, false) => rng.gen_range(-0.03..0.03),
+        (false, _) => rng.gen_range(-0.3..0.3),
+    });
     ((size * dir.cos(), size * dir.sin()), rot)
 }
 
@@ -338,7 +360,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         },
     };
     let pa = rng.gen_range(0.0..360.0);
-    let (pointing_error, rot) = slew_errors(&mut rng, o.mos, o.pointing_error, o.rotation_error);
+    let (pointing_error, rot) = slew_errors(&mut rng, o.mos, paper, o.pointing_error, o.rotation_error);
     let drift = rng.gen_range(10.0..40.0);
     let ddir = rng.gen_range(0.0..std::f64::consts::TAU);
     let seeing = if let Some(s) = o.seeing {
@@ -359,7 +381,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         None if paper => rng.gen_range(14.5..if o.mos { 18.0 } else { 20.0 }),
         None => 0.0,
     };
-    let sc = Scenario {
+    let mut sc = Scenario {
         seed: o.seed,
         start: start.to_iso(),
         field: (ra, dec, pa),
@@ -379,6 +401,10 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         fibres: if o.fibres == 0 { 8 } else { o.fibres },
         wtl: o.wtl,
     };
+    // Drawn last, so that every other value of a seed stays what it was before clouds came in.
+    if paper && !o.mos {
+        sc.transparency = ag_sim::twin::draw_transparency(&mut rng);
+    }
     sc.validate()?;
     Ok(sc)
 }

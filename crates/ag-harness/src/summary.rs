@@ -38,6 +38,13 @@ pub struct AcquisitionSummary {
     pub failure: Option<String>,
     /// Warnings.
     pub warnings: Vec<String>,
+    /// MOS: stars seen in the fibres at the first acquisition frame.
+    #[serde(default)]
+    pub first_frame_stars: Option<usize>,
+    /// MOS, the paper's algorithm: the operator's FPI acquisition, when no star was in any fibre
+    /// (s; included in `duration_s`).
+    #[serde(default)]
+    pub fpi_s: Option<f64>,
 }
 
 /// How guiding went.
@@ -182,6 +189,10 @@ impl ObSummary {
                 final_rotation_error_deg: final_truth.and_then(|t| finite(t.2 / 1e3)),
                 failure: (!acq.success).then(|| acq.failure.clone()),
                 warnings: acq.warnings.clone(),
+                first_frame_stars: (mode == Mode::Mos)
+                    .then(|| rows.iter().find(|r| r.phase == Phase::Acquisition).map(|r| r.n_stars))
+                    .flatten(),
+                fpi_s: None,
             },
             guiding: guiding.map(|gr| GuidingSummary {
                 n_frames: gr.n_frames,

@@ -58,7 +58,7 @@ fn bad_replay_values_are_refused_by_name() {
     let bad = line.replace(&format!("seeing={}", sc.seeing), "seeing=-1");
     let e = Scenario::from_line(&bad).unwrap_err().to_string();
     assert!(e.contains("seeing") && e.contains("-1"), "{e}");
-    let bad = line.replace("transparency=1", "transparency=NaN");
+    let bad = line.replace(&format!("transparency={}", sc.transparency), "transparency=NaN");
     assert!(Scenario::from_line(&bad).unwrap_err().to_string().contains("transparency"));
     let e = Scenario::from_line("weave-ag-replay v1 mode=lifu").unwrap_err().to_string();
     assert!(e.contains("seed") || e.contains("no "), "{e}");

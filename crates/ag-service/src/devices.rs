@@ -305,7 +305,7 @@ fn set_up_sim(
     let SetupRequest { field, ob_id, fibres, wtl } = request;
     let mos = fibres.is_some();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ob_id.wrapping_mul(0x9E37_79B9));
-    let (pointing_error, rot) = ag_harness::scenario::slew_errors(&mut rng, mos, None, None);
+    let (pointing_error, rot) = ag_harness::scenario::slew_errors(&mut rng, mos, false, None, None);
     let config = SimTcsConfig {
         pointing_error_arcsec: pointing_error,
         rotator_error_deg: rot,

@@ -1,6 +1,7 @@
 //! Regression: replay lines recorded on the main branch before the engine redesign (issue 14),
 //! re-recorded once when the simulator became the calibrated twin of issue 17 (a new star-count
-//! model gives every field other stars; acquisition offsets and rotator moves take time), must
+//! model gives every field other stars; acquisition offsets and rotator moves take time; the
+//! baseline MOS AG has no spiral search, the operator acquires with the FPI instead), must
 //! reproduce their telemetry bit for bit. `tests/data/golden_replays.tsv` holds, per line,
 //! a name, the FNV-1a-64 digest of `telemetry.csv` as that main wrote it, its line count and the
 //! replay line. The set covers LIFU (plain, paper baseline, blended, dithers, ephemeris,
