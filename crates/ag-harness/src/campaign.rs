@@ -173,3 +173,24 @@ pub fn statistics(o: &CampaignOptions, summaries: &[ObSummary], errors: Vec<Stri
         wall_s: 0.0,
     }
 }
+
+/// The MOS acquisitions of a campaign split as Table 2 splits them (automatic, or with the
+/// operator's FPI acquisition), for the twin's calibration check.
+pub fn mos_split(summaries: &[ObSummary]) -> ag_report::calibration::MosSplit {
+    let auto: Vec<&ObSummary> =
+        summaries.iter().filter(|s| s.acquisition.success && s.acquisition.fpi_s.is_none()).collect();
+    let fpi: Vec<f64> = summaries
+        .iter()
+        .filter(|s| s.acquisition.success && s.acquisition.fpi_s.is_some())
+        .map(|s| s.acquisition.duration_s)
+        .collect();
+    let it: Vec<f64> = auto.iter().map(|s| s.acquisition.iterations as f64).collect();
+    let du: Vec<f64> = auto.iter().map(|s| s.acquisition.duration_s).collect();
+    let q = |v: &[f64]| (quantile(v, 0.5), quantile(v, 0.9));
+    ag_report::calibration::MosSplit {
+        auto_success: auto.len() as f64 / summaries.len().max(1) as f64,
+        iterations: q(&it),
+        duration_s: q(&du),
+        with_fpi_s: q(&fpi),
+    }
+}

@@ -13,6 +13,7 @@
 //! offset of about 0.33 arcsec (tested against an independent Cartesian integration).
 #![deny(missing_docs)]
 
+pub mod calibration;
 pub mod table2;
 pub mod telemetry;
 

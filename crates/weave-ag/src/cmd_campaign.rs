@@ -23,9 +23,31 @@ pub fn compare(o: &CampaignOptions, progress: bool, resume: bool, out: &Path) ->
     }
     let inputs = [out.join("improved").join("telemetry.csv"), out.join("baseline").join("telemetry.csv")];
     let report = crate::cmd_report::write_report(&inputs, &out.join("report"))?;
+    let twin = twin_calibration(o, &report, &out.join("baseline").join("obs.json"))?;
+    let mut f = AtomicFile::create(&out.join("report").join("twin_calibration.json"))?;
+    serde_json::to_writer_pretty(&mut *f.writer(), &twin)?;
+    f.commit()?;
     crate::output::print_line(&serde_json::to_string_pretty(
-        &json!({"campaigns": both, "report": report["summary_by_input"]}),
+        &json!({"campaigns": both, "report": report["summary_by_input"], "twin_calibration": twin}),
     )?)
+}
+
+/// The paper's algorithm in the twin against the paper's Table 2, metric by metric (issue 17):
+/// the baseline's Table 2 from the report (input 2), the MOS split from its OBs' summaries.
+fn twin_calibration(o: &CampaignOptions, report: &serde_json::Value, obs: &Path) -> Result<serde_json::Value> {
+    let mode = if o.mos { "MOS" } else { "LIFU" };
+    let table: ag_report::table2::Table2 =
+        serde_json::from_value(report["summary_by_input"][1]["summary"][mode].clone())
+            .context("the baseline's Table 2 in the report")?;
+    let summaries: Vec<ag_harness::ObSummary> =
+        serde_json::from_str(&std::fs::read_to_string(obs).with_context(|| format!("reading {}", obs.display()))?)
+            .with_context(|| format!("parsing {}", obs.display()))?;
+    let split = o.mos.then(|| ag_harness::campaign::mos_split(&summaries));
+    let checks = ag_report::calibration::checks(mode, &table, split.as_ref());
+    let passed = checks.iter().filter(|c| c.pass == Some(true)).count();
+    let failed = checks.iter().filter(|c| c.pass == Some(false)).count();
+    Ok(json!({"mode": mode, "obs": summaries.len(), "passed": passed, "failed": failed,
+              "mos_split": split, "checks": checks}))
 }
 
 /// Run the campaign into `out` and print its statistics (campaign.json).

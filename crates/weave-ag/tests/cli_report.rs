@@ -217,6 +217,18 @@ fn a_compared_campaign_reports_both_algorithms_beside_the_paper() {
         assert!(html.contains(col), "index.html lacks {col:?}");
     }
     assert!(dir.join("report/rms_conditions.png").exists());
+    // The twin's calibration: the baseline beside the paper's Table 2, metric by metric.
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report/twin_calibration.json")).unwrap()).unwrap();
+    assert_eq!(t["mode"], "LIFU");
+    let checks = t["checks"].as_array().unwrap();
+    assert_eq!(checks.len(), 10, "{t}");
+    let first = &checks[0];
+    assert_eq!((first["metric"].as_str(), first["paper"].as_f64()), (Some("success (%)"), Some(96.0)));
+    let success = 100.0 * r["summary_by_input"][1]["summary"]["LIFU"]["success_rate"].as_f64().unwrap();
+    assert_eq!(first["twin"].as_f64(), Some(success), "the baseline's success, from its report");
+    let (p, f) = (t["passed"].as_u64().unwrap(), t["failed"].as_u64().unwrap());
+    assert_eq!(p + f, checks.iter().filter(|c| !c["pass"].is_null()).count() as u64);
     // The same seeds, so the same fields, for both algorithms.
     let obs = |d: &str| -> Vec<serde_json::Value> {
         let v: Vec<serde_json::Value> =
