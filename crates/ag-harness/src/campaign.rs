@@ -174,9 +174,9 @@ pub fn statistics(o: &CampaignOptions, summaries: &[ObSummary], errors: Vec<Stri
     }
 }
 
-/// The MOS acquisitions of a campaign split as Table 2 splits them (automatic, or with the
-/// operator's FPI acquisition), for the twin's calibration check.
-pub fn mos_split(summaries: &[ObSummary]) -> ag_report::calibration::MosSplit {
+/// The acquisitions of a campaign split as Table 2 splits them (automatic, or with the operator's
+/// FPI acquisition), for the twin's calibration check.
+pub fn acquisition_split(summaries: &[ObSummary]) -> ag_report::calibration::AcquisitionSplit {
     let auto: Vec<&ObSummary> =
         summaries.iter().filter(|s| s.acquisition.success && s.acquisition.fpi_s.is_none()).collect();
     let fpi: Vec<f64> = summaries
@@ -187,7 +187,7 @@ pub fn mos_split(summaries: &[ObSummary]) -> ag_report::calibration::MosSplit {
     let it: Vec<f64> = auto.iter().map(|s| s.acquisition.iterations as f64).collect();
     let du: Vec<f64> = auto.iter().map(|s| s.acquisition.duration_s).collect();
     let q = |v: &[f64]| (quantile(v, 0.5), quantile(v, 0.9));
-    ag_report::calibration::MosSplit {
+    ag_report::calibration::AcquisitionSplit {
         auto_success: auto.len() as f64 / summaries.len().max(1) as f64,
         iterations: q(&it),
         duration_s: q(&du),

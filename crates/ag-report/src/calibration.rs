@@ -31,10 +31,12 @@ fn check(metric: &'static str, twin: Option<f64>, paper: f64, tolerance: Option<
     Check { metric, twin, paper, tolerance, pass }
 }
 
-/// The MOS acquisitions split as the paper's Table 2 splits them: automatic (no FPI) and with
-/// the operator's FPI acquisition.
+/// The acquisitions split as the paper's Table 2 splits them: automatic (no FPI) and with the
+/// operator's FPI acquisition (MOS only; LIFU has none). Taken from the OBs' summaries: the
+/// acquisition's own success, whether or not guiding then held the star (Table 2's success is the
+/// acquisition's; the report's `success_rate` counts the OBs that reached guiding).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct MosSplit {
+pub struct AcquisitionSplit {
     /// Share of OBs acquired automatically, without the FPI.
     pub auto_success: f64,
     /// Iterations without the FPI: median, 90th percentile.
@@ -45,13 +47,14 @@ pub struct MosSplit {
     pub with_fpi_s: (Option<f64>, Option<f64>),
 }
 
-/// The checks of one mode ("LIFU" or "MOS"; anything else: none) on the baseline's Table 2;
-/// for MOS, the acquisition figures from `mos` (Table 2 gives them without the FPI).
-pub fn checks(mode: &str, t: &Table2, mos: Option<&MosSplit>) -> Vec<Check> {
+/// The checks of one mode ("LIFU" or "MOS"; anything else: none) on the baseline's Table 2, with
+/// the acquisition's success from `acq` (and for MOS its iterations and durations: Table 2 gives
+/// them without the FPI).
+pub fn checks(mode: &str, t: &Table2, acq: Option<&AcquisitionSplit>) -> Vec<Check> {
     let pct = |x: f64| 100.0 * x;
     match mode {
         "LIFU" => vec![
-            check("success (%)", Some(pct(t.success_rate)), 96.0, Some(3.0)),
+            check("acquisition success (%)", acq.map(|a| pct(a.auto_success)), 96.0, Some(3.0)),
             check("iterations, median", t.acquisition_frames_median, 2.0, Some(0.0)),
             check("iterations, 90th percentile", t.acquisition_frames_p90, 6.0, Some(1.0)),
             check("duration, median (s)", t.acquisition_duration_median_s, 53.0, Some(10.0)),
@@ -63,13 +66,13 @@ pub fn checks(mode: &str, t: &Table2, mos: Option<&MosSplit>) -> Vec<Check> {
             check("requirement met (%)", t.fraction_rms_xy_below_0_3.map(pct), 75.0, Some(8.0)),
         ],
         "MOS" => vec![
-            check("automatic success without the FPI (%)", mos.map(|m| pct(m.auto_success)), 72.0, Some(8.0)),
-            check("iterations, median", mos.and_then(|m| m.iterations.0), 7.0, Some(1.0)),
-            check("iterations, 90th percentile", mos.and_then(|m| m.iterations.1), 13.0, Some(2.0)),
-            check("duration, median (s)", mos.and_then(|m| m.duration_s.0), 76.0, Some(15.0)),
-            check("duration, 90th percentile (s)", mos.and_then(|m| m.duration_s.1), 309.0, Some(60.0)),
-            check("duration with the FPI, median (s)", mos.and_then(|m| m.with_fpi_s.0), 309.0, None),
-            check("duration with the FPI, 90th (s)", mos.and_then(|m| m.with_fpi_s.1), 756.0, None),
+            check("automatic success without the FPI (%)", acq.map(|m| pct(m.auto_success)), 72.0, Some(8.0)),
+            check("iterations, median", acq.and_then(|m| m.iterations.0), 7.0, Some(1.0)),
+            check("iterations, 90th percentile", acq.and_then(|m| m.iterations.1), 13.0, Some(2.0)),
+            check("duration, median (s)", acq.and_then(|m| m.duration_s.0), 76.0, Some(15.0)),
+            check("duration, 90th percentile (s)", acq.and_then(|m| m.duration_s.1), 309.0, Some(60.0)),
+            check("duration with the FPI, median (s)", acq.and_then(|m| m.with_fpi_s.0), 309.0, None),
+            check("duration with the FPI, 90th (s)", acq.and_then(|m| m.with_fpi_s.1), 756.0, None),
             check("error at hand-over, median (arcsec)", t.acquisition_error_median_arcsec, 0.16, None),
             check("error at hand-over, 90th (arcsec)", t.acquisition_error_p90_arcsec, 0.31, None),
             check("rotation at hand-over, median (mdeg)", t.acquisition_rotation_median_mdeg, 0.53, None),
@@ -90,22 +93,24 @@ mod tests {
 
     #[test]
     fn the_papers_own_table_passes_every_check_it_has_a_tolerance_for() {
-        let paper_split = MosSplit {
+        let paper_split = AcquisitionSplit {
             auto_success: 0.72,
             iterations: (Some(7.0), Some(13.0)),
             duration_s: (Some(76.0), Some(309.0)),
             with_fpi_s: (Some(309.0), Some(756.0)),
         };
+        let paper_lifu = AcquisitionSplit { auto_success: 0.96, iterations: (Some(2.0), Some(6.0)), ..paper_split };
         for (mode, t) in crate::table2::paper_table() {
-            let cs = checks(mode, &t, Some(&paper_split));
+            let cs = checks(mode, &t, Some(if mode == "MOS" { &paper_split } else { &paper_lifu }));
             assert!(!cs.is_empty());
             for c in &cs {
                 assert!(c.pass != Some(false), "{mode}: {c:?}");
             }
         }
-        // ... and a twin 10 % too kind on LIFU success fails it.
-        let (_, mut t) = crate::table2::paper_table().remove(0);
-        t.success_rate = 1.0;
-        assert_eq!(checks("LIFU", &t, None)[0].pass, Some(false));
+        // ... and a twin 4 % too kind on LIFU success fails it.
+        let (_, t) = crate::table2::paper_table().remove(0);
+        let kind = AcquisitionSplit { auto_success: 1.0, ..paper_split };
+        assert_eq!(checks("LIFU", &t, Some(&kind))[0].pass, Some(false));
+        assert_eq!(checks("LIFU", &t, None)[0].pass, None, "not measured: neither");
     }
 }

@@ -33,7 +33,7 @@ pub fn compare(o: &CampaignOptions, progress: bool, resume: bool, out: &Path) ->
 }
 
 /// The paper's algorithm in the twin against the paper's Table 2, metric by metric (issue 17):
-/// the baseline's Table 2 from the report (input 2), the MOS split from its OBs' summaries.
+/// the baseline's Table 2 from the report (input 2), the acquisitions from its OBs' summaries.
 fn twin_calibration(o: &CampaignOptions, report: &serde_json::Value, obs: &Path) -> Result<serde_json::Value> {
     let mode = if o.mos { "MOS" } else { "LIFU" };
     let table: ag_report::table2::Table2 =
@@ -42,12 +42,12 @@ fn twin_calibration(o: &CampaignOptions, report: &serde_json::Value, obs: &Path)
     let summaries: Vec<ag_harness::ObSummary> =
         serde_json::from_str(&std::fs::read_to_string(obs).with_context(|| format!("reading {}", obs.display()))?)
             .with_context(|| format!("parsing {}", obs.display()))?;
-    let split = o.mos.then(|| ag_harness::campaign::mos_split(&summaries));
-    let checks = ag_report::calibration::checks(mode, &table, split.as_ref());
+    let split = ag_harness::campaign::acquisition_split(&summaries);
+    let checks = ag_report::calibration::checks(mode, &table, Some(&split));
     let passed = checks.iter().filter(|c| c.pass == Some(true)).count();
     let failed = checks.iter().filter(|c| c.pass == Some(false)).count();
     Ok(json!({"mode": mode, "obs": summaries.len(), "passed": passed, "failed": failed,
-              "mos_split": split, "checks": checks}))
+              "acquisitions": split, "checks": checks}))
 }
 
 /// Run the campaign into `out` and print its statistics (campaign.json).

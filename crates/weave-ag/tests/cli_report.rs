@@ -224,9 +224,14 @@ fn a_compared_campaign_reports_both_algorithms_beside_the_paper() {
     let checks = t["checks"].as_array().unwrap();
     assert_eq!(checks.len(), 10, "{t}");
     let first = &checks[0];
-    assert_eq!((first["metric"].as_str(), first["paper"].as_f64()), (Some("success (%)"), Some(96.0)));
-    let success = 100.0 * r["summary_by_input"][1]["summary"]["LIFU"]["success_rate"].as_f64().unwrap();
-    assert_eq!(first["twin"].as_f64(), Some(success), "the baseline's success, from its report");
+    assert_eq!((first["metric"].as_str(), first["paper"].as_f64()), (Some("acquisition success (%)"), Some(96.0)));
+    let obs: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("baseline/obs.json")).unwrap()).unwrap();
+    let acquired = obs.iter().filter(|o| o["acquisition"]["success"] == true).count() as f64 / obs.len() as f64;
+    assert_eq!(first["twin"].as_f64(), Some(100.0 * acquired), "the baseline's acquisitions, from its OBs");
+    let guiding = &checks[7];
+    assert_eq!(guiding["metric"], "guiding rms, median (arcsec)");
+    assert_eq!(guiding["twin"], r["summary_by_input"][1]["summary"]["LIFU"]["rms_xy_median_arcsec"], "from the report");
     let (p, f) = (t["passed"].as_u64().unwrap(), t["failed"].as_u64().unwrap());
     assert_eq!(p + f, checks.iter().filter(|c| !c["pass"].is_null()).count() as u64);
     // The same seeds, so the same fields, for both algorithms.

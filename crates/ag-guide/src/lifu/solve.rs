@@ -537,16 +537,7 @@ impl Solver {
             );
             return Solution::failed("no_stars", msg, n_det, n_ref, t0);
         }
-        // A star or two where the catalogue promises many: most of the light is missing (cloud;
-        // a bright star can shine through thick cloud), not a field the matcher could confirm.
-        if sources.len() < 3 && n_ref >= 8 {
-            let msg = format!(
-                "only {} usable star{} detected where {} were expected ({} sources in all)",
-                sources.len(),
-                if sources.len() == 1 { "" } else { "s" },
-                n_ref,
-                n_det
-            );
+        if let Some(msg) = light_missing(sources.len(), n_ref, n_det) {
             return Solution::failed("no_stars", msg, n_det, n_ref, t0);
         }
         if expected.is_empty() {
@@ -719,6 +710,17 @@ pub fn pointing_error_at(
         pa_deg: pa_sign * rot_rad.to_degrees(),
         pa_sigma_deg: rot_variance.max(0.0).sqrt().to_degrees(),
     }
+}
+
+/// A star or two where the catalogue promises eight or more: most of the light is missing
+/// (cloud; a bright star can shine through thick cloud), not a field a match could confirm.
+fn light_missing(usable: usize, n_ref: usize, n_det: usize) -> Option<String> {
+    (usable < 3 && n_ref >= 8).then(|| {
+        format!(
+            "only {usable} usable star{} detected where {n_ref} were expected ({n_det} sources in all)",
+            if usable == 1 { "" } else { "s" }
+        )
+    })
 }
 
 /// The scale of the similarity (rotation, scale, shift) that best maps the expected pixels on
