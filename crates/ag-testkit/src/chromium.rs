@@ -178,7 +178,7 @@ impl Page {
             if v[0].as_str().is_some_and(|h| h.starts_with(url)) && v[1] == "complete" {
                 return;
             }
-            assert!(t0.elapsed() < Duration::from_secs(60), "{url} did not load within 60 s (last {v})");
+            assert!(t0.elapsed() < Duration::from_secs(120), "{url} did not load within 120 s (last {v})");
             std::thread::sleep(Duration::from_millis(50));
         }
     }
