@@ -148,7 +148,8 @@ impl Service {
         Ok(Service { addr, server, inbox, guide: Some(guide), memory_board, api, workers })
     }
 
-    /// Stop: the guide thread ends (after the device answer in flight), the server closes.
+    /// Stop: the guide thread ends (after the device answer in flight), the server closes, the
+    /// noticeboard gets the rows queued for it.
     pub fn stop(mut self) {
         let _ = self.inbox.send(runner::Inbox::Control(runner::Control::Shutdown));
         // Event clients are closed too (within a second), as a process that ends closes them.
@@ -164,6 +165,7 @@ impl Service {
         if let Some(g) = self.guide.take() {
             let _ = g.join();
         }
+        let _ = self.drain_board();
     }
 
     /// A handle that asks the service to end (from a signal handler's thread, say).
@@ -171,10 +173,41 @@ impl Service {
         ShutdownHandle(self.inbox.clone())
     }
 
-    /// Wait until the guide thread ends (it ends on `Shutdown`).
-    pub fn wait(mut self) {
+    /// Wait until the guide thread ends (it ends on `Shutdown`), then until the noticeboard has
+    /// the telemetry rows queued for it (at most `DRAIN_WAIT`): what is left undelivered.
+    pub fn wait(mut self) -> Undelivered {
         if let Some(g) = self.guide.take() {
             let _ = g.join();
         }
+        self.drain_board()
     }
+
+    /// Ask the board thread to deliver what it holds, and wait for its answer.
+    fn drain_board(&self) -> Undelivered {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let sent =
+            self.api.shared.board.lock().unwrap_or_else(|p| p.into_inner()).send(noticeboard::BoardMsg::Drain(tx));
+        if sent.is_err() {
+            return Undelivered::NoAnswer;
+        }
+        match rx.recv_timeout(DRAIN_WAIT) {
+            Ok(0) => Undelivered::Nothing,
+            Ok(n) => Undelivered::Rows(n),
+            Err(_) => Undelivered::NoAnswer,
+        }
+    }
+}
+
+/// How long an ending service waits for the noticeboard to take its last rows.
+pub const DRAIN_WAIT: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// What an ending service could not hand to the noticeboard (its rows are on disk with `--out`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Undelivered {
+    /// Every row delivered.
+    Nothing,
+    /// These rows are not in the noticeboard's stream (it is down).
+    Rows(usize),
+    /// The noticeboard did not answer within [`DRAIN_WAIT`].
+    NoAnswer,
 }

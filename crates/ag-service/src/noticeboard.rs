@@ -49,6 +49,9 @@ pub enum BoardMsg {
     Row(Box<TelemetryRow>),
     /// Read the observatory's keys now (after the messages before this one), then answer.
     ReadNow(std::sync::mpsc::Sender<()>),
+    /// Deliver every row queued before this one now (one try if the board is down), then answer
+    /// with how many are still undelivered: a service that ends sends it last.
+    Drain(std::sync::mpsc::Sender<usize>),
 }
 
 /// What an append found.
@@ -292,6 +295,13 @@ pub fn run_board(
                     retry_at = Instant::now() + backoff;
                 }
                 let _ = done.send(());
+            }
+            Ok(BoardMsg::Drain(done)) => {
+                let back = up || latest.iter().all(|(k, v)| board.set(k, v).is_ok());
+                if !(back && flush(&mut *board, &mut pending, &mut based, &mut next_id)) {
+                    up = false;
+                }
+                let _ = done.send(pending.len());
             }
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => {

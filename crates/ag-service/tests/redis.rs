@@ -138,3 +138,28 @@ fn redis_killed_and_restarted_mid_ob_loses_and_duplicates_nothing() {
     assert!(kinds.contains(&"noticeboard_lost") && kinds.contains(&"noticeboard_back"), "{kinds:?}");
     s.stop();
 }
+
+#[test]
+fn an_ending_service_hands_its_last_rows_to_a_slow_noticeboard_before_it_returns() {
+    // Redis holds every write for 3 s (CLIENT PAUSE) just as the service is told to end: the
+    // last rows are still queued for the noticeboard when the guide thread stops. `wait` must
+    // not return before they are in the stream (a process that exits then would lose them:
+    // the night test once found 151 of 152 rows in the stream).
+    let r = Redis::start("drain");
+    let s = service(&r.url());
+    let addr = s.addr;
+    post(&s, "/api/v1/ob", &ob(31, 600.0));
+    post(&s, "/api/v1/acquire", "{}");
+    wait_for("guiding frames", 60, || status(&s)["frames"].as_u64().unwrap_or(0) > 12);
+    assert_eq!(r.cli(&["CLIENT", "PAUSE", "3000", "WRITE"]).trim(), "OK");
+    s.shutdown_handle().shutdown();
+    let t0 = Instant::now();
+    assert_eq!(s.wait(), ag_service::Undelivered::Nothing);
+    let waited = t0.elapsed();
+    // Read at once: everything the service recorded is there, in order, once.
+    let rows: serde_json::Value =
+        ureq::get(&format!("http://{addr}/api/v1/telemetry")).call().unwrap().into_json().unwrap();
+    let frames: Vec<u64> = rows["rows"].as_array().unwrap().iter().map(|r| r["frame"].as_u64().unwrap()).collect();
+    assert!(frames.len() > 12, "{} rows", frames.len());
+    assert_eq!(stream_frames(&r), frames, "the stream holds every row when wait returns (it waited {waited:?})");
+}

@@ -187,7 +187,16 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
             handle.shutdown();
         }
     });
-    service.wait();
+    match service.wait() {
+        ag_service::Undelivered::Nothing => {}
+        ag_service::Undelivered::Rows(n) => {
+            eprintln!("weave-ag: serve: warning: {n} telemetry rows did not reach the noticeboard (it is down)")
+        }
+        ag_service::Undelivered::NoAnswer => eprintln!(
+            "weave-ag: serve: warning: the noticeboard did not take the last telemetry rows within {} s",
+            ag_service::DRAIN_WAIT.as_secs()
+        ),
+    }
     eprintln!("weave-ag: serve: stopped");
     Ok(())
 }
