@@ -2,7 +2,8 @@
 //! simulator, must reproduce the paper's on-sky Table 2. One [`Check`] per metric: the twin's
 //! value, the paper's, the tolerance allowed, and whether it passes. The tolerances are the
 //! issue's; where it gives none (the MOS hand-over errors and guiding rms, the figures with the
-//! FPI) the check shows both values and neither passes nor fails.
+//! FPI, the R^2 of the robustness section, "about" 0.22 and 0.09 for both modes) the check shows
+//! both values and neither passes nor fails.
 
 use serde::Serialize;
 
@@ -64,6 +65,8 @@ pub fn checks(mode: &str, t: &Table2, acq: Option<&AcquisitionSplit>) -> Vec<Che
             check("guiding rms, median (arcsec)", t.rms_xy_median_arcsec, 0.24, Some(0.03)),
             check("guiding rms, 90th (arcsec)", t.rms_xy_p90_arcsec, 0.36, Some(0.05)),
             check("requirement met (%)", t.fraction_rms_xy_below_0_3.map(pct), 75.0, Some(8.0)),
+            check("R^2 of rms against DIMM seeing", t.r2_rms_xy_vs_seeing, 0.22, None),
+            check("R^2 of rms against wind", t.r2_rms_xy_vs_wind, 0.09, None),
         ],
         "MOS" => vec![
             check("automatic success without the FPI (%)", acq.map(|m| pct(m.auto_success)), 72.0, Some(8.0)),
@@ -82,6 +85,8 @@ pub fn checks(mode: &str, t: &Table2, acq: Option<&AcquisitionSplit>) -> Vec<Che
             check("guiding rms rotation, median (mdeg)", t.rms_rot_median_mdeg, 0.77, None),
             check("guiding rms rotation, 90th (mdeg)", t.rms_rot_p90_mdeg, 1.71, None),
             check("requirement met (%)", t.fraction_rms_xy_below_0_3.map(pct), 96.0, Some(3.0)),
+            check("R^2 of rms against DIMM seeing", t.r2_rms_xy_vs_seeing, 0.22, None),
+            check("R^2 of rms against wind", t.r2_rms_xy_vs_wind, 0.09, None),
         ],
         _ => Vec::new(),
     }

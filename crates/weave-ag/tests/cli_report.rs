@@ -222,7 +222,7 @@ fn a_compared_campaign_reports_both_algorithms_beside_the_paper() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("report/twin_calibration.json")).unwrap()).unwrap();
     assert_eq!(t["mode"], "LIFU");
     let checks = t["checks"].as_array().unwrap();
-    assert_eq!(checks.len(), 10, "{t}");
+    assert_eq!(checks.len(), 12, "{t}");
     let first = &checks[0];
     assert_eq!((first["metric"].as_str(), first["paper"].as_f64()), (Some("acquisition success (%)"), Some(96.0)));
     let obs: Vec<serde_json::Value> =
