@@ -211,16 +211,19 @@ fn a_mos_ob_shows_its_fibres_and_a_failed_ob_shows_failed() {
     // frame gets the room (its canvas over 2000 px wide).
     let overflow = "document.documentElement.scrollWidth <= window.innerWidth";
     assert_eq!(p.eval(overflow), Value::Bool(true), "no horizontal scrolling at 1280 x 800");
-    let big = Chromium::start("display-4k", 3840, 2160);
-    let mut q = big.page();
-    q.navigate(&format!("{base}/"));
-    q.wait_for("a frame at 4K", "window.agDisplay.frameShown != null", 30);
-    assert_eq!(q.eval(overflow), Value::Bool(true), "no horizontal scrolling at 3840 x 2160");
-    let w = q.eval("document.getElementById('frame').width").as_u64().unwrap();
-    assert!(w > 2000, "the frame canvas is {w} px wide at 4K");
-    q.screenshot(&shots().join("guiding-mos-4k.png"));
-    assert!(q.console_errors.is_empty(), "{:?}", q.console_errors);
-    drop(big);
+    // The 4K screen is the same viewer's window made 3840 x 2160 (DevTools' device metrics): a
+    // second Chromium at 4K sometimes never finished loading the page in CI (readyState
+    // "loading" for 120 s, twice in four runs on a fresh clone; cause not found, see the notes).
+    p.call(
+        "Emulation.setDeviceMetricsOverride",
+        serde_json::json!({"width": 3840, "height": 2160, "deviceScaleFactor": 1, "mobile": false}),
+    );
+    p.wait_for("the frame laid out at 4K", "document.getElementById('frame').width > 2000", 30);
+    assert_eq!(p.eval("window.innerWidth").as_u64(), Some(3840));
+    assert_eq!(p.eval(overflow), Value::Bool(true), "no horizontal scrolling at 3840 x 2160");
+    p.screenshot(&shots().join("guiding-mos-4k.png"));
+    p.call("Emulation.clearDeviceMetricsOverride", serde_json::json!({}));
+    assert!(p.console_errors.is_empty(), "{:?}", p.console_errors);
     call("POST", &format!("{base}/api/v1/abort"), Some("{}"), None);
     p.wait_for("aborted", "window.agDisplay.state === 'aborted'", 30);
     // A focus run's curves appear when it ends: one series per star of the result.
