@@ -174,7 +174,7 @@ fn run_mos(
         rec.record(row, truth_tcs.pointing_error_at(&t.time()))
     })?;
     let mut fpi_s = None;
-    if sc.baseline && !acq.success && acq.failure.starts_with("no stars in the fibres") {
+    if sc.baseline && !acq.success && acq.failure.starts_with(ag_guide::mos::NO_STARS_IN_FIBRES) {
         // The operator deploys the FPI, puts a star or two in their fibres and hands back to the
         // automatic acquisition, which starts again (its frames numbered on from the first try's).
         let seconds = fpi_acquisition(&mut tcs, clock.as_ref(), sc.seed)?;

@@ -207,8 +207,9 @@ pub enum Conditions {
     Nominal,
     /// Spread like the paper's dataset (section 5.1): seeing 0.35-4.5 arcsec (log-normal about
     /// the WHT's 0.69-arcsec median, sigma 0.45 in ln), airmass 1.0-2.1 for the whole OB
-    /// (altitude above 28.6 deg), guide stars G 14.5-20 (LIFU) or 14.5-18 (MOS fibres). The
-    /// default of `simulate` and `campaign`.
+    /// (altitude above 28.6 deg), guide stars G 14.5-20 (LIFU) or 14.5-18 (MOS fibres); the
+    /// twin's calibrated MOS slew errors and LIFU clouds (`ag_sim::twin`). The default of
+    /// `simulate` and `campaign`.
     #[default]
     Paper,
 }

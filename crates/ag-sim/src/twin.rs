@@ -8,7 +8,7 @@
 //! | [`MOS_POINTING_SIGMA_ARCSEC`], [`MOS_ROTATOR_SIGMA_DEG`]: the MOS pointing error after a slew, normal per axis; the rotator error, normal | section 5.2: no star visible in any guide fibre at the first frame in 41 of 149 MOS OBs (28 %) |
 //! | [`FPI_MEDIAN_S`], [`FPI_SIGMA_LN`]: the operator's FPI acquisition, log-normal | section 3.5: "generally takes under three minutes"; Table 2: MOS acquisition with the FPI 309 (756) s |
 //! | [`FPI_RESIDUAL_ARCSEC`], [`FPI_RESIDUAL_DEG`]: what the FPI leaves | ILLUSTRATIVE: a star or two put in their 4.8-arcsec fibres by eye |
-//! | [`draw_transparency`]: clear (80 %, 0.85-1), thin cirrus (15 %, 0.1-0.85, log-uniform), thick cloud ([`THICK_CLOUD_FRACTION`], 0.001-0.1, log-uniform) per LIFU OB | section 5.2: 24 of 592 LIFU acquisitions (4 %) failed, "primarily in sparse fields or under cloudy conditions"; the fractions are ILLUSTRATIVE, the thick-cloud share CALIBRATED to the 96 % success. MOS OBs stay clear: the paper's MOS sample has no failures but empty fibres |
+//! | [`draw_transparency`]: clear (78 %, 0.85-1), thin cirrus (15 %, 0.1-0.85, log-uniform), thick cloud ([`THICK_CLOUD_FRACTION`], 0.001-0.1, log-uniform) per LIFU OB | section 5.2: 24 of 592 LIFU acquisitions (4 %) failed, "primarily in sparse fields or under cloudy conditions"; the fractions are ILLUSTRATIVE, the thick-cloud share CALIBRATED to the 96 % success. MOS OBs stay clear: the paper's MOS sample has no failures but empty fibres |
 //!
 //! The split between the fixed and the size-dependent parts, and between offset and rotator, is
 //! ILLUSTRATIVE: the paper gives the cadence, not its parts.

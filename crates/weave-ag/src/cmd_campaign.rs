@@ -33,12 +33,17 @@ pub fn compare(o: &CampaignOptions, progress: bool, resume: bool, out: &Path) ->
 }
 
 /// The paper's algorithm in the twin against the paper's Table 2, metric by metric (issue 17):
-/// the baseline's Table 2 from the report (input 2), the acquisitions from its OBs' summaries.
+/// the baseline's Table 2 from the report, the acquisitions from its OBs' summaries. No baseline
+/// OB with telemetry of the mode: a note saying so, not a failed campaign.
 fn twin_calibration(o: &CampaignOptions, report: &serde_json::Value, obs: &Path) -> Result<serde_json::Value> {
     let mode = if o.mos { "MOS" } else { "LIFU" };
+    let inputs = report["summary_by_input"].as_array().map(Vec::as_slice).unwrap_or_default();
+    let baseline = inputs.iter().find(|s| s["label"] == "baseline").map(|s| &s["summary"][mode]);
+    let Some(table) = baseline.filter(|t| !t.is_null()) else {
+        return Ok(json!({"mode": mode, "error": format!("no baseline {mode} OB with telemetry in the report")}));
+    };
     let table: ag_report::table2::Table2 =
-        serde_json::from_value(report["summary_by_input"][1]["summary"][mode].clone())
-            .context("the baseline's Table 2 in the report")?;
+        serde_json::from_value(table.clone()).context("the baseline's Table 2 in the report")?;
     let summaries: Vec<ag_harness::ObSummary> =
         serde_json::from_str(&std::fs::read_to_string(obs).with_context(|| format!("reading {}", obs.display()))?)
             .with_context(|| format!("parsing {}", obs.display()))?;

@@ -4,7 +4,7 @@
 use ag_catalog::GaiaStar;
 use ag_devices::{Camera, Clock, DeviceError, Frame, GuideCorrection, Tcs};
 
-use super::{solve_mos, spiral, FibreCalibration, MosConfig, MosPlan, MosSolution};
+use super::{solve_mos, spiral, FibreCalibration, MosConfig, MosPlan, MosSolution, NO_STARS_IN_FIBRES};
 use crate::algorithms::{CorrectionLimits, DriftIntegral};
 use crate::context::{frame_context, FrameContext};
 use crate::engine::{
@@ -297,7 +297,7 @@ impl<'a> MosGuider<'a> {
             self.acq.log.warnings.push(format!("no signal in any fibre: {}", sol.message));
         }
         if self.config.spiral_step_arcsec <= 0.0 {
-            return self.fail(format!("no stars in the fibres: {}", sol.message), tcs);
+            return self.fail(format!("{NO_STARS_IN_FIBRES}: {}", sol.message), tcs);
         }
         match self.acq.path.next() {
             Some(p) => {

@@ -19,6 +19,10 @@ pub mod views;
 
 pub use files::{read_calibration, read_fibres, write_calibration, write_fibres, CALIBRATION_COLUMNS, FIBRE_COLUMNS};
 pub use guider::MosGuider;
+
+/// How a MOS acquisition's failure begins when no fibre shows a star and there is no spiral
+/// search to walk (the paper's operators then acquire with the FPI).
+pub const NO_STARS_IN_FIBRES: &str = "no stars in the fibres";
 pub use solve::solve_mos;
 
 use ag_astrometry::{CatalogueStar, InstrumentProfile, PixelXY, PlateXY, Pointing};
