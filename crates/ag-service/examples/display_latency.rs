@@ -35,6 +35,7 @@ fn run(seconds: f64, viewers: usize) -> Value {
         event_history: 100_000,
         telemetry_history: 100_000,
         redis: None,
+        phd2: None,
     })
     .unwrap();
     let base = format!("http://{}", s.addr);

@@ -50,6 +50,7 @@ fn main() {
         event_history: 100_000,
         telemetry_history: 100_000,
         redis: None,
+        phd2: None,
     })
     .unwrap();
     let base = format!("http://{}", s.addr);

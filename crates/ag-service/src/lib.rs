@@ -21,6 +21,7 @@ pub mod noticeboard;
 pub mod ob;
 pub mod observatory;
 pub mod operations;
+pub mod phd2;
 pub mod runner;
 pub mod web;
 
@@ -47,6 +48,8 @@ pub struct ServiceConfig {
     pub telemetry_history: usize,
     /// The noticeboard: `redis://HOST:PORT`, or none for the in-process one.
     pub redis: Option<String>,
+    /// A PHD2-compatible event server's address (`serve --phd2`), if one is wanted.
+    pub phd2: Option<String>,
 }
 
 /// A running service.
@@ -58,6 +61,9 @@ pub struct Service {
     guide: Option<std::thread::JoinHandle<()>>,
     /// The in-process noticeboard, when no Redis was given.
     pub memory_board: Option<noticeboard::MemoryBoard>,
+    /// Where the PHD2-compatible server listens, when one runs.
+    pub phd2_addr: Option<SocketAddr>,
+    phd2: Option<phd2::Phd2Server>,
     api: Arc<api::Api>,
     workers: Vec<std::thread::JoinHandle<()>>,
 }
@@ -121,6 +127,7 @@ impl Service {
                 state: runner::ServiceState::Ob(AgState::Idle),
                 ob_id: None,
                 mode: "LIFU",
+                auto_guide: true,
                 frames: 0,
                 last_frame: None,
                 utc: config.sim.start.to_iso(),
@@ -144,8 +151,27 @@ impl Service {
             ws_clients: AtomicUsize::new(0),
             closing: std::sync::atomic::AtomicBool::new(false),
         });
+        let phd2 = match &config.phd2 {
+            Some(listen) => {
+                let devices = match config.sim.devices {
+                    devices::Devices::Sim => "simulated",
+                    devices::Devices::Remote { .. } => "remote",
+                };
+                let profile = ag_astrometry::InstrumentProfile::weave();
+                let started = phd2::Phd2Server::start(listen, api.shared.clone(), inbox.clone(), devices, &profile);
+                match started {
+                    Ok(p) => Some(p),
+                    Err(e) => {
+                        let _ = inbox.send(runner::Inbox::Control(runner::Control::Shutdown));
+                        return Err(ServiceError::Listen { addr: listen.clone(), reason: e.reason });
+                    }
+                }
+            }
+            None => None,
+        };
+        let phd2_addr = phd2.as_ref().map(|p| p.addr);
         let workers = api::serve(server.clone(), api.clone(), 4);
-        Ok(Service { addr, server, inbox, guide: Some(guide), memory_board, api, workers })
+        Ok(Service { addr, server, inbox, guide: Some(guide), memory_board, phd2_addr, phd2, api, workers })
     }
 
     /// Stop: the guide thread ends (after the device answer in flight), the server closes, the
@@ -161,6 +187,9 @@ impl Service {
         }
         for w in self.workers.drain(..) {
             let _ = w.join();
+        }
+        if let Some(p) = self.phd2.take() {
+            p.stop();
         }
         if let Some(g) = self.guide.take() {
             let _ = g.join();
@@ -178,6 +207,9 @@ impl Service {
     pub fn wait(mut self) -> Undelivered {
         if let Some(g) = self.guide.take() {
             let _ = g.join();
+        }
+        if let Some(p) = self.phd2.take() {
+            p.stop();
         }
         self.drain_board()
     }

@@ -100,6 +100,8 @@ pub struct Status {
     pub ob_id: Option<u64>,
     /// LIFU or MOS (of the OB loaded).
     pub mode: &'static str,
+    /// Whether the OB loaded guides as soon as it is acquired (else it waits for a start).
+    pub auto_guide: bool,
     /// Frames recorded in this OB.
     pub frames: u64,
     /// The last frame's telemetry.
@@ -520,6 +522,7 @@ fn load<'p>(
                 s.state = ServiceState::Ob(AgState::Idle);
                 s.ob_id = Some(req.ob_id);
                 s.mode = if req.is_mos() { "MOS" } else { "LIFU" };
+                s.auto_guide = req.auto_guide;
                 s.frames = 0;
                 s.last_frame = None;
                 s.outcome = None;
@@ -626,9 +629,12 @@ fn apply_outputs(shared: &Shared, devices: &Sender<DeviceMsg>, o: &mut Ob<'_>, o
                     shared.board(crate::noticeboard::BoardMsg::Set("weave:ag:guide_star", value.to_string()));
                 }
                 if let Some(from) = settle_after {
-                    o.settling = Some(Settling { begun: o.tcs.time(), below_since: None, frames: 0 });
-                    event(json!({"kind": "settle_begin", "after": from, "limit_arcsec": o.settle.arcsec,
-                                 "time_s": o.settle.time_s, "timeout_s": o.settle.timeout_s}));
+                    let begun = o.tcs.time();
+                    o.settling = Some(Settling { begun, below_since: None, frames: 0 });
+                    event(
+                        json!({"kind": "settle_begin", "after": from, "utc": begun.to_iso(), "limit_arcsec": o.settle.arcsec,
+                                 "time_s": o.settle.time_s, "timeout_s": o.settle.timeout_s}),
+                    );
                 }
             }
             Output::Finished(r) => {

@@ -33,6 +33,7 @@ fn service(redis: &str) -> Service {
         event_history: 100_000,
         telemetry_history: 100_000,
         redis: Some(redis.into()),
+        phd2: None,
     })
     .unwrap()
 }

@@ -33,6 +33,10 @@ pub struct ServeArgs {
     /// is unreachable and appends what it kept once it is back.
     #[arg(long)]
     pub redis: Option<String>,
+    /// Also serve PHD2's event-server protocol (JSON-RPC over TCP) here, so that PHD2 clients
+    /// (N.I.N.A., Ekos, SGP, scripts) drive the AG; `--phd2` alone: 127.0.0.1:4400.
+    #[arg(long, num_args = 0..=1, default_missing_value = ag_service::phd2::DEFAULT_ADDR)]
+    pub phd2: Option<String>,
     /// The devices: sim (in-process, the default) or remote (the `sim tcs` and `sim camera`
     /// servers given by --tcs and --camera; LIFU OBs).
     #[arg(long, value_parser = ["sim", "remote"])]
@@ -63,6 +67,7 @@ struct ServeFile {
     token_file: Option<PathBuf>,
     out: Option<PathBuf>,
     redis: Option<String>,
+    phd2: Option<String>,
     devices: Option<String>,
     tcs: Option<String>,
     camera: Option<String>,
@@ -106,6 +111,7 @@ impl ServeArgs {
             token_file: self.token_file.or(f.token_file),
             out: self.out.or(f.out),
             redis: self.redis.or(f.redis),
+            phd2: self.phd2.or(f.phd2),
             devices: self.devices.or(f.devices),
             tcs: self.tcs.or(f.tcs),
             camera: self.camera.or(f.camera),
@@ -175,8 +181,12 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         event_history: 100_000,
         telemetry_history: 1_000_000,
         redis: a.redis.clone(),
+        phd2: a.phd2.clone(),
     })?;
     crate::output::print_line(&format!("listening on http://{}", service.addr))?;
+    if let Some(p) = service.phd2_addr {
+        crate::output::print_line(&format!("PHD2 event server on {p}"))?;
+    }
     // SIGTERM or SIGINT: the OB in flight is aborted (its current frame finishes and is
     // recorded, the loop opened), telemetry is flushed, and the process exits 0.
     let mut signals = signal_hook::iterator::Signals::new([signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT])

@@ -128,6 +128,10 @@ pub struct FrameDetail {
     pub fibres: Vec<FibreMark>,
     /// LIFU: the detector's light-sensitive region [x0, y0, x1, y1) px (the overscan outside).
     pub valid: Option<[f64; 4]>,
+    /// LIFU guiding: how far a fixed star moves on the detector (px) per arcsec of pointing
+    /// offset, `[[dx/dEast, dx/dNorth], [dy/dEast, dy/dNorth]]`, from the frame's astrometry at
+    /// the guide star (what turns sky offsets into detector pixels and back).
+    pub px_per_arcsec: Option<[[f64; 2]; 2]>,
 }
 
 /// A catalogue star on a frame.
@@ -158,6 +162,8 @@ pub struct GuideMark {
     pub guide_x_px: f64,
     /// See `guide_x_px`.
     pub guide_y_px: f64,
+    /// Its measured flux (ADU above the sky; none: lost).
+    pub flux_adu: Option<f64>,
 }
 
 /// A MOS guide fibre on a frame.
@@ -185,6 +191,8 @@ pub struct FibreMark {
     pub expected_x_px: f64,
     /// See `expected_x_px`.
     pub expected_y_px: f64,
+    /// Its measured flux (ADU above the sky; none: no star found).
+    pub flux_adu: Option<f64>,
 }
 
 /// What a mode (LIFU, MOS) contributes to the engine.

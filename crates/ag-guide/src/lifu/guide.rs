@@ -125,9 +125,11 @@ impl LifuGuider<'_> {
             }
         };
         let valid = self.valid_region();
+        let px_per_arcsec = px_per_arcsec(&ctx, &geometry, det, &refs[guide].prepared);
         self.detail = Some(crate::engine::FrameDetail {
             frame: self.frame,
             valid,
+            px_per_arcsec,
             stars: pairs.iter().map(mark).collect(),
             guide: pairs.iter().find(|p| p.index == guide).map(|p| {
                 let m = mark(p);
@@ -137,6 +139,7 @@ impl LifuGuider<'_> {
                     y_px: m.y_px,
                     guide_x_px: m.expected_x_px,
                     guide_y_px: m.expected_y_px,
+                    flux_adu: Some(p.flux),
                 }
             }),
             ..Default::default()
@@ -341,4 +344,20 @@ fn det_px_mm(profile: &InstrumentProfile) -> f64 {
     let a = d.plate(PixelXY { x: 0.0, y: 0.0 });
     let b = d.plate(PixelXY { x: 1.0, y: 0.0 });
     (b.x_mm - a.x_mm).hypot(b.y_mm - a.y_mm)
+}
+
+/// The guide star's pixel shift per arcsec of pointing offset East and North (by finite
+/// differences of 1 arcsec through the frame's astrometry); none when a step fails.
+fn px_per_arcsec(
+    ctx: &crate::context::FrameContext,
+    geometry: &ag_astrometry::PlateGeometry,
+    det: &ag_astrometry::LifuDetector,
+    star: &ag_astrometry::PreparedStar,
+) -> Option<[[f64; 2]; 2]> {
+    let at = |dx: f64, dy: f64| -> Option<PixelXY> {
+        let fa = FrameAstrometry::new(&ctx.conditions, &ctx.pointing.offset_by(dx, dy), geometry).ok()?;
+        Some(det.pixel(fa.plate(star)?))
+    };
+    let (p0, pe, pn) = (at(0.0, 0.0)?, at(1.0, 0.0)?, at(0.0, 1.0)?);
+    Some([[pe.x - p0.x, pn.x - p0.x], [pe.y - p0.y, pn.y - p0.y]])
 }

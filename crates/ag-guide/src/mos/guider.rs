@@ -177,6 +177,7 @@ impl<'a> MosGuider<'a> {
                     y_px: m.map(|m| m.y_px),
                     expected_x_px: m.map_or(cal.ccd.x, |m| m.expected_x_px),
                     expected_y_px: m.map_or(cal.ccd.y, |m| m.expected_y_px),
+                    flux_adu: m.map(|m| m.flux),
                 })
             })
             .collect();

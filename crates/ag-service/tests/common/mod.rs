@@ -28,6 +28,7 @@ pub fn service_on(listen: &str, token: Option<&str>, speed: f64, seed: u64) -> S
         event_history: 100_000,
         telemetry_history: 100_000,
         redis: None,
+        phd2: None,
     })
     .unwrap()
 }
