@@ -7,11 +7,8 @@
 //! The AG's state is also published on a noticeboard ([`noticeboard`]: Redis, or in-process),
 //! under the key schema documented there.
 //!
-//! So far: LIFU and MOS OBs on the simulated TCS and camera (at real time or a multiple), the
-//! API, the event stream with the settled criterion, and the noticeboard (written; the AG does
-//! not yet read the TCS state from it). To come (issue 15): WTL and non-sidereal OBs, focus and
-//! calibration operations, reading the observatory's state from the noticeboard, remote
-//! devices, the sequencer.
+//! A PHD2-compatible event server ([`phd2`]) is a second front end over the same guide thread,
+//! for sequencers written for PHD2.
 #![deny(missing_docs)]
 
 pub mod api;

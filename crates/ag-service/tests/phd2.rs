@@ -330,6 +330,21 @@ fn check_against_recorded_phd2(events: &[Value]) {
     }
 }
 
+fn unbase64(s: &str) -> Vec<u8> {
+    const E: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut out = Vec::new();
+    let (mut acc, mut bits) = (0u32, 0);
+    for c in s.bytes().filter(|&c| c != b'=') {
+        acc = (acc << 6) | E.iter().position(|&e| e == c).expect("base64") as u32;
+        bits += 6;
+        if bits >= 8 {
+            bits -= 8;
+            out.push((acc >> bits) as u8);
+        }
+    }
+    out
+}
+
 #[test]
 fn bad_input_gets_phd2s_answers_and_guiding_goes_on() {
     let s = phd2_service(50.0);
@@ -373,6 +388,30 @@ fn bad_input_gets_phd2s_answers_and_guiding_goes_on() {
     assert_eq!(code(&a), Some(1), "{a}");
     let a = c.ask(r#"{"method":"dither","params":{"amount":400,"settle":{"pixels":1,"time":1,"timeout":9}},"id":13}"#);
     assert_eq!(code(&a), Some(1), "a dither beyond the AG's 60 arcsec gate is refused at once: {a}");
+    // The guide star's image, as PHD2 sends it: 16-bit pixels, little-endian, base64.
+    let a = c.ask(r#"{"method":"get_star_image","params":{"size":21},"id":14}"#);
+    let img = &a["result"];
+    let (w, h) = (img["width"].as_u64().unwrap() as usize, img["height"].as_u64().unwrap() as usize);
+    assert_eq!((w, h), (21, 21), "{a}");
+    let px = unbase64(img["pixels"].as_str().unwrap());
+    assert_eq!(px.len(), w * h * 2);
+    let v: Vec<u16> = px.chunks(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
+    let peak = (0..v.len()).max_by_key(|&k| v[k]).unwrap();
+    let (sx, sy) = (img["star_pos"][0].as_f64().unwrap(), img["star_pos"][1].as_f64().unwrap());
+    let (px_, py_) = ((peak % w) as f64, (peak / w) as f64);
+    // The star sits on its guide pixel to within the guiding error and the PSF (about 3 px).
+    assert!((px_ - sx).hypot(py_ - sy) < 4.0, "peak at ({px_}, {py_}), star at ({sx}, {sy})");
+    let sky = {
+        let mut s = v.clone();
+        s.sort();
+        s[s.len() / 2]
+    };
+    assert!(v[peak] > sky + 1000, "a star, not sky: peak {} over {sky}", v[peak]);
+    let a = c.ask(r#"{"method":"find_star","id":15}"#);
+    let lock = c.ask(r#"{"method":"get_lock_position","id":16}"#);
+    assert_eq!(a["result"], lock["result"], "the star found is the lock position");
+    let a = c.ask(r#"{"method":"get_star_image","params":[7],"id":17}"#);
+    assert_eq!(code(&a), Some(-32602), "PHD2's minimum size is 15: {a}");
     // A batch, with a notification in it (no answer for that one).
     let a = c.ask(r#"[{"method":"get_pixel_scale","id":20},{"method":"get_app_state"},{"method":"nope","id":21}]"#);
     let a = a.as_array().unwrap_or_else(|| panic!("{a}"));

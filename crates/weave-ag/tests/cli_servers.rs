@@ -78,11 +78,20 @@ fn serve_prints_where_it_listens_runs_an_ob_and_refuses_bad_options() {
             token.to_str().unwrap(),
             "--out",
             dir.to_str().unwrap(),
+            "--phd2",
+            "127.0.0.1:0",
         ],
-        1,
+        2,
     );
     let base = addr(&l[0]);
     assert!(base.starts_with("http://127.0.0.1:"), "loopback by default: {base}");
+    // The PHD2 port greets a client as PHD2 does.
+    let phd2 = l[1].strip_prefix("PHD2 event server on ").unwrap_or_else(|| panic!("{:?}", l[1]));
+    let mut greeting = String::new();
+    let c = std::net::TcpStream::connect(phd2).unwrap();
+    c.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(c), &mut greeting).unwrap();
+    assert!(greeting.contains(r#""Event":"Version""#) && greeting.ends_with("\r\n"), "{greeting:?}");
     let status: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
     assert_eq!(status["state"], "idle");
     let ob =
