@@ -409,7 +409,11 @@ fn bad_input_gets_phd2s_answers_and_guiding_goes_on() {
     assert!(v[peak] > sky + 1000, "a star, not sky: peak {} over {sky}", v[peak]);
     let a = c.ask(r#"{"method":"find_star","id":15}"#);
     let lock = c.ask(r#"{"method":"get_lock_position","id":16}"#);
-    assert_eq!(a["result"], lock["result"], "the star found is the lock position");
+    // The same pixel, give or take the guide pixel's drift between the two calls (a frame may
+    // come between them: about 0.001 px).
+    let (f, l) = (&a["result"], &lock["result"]);
+    let d = (f[0].as_f64().unwrap() - l[0].as_f64().unwrap()).hypot(f[1].as_f64().unwrap() - l[1].as_f64().unwrap());
+    assert!(d < 0.01, "the star found is the lock position: {f} vs {l}");
     let a = c.ask(r#"{"method":"get_star_image","params":[7],"id":17}"#);
     assert_eq!(code(&a), Some(-32602), "PHD2's minimum size is 15: {a}");
     // A batch, with a notification in it (no answer for that one).

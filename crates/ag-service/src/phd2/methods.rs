@@ -311,6 +311,19 @@ fn busy(op: &str, settling: &str) -> RpcError {
     failed(format!("cannot initiate {op} while {settling} is in progress"))
 }
 
+/// Take the one settling slot (or say which call holds it), with the events to send first; all
+/// under one lock, so two clients cannot both begin one.
+fn claim(ctx: &Ctx, name: &str, op: SettleOp, st: SettleRequest, now: bool, first: Vec<Value>) -> Result<(), RpcError> {
+    let mut hub = ctx.hub();
+    if let Some(settling) = hub.tr.settling_op() {
+        return Err(busy(name, settling));
+    }
+    let mut out = first;
+    out.extend(hub.tr.request_settle(op, st, now));
+    hub.broadcast(&out);
+    Ok(())
+}
+
 fn guide(ctx: &Ctx, req: &Request) -> Result<Value, RpcError> {
     const N: [&str; 3] = ["settle", "recalibrate", "roi"];
     let st = settle(req.param(&N, 0))?;
@@ -321,34 +334,23 @@ fn guide(ctx: &Ctx, req: &Request) -> Result<Value, RpcError> {
     if !ctx.hub().front.connected {
         return Err(failed("all equipment must be connected first"));
     }
-    if let Some(op) = ctx.hub().tr.settling_op() {
-        return Err(busy("guide", op));
-    }
     let s = snap(ctx);
     match s.state.as_str() {
         "paused" => return Err(failed("guiding is paused: resume it first (set_paused false)")),
         "guiding" | "dithering" => {
-            let mut hub = ctx.hub();
-            let out = hub.tr.request_settle(SettleOp::Guide, st, true);
-            hub.broadcast(&out);
+            claim(ctx, "guide", SettleOp::Guide, st, true, Vec::new())?;
             return Ok(json!(0));
         }
         "acquired" => {
-            let out = ctx.hub().tr.request_settle(SettleOp::Guide, st, false);
-            ctx.hub().broadcast(&out);
+            claim(ctx, "guide", SettleOp::Guide, st, false, Vec::new())?;
             ctx.job(Job::Command(Command::StartGuiding, true));
             return Ok(json!(0));
         }
         _ => {}
     }
-    {
-        let mut hub = ctx.hub();
-        let out = hub.tr.request_settle(SettleOp::Guide, st, false);
-        hub.broadcast(&out);
-        // An OB that waits for a start once acquired is started then (a sample OB guides by
-        // itself).
-        hub.tr.guide_when_acquired = (s.loaded || s.in_flight) && !s.auto_guide;
-    }
+    claim(ctx, "guide", SettleOp::Guide, st, false, Vec::new())?;
+    // An OB that waits for a start once acquired is started then (a sample OB guides by itself).
+    ctx.hub().tr.guide_when_acquired = (s.loaded || s.in_flight) && !s.auto_guide;
     if let Err(e) = begin_frames(ctx, &s, true) {
         ctx.hub().tr.fail_settle(&e.1);
         return Err(e);
@@ -359,20 +361,19 @@ fn guide(ctx: &Ctx, req: &Request) -> Result<Value, RpcError> {
 /// A dither of (east, north) pixels: the AG's dither command, `GuidingDithered` with the shift
 /// on the detector, and the settling asked for.
 fn dither_by(ctx: &Ctx, east_px: f64, north_px: f64, st: SettleRequest) -> Result<Value, RpcError> {
-    let mut hub = ctx.hub();
-    let s = hub.tr.units().arcsec_per_px;
+    let (s, j, host) = {
+        let hub = ctx.hub();
+        (hub.tr.units().arcsec_per_px, hub.tr.jacobian(), hub.tr.units().host.clone())
+    };
     let (de, dn) = (east_px * s, north_px * s);
     // The shift of the lock position on the detector (LIFU, from the astrometry).
-    let (dx, dy) = match hub.tr.jacobian() {
+    let (dx, dy) = match j {
         Some(j) => (j[0][0] * de + j[0][1] * dn, j[1][0] * de + j[1][1] * dn),
         None => (east_px, north_px),
     };
     let r = |v: f64| (v * 1000.0).round() / 1000.0;
-    let host = hub.tr.units().host.clone();
-    let mut out = vec![super::events::envelope("GuidingDithered", &host, json!({"dx": r(dx), "dy": r(dy)}))];
-    out.extend(hub.tr.request_settle(SettleOp::Dither, st, false));
-    hub.broadcast(&out);
-    drop(hub);
+    let dithered = super::events::envelope("GuidingDithered", &host, json!({"dx": r(dx), "dy": r(dy)}));
+    claim(ctx, "dither", SettleOp::Dither, st, false, vec![dithered])?;
     ctx.job(Job::Command(Command::Dither { dx_arcsec: de, dy_arcsec: dn }, true));
     Ok(json!(0))
 }
