@@ -10,6 +10,7 @@ use ag_guide::lifu::{AcquisitionResult, LifuConfig, LifuGuider, ObPlan, Strategy
 use ag_guide::mos::FibreTarget;
 use ag_sim::camera::{CameraConfig, Seeing};
 use ag_sim::device::{CameraMode, SimCamera};
+use ag_sim::faults::{FaultyCamera, FaultyTcs, Schedule};
 use ag_sim::sky::SyntheticSky;
 use ag_sim::tcs::{SimTcs, SimTcsConfig};
 use ag_telemetry::{Mode, TelemetryRow};
@@ -57,6 +58,7 @@ pub fn run_scenario(
     tcs.slew(field).context("slewing")?;
     let sky = SyntheticSky::default();
     let camera_config = CameraConfig { transparency: sc.transparency, ..CameraConfig::default() };
+    let sat = camera_config.saturation_adu;
     let seeing = Seeing::Range(sc.seeing * 0.9, sc.seeing * 1.1);
     if sc.mos && sc.wtl {
         return crate::wtl::run_wtl(sc, ob_id, sink, tcs, clock, camera_config, seeing);
@@ -85,7 +87,10 @@ pub fn run_scenario(
     let truth = LifuTruth { tcs: tcs.clone(), profile: profile.clone() };
     let mut rec = Recorder::new(sink);
     let t0 = clock.now();
-    let (acq, guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &sky, &plan, &mut |row, t| {
+    let schedule = Schedule::new(sc.faults.clone(), clock.clone());
+    let mut ftcs = FaultyTcs::new(&mut tcs, schedule.clone());
+    let mut fcam = FaultyCamera::new(&mut camera, schedule, sat);
+    let (acq, guiding) = guider.run_ob(&mut ftcs, &mut fcam, clock.as_ref(), &sky, &plan, &mut |row, t| {
         rec.record(row, truth.target_error(&t.time()))
     })?;
     let rows = rec.finish()?;
@@ -134,6 +139,7 @@ fn run_mos(
     }
     let fibres = fibre_targets(&guides, &catalogue);
     let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 1.05, None)?;
+    let sat = camera_config.saturation_adu;
     let mut camera = SimCamera::new(
         tcs.clone(),
         profile.clone(),
@@ -170,9 +176,14 @@ fn run_mos(
     let truth_tcs = tcs.clone();
     let mut rec = Recorder::new(sink);
     let t0 = clock.now();
-    let (mut acq, mut guiding) = guider.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut |row, t| {
-        rec.record(row, truth_tcs.pointing_error_at(&t.time()))
-    })?;
+    let schedule = Schedule::new(sc.faults.clone(), clock.clone());
+    let (mut acq, mut guiding) = {
+        let mut ftcs = FaultyTcs::new(&mut tcs, schedule.clone());
+        let mut fcam = FaultyCamera::new(&mut camera, schedule.clone(), sat);
+        guider.run_ob(&mut ftcs, &mut fcam, clock.as_ref(), &plan, &mut |row, t| {
+            rec.record(row, truth_tcs.pointing_error_at(&t.time()))
+        })?
+    };
     let mut fpi_s = None;
     if sc.baseline && !acq.success && acq.failure.starts_with(ag_guide::mos::NO_STARS_IN_FIBRES) {
         // The operator deploys the FPI, puts a star or two in their fibres and hands back to the
@@ -182,7 +193,9 @@ fn run_mos(
         let first = acq.clone();
         let frames = rec.rows.last().map(|r| r.frame).unwrap_or(0);
         let mut again = MosGuider::new(&profile, config);
-        let (a, g) = again.run_ob(&mut tcs, &mut camera, clock.as_ref(), &plan, &mut |mut row, t| {
+        let mut ftcs = FaultyTcs::new(&mut tcs, schedule.clone());
+        let mut fcam = FaultyCamera::new(&mut camera, schedule.clone(), sat);
+        let (a, g) = again.run_ob(&mut ftcs, &mut fcam, clock.as_ref(), &plan, &mut |mut row, t| {
             row.frame += frames;
             rec.record(row, truth_tcs.pointing_error_at(&t.time()))
         })?;

@@ -47,6 +47,8 @@ pub struct Scenario {
     pub fibres: u32,
     /// MOS: a WEAVE-Tumble-Less OB (three fields, blind offsets between them).
     pub wtl: bool,
+    /// Faults between the AG and its devices, on the OB's clock (none: a healthy night).
+    pub faults: ag_sim::faults::FaultPlan,
 }
 
 /// The dither pattern of `n` exposures with step `d`: centre, East, North, West, South, ...
@@ -91,7 +93,7 @@ impl Scenario {
             self.dither,
             self.fibres,
             self.wtl
-        )
+        ) + &if self.faults.faults.is_empty() { String::new() } else { format!(" faults={}", self.faults) }
     }
 
     /// Refuse a scenario the simulator cannot honestly run, naming the value at fault.
@@ -187,6 +189,10 @@ impl Scenario {
             baseline: get("baseline")? == "true",
             mos,
             wtl: map.get("wtl") == Some(&"true"),
+            faults: match map.get("faults") {
+                Some(v) => v.parse().map_err(|e: String| HarnessError::Invalid(format!("--replay: {e}")))?,
+                None => Default::default(),
+            },
             fibres: match map.get("fibres") {
                 Some(v) => v.parse().ok().with_context(|| format!("--replay: fibres={v:?} is not a count"))?,
                 None => 8,
@@ -269,6 +275,8 @@ pub struct SimulateOptions {
     pub fibres: u32,
     /// MOS: WEAVE-Tumble-Less.
     pub wtl: bool,
+    /// Faults to inject.
+    pub faults: ag_sim::faults::FaultPlan,
 }
 
 /// Local sidereal time (deg) at La Palma, from the GMST polynomial (good to a second: only used
@@ -401,6 +409,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         mos: o.mos,
         fibres: if o.fibres == 0 { 8 } else { o.fibres },
         wtl: o.wtl,
+        faults: o.faults.clone(),
     };
     // Drawn last, so that every other value of a seed stays what it was before clouds came in.
     if paper && !o.mos {

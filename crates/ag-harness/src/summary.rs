@@ -58,6 +58,9 @@ pub struct GuidingSummary {
     pub guide_star: i64,
     /// Why guiding stopped early (none if it completed).
     pub failure: Option<String>,
+    /// What went wrong while guiding and was ridden through.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
     /// AG-measured rms, East (arcsec).
     pub rms_x_arcsec: Option<f64>,
     /// ... North.
@@ -199,6 +202,7 @@ impl ObSummary {
                 n_lost: gr.n_lost,
                 guide_star: gr.guide_star,
                 failure: (!gr.failure.is_empty()).then(|| gr.failure.clone()),
+                warnings: gr.warnings.clone(),
                 rms_x_arcsec: finite(rx),
                 rms_y_arcsec: finite(ry),
                 rms_xy_arcsec: finite(rx.hypot(ry)),

@@ -894,7 +894,8 @@ pub struct FibreMeasurement {
 /// bias and sky), then per region: crop, sky (sigma-clipped median with 1.5 FWHM about the
 /// brightest point masked; the outside level when under a quarter of the region, or fewer than
 /// 20 pixels, is left), and the star (window centroid, flux, FWHM, SNR) if its filtered peak
-/// exceeds `threshold_sigma`. Returns the outside level and one measurement per region.
+/// exceeds `threshold_sigma`. Returns the outside level and one measurement per region; none
+/// when the pixels do not fill `nx` x `ny`.
 pub fn measure_fibres(
     raw: &[f32],
     nx: usize,
@@ -902,6 +903,9 @@ pub fn measure_fibres(
     fibres: &[FibreRegion],
     cfg: &DetectConfig,
 ) -> Option<(Level, Vec<FibreMeasurement>)> {
+    if raw.len() < nx.saturating_mul(ny) {
+        return None;
+    }
     // Subsample the outside for speed: every 12th pixel in x and y (7000 of a 1072 x 977 CCD)
     // fixes the level to 0.015 sigma. The regions are painted onto the subsample grid once
     // (cost proportional to their area, not to regions x samples).

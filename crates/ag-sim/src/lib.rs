@@ -8,6 +8,7 @@
 
 pub mod camera;
 pub mod device;
+pub mod faults;
 pub mod galaxy;
 pub mod noise;
 pub mod pty;

@@ -556,6 +556,11 @@ struct SimulateArgs {
     /// shared central guide fibre, two field-specific ones each, blind slews between them).
     #[arg(long)]
     wtl: bool,
+    /// Faults between the AG and its simulated devices: KIND@START+DURATION[,...] (seconds from
+    /// the OB's start; kinds camera_timeout, camera_restart, blank_frame, corrupt_frame,
+    /// tcs_refuses, tcs_drop, cloud, trail, saturated, rotator_glitch). The replay line keeps them.
+    #[arg(long, default_value = "", value_parser = parse_faults)]
+    faults: ag_sim::faults::FaultPlan,
     /// Replay the OB described by this line (DIR/replay.txt of an earlier run, or a
     /// campaign's obs.json "replay").
     #[arg(long)]
@@ -670,6 +675,10 @@ fn run_campaign(a: CampaignArgs) -> anyhow::Result<()> {
     }
 }
 
+fn parse_faults(s: &str) -> Result<ag_sim::faults::FaultPlan, String> {
+    s.parse()
+}
+
 /// `simulate`: the scenario from the replay line or drawn from the options, then one OB.
 fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
     let mos = parse_mos_mode(&a.mode)?;
@@ -694,6 +703,7 @@ fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
             mos,
             fibres: a.fibres,
             wtl: a.wtl,
+            faults: a.faults.clone(),
         })?,
     };
     let survey = (a.survey != "none").then_some(a.survey.as_str());

@@ -16,14 +16,22 @@ pub(super) enum Pending {
     None,
     Catalogue,
     AcqExpose,
-    AcqOffset { drot_deg: f64 },
+    AcqOffset {
+        drot_deg: f64,
+    },
     AcqRotate,
     LoopClose,
-    DitherOpen { dx: f64, dy: f64, planned: bool },
+    DitherOpen {
+        dx: f64,
+        dy: f64,
+        planned: bool,
+    },
     DitherMove,
     DitherClose,
     EphemerisMove,
     GuideExpose,
+    /// Waiting to retry a failed guide exposure.
+    GuideRetry,
     GuideWait,
     GuideSend,
     LoopOpen,
@@ -63,6 +71,8 @@ pub struct Engine<M: ModeLogic> {
     pub gate: super::CorrectionGate,
     /// What has passed it in this OB.
     pub(super) sent: super::Sent,
+    /// How guiding rides through faults ([`super::Resilience`]).
+    pub resilience: super::Resilience,
 }
 
 /// Guiding bookkeeping.
@@ -76,7 +86,17 @@ pub(super) struct Guiding {
     pub(super) n_lost: usize,
     pub(super) lost_run: usize,
     pub(super) failure: String,
+    /// A device or frame fault under way: since when, and the attempts so far.
+    pub(super) trouble: Option<(UtcTime, u32, &'static str)>,
+    /// Frames without any star: since when.
+    pub(super) dark_since: Option<UtcTime>,
+    /// The warnings of the guiding phase (the first `MAX_KEPT_WARNINGS`), and how many more.
+    pub(super) warnings: Vec<String>,
+    pub(super) warnings_dropped: usize,
 }
+
+/// Warnings kept in an OB's guiding result.
+pub const MAX_KEPT_WARNINGS: usize = 200;
 
 /// Seconds from `earlier` to `later` (0 when either time cannot be converted).
 fn elapsed(later: &UtcTime, earlier: &UtcTime) -> f64 {
@@ -105,6 +125,7 @@ impl<M: ModeLogic> Engine<M> {
             warned: 0,
             gate: super::CorrectionGate::default(),
             sent: super::Sent::default(),
+            resilience: super::Resilience::default(),
         }
     }
 
@@ -132,6 +153,22 @@ impl<M: ModeLogic> Engine<M> {
             }
             return out;
         }
+        // A frame whose pixels do not fill the size it declares (a transfer cut short) is the
+        // camera's failure, never the measurement's input.
+        let event = match event {
+            Event::Frame(f) if f.data.len() != f.nx.saturating_mul(f.ny) => {
+                Event::DeviceError(ag_devices::DeviceError {
+                    device: "camera",
+                    reason: format!(
+                        "a frame of {} pixels where its size says {} x {}: cut short",
+                        f.data.len(),
+                        f.nx,
+                        f.ny
+                    ),
+                })
+            }
+            e => e,
+        };
         match event {
             Event::Command(c) => self.command(c, tcs, &mut out),
             Event::Start if self.state == AgState::Idle => self.start(tcs, &mut out),
@@ -332,13 +369,44 @@ impl<M: ModeLogic> Engine<M> {
             (Pending::EphemerisMove, Event::Done) => self.expose_guide(out),
             (Pending::GuideExpose, Event::Frame(f)) => match self.mode.guide_frame(f, self.guiding.exposure) {
                 Ok(g) => {
+                    self.trouble_over("camera", tcs, out);
                     self.guiding.n_frames += 1;
                     self.frame = Some(g);
                     let wait = self.mode.frame_overhead_s();
                     self.request(Pending::GuideWait, Request::Wait(wait), out);
                 }
-                Err(e) => self.fail(e, tcs, out),
+                Err(e) => {
+                    if self.trouble("frame", &e.to_string(), tcs, out) {
+                        self.next_guide_frame(tcs, out);
+                    }
+                }
             },
+            (Pending::GuideExpose, Event::DeviceError(e)) => {
+                if self.trouble("camera", &e.to_string(), tcs, out) {
+                    let n = self.guiding.trouble.map_or(1, |t| t.1);
+                    let wait = self.resilience.backoff_s(n);
+                    self.request(Pending::GuideRetry, Request::Wait(wait), out);
+                }
+            }
+            (Pending::GuideRetry, Event::Timer) => self.next_guide_frame(tcs, out),
+            (Pending::GuideSend, Event::DeviceError(e)) => {
+                // Not applied: recorded so, and taken back out of the gate's totals.
+                if let Some(g) = self.frame.as_mut() {
+                    if let Some(c) = g.correction.take() {
+                        self.sent.dx_arcsec -= c.dx_arcsec;
+                        self.sent.dy_arcsec -= c.dy_arcsec;
+                        self.sent.drot_deg -= c.drot_deg;
+                    }
+                    g.row.applied_dx_arcsec = 0.0;
+                    g.row.applied_dy_arcsec = 0.0;
+                    g.row.applied_drot_mdeg = 0.0;
+                }
+                if self.trouble("TCS", &e.to_string(), tcs, out) {
+                    self.guide_frame_done(tcs, out);
+                } else if let Some(g) = self.frame.take() {
+                    out.push(Output::Telemetry(Box::new(g.row)));
+                }
+            }
             (Pending::GuideWait, Event::Timer) => {
                 let Some(g) = self.frame.as_ref() else { return self.next_guide_frame(tcs, out) };
                 match g.correction {
@@ -354,16 +422,17 @@ impl<M: ModeLogic> Engine<M> {
                                 g.row.applied_dy_arcsec = 0.0;
                                 g.row.applied_drot_mdeg = 0.0;
                             }
-                            out.push(Output::Notice(Notice::Warning {
-                                message: format!("correction gate refused a guide correction: {why}"),
-                            }));
+                            self.warn(format!("correction gate refused a guide correction: {why}"), out);
                             self.guide_frame_done(tcs, out)
                         }
                     },
                     None => self.guide_frame_done(tcs, out),
                 }
             }
-            (Pending::GuideSend, Event::Done) => self.guide_frame_done(tcs, out),
+            (Pending::GuideSend, Event::Done) => {
+                self.trouble_over("TCS", tcs, out);
+                self.guide_frame_done(tcs, out)
+            }
             (Pending::LoopOpen, _) => {
                 // Opened, or the TCS refused: the OB ends either way.
                 self.guiding.loop_closed = false;
@@ -467,25 +536,105 @@ impl<M: ModeLogic> Engine<M> {
 
     fn guide_frame_done(&mut self, tcs: &dyn Tcs, out: &mut Vec<Output>) {
         let Some(g) = self.frame.take() else { return self.next_guide_frame(tcs, out) };
+        let status = g.row.status;
         out.push(Output::Telemetry(Box::new(g.row)));
         match g.kind {
-            GuideFrameKind::Guided => self.guiding.lost_run = 0,
+            GuideFrameKind::Guided => {
+                self.stars_back(tcs, out);
+                self.guiding.lost_run = 0
+            }
             GuideFrameKind::Refused => {
+                self.stars_back(tcs, out);
                 // Measured, only not sent: the star is there, so the lost run ends.
                 self.guiding.n_lost += 1;
                 self.guiding.lost_run = 0;
             }
+            GuideFrameKind::Lost if status == ag_telemetry::FrameStatus::NoStars => {
+                // No star at all: cloud (or a blank frame), not a lost guide star.
+                self.guiding.n_lost += 1;
+                let now = tcs.time();
+                if self.guiding.dark_since.is_none() {
+                    self.guiding.dark_since = Some(now);
+                    self.warn(
+                        "no star on the guide frame: possible cloud; corrections paused, exposing on".into(),
+                        out,
+                    );
+                }
+                let dark = self.guiding.dark_since.map_or(0.0, |since| elapsed(&now, &since));
+                if dark > self.resilience.dark_timeout_s {
+                    self.guiding.failure = format!("no star on any guide frame for {dark:.0} s (cloud?)");
+                    self.warn(self.guiding.failure.clone(), out);
+                    self.set_state(AgState::Failed, self.guiding.failure.clone(), out);
+                    return self.end(tcs, out);
+                }
+                return self.next_guide_frame(tcs, out);
+            }
             GuideFrameKind::Lost => {
+                self.stars_back(tcs, out);
                 self.guiding.n_lost += 1;
                 self.guiding.lost_run += 1;
                 if self.guiding.lost_run >= self.mode.max_lost_frames() {
                     self.guiding.failure = self.mode.lost_message(self.guiding.lost_run);
-                    out.push(Output::Notice(Notice::Warning { message: self.guiding.failure.clone() }));
+                    self.warn(self.guiding.failure.clone(), out);
                     return self.end(tcs, out);
                 }
             }
         }
         self.next_guide_frame(tcs, out);
+    }
+
+    /// A warning while guiding: a notice, and kept for the OB's guiding result (the first
+    /// [`MAX_KEPT_WARNINGS`], then a count).
+    fn warn(&mut self, message: String, out: &mut Vec<Output>) {
+        let w = &mut self.guiding.warnings;
+        if w.len() < MAX_KEPT_WARNINGS {
+            w.push(message.clone());
+        } else {
+            self.guiding.warnings_dropped += 1;
+        }
+        out.push(Output::Notice(Notice::Warning { message }));
+    }
+
+    /// A device or frame fault while guiding ([`super::Resilience`]): a warning, and whether to
+    /// go on (false: it has lasted too long and the OB is ending, failed).
+    fn trouble(&mut self, source: &'static str, reason: &str, tcs: &dyn Tcs, out: &mut Vec<Output>) -> bool {
+        let now = tcs.time();
+        let (since, n, _) = self.guiding.trouble.unwrap_or((now, 0, source));
+        let n = n + 1;
+        self.guiding.trouble = Some((since, n, source));
+        let lasted = elapsed(&now, &since);
+        let limit = self.resilience.device_timeout_s;
+        if lasted > limit {
+            self.guiding.failure = format!("{source}: {reason}: still failing after {lasted:.0} s ({n} attempts)");
+            self.warn(self.guiding.failure.clone(), out);
+            self.set_state(AgState::Failed, self.guiding.failure.clone(), out);
+            self.end(tcs, out);
+            return false;
+        }
+        self.warn(
+            format!("{source}: {reason}: no correction sent; attempt {n}, going on (the OB ends after {limit:.0} s of this)"),
+            out,
+        );
+        true
+    }
+
+    /// A fault of `source` is over, if one was under way: say so.
+    fn trouble_over(&mut self, source: &'static str, tcs: &dyn Tcs, out: &mut Vec<Output>) {
+        if let Some((since, n, s)) = self.guiding.trouble {
+            // A frame that works ends a camera or frame fault; a correction taken ends a TCS one.
+            if s == source || (source == "camera" && s == "frame") {
+                self.guiding.trouble = None;
+                self.warn(format!("{s}: back after {n} failed attempts ({:.0} s)", elapsed(&tcs.time(), &since)), out);
+            }
+        }
+    }
+
+    /// Stars seen again after frames without any: say so.
+    fn stars_back(&mut self, tcs: &dyn Tcs, out: &mut Vec<Output>) {
+        if let Some(since) = self.guiding.dark_since.take() {
+            let msg = format!("stars back after {:.0} s without any; guiding resumes", elapsed(&tcs.time(), &since));
+            self.warn(msg, out);
+        }
     }
 
     /// End the OB: open the loop if it is closed, then finish.
@@ -540,11 +689,16 @@ impl<M: ModeLogic> Engine<M> {
             if failure.is_empty() && (self.abort || self.stop) {
                 failure = format!("{} by command", if self.abort { "aborted" } else { "stopped" });
             }
+            let mut warnings = std::mem::take(&mut self.guiding.warnings);
+            if self.guiding.warnings_dropped > 0 {
+                warnings.push(format!("... and {} more warnings", self.guiding.warnings_dropped));
+            }
             Some(GuidingResult {
                 n_frames: self.guiding.n_frames,
                 n_lost: self.guiding.n_lost,
                 failure,
                 guide_star: self.mode.guide_star_id(),
+                warnings,
             })
         } else {
             None
@@ -594,6 +748,7 @@ fn pending_action(p: Pending) -> &'static str {
         Pending::DitherMove => "dithering",
         Pending::DitherClose => "resuming guiding after a dither",
         Pending::EphemerisMove => "following the ephemeris",
+        Pending::GuideRetry => "the wait before a camera retry",
         Pending::GuideWait => "the readout wait",
         Pending::GuideSend => "sending the guide correction",
         Pending::LoopOpen => "opening the guide loop",

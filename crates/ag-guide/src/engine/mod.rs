@@ -33,6 +33,7 @@ mod driver;
 mod gate;
 mod machine;
 mod mode;
+mod resilience;
 
 pub use driver::{drive, perform};
 pub use gate::{CorrectionGate, Sent};
@@ -41,6 +42,7 @@ pub use mode::{
     AcqInput, AcqStep, AcquisitionLog, FibreMark, FrameDetail, GuideFrame, GuideFrameKind, GuideMark, ModeLogic,
     StarMark,
 };
+pub use resilience::Resilience;
 
 use ag_astrometry::Pointing;
 use ag_catalog::{CatalogError, GaiaStar};

@@ -298,8 +298,26 @@ fn measure_stars(
             });
         }
     }
+    // Did any star show (the star looked for lost among visible stars), or none (a dark frame:
+    // thick cloud, a blank frame)? When the regions measured saw nothing, the brightest other
+    // stars expected on the detector (up to five) are looked at too.
+    let usable_in = |ms: &[ag_imaging::FibreMeasurement]| ms.iter().any(|m| m.source.as_ref().is_some_and(usable));
+    let mut seen = measured.as_ref().is_some_and(|(_, ms)| usable_in(ms));
+    if !seen {
+        let others: Vec<FibreRegion> = on
+            .iter()
+            .filter(|&&(i, _, _)| !chosen.iter().any(|&(j, _, _)| j == i))
+            .take(5)
+            .map(|&(_, _, e)| FibreRegion { x: e.x + shift_px.0, y: e.y + shift_px.1, radius: search_px })
+            .collect();
+        if !others.is_empty() {
+            if let Some((_, ms)) = measure_fibres(&frame.data, frame.nx, frame.ny, &others, &c.solve.detect) {
+                seen = usable_in(&ms);
+            }
+        }
+    }
     reject_impostors(&mut pairs, refs, guide, c, px_mm);
-    (pairs, measured.is_some())
+    (pairs, seen)
 }
 
 /// A star far brighter or fainter than its catalogue magnitude says (against the frame's

@@ -332,6 +332,9 @@ pub struct GuidingResult {
     pub failure: String,
     /// The guide star.
     pub guide_star: i64,
+    /// What went wrong and was ridden through (device faults, cloud, refused corrections).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 /// Everything the guider prepared for an OB.

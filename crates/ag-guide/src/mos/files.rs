@@ -121,15 +121,20 @@ fn rows(path: &std::path::Path, columns: &[&str]) -> Result<Vec<Vec<f64>>> {
 
 /// Read a fibre set-up (FIBRES.csv): the deployed fibres (parked ones are skipped).
 pub fn read_fibres(path: &std::path::Path) -> Result<Vec<FibreTarget>> {
-    let mut r = csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
+    let f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+    parse_fibres(std::io::BufReader::new(f), &path.display().to_string())
+}
+
+/// [`read_fibres`] from any reader (`origin` names it in errors).
+pub fn parse_fibres(reader: impl std::io::Read, origin: &str) -> Result<Vec<FibreTarget>> {
+    let mut r = csv::Reader::from_reader(reader);
     let header: Vec<String> = r.headers()?.iter().map(|h| h.trim().to_string()).collect();
-    let col =
-        |c: &str| header.iter().position(|h| h == c).with_context(|| format!("{}: no column {c:?}", path.display()));
+    let col = |c: &str| header.iter().position(|h| h == c).with_context(|| format!("{}: no column {c:?}", origin));
     let idx: Vec<usize> = FIBRE_COLUMNS.iter().map(|c| col(c)).collect::<Result<_>>()?;
     let mut out = Vec::new();
     for (n, rec) in r.records().enumerate() {
         let line = n + 2;
-        let rec = rec.with_context(|| format!("{} line {line}", path.display()))?;
+        let rec = rec.with_context(|| format!("{} line {line}", origin))?;
         let field = |k: usize| rec.get(idx[k]).unwrap_or("").trim().to_string();
         let num = |k: usize, default: Option<f64>| -> Result<f64> {
             let t = field(k);
@@ -139,10 +144,10 @@ pub fn read_fibres(path: &std::path::Path) -> Result<Vec<FibreTarget>> {
                 }
             }
             let v: f64 = t.parse().ok().with_context(|| {
-                format!("{} line {line}, column {}: {t:?} is not a number", path.display(), FIBRE_COLUMNS[k])
+                format!("{} line {line}, column {}: {t:?} is not a number", origin, FIBRE_COLUMNS[k])
             })?;
             if !v.is_finite() {
-                bail!("{} line {line}, column {}: {t:?} is not finite", path.display(), FIBRE_COLUMNS[k]);
+                bail!("{} line {line}, column {}: {t:?} is not finite", origin, FIBRE_COLUMNS[k]);
             }
             Ok(v)
         };
@@ -151,19 +156,21 @@ pub fn read_fibres(path: &std::path::Path) -> Result<Vec<FibreTarget>> {
             continue;
         }
         let id_text = field(5);
-        let source_id: i64 = id_text
-            .parse()
-            .ok()
-            .with_context(|| format!("{} line {line}, column source_id: {id_text:?}", path.display()))?;
+        let source_id: i64 =
+            id_text.parse().ok().with_context(|| format!("{} line {line}, column source_id: {id_text:?}", origin))?;
         let rot = num(4, Some(0.0))?;
         if rot != 0.0 {
             bail!(
                 "{} line {line}: plate_rot_deg {rot} is not supported yet (fibre ends are assumed plate-aligned)",
-                path.display()
+                origin
             );
         }
+        let fibre_id = num(0, None)?;
+        if fibre_id.fract() != 0.0 || !(0.0..=u32::MAX as f64).contains(&fibre_id) {
+            bail!("{origin} line {line}, column fibre_id: {fibre_id} is not a fibre number");
+        }
         out.push(FibreTarget {
-            fibre_id: num(0, None)? as u32,
+            fibre_id: fibre_id as u32,
             source_id,
             star: CatalogueStar {
                 ra_deg: num(6, None)?,
@@ -179,7 +186,7 @@ pub fn read_fibres(path: &std::path::Path) -> Result<Vec<FibreTarget>> {
         });
     }
     if out.is_empty() {
-        bail!("{}: no deployed fibres", path.display());
+        bail!("{}: no deployed fibres", origin);
     }
     Ok(out)
 }

@@ -17,7 +17,9 @@ mod guider;
 mod solve;
 pub mod views;
 
-pub use files::{read_calibration, read_fibres, write_calibration, write_fibres, CALIBRATION_COLUMNS, FIBRE_COLUMNS};
+pub use files::{
+    parse_fibres, read_calibration, read_fibres, write_calibration, write_fibres, CALIBRATION_COLUMNS, FIBRE_COLUMNS,
+};
 pub use guider::MosGuider;
 
 /// How a MOS acquisition's failure begins when no fibre shows a star and there is no spiral
