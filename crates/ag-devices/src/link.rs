@@ -145,6 +145,42 @@ impl SerialGuideLink {
     }
 }
 
+/// The receiving end's framing of a byte stream into packets: resynchronise on STX, take 16
+/// bytes, decode; a bad packet is dropped whole, so there is exactly one answer per packet
+/// (a sender that reads one answer per packet never meets a second answer to one).
+#[derive(Debug, Default)]
+pub struct PacketScanner {
+    buf: Vec<u8>,
+}
+
+impl PacketScanner {
+    /// Take bytes; each complete packet's correction, or why it is refused (its NAK).
+    pub fn push(&mut self, bytes: &[u8]) -> Vec<Result<GuideCorrection, PacketError>> {
+        self.buf.extend_from_slice(bytes);
+        let mut out = Vec::new();
+        loop {
+            match self.buf.iter().position(|&b| b == STX) {
+                Some(0) => {}
+                Some(k) => {
+                    self.buf.drain(..k);
+                }
+                None => {
+                    self.buf.clear();
+                    break;
+                }
+            }
+            if self.buf.len() < PACKET_LEN {
+                break;
+            }
+            let mut p = [0u8; PACKET_LEN];
+            p.copy_from_slice(&self.buf[..PACKET_LEN]);
+            self.buf.drain(..PACKET_LEN);
+            out.push(decode(&p));
+        }
+        out
+    }
+}
+
 /// Put a tty in raw mode with a read timeout (VTIME, tenths of a second).
 pub fn raw_mode(f: &std::fs::File, timeout: Duration) -> std::io::Result<()> {
     use std::os::fd::AsRawFd;

@@ -6,7 +6,7 @@ use std::io::{Read, Write};
 use std::os::fd::FromRawFd;
 use std::path::PathBuf;
 
-use ag_devices::link::{decode, PacketError, ACK, NAK, PACKET_LEN, STX};
+use ag_devices::link::{PacketError, PacketScanner, ACK, NAK};
 use ag_devices::Tcs;
 
 use crate::tcs::SimTcs;
@@ -47,7 +47,7 @@ impl PtyLink {
         // Keep our copy of the slave open so that the master does not see a hang-up between
         // clients.
         let _keep = &self.slave;
-        let mut buf: Vec<u8> = Vec::new();
+        let mut scanner = PacketScanner::default();
         let mut applied = 0;
         let mut chunk = [0u8; 256];
         loop {
@@ -55,25 +55,8 @@ impl PtyLink {
                 Ok(0) | Err(_) => return applied,
                 Ok(n) => n,
             };
-            buf.extend_from_slice(&chunk[..n]);
-            loop {
-                // Resynchronise on STX.
-                match buf.iter().position(|&b| b == STX) {
-                    Some(0) => {}
-                    Some(k) => {
-                        buf.drain(..k);
-                    }
-                    None => {
-                        buf.clear();
-                        break;
-                    }
-                }
-                if buf.len() < PACKET_LEN {
-                    break;
-                }
-                let mut p = [0u8; PACKET_LEN];
-                p.copy_from_slice(&buf[..PACKET_LEN]);
-                let answer: Vec<u8> = match decode(&p) {
+            for packet in scanner.push(&chunk[..n]) {
+                let answer: Vec<u8> = match packet {
                     Ok(c) => match tcs.guide(c) {
                         Ok(()) => {
                             applied += 1;
@@ -83,9 +66,6 @@ impl PtyLink {
                     },
                     Err(e) => vec![NAK, e.code()],
                 };
-                // One answer per packet: a bad one is dropped whole (16 bytes), so the sender,
-                // which reads one answer per packet, never meets a second answer to it.
-                buf.drain(..PACKET_LEN);
                 if self.master.write_all(&answer).is_err() {
                     return applied;
                 }

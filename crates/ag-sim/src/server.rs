@@ -77,6 +77,13 @@ fn num(v: &Value, k: &str) -> Result<f64, String> {
     v[k].as_f64().ok_or_else(|| format!("{k}: expected a number"))
 }
 
+/// Answer one TCS-server request line (a JSON object with its `cmd`): the answer, or why not.
+pub fn tcs_line(tcs: &mut SimTcs, line: &str) -> Result<Value, String> {
+    serde_json::from_str::<Value>(line)
+        .map_err(|e| format!("malformed request ({e})"))
+        .and_then(|req| tcs_request(tcs, &req))
+}
+
 /// Answer one TCS-server request.
 fn tcs_request(tcs: &mut SimTcs, req: &Value) -> Result<Value, String> {
     let e = |d: DeviceError| d.reason;
@@ -235,10 +242,7 @@ pub fn serve_tcs(listener: TcpListener, tcs: SimTcs, token: Option<String>) {
     accept(listener, token, move |mut reader, mut writer| {
         let mut tcs = tcs.clone();
         while let Some(line) = next_request(&mut reader, &mut writer) {
-            let r = serde_json::from_str::<Value>(&line)
-                .map_err(|e| format!("malformed request ({e})"))
-                .and_then(|req| tcs_request(&mut tcs, &req));
-            if reply(&mut writer, r).is_err() {
+            if reply(&mut writer, tcs_line(&mut tcs, &line)).is_err() {
                 return;
             }
         }

@@ -94,9 +94,13 @@ pub struct ReadOutcome {
 /// out with a warning, and the rows before it are kept.
 pub fn read_csv(path: &Path) -> Result<ReadOutcome, ReadError> {
     let text = std::fs::read(path).map_err(|source| ReadError::Io { path: path.into(), source })?;
+    parse_csv(&text, path)
+}
+
+/// [`read_csv`] on a file's bytes (`path` names it in errors).
+pub fn parse_csv(text: &[u8], path: &Path) -> Result<ReadOutcome, ReadError> {
     let complete = text.ends_with(b"\n");
-    let mut reader =
-        csv::ReaderBuilder::new().flexible(true).trim(csv::Trim::All).has_headers(true).from_reader(&text[..]);
+    let mut reader = csv::ReaderBuilder::new().flexible(true).trim(csv::Trim::All).has_headers(true).from_reader(text);
     let header = reader.headers().map_err(|e| ReadError::Line { path: path.into(), line: 1, reason: e.to_string() })?;
     if header.is_empty() || (header.len() == 1 && header[0].is_empty()) {
         return Err(ReadError::Empty { path: path.into() });

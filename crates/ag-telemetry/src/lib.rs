@@ -20,7 +20,7 @@ mod csvio;
 mod vocab;
 
 pub use cells::{cells, Cell, CellError};
-pub use csvio::{read_csv, CsvWriter, ReadError, ReadOutcome};
+pub use csvio::{parse_csv, read_csv, CsvWriter, ReadError, ReadOutcome};
 pub use vocab::{FrameStatus, Mode, Phase};
 
 use ag_imaging::{Column, Table};
