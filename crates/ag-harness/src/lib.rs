@@ -18,6 +18,7 @@ pub mod campaign;
 pub mod focus;
 pub mod run;
 pub mod scenario;
+pub mod soak;
 pub mod summary;
 pub mod wtl;
 

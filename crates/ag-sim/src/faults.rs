@@ -120,6 +120,25 @@ impl std::str::FromStr for FaultPlan {
     }
 }
 
+impl FaultPlan {
+    /// A seeded random plan over `span_s` seconds: `n` faults of any kind, each starting in the
+    /// span's last four fifths (the acquisition has usually ended by then) and lasting 5-240 s
+    /// (a trail one frame's worth, 8 s), so that each is one the AG should ride through.
+    pub fn random(seed: u64, span_s: f64, n: usize) -> FaultPlan {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xFA17_FA17);
+        let faults = (0..n)
+            .map(|_| {
+                let kind = KINDS[rng.gen_range(0..KINDS.len())].1;
+                let at_s = (rng.gen_range(0.2..0.95) * span_s).round();
+                let duration_s = if kind == FaultKind::Trail { 8.0 } else { rng.gen_range(5.0..240.0f64).round() };
+                Fault { kind, at_s, duration_s }
+            })
+            .collect();
+        FaultPlan { faults }
+    }
+}
+
 /// The plan against a clock: which faults are on now.
 #[derive(Clone)]
 pub struct Schedule {

@@ -382,7 +382,7 @@ impl<M: ModeLogic> Engine<M> {
                 }
             },
             (Pending::GuideExpose, Event::DeviceError(e)) => {
-                if self.trouble("camera", &e.to_string(), tcs, out) {
+                if self.trouble("camera", &e.reason, tcs, out) {
                     let n = self.guiding.trouble.map_or(1, |t| t.1);
                     let wait = self.resilience.backoff_s(n);
                     self.request(Pending::GuideRetry, Request::Wait(wait), out);
@@ -401,7 +401,7 @@ impl<M: ModeLogic> Engine<M> {
                     g.row.applied_dy_arcsec = 0.0;
                     g.row.applied_drot_mdeg = 0.0;
                 }
-                if self.trouble("TCS", &e.to_string(), tcs, out) {
+                if self.trouble("TCS", &e.reason, tcs, out) {
                     self.guide_frame_done(tcs, out);
                 } else if let Some(g) = self.frame.take() {
                     out.push(Output::Telemetry(Box::new(g.row)));
