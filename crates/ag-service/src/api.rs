@@ -31,7 +31,7 @@ pub const ROUTES: &[(&str, &str, bool, &str)] = &[
     ("GET", "/api/v1/frame.fits", false, "The latest AG frame as FITS, with its header (404 before the first)."),
     ("GET", "/api/v1/frame.png", false, "The latest AG frame as an 8-bit PNG, asinh stretch about the median (404 before the first)."),
     ("GET", "/api/v1/events", false, "Events after `since` (query): a WebSocket when asked to upgrade, else a long poll (JSON, up to 1 s)."),
-    ("POST", "/api/v1/ob", true, "Load an OB: {mode (lifu, mos), ob_id, field {ra_deg, dec_deg, sky_pa_deg}, exposures, exposure_s, readout_s, auto_guide, settle {arcsec, time_s, timeout_s}; LIFU: guide_star, dithers; MOS: fibres (FIBRES.csv as a list, or \"auto\"), seeing_arcsec}."),
+    ("POST", "/api/v1/ob", true, "Load an OB: {mode (lifu, mos), ob_id, field {ra_deg, dec_deg, sky_pa_deg}, exposures, exposure_s, readout_s, auto_guide, settle {arcsec, time_s, timeout_s}; LIFU: guide_star, dithers; MOS: fibres (FIBRES.csv as a list, or \"auto\"), seeing_arcsec; simulated devices: faults (KIND@START+DURATION,..., seconds from the load: camera_timeout, camera_restart, blank_frame, corrupt_frame, tcs_refuses, tcs_drop, cloud, trail, saturated, rotator_glitch)}."),
     ("POST", "/api/v1/acquire", true, "Begin the loaded OB: preparation, then acquisition; returns at once."),
     ("POST", "/api/v1/guide/start", true, "Start guiding (an OB loaded with auto_guide false, once acquired)."),
     ("POST", "/api/v1/guide/stop", true, "Stop: the OB ends at the next frame boundary, the guide loop opened."),

@@ -65,6 +65,8 @@ pub struct SetupRequest {
     pub fibres: Option<Vec<FibreTarget>>,
     /// A WEAVE-Tumble-Less plate planned around the field.
     pub wtl: bool,
+    /// Faults for the simulated devices to inject (from the set-up on).
+    pub faults: ag_sim::faults::FaultPlan,
 }
 
 /// What the guide thread asks of the device worker.
@@ -86,6 +88,8 @@ struct Rig {
     tcs: Box<dyn Tcs>,
     camera: Box<dyn Camera>,
     clock: Arc<dyn Clock>,
+    /// The OB's fault plan against the clock (simulated devices).
+    faults: Option<ag_sim::faults::Schedule>,
 }
 
 /// A remote TCS whose guide corrections go through the guide-packet link, not its line
@@ -156,11 +160,24 @@ pub fn device_worker(
         match msg {
             DeviceMsg::Setup(request, reply) => {
                 let r = match &devices {
-                    Devices::Sim => set_up_sim(&profile, &sky, &clock, seed, request).map(|(tcs, camera, fields)| {
-                        let sim_clock: Arc<dyn Clock> = clock.clone();
-                        rig = Some(Rig { tcs: Box::new(tcs.clone()), camera: Box::new(camera), clock: sim_clock });
-                        (Box::new(tcs) as ReadTcs, fields)
-                    }),
+                    Devices::Sim => {
+                        let plan = request.faults.clone();
+                        set_up_sim(&profile, &sky, &clock, seed, request).map(|(tcs, camera, fields)| {
+                            let sim_clock: Arc<dyn Clock> = clock.clone();
+                            let faults = (!plan.faults.is_empty())
+                                .then(|| ag_sim::faults::Schedule::new(plan, sim_clock.clone()));
+                            rig = Some(Rig {
+                                tcs: Box::new(tcs.clone()),
+                                camera: Box::new(camera),
+                                clock: sim_clock,
+                                faults,
+                            });
+                            (Box::new(tcs) as ReadTcs, fields)
+                        })
+                    }
+                    Devices::Remote { .. } if !request.faults.faults.is_empty() => {
+                        Err("fault plans are for the simulated devices (--devices sim)".into())
+                    }
                     Devices::Remote { tcs, camera, guide_link, token } => {
                         let servers = (tcs.as_str(), camera.as_str(), token.as_deref());
                         set_up_remote(servers, guide_link.as_deref(), request).map(|(r, reads, fields)| {
@@ -186,7 +203,15 @@ pub fn device_worker(
             DeviceMsg::Perform(request) => {
                 let event = match rig.as_mut() {
                     Some(r) => {
-                        let e = perform(request, &mut *r.tcs, &mut *r.camera, &*r.clock, Some(&sky));
+                        let e = match &r.faults {
+                            Some(schedule) => {
+                                let sat = CameraConfig::default().saturation_adu;
+                                let mut tcs = ag_sim::faults::FaultyTcs::new(&mut *r.tcs, schedule.clone());
+                                let mut cam = ag_sim::faults::FaultyCamera::new(&mut *r.camera, schedule.clone(), sat);
+                                perform(request, &mut tcs, &mut cam, &*r.clock, Some(&sky))
+                            }
+                            None => perform(request, &mut *r.tcs, &mut *r.camera, &*r.clock, Some(&sky)),
+                        };
                         if devices == Devices::Sim {
                             publish_tcs(&shared, &*r.tcs);
                         }
@@ -259,7 +284,7 @@ fn set_up_remote(
         }
         None => Box::new(tcs),
     };
-    Ok((Rig { tcs, camera, clock }, reads, vec![(request.field, Vec::new())]))
+    Ok((Rig { tcs, camera, clock, faults: None }, reads, vec![(request.field, Vec::new())]))
 }
 
 /// A focus run or calibration on the service's clock, on a field near the zenith; its result as
@@ -302,7 +327,7 @@ fn set_up_sim(
     request: SetupRequest,
 ) -> Result<(SimTcs, SimCamera, Fields), String> {
     use ag_catalog::CatalogueSource;
-    let SetupRequest { field, ob_id, fibres, wtl } = request;
+    let SetupRequest { field, ob_id, fibres, wtl, faults: _ } = request;
     let mos = fibres.is_some();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ob_id.wrapping_mul(0x9E37_79B9));
     let (pointing_error, rot) = ag_harness::scenario::slew_errors(&mut rng, mos, false, None, None);

@@ -108,6 +108,10 @@ pub struct ObRequest {
     /// LIFU: a non-sidereal target's ephemeris (the field follows it).
     #[serde(default)]
     pub ephemeris: Option<EphemerisJson>,
+    /// Simulated devices only: faults to meet, for training and testing
+    /// (`KIND@START+DURATION,...`, seconds from the OB's load; `ag_sim::faults`).
+    #[serde(default)]
+    pub faults: Option<String>,
 }
 
 /// A non-sidereal target's motion: a table of (ISO UTC, RA deg, Dec deg) rows, or uniform
@@ -174,6 +178,12 @@ fn range(field: &str, v: f64, lo: f64, hi: f64, unit: &str) -> Result<(), ObErro
 
 impl ObRequest {
     /// Parse and check an OB from its JSON text.
+    /// The fault plan asked for (none when none; checked by [`ObRequest::parse`]).
+    pub fn fault_plan(&self) -> ag_sim::faults::FaultPlan {
+        self.faults.as_deref().and_then(|f| f.parse().ok()).unwrap_or_default()
+    }
+
+    /// Parse and check an OB body.
     pub fn parse(text: &str) -> Result<ObRequest, ObError> {
         let ob: ObRequest = parse_body(text)?;
         ob.check()?;
@@ -205,6 +215,9 @@ impl ObRequest {
             }
             ("mos", _) => {}
             (other, _) => return Err(bad("mode", format!("{other:?}: lifu or mos"))),
+        }
+        if let Some(f) = &self.faults {
+            f.parse::<ag_sim::faults::FaultPlan>().map_err(|e| bad("faults", e))?;
         }
         if self.wtl && !matches!(self.fibres, Some(Fibres::Auto(_))) {
             return Err(bad("wtl", "a WTL plate is planned by the AG: a MOS OB with fibres \"auto\""));

@@ -468,7 +468,8 @@ fn load<'p>(
     let event = |body: serde_json::Value| emit(shared, body);
     let (tx, rx) = std::sync::mpsc::channel();
     let fibres = req.is_mos().then(|| req.fibre_targets());
-    let request = SetupRequest { field: req.pointing(), ob_id: req.ob_id, fibres, wtl: req.wtl };
+    let request =
+        SetupRequest { field: req.pointing(), ob_id: req.ob_id, fibres, wtl: req.wtl, faults: req.fault_plan() };
     let _ = devices.send(DeviceMsg::Setup(request, tx));
     let (tcs, fields) = rx
         .recv()

@@ -179,3 +179,35 @@ fn a_non_sidereal_target_is_followed_and_guided() {
     assert!(north < -6.5 && north > -9.0, "and {north:.2} arcsec North");
     s.stop();
 }
+
+#[test]
+fn an_ob_with_a_fault_plan_rides_through_each_fault_and_says_so_in_events() {
+    let s = service(None, 100.0);
+    let mut ev = Events::connect(&s, 0);
+    let bad = OB.replace("\"readout_s\":0", "\"readout_s\":0,\"faults\":\"fog@1+2\"");
+    let (code, v) = call("POST", &url(&s, "/api/v1/ob"), Some(&bad), None);
+    assert_eq!((code, v["field"].as_str()), (400, Some("faults")), "{v}");
+    let ob = OB.replace("\"exposure_s\":900", "\"exposure_s\":1500").replace(
+        "\"readout_s\":0",
+        "\"readout_s\":0,\"faults\":\"camera_timeout@400+40,tcs_refuses@650+40,cloud@900+120\"",
+    );
+    assert_eq!(call("POST", &url(&s, "/api/v1/ob"), Some(&ob), None).0, 201);
+    assert_eq!(call("POST", &url(&s, "/api/v1/acquire"), Some("{}"), None).0, 202);
+    let end = ev.until("the OB's end", |v| matches!(v["kind"].as_str(), Some("ob_finished" | "ob_failed")));
+    assert_eq!(end["kind"], "ob_finished", "{end}");
+    assert_eq!(end["outcome"]["state"], "done", "{end}");
+    let warnings: Vec<&str> =
+        ev.seen.iter().filter(|e| e["kind"] == "warning").filter_map(|e| e["message"].as_str()).collect();
+    for w in
+        ["camera timed out", "camera: back after", "TCS refused", "TCS: back after", "possible cloud", "stars back"]
+    {
+        assert!(warnings.iter().any(|m| m.contains(w)), "no warning with {w:?}: {warnings:#?}");
+    }
+    // Nothing was sent blind while the sky was dark.
+    let (_, t) = call("GET", &url(&s, "/api/v1/telemetry"), None, None);
+    let dark: Vec<&serde_json::Value> =
+        t["rows"].as_array().unwrap().iter().filter(|r| r["status"] == "no_stars").collect();
+    assert!(dark.len() >= 5, "{} dark frames", dark.len());
+    assert!(dark.iter().all(|r| r["applied_dx_arcsec"] == 0.0 && r["applied_dy_arcsec"] == 0.0));
+    s.stop();
+}
