@@ -36,6 +36,12 @@ use crate::events::EventLog;
 pub const STREAM: &str = "weave:ag:telemetry";
 /// Rows kept in the stream (approximately).
 pub const STREAM_MAXLEN: usize = 1_000_000;
+/// The in-process board keeps fewer: its memory is the service's own (a frame's event is
+/// kilobytes): the last 1000 messages published and 20 000 stream entries (about 55 hours of
+/// guide frames).
+pub const MEMORY_PUBLISHED: usize = 1000;
+/// See [`MEMORY_PUBLISHED`].
+pub const MEMORY_STREAM_MAXLEN: usize = 20_000;
 /// Rows kept while the board is unreachable.
 pub const MAX_PENDING: usize = 1_000_000;
 
@@ -93,7 +99,7 @@ pub struct MemoryBoard {
 pub struct MemoryState {
     /// Keys.
     pub keys: BTreeMap<String, String>,
-    /// Messages published, by channel (the last 10 000).
+    /// Messages published, by channel (the last [`MEMORY_PUBLISHED`]).
     pub published: VecDeque<(String, String)>,
     /// Stream entries: (id, fields).
     pub stream: Vec<(u64, Vec<(&'static str, String)>)>,
@@ -113,7 +119,7 @@ impl Board for MemoryBoard {
     fn publish(&mut self, channel: &str, message: &str) -> Result<(), String> {
         let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
         s.published.push_back((channel.into(), message.into()));
-        while s.published.len() > 10_000 {
+        while s.published.len() > MEMORY_PUBLISHED {
             s.published.pop_front();
         }
         Ok(())
@@ -127,8 +133,9 @@ impl Board for MemoryBoard {
             return Ok(Appended::AlreadyThere);
         }
         s.stream.push((id, fields.to_vec()));
-        if s.stream.len() > STREAM_MAXLEN {
-            s.stream.remove(0);
+        if s.stream.len() > MEMORY_STREAM_MAXLEN {
+            let extra = s.stream.len() - MEMORY_STREAM_MAXLEN;
+            s.stream.drain(..extra);
         }
         Ok(Appended::Added)
     }
