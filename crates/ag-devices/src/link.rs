@@ -69,7 +69,9 @@ impl PacketError {
 
 fn scaled(name: &str, v: f64, scale: f64) -> Result<i32, DeviceError> {
     let x = (v * scale).round();
-    if !x.is_finite() || x.abs() > i32::MAX as f64 {
+    // The whole i32 range, as `decode` reads it (a fuzz run found i32::MIN decoded and not
+    // encodable); the TCS's own limits refuse such values long before.
+    if !x.is_finite() || x < i32::MIN as f64 || x > i32::MAX as f64 {
         return Err(DeviceError { device: "guide link", reason: format!("{name} = {v} does not fit a packet") });
     }
     Ok(x as i32)

@@ -1,5 +1,6 @@
 //! The fuzz targets in the test command: every committed corpus entry (`fuzz/corpus/TARGET/`,
-//! seeds and what libFuzzer's coverage-guided runs kept) replayed through its target, then a
+//! seeds and what libFuzzer's coverage-guided runs kept, and `fuzz/regressions/TARGET/`, inputs
+//! that once crashed a target) replayed through its target, then a
 //! short seeded mutation run per target. The mutation run is not coverage-guided (that is
 //! `scripts/fuzz.sh`, libFuzzer through cargo fuzz): it is a fixed, repeatable sample of
 //! corruptions of the corpus (bit flips, boundary bytes, insertions, deletions, repeats,
@@ -17,15 +18,24 @@ fn corpus_dir(target: &str) -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../fuzz/corpus")).join(target)
 }
 
-fn corpus(target: &str) -> Vec<(String, Vec<u8>)> {
-    let dir = corpus_dir(target);
-    let mut out: Vec<(String, Vec<u8>)> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+fn files(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    let mut out: Vec<(String, Vec<u8>)> = entries
         .map(|e| e.unwrap().path())
         .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap()))
         .collect();
     out.sort();
+    out
+}
+
+/// A target's corpus (what libFuzzer kept) and its regressions (`fuzz/regressions/TARGET`: the
+/// inputs that once crashed it, kept whether or not they add coverage, which `cmin` does not).
+fn corpus(target: &str) -> Vec<(String, Vec<u8>)> {
+    let dir = corpus_dir(target);
+    let mut out = files(&dir);
     assert!(!out.is_empty(), "{}: no corpus", dir.display());
+    let regressions = dir.join("../../regressions").join(target);
+    out.extend(files(&regressions).into_iter().map(|(n, d)| (format!("regressions/{n}"), d)));
     out
 }
 
