@@ -120,8 +120,8 @@ fn clouds_pause_corrections_and_guiding_resumes_when_the_stars_are_back_or_ends_
 }
 
 #[test]
-fn a_trail_a_saturated_star_and_a_rotator_glitch_in_the_header_are_measured_through() {
+fn a_trail_a_saturated_star_and_a_rotator_glitch_in_the_header_are_measured_through_and_saturation_said() {
     ridden("trail@600+8", false, &[]);
-    ridden("saturated@600+60", false, &[]);
+    ridden("saturated@600+60", false, &["guide star not measured (saturated", "guide star measured again"]);
     ridden("rotator_glitch@600+30", false, &[]);
 }

@@ -90,6 +90,8 @@ pub(super) struct Guiding {
     pub(super) trouble: Option<(UtcTime, u32, &'static str)>,
     /// Frames without any star: since when.
     pub(super) dark_since: Option<UtcTime>,
+    /// Guided frames in a row on which the guide star itself was not measured.
+    pub(super) guide_unseen: usize,
     /// The warnings of the guiding phase (the first `MAX_KEPT_WARNINGS`), and how many more.
     pub(super) warnings: Vec<String>,
     pub(super) warnings_dropped: usize,
@@ -537,11 +539,23 @@ impl<M: ModeLogic> Engine<M> {
     fn guide_frame_done(&mut self, tcs: &dyn Tcs, out: &mut Vec<Output>) {
         let Some(g) = self.frame.take() else { return self.next_guide_frame(tcs, out) };
         let status = g.row.status;
+        // The guide star unmeasured on a guided frame (saturated or flagged: the others carried
+        // the frame): said when it starts and when it ends.
+        let (guide_unseen, n_stars) = (g.row.snr.is_nan(), g.row.n_stars);
         out.push(Output::Telemetry(Box::new(g.row)));
         match g.kind {
             GuideFrameKind::Guided => {
                 self.stars_back(tcs, out);
-                self.guiding.lost_run = 0
+                self.guiding.lost_run = 0;
+                match (guide_unseen, self.guiding.guide_unseen) {
+                    (true, 0) => self.warn(
+                        format!("guide star not measured (saturated or flagged?): guiding on {n_stars} other stars"),
+                        out,
+                    ),
+                    (false, n) if n > 0 => self.warn(format!("guide star measured again after {n} frames"), out),
+                    _ => {}
+                }
+                self.guiding.guide_unseen = if guide_unseen { self.guiding.guide_unseen + 1 } else { 0 };
             }
             GuideFrameKind::Refused => {
                 self.stars_back(tcs, out);

@@ -15,8 +15,11 @@
 //!   these frames do not count towards the mode's lost-star limit (which is for a guide star
 //!   lost among visible stars), but the OB ends failed after `dark_timeout_s` without a star.
 //!
+//! - **The guide star unmeasured on a guided frame** (saturated or flagged, the other stars
+//!   carrying the frame): a warning when it starts and when the star is measured again.
+//!
 //! A guide star lost among visible stars (a trail or a cosmic ray across it) is the mode's
-//! lost-frame rule; a saturated or glitching frame is the mode's and the gate's to refuse.
+//! lost-frame rule; a glitching frame is the mode's and the gate's to refuse.
 
 /// The limits.
 #[derive(Debug, Clone, Copy, PartialEq)]
