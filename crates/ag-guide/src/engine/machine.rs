@@ -369,46 +369,10 @@ impl<M: ModeLogic> Engine<M> {
                 }
             }
             (Pending::EphemerisMove, Event::Done) => self.expose_guide(out),
-            (Pending::GuideExpose, Event::Frame(f)) => match self.mode.guide_frame(f, self.guiding.exposure) {
-                Ok(g) => {
-                    self.trouble_over("camera", tcs, out);
-                    self.guiding.n_frames += 1;
-                    self.frame = Some(g);
-                    let wait = self.mode.frame_overhead_s();
-                    self.request(Pending::GuideWait, Request::Wait(wait), out);
-                }
-                Err(e) => {
-                    if self.trouble("frame", &e.to_string(), tcs, out) {
-                        self.next_guide_frame(tcs, out);
-                    }
-                }
-            },
-            (Pending::GuideExpose, Event::DeviceError(e)) => {
-                if self.trouble("camera", &e.reason, tcs, out) {
-                    let n = self.guiding.trouble.map_or(1, |t| t.1);
-                    let wait = self.resilience.backoff_s(n);
-                    self.request(Pending::GuideRetry, Request::Wait(wait), out);
-                }
-            }
+            (Pending::GuideExpose, Event::Frame(f)) => self.guide_frame_arrived(f, tcs, out),
+            (Pending::GuideExpose, Event::DeviceError(e)) => self.camera_failed(&e.reason, tcs, out),
             (Pending::GuideRetry, Event::Timer) => self.next_guide_frame(tcs, out),
-            (Pending::GuideSend, Event::DeviceError(e)) => {
-                // Not applied: recorded so, and taken back out of the gate's totals.
-                if let Some(g) = self.frame.as_mut() {
-                    if let Some(c) = g.correction.take() {
-                        self.sent.dx_arcsec -= c.dx_arcsec;
-                        self.sent.dy_arcsec -= c.dy_arcsec;
-                        self.sent.drot_deg -= c.drot_deg;
-                    }
-                    g.row.applied_dx_arcsec = 0.0;
-                    g.row.applied_dy_arcsec = 0.0;
-                    g.row.applied_drot_mdeg = 0.0;
-                }
-                if self.trouble("TCS", &e.reason, tcs, out) {
-                    self.guide_frame_done(tcs, out);
-                } else if let Some(g) = self.frame.take() {
-                    out.push(Output::Telemetry(Box::new(g.row)));
-                }
-            }
+            (Pending::GuideSend, Event::DeviceError(e)) => self.correction_refused(&e.reason, tcs, out),
             (Pending::GuideWait, Event::Timer) => {
                 let Some(g) = self.frame.as_ref() else { return self.next_guide_frame(tcs, out) };
                 match g.correction {
@@ -595,6 +559,53 @@ impl<M: ModeLogic> Engine<M> {
             }
         }
         self.next_guide_frame(tcs, out);
+    }
+
+    /// A guide frame from the camera: measured, or an unusable one skipped.
+    fn guide_frame_arrived(&mut self, f: ag_devices::Frame, tcs: &dyn Tcs, out: &mut Vec<Output>) {
+        match self.mode.guide_frame(f, self.guiding.exposure) {
+            Ok(g) => {
+                self.trouble_over("camera", tcs, out);
+                self.guiding.n_frames += 1;
+                self.frame = Some(g);
+                let wait = self.mode.frame_overhead_s();
+                self.request(Pending::GuideWait, Request::Wait(wait), out);
+            }
+            Err(e) => {
+                if self.trouble("frame", &e.to_string(), tcs, out) {
+                    self.next_guide_frame(tcs, out);
+                }
+            }
+        }
+    }
+
+    /// The camera failed a guide exposure: retried after a backoff.
+    fn camera_failed(&mut self, reason: &str, tcs: &dyn Tcs, out: &mut Vec<Output>) {
+        if self.trouble("camera", reason, tcs, out) {
+            let n = self.guiding.trouble.map_or(1, |t| t.1);
+            let wait = self.resilience.backoff_s(n);
+            self.request(Pending::GuideRetry, Request::Wait(wait), out);
+        }
+    }
+
+    /// The TCS refused or failed a guide correction: not applied, recorded so, and taken back
+    /// out of the gate's totals.
+    fn correction_refused(&mut self, reason: &str, tcs: &dyn Tcs, out: &mut Vec<Output>) {
+        if let Some(g) = self.frame.as_mut() {
+            if let Some(c) = g.correction.take() {
+                self.sent.dx_arcsec -= c.dx_arcsec;
+                self.sent.dy_arcsec -= c.dy_arcsec;
+                self.sent.drot_deg -= c.drot_deg;
+            }
+            g.row.applied_dx_arcsec = 0.0;
+            g.row.applied_dy_arcsec = 0.0;
+            g.row.applied_drot_mdeg = 0.0;
+        }
+        if self.trouble("TCS", reason, tcs, out) {
+            self.guide_frame_done(tcs, out);
+        } else if let Some(g) = self.frame.take() {
+            out.push(Output::Telemetry(Box::new(g.row)));
+        }
     }
 
     /// A warning while guiding: a notice, and kept for the OB's guiding result (the first
