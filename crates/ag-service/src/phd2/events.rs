@@ -622,6 +622,22 @@ mod tests {
     }
 
     #[test]
+    fn warnings_and_a_failed_ob_are_alerts() {
+        let mut tr = Translator::new(units());
+        let e = tr.on_event(&json!({"kind": "warning", "message": "camera: camera timed out: no correction sent"}));
+        assert_eq!(names(&e), ["Alert"]);
+        assert_eq!(
+            (e[0]["Type"].as_str(), e[0]["Msg"].as_str()),
+            (Some("warning"), Some("camera: camera timed out: no correction sent"))
+        );
+        let e = tr.on_event(&json!({"kind": "ob_failed", "error": "the simulated telescope cannot observe the field"}));
+        assert_eq!((e[0]["Event"].as_str(), e[0]["Type"].as_str()), (Some("Alert"), Some("error")));
+        assert!(e[0]["Msg"].as_str().unwrap().contains("cannot observe"));
+        // Events the PHD2 side has no word for make none.
+        assert!(tr.on_event(&json!({"kind": "correction", "dx_arcsec": 0.1})).is_empty());
+    }
+
+    #[test]
     fn a_settling_pending_when_the_ob_ends_fails_and_pause_and_resume_are_events() {
         let mut tr = Translator::new(units());
         tr.on_event(&state("guiding"));
