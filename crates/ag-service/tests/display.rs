@@ -94,9 +94,14 @@ fn the_page_runs_an_ob_and_shows_what_the_api_says() {
     // The banner says what the API says.
     let api_state = status(&s)["state"].as_str().unwrap().to_string();
     assert_eq!(state(&mut p), api_state);
-    // The strip chart's last point is the last guide row's error, as the API has it.
-    let last = p.eval("window.agDisplay.rows.filter(r => r.phase === 'guiding').slice(-1)[0]");
-    let chart = p.eval("window.agDisplay.chartLast.xy");
+    // The strip chart's last point is the last guide row's error, as the API has it. Read in one
+    // evaluation once the chart has drawn the page's last row (a frame may come between two reads:
+    // a fresh-clone CI run compared frame 6's row with frame 7's point).
+    let newest = "(() => { const S = window.agDisplay; const r = S.rows.filter(r => r.phase === 'guiding').slice(-1)[0]; \
+                  return r && S.chartLast.xy && S.chartLast.xy.E === r.dx_arcsec ? {last: r, chart: S.chartLast.xy} : null; })()";
+    let both = p.wait_for("the chart drawn to the last row", newest, 20);
+    let (last, chart) = (both["last"].clone(), both["chart"].clone());
+    assert!(last.is_object() && chart.is_object(), "{both}");
     let rows = call("GET", &format!("{base}/api/v1/telemetry"), None, None).1;
     let api_row = rows["rows"]
         .as_array()
