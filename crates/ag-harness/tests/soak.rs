@@ -9,7 +9,8 @@ fn a_short_night_with_random_faults_keeps_every_ob_and_every_correction_within_t
     assert_eq!(obs.len(), 6);
     for o in &obs {
         assert!(o.max_correction_arcsec <= gate.max_step_arcsec, "{o:?}");
-        assert!(!o.outcome.is_empty(), "{o:?}");
+        // Accounted for: guided, or its acquisition failed and said why.
+        assert!(o.guide_frames > 0 || o.outcome.starts_with("acquisition failed: "), "{o:?}");
     }
     assert!(obs.iter().filter(|o| o.outcome == "done").count() >= 3, "{obs:#?}");
     assert!(obs.iter().any(|o| o.warnings > 0), "faults were met and said: {obs:#?}");

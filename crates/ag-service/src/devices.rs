@@ -222,7 +222,15 @@ pub fn device_worker(
                         reason: "no OB is set up on the devices".into(),
                     }),
                 };
+                // A frame whose pixels do not fill its size (a transfer cut short) is the engine's to
+                // refuse; the display and the PHD2 star image never see it.
                 if let Event::Frame(f) = &event {
+                    if f.data.len() != f.nx.saturating_mul(f.ny) {
+                        if answers.send(Inbox::Device(event)).is_err() {
+                            return;
+                        }
+                        continue;
+                    }
                     // Kept for the display: a copy made here, off the guide thread (the engine
                     // takes the frame itself).
                     let image = Arc::new(ag_guide::frame::to_image(f));

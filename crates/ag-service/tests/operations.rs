@@ -189,7 +189,7 @@ fn an_ob_with_a_fault_plan_rides_through_each_fault_and_says_so_in_events() {
     assert_eq!((code, v["field"].as_str()), (400, Some("faults")), "{v}");
     let ob = OB.replace("\"exposure_s\":900", "\"exposure_s\":1500").replace(
         "\"readout_s\":0",
-        "\"readout_s\":0,\"faults\":\"camera_timeout@400+40,tcs_refuses@650+40,cloud@900+120\"",
+        "\"readout_s\":0,\"faults\":\"camera_timeout@400+40,tcs_refuses@650+40,cloud@900+120,corrupt_frame@1100+30\"",
     );
     assert_eq!(call("POST", &url(&s, "/api/v1/ob"), Some(&ob), None).0, 201);
     assert_eq!(call("POST", &url(&s, "/api/v1/acquire"), Some("{}"), None).0, 202);
@@ -198,9 +198,15 @@ fn an_ob_with_a_fault_plan_rides_through_each_fault_and_says_so_in_events() {
     assert_eq!(end["outcome"]["state"], "done", "{end}");
     let warnings: Vec<&str> =
         ev.seen.iter().filter(|e| e["kind"] == "warning").filter_map(|e| e["message"].as_str()).collect();
-    for w in
-        ["camera timed out", "camera: back after", "TCS refused", "TCS: back after", "possible cloud", "stars back"]
-    {
+    for w in [
+        "camera timed out",
+        "camera: back after",
+        "TCS refused",
+        "TCS: back after",
+        "possible cloud",
+        "stars back",
+        "cut short",
+    ] {
         assert!(warnings.iter().any(|m| m.contains(w)), "no warning with {w:?}: {warnings:#?}");
     }
     // Nothing was sent blind while the sky was dark.
@@ -209,5 +215,10 @@ fn an_ob_with_a_fault_plan_rides_through_each_fault_and_says_so_in_events() {
         t["rows"].as_array().unwrap().iter().filter(|r| r["status"] == "no_stars").collect();
     assert!(dark.len() >= 5, "{} dark frames", dark.len());
     assert!(dark.iter().all(|r| r["applied_dx_arcsec"] == 0.0 && r["applied_dy_arcsec"] == 0.0));
+    // The latest frame served is a whole one (a cut-short frame is never kept for the display).
+    for path in ["/api/v1/frame.png", "/api/v1/frame.fits"] {
+        let r = ureq::get(&url(&s, path)).call().unwrap();
+        assert_eq!(r.status(), 200, "{path}");
+    }
     s.stop();
 }

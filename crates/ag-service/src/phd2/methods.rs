@@ -478,7 +478,7 @@ fn star_image(ctx: &Ctx, size: Option<&Value>) -> Result<Value, RpcError> {
         ((sx.round() + half) as usize).min(img.nx.saturating_sub(1)),
         ((sy.round() + half) as usize).min(img.ny.saturating_sub(1)),
     );
-    if img.nx == 0 || x0 > x1 || y0 > y1 {
+    if img.nx == 0 || x0 > x1 || y0 > y1 || img.data.len() < img.nx.saturating_mul(img.ny) {
         return Err((2, "no star selected".into()));
     }
     let mut bytes = Vec::with_capacity((x1 - x0 + 1) * (y1 - y0 + 1) * 2);
