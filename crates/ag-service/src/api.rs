@@ -5,15 +5,14 @@
 //! the guide thread, so no client can slow the guide loop. Bodies are limited to 64 KiB,
 //! WebSocket clients to 128 at once (each on its own thread, which blocks only itself when its client stops reading).
 
-use std::io::Read;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::http::Request;
 use ag_guide::engine::Command;
 use serde_json::{json, Value};
-use tiny_http::{Header, Method, Request, Response, Server};
 
 use crate::ob::ObRequest;
 use crate::runner::{Control, Inbox, Operation, ServiceState, Shared};
@@ -85,8 +84,7 @@ pub struct Api {
 use std::sync::Mutex;
 
 fn reply_json(req: Request, code: u16, body: &Value) {
-    let header = Header::from_bytes("Content-Type", "application/json").expect("a valid header");
-    let _ = req.respond(Response::from_string(body.to_string()).with_status_code(code).with_header(header));
+    req.respond(code, &[("Content-Type", "application/json")], body.to_string().as_bytes());
 }
 
 fn error(req: Request, code: u16, msg: &str, extra: Value) {
@@ -108,15 +106,13 @@ impl Api {
     }
 
     /// Serve one request.
-    pub fn handle(self: &Arc<Self>, mut req: Request) {
-        let url = req.url().to_string();
+    pub fn handle(self: &Arc<Self>, req: Request) {
+        let url = req.url.clone();
         let path = url.split('?').next().unwrap_or("").to_string();
-        let method = req.method().as_str().to_ascii_uppercase();
+        let method = req.method.clone();
         if method == "GET" {
             if let Some((body, kind)) = crate::web::asset(&path) {
-                let header = Header::from_bytes("Content-Type", kind).expect("a valid header");
-                let cache = Header::from_bytes("Cache-Control", "no-cache").expect("a valid header");
-                let _ = req.respond(Response::from_string(body).with_header(header).with_header(cache));
+                req.respond(200, &[("Content-Type", kind), ("Cache-Control", "no-cache")], body.as_bytes());
                 return;
             }
         }
@@ -128,26 +124,16 @@ impl Api {
         };
         if mutating {
             if let Some(t) = &self.token {
-                let given = req
-                    .headers()
-                    .iter()
-                    .find(|h| h.field.equiv("Authorization"))
-                    .map(|h| h.value.as_str().trim().to_string());
-                if given.as_deref() != Some(&format!("Bearer {t}")) {
+                if req.header("Authorization") != Some(&format!("Bearer {t}")) {
                     return error(req, 401, "this endpoint needs the bearer token", json!({}));
                 }
             }
         }
-        let mut body = String::new();
-        if *req.method() == Method::Post {
-            let mut limited = req.as_reader().take(MAX_BODY as u64 + 1);
-            if limited.read_to_string(&mut body).is_err() {
-                return error(req, 400, "the body is not UTF-8 text", json!({"field": "body"}));
-            }
-            if body.len() > MAX_BODY {
-                return error(req, 413, &format!("the body is over {MAX_BODY} bytes"), json!({"field": "body"}));
-            }
-        }
+        // The body's size is bounded by the HTTP layer (MAX_BODY).
+        let body = match std::str::from_utf8(&req.body) {
+            Ok(b) => b.to_string(),
+            Err(_) => return error(req, 400, "the body is not UTF-8 text", json!({"field": "body"})),
+        };
         match path.as_str() {
             "/api/v1/status" => {
                 let mut s = self.shared.status.lock().unwrap_or_else(|p| p.into_inner()).clone();
@@ -271,18 +257,14 @@ impl Api {
                     b
                 }
             };
-            let header = Header::from_bytes("Content-Type", "application/fits").expect("a valid header");
-            let n = bytes.len();
-            let r = Response::new(200.into(), vec![header], std::io::Cursor::new(bytes), Some(n), None);
-            let _ = req.respond(r);
+            req.respond(200, &[("Content-Type", "application/fits")], &bytes);
             return;
         }
         let bytes = match png_of(&latest.image) {
             Ok(b) => b,
             Err(e) => return error(req, 500, &format!("PNG: {e}"), json!({})),
         };
-        let header = Header::from_bytes("Content-Type", "image/png").expect("a valid header");
-        let _ = req.respond(Response::from_data(bytes).with_header(header));
+        req.respond(200, &[("Content-Type", "image/png")], &bytes);
     }
 
     fn verdict(&self, req: Request, rx: std::sync::mpsc::Receiver<Result<u64, (String, ServiceState)>>, name: &str) {
@@ -295,7 +277,7 @@ impl Api {
 
     fn events(self: &Arc<Self>, req: Request, url: &str) {
         let since: u64 = query(url, "since").and_then(|v| v.parse().ok()).unwrap_or(0);
-        let key = req.headers().iter().find(|h| h.field.equiv("Sec-WebSocket-Key")).map(|h| h.value.to_string());
+        let key = req.header("Sec-WebSocket-Key").map(str::to_string);
         let Some(key) = key else {
             // A long poll: what came after `since`, waiting up to 1 s for something.
             let (events, lost) = self.shared.events.since(since, Duration::from_secs(1));
@@ -306,11 +288,14 @@ impl Api {
             return error(req, 503, &format!("at most {MAX_EVENT_CLIENTS} event clients at once"), json!({}));
         }
         let accept = tungstenite::handshake::derive_accept_key(key.as_bytes());
-        let response = Response::empty(101)
-            .with_header(Header::from_bytes("Upgrade", "websocket").expect("header"))
-            .with_header(Header::from_bytes("Connection", "Upgrade").expect("header"))
-            .with_header(Header::from_bytes("Sec-WebSocket-Accept", accept.as_bytes()).expect("header"));
-        let stream = req.upgrade("websocket", response);
+        let headers = [("Upgrade", "websocket"), ("Connection", "Upgrade"), ("Sec-WebSocket-Accept", accept.as_str())];
+        // A client that stops reading for 30 s is dropped, freeing its place.
+        let upgraded =
+            req.upgrade(&headers).and_then(|s| s.set_write_timeout(Some(Duration::from_secs(30))).map(|_| s));
+        let Ok(stream) = upgraded else {
+            self.ws_clients.fetch_sub(1, Ordering::SeqCst);
+            return;
+        };
         let api = self.clone();
         std::thread::spawn(move || {
             let mut ws = tungstenite::WebSocket::from_raw_socket(stream, tungstenite::protocol::Role::Server, None);
@@ -405,21 +390,4 @@ fn command_of(path: &str, body: &str) -> Result<Command, (String, String)> {
         }
         other => return Err(("path".into(), format!("{other} is not a command"))),
     })
-}
-
-/// Serve on `server` with `workers` threads until the server is dropped.
-pub fn serve(server: Arc<Server>, api: Arc<Api>, workers: usize) -> Vec<std::thread::JoinHandle<()>> {
-    (0..workers.max(1))
-        .map(|k| {
-            let (server, api) = (server.clone(), api.clone());
-            std::thread::Builder::new()
-                .name(format!("ag-api-{k}"))
-                .spawn(move || {
-                    while let Ok(req) = server.recv() {
-                        api.handle(req);
-                    }
-                })
-                .expect("spawning an API worker")
-        })
-        .collect()
 }

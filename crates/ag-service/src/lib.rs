@@ -14,6 +14,7 @@
 pub mod api;
 pub mod devices;
 pub mod events;
+pub mod http;
 pub mod noticeboard;
 pub mod ob;
 pub mod observatory;
@@ -53,7 +54,7 @@ pub struct ServiceConfig {
 pub struct Service {
     /// Where it listens.
     pub addr: SocketAddr,
-    server: Arc<tiny_http::Server>,
+    server: Option<http::Server>,
     inbox: std::sync::mpsc::Sender<runner::Inbox>,
     guide: Option<std::thread::JoinHandle<()>>,
     /// The in-process noticeboard, when no Redis was given.
@@ -62,7 +63,6 @@ pub struct Service {
     pub phd2_addr: Option<SocketAddr>,
     phd2: Option<phd2::Phd2Server>,
     api: Arc<api::Api>,
-    workers: Vec<std::thread::JoinHandle<()>>,
 }
 
 /// Asks a running service to end: the OB in flight is aborted at once (the frame being taken
@@ -96,13 +96,9 @@ pub enum ServiceError {
 impl Service {
     /// Start it: bind, spawn the guide thread, the device worker and the API workers.
     pub fn start(config: ServiceConfig) -> Result<Service, ServiceError> {
-        let server = tiny_http::Server::http(&config.listen)
-            .map_err(|e| ServiceError::Listen { addr: config.listen.clone(), reason: e.to_string() })?;
-        let addr = server
-            .server_addr()
-            .to_ip()
-            .ok_or_else(|| ServiceError::Listen { addr: config.listen.clone(), reason: "not an IP address".into() })?;
-        let server = Arc::new(server);
+        let listen_error =
+            |e: std::io::Error| ServiceError::Listen { addr: config.listen.clone(), reason: e.to_string() };
+        let listener = std::net::TcpListener::bind(&config.listen).map_err(listen_error)?;
         let (board_tx, board_rx) = std::sync::mpsc::channel();
         let (board, memory_board): (Box<dyn noticeboard::Board>, _) = match &config.redis {
             Some(url) => (Box::new(noticeboard::RedisBoard::new(url).map_err(ServiceError::Start)?), None),
@@ -167,8 +163,20 @@ impl Service {
             None => None,
         };
         let phd2_addr = phd2.as_ref().map(|p| p.addr);
-        let workers = api::serve(server.clone(), api.clone(), 4);
-        Ok(Service { addr, server, inbox, guide: Some(guide), memory_board, phd2_addr, phd2, api, workers })
+        let handler = api.clone();
+        let limits = http::Limits { body_bytes: api::MAX_BODY, ..http::Limits::default() };
+        let server = match http::Server::serve(listener, limits, move |req| handler.handle(req)) {
+            Ok(s) => s,
+            Err(e) => {
+                let _ = inbox.send(runner::Inbox::Control(runner::Control::Shutdown));
+                if let Some(p) = phd2 {
+                    p.stop();
+                }
+                return Err(listen_error(e));
+            }
+        };
+        let addr = server.addr;
+        Ok(Service { addr, server: Some(server), inbox, guide: Some(guide), memory_board, phd2_addr, phd2, api })
     }
 
     /// Stop: the guide thread ends (after the device answer in flight), the server closes, the
@@ -177,13 +185,9 @@ impl Service {
         let _ = self.inbox.send(runner::Inbox::Control(runner::Control::Shutdown));
         // Event clients are closed too (within a second), as a process that ends closes them.
         self.api.closing.store(true, std::sync::atomic::Ordering::SeqCst);
-        // Each API worker is unblocked and joined, so the listening socket is closed when this
-        // returns (the address can be bound again).
-        for _ in 0..self.workers.len() {
-            self.server.unblock();
-        }
-        for w in self.workers.drain(..) {
-            let _ = w.join();
+        // The listening socket is closed when this returns (the address can be bound again).
+        if let Some(s) = self.server.take() {
+            s.stop();
         }
         if let Some(p) = self.phd2.take() {
             p.stop();
