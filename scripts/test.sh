@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The test command (README): every test of the workspace. Needs only the Rust toolchain and a C
 # compiler (erfars builds ERFA from source as the independent reference for the astrometry).
-# Servers and programs the tests need are installed here when missing (Redis, Chromium, Firefox; INDI later)
+# Servers and programs the tests need are installed here when missing (Redis, Chromium, Firefox, INDI)
 # and started by the tests themselves on free loopback ports in temporary directories. Ends with one
 # summary line, "tests: N passed, M failed".
 #
@@ -35,6 +35,14 @@ if [ ! -x /usr/bin/firefox-esr ]; then
     if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
     export DEBIAN_FRONTEND=noninteractive
     $sudo apt-get install -y --no-install-recommends firefox-esr >/dev/null 2>&1 || { $sudo apt-get update >/dev/null && $sudo apt-get install -y --no-install-recommends firefox-esr >/dev/null; }
+fi
+# The INDI tests run Debian's indiserver with INDI's own simulator drivers (indi-bin 1.9.9).
+if ! command -v indiserver >/dev/null 2>&1 || ! command -v indi_simulator_ccd >/dev/null 2>&1; then
+    echo "installing Debian's indi-bin for the INDI tests"
+    sudo=""
+    if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
+    export DEBIAN_FRONTEND=noninteractive
+    $sudo apt-get install -y --no-install-recommends indi-bin >/dev/null 2>&1 || { $sudo apt-get update >/dev/null && $sudo apt-get install -y --no-install-recommends indi-bin >/dev/null; }
 fi
 log=$(mktemp)
 trap 'rm -f "$log"' EXIT

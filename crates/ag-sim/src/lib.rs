@@ -10,6 +10,7 @@ pub mod camera;
 pub mod device;
 pub mod faults;
 pub mod galaxy;
+pub mod gsc;
 pub mod noise;
 pub mod pty;
 pub mod server;

@@ -5,6 +5,7 @@
 
 pub mod chromium;
 pub mod firefox;
+pub mod indi;
 
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};

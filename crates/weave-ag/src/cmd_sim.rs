@@ -13,6 +13,7 @@ use ag_sim::setup::{allocate_guide_fibres, fibre_setups};
 use ag_sim::sky::SyntheticSky;
 use ag_sim::tcs::{SimTcs, SimTcsConfig};
 use anyhow::{bail, Context, Result};
+use std::io::Write as _;
 
 use crate::output::AtomicFile;
 
@@ -152,6 +153,21 @@ pub fn catalog(field: (f64, f64), radius: f64, mag_limit: Option<f64>, output: &
     let mut out = AtomicFile::create(output)?;
     write_gaia_csv(&stars, out.writer()).with_context(|| format!("writing {}", output.display()))?;
     out.commit()
+}
+
+/// Run `sim gsc`: the stars of a query, one `gsc` line each, on standard output.
+pub fn gsc(q: &ag_sim::gsc::Query, catalog: Option<&Path>) -> Result<()> {
+    let radius_deg = q.radius_arcmin / 60.0;
+    let stars = match catalog {
+        Some(path) => GaiaCsv::from_path(path)?.cone(q.ra_deg, q.dec_deg, radius_deg, Some(q.mag_range.1))?,
+        None => SyntheticSky::default().truth_cone(q.ra_deg, q.dec_deg, radius_deg.min(5.0), Some(q.mag_range.1))?,
+    };
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    for line in ag_sim::gsc::lines(q, &stars) {
+        writeln!(out, "{line}")?;
+    }
+    out.flush()?;
+    Ok(())
 }
 
 /// Run `sim tcs`: serve a simulated TCS (and optionally its pty guide link) until killed.

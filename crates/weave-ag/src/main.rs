@@ -424,6 +424,28 @@ enum SimCommand {
         #[arg(long)]
         output: PathBuf,
     },
+    /// Answer INDI's CCD simulator's star query (`gsc -c RA DEC -r RADIUS_ARCMIN -m MIN MAX -n
+    /// N`) from the synthetic sky's true stars, or a Gaia CSV, one star per line as the
+    /// simulator reads them. Put a `gsc` on the simulator's PATH that runs `weave-ag sim gsc
+    /// "$@"`, and INDI's simulator renders our sky with its own optics and noise.
+    Gsc {
+        /// Centre RA DEC (J2000, deg).
+        #[arg(short = 'c', num_args = 2, allow_negative_numbers = true, required = true)]
+        centre: Vec<f64>,
+        /// Radius (arcmin).
+        #[arg(short = 'r', allow_negative_numbers = true)]
+        radius: f64,
+        /// Magnitude range MIN MAX.
+        #[arg(short = 'm', num_args = 2, allow_negative_numbers = true, required = true)]
+        mags: Vec<f64>,
+        /// At most this many stars (the brightest).
+        #[arg(short = 'n', default_value_t = 3000)]
+        count: usize,
+        /// Answer from this Gaia CSV instead of the synthetic sky (also from the environment
+        /// variable WEAVE_AG_GSC_CATALOG, since the simulator passes no options of ours).
+        #[arg(long)]
+        catalog: Option<PathBuf>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -759,6 +781,11 @@ fn run_sim(command: SimCommand) -> anyhow::Result<()> {
         }
         SimCommand::Catalog { field, radius, mag_limit, output } => {
             cmd_sim::catalog(cmd_sim::parse_field(&field)?, radius, mag_limit, &output)
+        }
+        SimCommand::Gsc { centre, radius, mags, count, catalog } => {
+            let q = ag_sim::gsc::Query::new(centre[0], centre[1], radius, (mags[0], mags[1]), count)?;
+            let catalog = catalog.or_else(|| std::env::var_os("WEAVE_AG_GSC_CATALOG").map(PathBuf::from));
+            cmd_sim::gsc(&q, catalog.as_deref())
         }
     }
 }
