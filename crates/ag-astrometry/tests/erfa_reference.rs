@@ -307,3 +307,26 @@ fn the_linear_shortcut_through_j2000_agrees_to_a_milliarcsecond_too() {
     }
     println!("worst difference from the J2000 linear shortcut over {n} cases: {worst:.3} mas");
 }
+
+/// Places of date (for INDI mounts) against ERFA's own `Atci13` and `Eo06a`, and round trips:
+/// 1 micro-arcsecond, the double-precision noise of these routines, far below any pointing.
+#[test]
+fn places_of_date_match_erfa_and_round_trip() {
+    let utc = ag_astrometry::UtcTime::parse_iso("2026-12-17T01:30:00Z").unwrap();
+    let tt = utc.tt().unwrap();
+    for (ra, dec) in [(165.0, 35.0), (0.1, -89.0), (359.9, 10.0), (80.0, 89.5)] {
+        let (r, d) = ag_astrometry::icrs_to_equinox_of_date(ra, dec, utc).unwrap();
+        let (ri, di, eo) =
+            erfars::astrometry::Atci13(f64::to_radians(ra), f64::to_radians(dec), 0.0, 0.0, 0.0, 0.0, tt.jd1, tt.jd2);
+        let e_ra = (ri - eo).to_degrees().rem_euclid(360.0);
+        assert!(
+            ((r - e_ra + 540.0) % 360.0 - 180.0).abs() * 3600e6 * f64::to_radians(d).cos() < 1.0,
+            "{ra} {dec}: {r} vs {e_ra}"
+        );
+        assert!((d - di.to_degrees()).abs() * 3600e6 < 1.0);
+        assert!((eo - erfars::precnutpolar::Eo06a(tt.jd1, tt.jd2)).abs() * 206_264.8e6 < 1.0);
+        let (rb, db) = ag_astrometry::equinox_of_date_to_icrs(r, d, utc).unwrap();
+        let dra = ((rb - ra + 540.0) % 360.0 - 180.0) * f64::to_radians(dec).cos();
+        assert!(dra.abs() * 3600e6 < 1.0 && (db - dec).abs() * 3600e6 < 1.0, "{ra} {dec}: back {rb} {db}");
+    }
+}

@@ -173,6 +173,11 @@ impl Header {
         self.cards.push((key.to_ascii_uppercase(), None, text.to_string()));
     }
 
+    /// Every card in order: key, value (none for COMMENT, HISTORY and blank cards), comment.
+    pub fn cards(&self) -> impl Iterator<Item = (&str, Option<&Value>, &str)> {
+        self.cards.iter().map(|(k, v, c)| (k.as_str(), v.as_ref(), c.as_str()))
+    }
+
     /// The value of a keyword.
     pub fn get(&self, key: &str) -> Option<&Value> {
         let key = key.to_ascii_uppercase();

@@ -7,10 +7,14 @@
 //! bound what a server can make the AG hold (one message's size) and name every malformed
 //! element. The XML itself is read by `quick-xml`.
 
+pub mod camera;
 pub mod client;
+pub mod mount;
 pub mod protocol;
 
+pub use camera::IndiCamera;
 pub use client::Client;
+pub use mount::IndiMount;
 pub use protocol::{Kind, Message, PropState, Value, Vector};
 
 /// What can go wrong talking INDI.

@@ -1,0 +1,321 @@
+//! An INDI mount as the AG's [`Tcs`]. The AG thinks in ICRS fields and tangent-plane offsets;
+//! an INDI mount takes apparent places of date (`EQUATORIAL_EOD_COORD`, RA in hours), so every
+//! move is the field, offset in the tangent plane, turned into a place of date by SOFA. Guide
+//! corrections go as timed pulses (`TELESCOPE_TIMED_GUIDE_NS/WE`) at the mount's guide rate.
+//!
+//! What such a mount does not have is refused by name, never pretended: a rotator, a focuser,
+//! offset rates. A pulse longer than `max_pulse_ms` is refused before it is sent.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use ag_astrometry::{EarthOrientation, Pointing, UtcTime, Weather};
+use ag_devices::{Clock, DeviceError, GuideCorrection, Tcs, TcsState};
+
+use crate::protocol::{PropState, Value};
+use crate::{Client, IndiError};
+
+const DEV: &str = "INDI mount";
+/// The sidereal rate (arcsec of RA per second of time).
+pub const SIDEREAL_ARCSEC_S: f64 = 15.041;
+
+fn dev(e: IndiError) -> DeviceError {
+    DeviceError { device: DEV, reason: e.to_string() }
+}
+
+fn refuse(reason: String) -> DeviceError {
+    DeviceError { device: DEV, reason }
+}
+
+/// What the AG asked of the mount: the field, the offsets since the slew, the guide loop.
+#[derive(Debug, Clone, Copy)]
+struct Demand {
+    field: Pointing,
+    offset: (f64, f64),
+    guiding: bool,
+}
+
+/// An INDI mount. Clones share one mount and one demand (the camera's header cards come from
+/// a clone, as a simulated TCS's clones share one telescope).
+#[derive(Clone)]
+pub struct IndiMount {
+    client: Arc<Client>,
+    device: String,
+    clock: Arc<dyn Clock>,
+    demand: Arc<std::sync::Mutex<Demand>>,
+    /// A slew's limit.
+    pub slew_timeout: Duration,
+    /// Property changes and pulses.
+    pub command_timeout: Duration,
+    /// The longest guide pulse sent (ms).
+    pub max_pulse_ms: f64,
+    /// Offsets needing pulses up to this long (ms) go as pulses; longer ones as a goto.
+    pub max_offset_pulse_ms: f64,
+    /// Site longitude (deg E), latitude (deg), height (m), from GEOGRAPHIC_COORD.
+    pub site_deg: [f64; 3],
+}
+
+impl IndiMount {
+    /// The mount `device` on `client` (connected), on `clock`'s time.
+    pub fn new(client: Arc<Client>, device: &str, clock: Arc<dyn Clock>) -> Result<IndiMount, DeviceError> {
+        let t = Duration::from_secs(30);
+        for p in ["EQUATORIAL_EOD_COORD", "ON_COORD_SET"] {
+            client.wait_for(device, p, t, "to be defined", |_| true).map_err(dev)?;
+        }
+        let site = match client.get(device, "GEOGRAPHIC_COORD") {
+            Some(h) => {
+                let lon = h.vector.number("LONG").unwrap_or(0.0);
+                [
+                    if lon > 180.0 { lon - 360.0 } else { lon },
+                    h.vector.number("LAT").unwrap_or(0.0),
+                    h.vector.number("ELEV").unwrap_or(0.0),
+                ]
+            }
+            None => [0.0, 0.0, 0.0],
+        };
+        let m = IndiMount {
+            client,
+            device: device.to_string(),
+            clock,
+            demand: Arc::new(std::sync::Mutex::new(Demand {
+                field: Pointing { ra_deg: 0.0, dec_deg: 0.0, sky_pa_deg: 0.0 },
+                offset: (0.0, 0.0),
+                guiding: false,
+            })),
+            slew_timeout: Duration::from_secs(180),
+            command_timeout: Duration::from_secs(10),
+            max_pulse_ms: 5000.0,
+            max_offset_pulse_ms: 20_000.0,
+            site_deg: site,
+        };
+        m.demand().field = m.pointing_now()?;
+        Ok(m)
+    }
+
+    fn demand(&self) -> std::sync::MutexGuard<'_, Demand> {
+        self.demand.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Where the mount says it points, as an ICRS field (PA 0).
+    pub fn pointing_now(&self) -> Result<Pointing, DeviceError> {
+        let (ra_h, dec) = self.eod()?;
+        let (ra, dec) = ag_astrometry::equinox_of_date_to_icrs(ra_h * 15.0, dec, self.clock.now())
+            .map_err(|e| refuse(e.to_string()))?;
+        Ok(Pointing { ra_deg: ra, dec_deg: dec, sky_pa_deg: 0.0 })
+    }
+
+    fn eod(&self) -> Result<(f64, f64), DeviceError> {
+        let n = |e: &str| {
+            self.client
+                .number(&self.device, "EQUATORIAL_EOD_COORD", e)
+                .ok_or_else(|| refuse(format!("{}.EQUATORIAL_EOD_COORD has no {e}", self.device)))
+        };
+        Ok((n("RA")?, n("DEC")?))
+    }
+
+    /// Go to the field offset by the current offsets, and wait until the mount is there.
+    fn go(&mut self) -> Result<(), DeviceError> {
+        let d = *self.demand();
+        let target = d.field.offset_by(d.offset.0, d.offset.1);
+        let (ra, dec) = ag_astrometry::icrs_to_equinox_of_date(target.ra_deg, target.dec_deg, self.clock.now())
+            .map_err(|e| refuse(e.to_string()))?;
+        self.client
+            .change(&self.device, "ON_COORD_SET", &[("TRACK", Value::Switch(true))], self.command_timeout)
+            .map_err(dev)?;
+        let els = [("RA", Value::Number(ra / 15.0)), ("DEC", Value::Number(dec))];
+        match self.client.change_through_busy(
+            &self.device,
+            "EQUATORIAL_EOD_COORD",
+            &els,
+            Duration::from_secs(5),
+            self.slew_timeout,
+        ) {
+            Ok(_) => Ok(()),
+            // A move too short to be seen Busy: done if the mount is there.
+            Err(IndiError::Timeout { .. }) if self.near(ra / 15.0, dec, 2.0) => Ok(()),
+            Err(e) => Err(dev(e)),
+        }
+    }
+
+    fn near(&self, ra_h: f64, dec: f64, arcsec: f64) -> bool {
+        self.eod().is_ok_and(|(r, d)| {
+            let dra = ((r - ra_h) * 15.0 + 540.0).rem_euclid(360.0) - 180.0;
+            (dra * dec.to_radians().cos()).hypot(d - dec) * 3600.0 < arcsec
+        })
+    }
+
+    /// The guide rates (arcsec per second on the sky in RA at the field's Dec, and in Dec).
+    pub fn guide_rates(&self) -> (f64, f64) {
+        let (we, ns) = match self.client.get(&self.device, "GUIDE_RATE") {
+            Some(h) => {
+                (h.vector.number("GUIDE_RATE_WE").unwrap_or(0.5), h.vector.number("GUIDE_RATE_NS").unwrap_or(0.5))
+            }
+            None => (0.5, 0.5),
+        };
+        (we * SIDEREAL_ARCSEC_S * self.demand().field.dec_deg.to_radians().cos(), ns * SIDEREAL_ARCSEC_S)
+    }
+
+    /// Move the pointing (arcsec East and North) by pulses on both axes at once, each at most
+    /// `max_ms` long (refused unsent beyond), and wait until both end.
+    fn pulses(&self, dx_arcsec: f64, dy_arcsec: f64, max_ms: f64) -> Result<(), DeviceError> {
+        let (rate_e, rate_n) = self.guide_rates();
+        let we_ms = dx_arcsec.abs() / rate_e * 1000.0;
+        let ns_ms = dy_arcsec.abs() / rate_n * 1000.0;
+        for ms in [we_ms, ns_ms] {
+            if ms.is_nan() || ms > max_ms {
+                return Err(refuse(format!("a {ms:.0} ms pulse is beyond the {max_ms} ms limit")));
+            }
+        }
+        let mut sent = Vec::new();
+        if we_ms >= 1.0 {
+            let el = if dx_arcsec > 0.0 { "TIMED_GUIDE_E" } else { "TIMED_GUIDE_W" };
+            sent.push(("TELESCOPE_TIMED_GUIDE_WE", self.pulse("TELESCOPE_TIMED_GUIDE_WE", el, we_ms)?, we_ms));
+        }
+        if ns_ms >= 1.0 {
+            let el = if dy_arcsec > 0.0 { "TIMED_GUIDE_N" } else { "TIMED_GUIDE_S" };
+            sent.push(("TELESCOPE_TIMED_GUIDE_NS", self.pulse("TELESCOPE_TIMED_GUIDE_NS", el, ns_ms)?, ns_ms));
+        }
+        for (p, before, ms) in sent {
+            let t = Duration::from_secs_f64(ms / 1000.0) + self.command_timeout;
+            let v = self.client.finish_change(&self.device, p, before, t).map_err(dev)?;
+            if v.state == Some(PropState::Alert) {
+                return Err(refuse(format!("{}.{p} is in Alert", self.device)));
+            }
+        }
+        Ok(())
+    }
+
+    /// Send one axis's pulse and wait for it to end.
+    fn pulse(&self, property: &str, element: &str, ms: f64) -> Result<u64, DeviceError> {
+        if self.client.get(&self.device, property).is_none() {
+            return Err(refuse(format!("{} has no {property}: it cannot be guided by pulses", self.device)));
+        }
+        let other = match element {
+            "TIMED_GUIDE_N" => "TIMED_GUIDE_S",
+            "TIMED_GUIDE_S" => "TIMED_GUIDE_N",
+            "TIMED_GUIDE_E" => "TIMED_GUIDE_W",
+            _ => "TIMED_GUIDE_E",
+        };
+        self.client
+            .start_change(&self.device, property, &[(element, Value::Number(ms.round())), (other, Value::Number(0.0))])
+            .map_err(dev)
+    }
+}
+
+impl Tcs for IndiMount {
+    fn time(&self) -> UtcTime {
+        self.clock.now()
+    }
+
+    fn state(&self) -> Result<TcsState, DeviceError> {
+        if let Some(e) = self.client.closed() {
+            return Err(dev(e));
+        }
+        let utc = self.clock.now();
+        let (ra_h, dec) = self.eod()?;
+        let (zd, az, pa) = horizon(ra_h * 15.0, dec, utc, self.site_deg)?;
+        let d = *self.demand();
+        Ok(TcsState {
+            utc,
+            field: d.field,
+            offset_arcsec: d.offset,
+            rotator_offset_deg: 0.0,
+            zd_deg: zd,
+            az_deg: az,
+            parallactic_deg: pa,
+            rotator_deg: d.field.sky_pa_deg - pa,
+            guiding: d.guiding,
+            focus_mm: 0.0,
+        })
+    }
+
+    fn weather(&self) -> Weather {
+        // No weather station over INDI here: a standard atmosphere at the site's height.
+        Weather {
+            temperature_c: 10.0,
+            pressure_hpa: 1013.25 * (-self.site_deg[2] / 8400.0).exp(),
+            relative_humidity: 0.5,
+            wavelength_um: 0.65,
+        }
+    }
+
+    fn earth_orientation(&self) -> EarthOrientation {
+        EarthOrientation::from_arcsec(0.0, 0.0, 0.0)
+    }
+
+    fn slew(&mut self, field: Pointing) -> Result<(), DeviceError> {
+        *self.demand() = Demand { field, offset: (0.0, 0.0), guiding: false };
+        self.go()
+    }
+
+    fn move_field(&mut self, field: Pointing) -> Result<(), DeviceError> {
+        self.demand().field = field;
+        self.go()
+    }
+
+    fn offset(&mut self, dx_arcsec: f64, dy_arcsec: f64) -> Result<(), DeviceError> {
+        if !(dx_arcsec.is_finite() && dy_arcsec.is_finite()) {
+            return Err(refuse(format!("offset ({dx_arcsec}, {dy_arcsec}) arcsec is not a number")));
+        }
+        let before = self.demand().offset;
+        self.demand().offset = (before.0 + dx_arcsec, before.1 + dy_arcsec);
+        // A small offset goes as pulses: a goto on the INDI telescope simulator leaves RA ahead
+        // by the sidereal rate over part of the move (measured 46 arcsec for a 40 arcsec offset),
+        // which no acquisition could iterate away. A large one is a goto.
+        let (rate_e, rate_n) = self.guide_rates();
+        let small = dx_arcsec.abs() / rate_e * 1000.0 <= self.max_offset_pulse_ms
+            && dy_arcsec.abs() / rate_n * 1000.0 <= self.max_offset_pulse_ms;
+        let moved = if small { self.pulses(dx_arcsec, dy_arcsec, self.max_offset_pulse_ms) } else { self.go() };
+        moved.inspect_err(|_| self.demand().offset = before)
+    }
+
+    fn rotator_offset(&mut self, ddeg: f64) -> Result<(), DeviceError> {
+        Err(refuse(format!("{} has no rotator: a rotation of {ddeg} deg cannot be applied", self.device)))
+    }
+
+    fn set_guiding(&mut self, on: bool) -> Result<(), DeviceError> {
+        self.demand().guiding = on;
+        Ok(())
+    }
+
+    fn guide(&mut self, c: GuideCorrection) -> Result<(), DeviceError> {
+        if !self.demand().guiding {
+            return Err(refuse("a guide correction while the guide loop is open".into()));
+        }
+        if !(c.dx_arcsec.is_finite() && c.dy_arcsec.is_finite() && c.drot_deg.is_finite()) {
+            return Err(refuse(format!("guide correction {c:?} is not a number")));
+        }
+        if c.drot_deg != 0.0 {
+            return Err(refuse(format!(
+                "{} has no rotator: a rotation of {} deg cannot be guided",
+                self.device, c.drot_deg
+            )));
+        }
+        // The error is where the star is from where it should be; the mount moves to remove it:
+        // East for a positive dx, North for a positive dy.
+        self.pulses(c.dx_arcsec, c.dy_arcsec, self.max_pulse_ms)
+    }
+
+    fn set_focus(&mut self, mm: f64) -> Result<(), DeviceError> {
+        Err(refuse(format!("{} has no focuser: focus {mm} mm cannot be set", self.device)))
+    }
+
+    fn set_offset_rate(&mut self, dx: f64, dy: f64) -> Result<(), DeviceError> {
+        if dx == 0.0 && dy == 0.0 {
+            return Ok(());
+        }
+        Err(refuse(format!("{} does not take offset rates ({dx}, {dy}) arcsec/s", self.device)))
+    }
+}
+
+/// Zenith distance, azimuth (N = 0, E = 90) and parallactic angle (deg) of a place of date.
+fn horizon(ra_deg: f64, dec_deg: f64, utc: UtcTime, site: [f64; 3]) -> Result<(f64, f64, f64), DeviceError> {
+    let tt = utc.tt().map_err(|e| refuse(e.to_string()))?;
+    let (u1, u2) = utc.ut1(0.0).map_err(|e| refuse(e.to_string()))?;
+    let last = sofars::erst::gst06a(u1, u2, tt.jd1, tt.jd2) + site[0].to_radians();
+    let ha = last - ra_deg.to_radians();
+    let (phi, dec) = (site[1].to_radians(), dec_deg.to_radians());
+    let [az, el] = sofars::coords::hd2ae(ha, dec, phi);
+    let pa = sofars::coords::hd2pa(ha, dec, phi);
+    Ok((90.0 - el.to_degrees(), az.to_degrees(), pa.to_degrees()))
+}
