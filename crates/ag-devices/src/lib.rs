@@ -176,7 +176,9 @@ pub struct TcsState {
 /// control loop (at the WHT: integrated with a gain of 0.3).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GuideCorrection {
-    /// Error towards East in the tangent plane (arcsec): positive moves the telescope East.
+    /// Error towards East in the tangent plane (arcsec): where the pointing is, East of where
+    /// it should be. The TCS moves the telescope against it (West for a positive value), by
+    /// its own gain.
     pub dx_arcsec: f64,
     /// Error towards North (arcsec).
     pub dy_arcsec: f64,

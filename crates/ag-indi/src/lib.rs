@@ -10,12 +10,15 @@
 pub mod camera;
 pub mod client;
 pub mod mount;
+pub mod profile;
 pub mod protocol;
+pub mod pulses;
 
 pub use camera::IndiCamera;
 pub use client::Client;
 pub use mount::IndiMount;
 pub use protocol::{Kind, Message, PropState, Value, Vector};
+pub use pulses::PulseCalibration;
 
 /// What can go wrong talking INDI.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

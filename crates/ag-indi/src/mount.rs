@@ -51,8 +51,16 @@ pub struct IndiMount {
     pub max_pulse_ms: f64,
     /// Offsets needing pulses up to this long (ms) go as pulses; longer ones as a goto.
     pub max_offset_pulse_ms: f64,
+    /// How the pulses move the pointing: assumed from GUIDE_RATE until [`IndiMount::calibrate`].
+    pub calibration: crate::PulseCalibration,
+    /// The fraction of each guide correction moved (PHD2's "aggressiveness"; the WHT's TCS
+    /// integrates with 0.3).
+    pub guide_gain: f64,
     /// Site longitude (deg E), latitude (deg), height (m), from GEOGRAPHIC_COORD.
     pub site_deg: [f64; 3],
+    /// The weather the AG's refraction uses: INDI gives none, so a standard atmosphere at the
+    /// site's height unless set (pressure 0 for INDI's simulators, whose sky has no air).
+    pub weather: Weather,
 }
 
 impl IndiMount {
@@ -86,10 +94,67 @@ impl IndiMount {
             command_timeout: Duration::from_secs(10),
             max_pulse_ms: 5000.0,
             max_offset_pulse_ms: 20_000.0,
+            guide_gain: 0.7,
+            calibration: crate::PulseCalibration::assumed(1.0, 1.0),
             site_deg: site,
+            weather: Weather {
+                temperature_c: 10.0,
+                pressure_hpa: 1013.25 * (-site[2] / 8400.0).exp(),
+                relative_humidity: 0.5,
+                wavelength_um: 0.65,
+            },
         };
         m.demand().field = m.pointing_now()?;
+        let mut m = m;
+        let (e, n) = m.guide_rates();
+        m.calibration = crate::PulseCalibration::assumed(e, n);
         Ok(m)
+    }
+
+    /// Calibrate the pulses as PHD2 does: `measure` gives the pointing (arcsec East, North of
+    /// any fixed place; the AG's measured pointing error will do) from a frame; an E pulse of
+    /// `pulse_ms`, then an N pulse, each measured, then both undone. The calibration is kept for
+    /// every later offset and correction, and returned.
+    pub fn calibrate(
+        &mut self,
+        pulse_ms: f64,
+        min_arcsec: f64,
+        measure: &mut dyn FnMut() -> Result<(f64, f64), DeviceError>,
+    ) -> Result<crate::PulseCalibration, DeviceError> {
+        let p0 = measure()?;
+        self.raw_pulse("TELESCOPE_TIMED_GUIDE_WE", "TIMED_GUIDE_E", pulse_ms)?;
+        let p1 = measure()?;
+        self.raw_pulse("TELESCOPE_TIMED_GUIDE_NS", "TIMED_GUIDE_N", pulse_ms)?;
+        let p2 = measure()?;
+        self.raw_pulse("TELESCOPE_TIMED_GUIDE_WE", "TIMED_GUIDE_W", pulse_ms)?;
+        self.raw_pulse("TELESCOPE_TIMED_GUIDE_NS", "TIMED_GUIDE_S", pulse_ms)?;
+        let cal = crate::PulseCalibration::from_moves(
+            pulse_ms,
+            (p1.0 - p0.0, p1.1 - p0.1),
+            pulse_ms,
+            (p2.0 - p1.0, p2.1 - p1.1),
+            min_arcsec,
+        )
+        .map_err(|e| refuse(e.to_string()))?;
+        self.calibration = cal;
+        Ok(cal)
+    }
+
+    /// One pulse on one axis, waited for.
+    fn raw_pulse(&self, property: &str, element: &str, ms: f64) -> Result<(), DeviceError> {
+        let before = self.pulse(property, element, ms)?;
+        let t = Duration::from_secs_f64(ms / 1000.0) + self.command_timeout;
+        self.client.finish_change(&self.device, property, before, t).map_err(dev)?;
+        Ok(())
+    }
+
+    /// Slew to `field` but point `dx`, `dy` arcsec (East, North) away from it: a pointing
+    /// error of known size, for rehearsals and tests (the AG's acquisition is to remove it).
+    pub fn slew_with_error(&mut self, field: Pointing, dx_arcsec: f64, dy_arcsec: f64) -> Result<(), DeviceError> {
+        *self.demand() = Demand { field, offset: (dx_arcsec, dy_arcsec), guiding: false };
+        self.go()?;
+        self.demand().offset = (0.0, 0.0);
+        Ok(())
     }
 
     fn demand(&self) -> std::sync::MutexGuard<'_, Demand> {
@@ -116,7 +181,18 @@ impl IndiMount {
     /// Go to the field offset by the current offsets, and wait until the mount is there.
     fn go(&mut self) -> Result<(), DeviceError> {
         let d = *self.demand();
-        let target = d.field.offset_by(d.offset.0, d.offset.1);
+        self.goto(d.field.offset_by(d.offset.0, d.offset.1))
+    }
+
+    /// Move by (dx, dy) arcsec from where the mount is now: an offset is relative, so whatever
+    /// error the pointing had stays what it was, as on a TCS (a goto to the field plus the
+    /// offsets would undo the error the AG measured, and overshoot by it).
+    fn go_by(&mut self, dx_arcsec: f64, dy_arcsec: f64) -> Result<(), DeviceError> {
+        let here = self.pointing_now()?;
+        self.goto(here.offset_by(dx_arcsec, dy_arcsec))
+    }
+
+    fn goto(&mut self, target: Pointing) -> Result<(), DeviceError> {
         let (ra, dec) = ag_astrometry::icrs_to_equinox_of_date(target.ra_deg, target.dec_deg, self.clock.now())
             .map_err(|e| refuse(e.to_string()))?;
         self.client
@@ -158,9 +234,8 @@ impl IndiMount {
     /// Move the pointing (arcsec East and North) by pulses on both axes at once, each at most
     /// `max_ms` long (refused unsent beyond), and wait until both end.
     fn pulses(&self, dx_arcsec: f64, dy_arcsec: f64, max_ms: f64) -> Result<(), DeviceError> {
-        let (rate_e, rate_n) = self.guide_rates();
-        let we_ms = dx_arcsec.abs() / rate_e * 1000.0;
-        let ns_ms = dy_arcsec.abs() / rate_n * 1000.0;
+        let (e_ms, n_ms) = self.calibration.pulses_for(dx_arcsec, dy_arcsec);
+        let (we_ms, ns_ms) = (e_ms.abs(), n_ms.abs());
         for ms in [we_ms, ns_ms] {
             if ms.is_nan() || ms > max_ms {
                 return Err(refuse(format!("a {ms:.0} ms pulse is beyond the {max_ms} ms limit")));
@@ -168,11 +243,11 @@ impl IndiMount {
         }
         let mut sent = Vec::new();
         if we_ms >= 1.0 {
-            let el = if dx_arcsec > 0.0 { "TIMED_GUIDE_E" } else { "TIMED_GUIDE_W" };
+            let el = if e_ms > 0.0 { "TIMED_GUIDE_E" } else { "TIMED_GUIDE_W" };
             sent.push(("TELESCOPE_TIMED_GUIDE_WE", self.pulse("TELESCOPE_TIMED_GUIDE_WE", el, we_ms)?, we_ms));
         }
         if ns_ms >= 1.0 {
-            let el = if dy_arcsec > 0.0 { "TIMED_GUIDE_N" } else { "TIMED_GUIDE_S" };
+            let el = if n_ms > 0.0 { "TIMED_GUIDE_N" } else { "TIMED_GUIDE_S" };
             sent.push(("TELESCOPE_TIMED_GUIDE_NS", self.pulse("TELESCOPE_TIMED_GUIDE_NS", el, ns_ms)?, ns_ms));
         }
         for (p, before, ms) in sent {
@@ -230,13 +305,7 @@ impl Tcs for IndiMount {
     }
 
     fn weather(&self) -> Weather {
-        // No weather station over INDI here: a standard atmosphere at the site's height.
-        Weather {
-            temperature_c: 10.0,
-            pressure_hpa: 1013.25 * (-self.site_deg[2] / 8400.0).exp(),
-            relative_humidity: 0.5,
-            wavelength_um: 0.65,
-        }
+        self.weather
     }
 
     fn earth_orientation(&self) -> EarthOrientation {
@@ -262,10 +331,13 @@ impl Tcs for IndiMount {
         // A small offset goes as pulses: a goto on the INDI telescope simulator leaves RA ahead
         // by the sidereal rate over part of the move (measured 46 arcsec for a 40 arcsec offset),
         // which no acquisition could iterate away. A large one is a goto.
-        let (rate_e, rate_n) = self.guide_rates();
-        let small = dx_arcsec.abs() / rate_e * 1000.0 <= self.max_offset_pulse_ms
-            && dy_arcsec.abs() / rate_n * 1000.0 <= self.max_offset_pulse_ms;
-        let moved = if small { self.pulses(dx_arcsec, dy_arcsec, self.max_offset_pulse_ms) } else { self.go() };
+        let (e_ms, n_ms) = self.calibration.pulses_for(dx_arcsec, dy_arcsec);
+        let small = e_ms.abs() <= self.max_offset_pulse_ms && n_ms.abs() <= self.max_offset_pulse_ms;
+        let moved = if small {
+            self.pulses(dx_arcsec, dy_arcsec, self.max_offset_pulse_ms)
+        } else {
+            self.go_by(dx_arcsec, dy_arcsec)
+        };
         moved.inspect_err(|_| self.demand().offset = before)
     }
 
@@ -291,9 +363,9 @@ impl Tcs for IndiMount {
                 self.device, c.drot_deg
             )));
         }
-        // The error is where the star is from where it should be; the mount moves to remove it:
-        // East for a positive dx, North for a positive dy.
-        self.pulses(c.dx_arcsec, c.dy_arcsec, self.max_pulse_ms)
+        // The correction is the measured error of the pointing (East and North of where it
+        // should be); the mount moves against it, by the guide gain (a TCS applies its own).
+        self.pulses(-self.guide_gain * c.dx_arcsec, -self.guide_gain * c.dy_arcsec, self.max_pulse_ms)
     }
 
     fn set_focus(&mut self, mm: f64) -> Result<(), DeviceError> {
@@ -308,8 +380,9 @@ impl Tcs for IndiMount {
     }
 }
 
-/// Zenith distance, azimuth (N = 0, E = 90) and parallactic angle (deg) of a place of date.
-fn horizon(ra_deg: f64, dec_deg: f64, utc: UtcTime, site: [f64; 3]) -> Result<(f64, f64, f64), DeviceError> {
+/// Zenith distance, azimuth (N = 0, E = 90) and parallactic angle (deg) of a place of date
+/// (RA and Dec in deg) at `utc` from `site` (longitude deg E, latitude deg, height m).
+pub fn horizon(ra_deg: f64, dec_deg: f64, utc: UtcTime, site: [f64; 3]) -> Result<(f64, f64, f64), DeviceError> {
     let tt = utc.tt().map_err(|e| refuse(e.to_string()))?;
     let (u1, u2) = utc.ut1(0.0).map_err(|e| refuse(e.to_string()))?;
     let last = sofars::erst::gst06a(u1, u2, tt.jd1, tt.jd2) + site[0].to_radians();

@@ -173,6 +173,8 @@ fn through_the_ag_device_traits_offsets_and_guide_pulses_move_the_stars_by_what_
     let (nx_, ny_, _) = shift(&s1, &s2, nx.max(ny));
     let east = ex.hypot(ey) * scale;
     let north = nx_.hypot(ny_) * scale;
+    // The stars move against the telescope: they are where the field is not. Both offsets and
+    // the pulses are measured as the stars' shift, so their directions are compared alike.
     eprintln!("offset 40\" E: stars moved ({ex:.1}, {ey:.1}) px = {east:.1}\"; 30\" N: ({nx_:.1}, {ny_:.1}) px = {north:.1}\"");
     assert!((east - 40.0).abs() < 3.0, "East offset moved the stars {east} arcsec");
     assert!((north - 30.0).abs() < 3.0, "North offset moved the stars {north} arcsec");
@@ -180,10 +182,12 @@ fn through_the_ag_device_traits_offsets_and_guide_pulses_move_the_stars_by_what_
     let cos = (ex * nx_ + ey * ny_) / (ex.hypot(ey) * nx_.hypot(ny_));
     assert!(cos.abs() < 0.1, "East and North at {} deg", cos.acos().to_degrees());
 
-    // Guide pulses: 8 arcsec East and 6 North at the mount's guide rate.
+    // Guide pulses for an error of 8 arcsec West and 6 South: with the guide gain of 1, the
+    // mount moves 8 East and 6 North.
     mount.set_guiding(true).unwrap();
+    mount.guide_gain = 1.0;
     let (rate_e, rate_n) = mount.guide_rates();
-    mount.guide(GuideCorrection { dx_arcsec: 8.0, dy_arcsec: 6.0, drot_deg: 0.0 }).unwrap();
+    mount.guide(GuideCorrection { dx_arcsec: -8.0, dy_arcsec: -6.0, drot_deg: 0.0 }).unwrap();
     let s3 = expose(&mut camera);
     let (gx, gy, _) = shift(&s2, &s3, nx.max(ny));
     // In the East and North directions just measured.
@@ -203,4 +207,204 @@ fn through_the_ag_device_traits_offsets_and_guide_pulses_move_the_stars_by_what_
         .reason
         .contains("limit"));
     assert!(camera.set_lamp(true).is_err());
+}
+
+/// The imaging set-up of INDI's CCD simulator as the AG's generic imaging profile. Orientation
+/// 90 deg without mirror: what the solver finds on the simulator's frames (rows as the driver
+/// stores them), as its code predicts ((xi, eta) drawn at (-eta, xi)).
+fn imaging_setup(c: &Client, site: [f64; 3]) -> ag_indi::profile::ImagingSetup {
+    let (nx, ny) = (
+        c.number(CCD, "CCD_INFO", "CCD_MAX_X").unwrap() as usize,
+        c.number(CCD, "CCD_INFO", "CCD_MAX_Y").unwrap() as usize,
+    );
+    ag_indi::profile::ImagingSetup {
+        name: "INDI CCD Simulator".into(),
+        site_deg: site,
+        focal_length_mm: FOCAL_MM,
+        pixel_um: c.number(CCD, "CCD_INFO", "CCD_PIXEL_SIZE_X").unwrap(),
+        nx,
+        ny,
+        orientation_deg: 90.0,
+        flip_x: false,
+        target_px: (400.0, 600.0),
+    }
+}
+
+/// What one field gave.
+struct FieldRun {
+    acquired: bool,
+    failure: String,
+    iterations: usize,
+    acq_s: f64,
+    target_px: f64,
+    guided: usize,
+    lost: usize,
+    rms_px: f64,
+    calibration: String,
+}
+
+/// Slew to `field` with a pointing error (arcsec East, North), calibrate the pulses on the AG's
+/// own solutions of INDI's frames (as PHD2 calibrates), then one OB: blind acquisition to the
+/// chosen pixel and `guide_s` seconds of 1 s guide frames.
+fn run_field(
+    mount: &mut IndiMount,
+    camera: &mut IndiCamera,
+    setup: &ag_indi::profile::ImagingSetup,
+    field: ag_astrometry::Pointing,
+    error: (f64, f64),
+    guide_s: f64,
+) -> Result<FieldRun, String> {
+    let clock = ag_devices::SystemClock;
+    mount.slew_with_error(field, error.0, error.1).map_err(|e| e.to_string())?;
+    let sky = ag_sim::sky::SyntheticSky::default();
+    // The camera's orientation and parity on this side of the pier: solved on the first frame
+    // (the simulator turns its image by 180 deg with the pier side, as a German mount does).
+    let first = ag_guide::frame::to_image(
+        &camera.expose(&ExposeRequest { exposure_s: 2.0, window: None }).map_err(|e| e.to_string())?,
+    );
+    if let Ok(dir) = std::env::var("WEAVE_AG_INDI_DUMP") {
+        // For diagnosis: the first frame of each field, for `weave-ag solve`.
+        let name = format!("{dir}/field_{:.2}_{:.2}.fits", field.ra_deg, field.dec_deg);
+        let _ = std::fs::create_dir_all(&dir);
+        let _ = std::fs::write(&name, ag_imaging::write_fits(&first, ag_imaging::Storage::Float32, &[]));
+        let _ = std::fs::write(format!("{dir}/profile.toml"), setup.to_toml());
+    }
+    let mut found = None;
+    'search: for flip in [false, true] {
+        for k in 0..4 {
+            let s = ag_indi::profile::ImagingSetup {
+                orientation_deg: (setup.orientation_deg + 90.0 * k as f64) % 360.0,
+                flip_x: flip ^ setup.flip_x,
+                ..setup.clone()
+            };
+            let p = s.profile().map_err(|e| e.to_string())?;
+            if ag_guide::lifu::solve_image(&p, &first, &sky, "INDI frame").is_ok_and(|sol| sol.pointing_error.is_some())
+            {
+                found = Some(s);
+                break 'search;
+            }
+        }
+    }
+    let setup = &found.ok_or("no orientation of the camera matches the first frame")?;
+    let profile = setup.profile().map_err(|e| e.to_string())?;
+    let mut measure = || -> Result<(f64, f64), ag_devices::DeviceError> {
+        let f = camera.expose(&ExposeRequest { exposure_s: 2.0, window: None })?;
+        let solution = ag_guide::lifu::solve_image(&profile, &ag_guide::frame::to_image(&f), &sky, "INDI frame")
+            .map_err(|e| ag_devices::DeviceError { device: "calibration", reason: e.to_string() })?;
+        let pe = solution
+            .pointing_error
+            .ok_or_else(|| ag_devices::DeviceError { device: "calibration", reason: solution.message.clone() })?;
+        Ok((pe.east_arcsec, pe.north_arcsec))
+    };
+    let calibration = format!(
+        "camera at {} deg{}; {}",
+        setup.orientation_deg,
+        if setup.flip_x { " mirrored" } else { "" },
+        mount.calibrate(3000.0, 5.0, &mut measure).map_err(|e| format!("calibration: {e}"))?.describe()
+    );
+    let mut config = ag_guide::lifu::LifuConfig::new(&profile);
+    config.acq_exposure_s = 2.0;
+    config.max_acq_exposure_s = 8.0;
+    config.guide_exposure_s = 1.0;
+    config.max_offset_arcsec = 400.0;
+    // No rotator: the camera's angle is the profile's, and rotation is not corrected.
+    config.rotator = false;
+    config.converge_arcsec = 0.5;
+    let mut guider = ag_guide::lifu::LifuGuider::new(&profile, config);
+    let plan = ag_guide::lifu::ObPlan {
+        ob_id: 1,
+        field,
+        guide_star: None,
+        exposures: 1,
+        exposure_s: guide_s,
+        readout_s: 0.0,
+        dithers: vec![],
+        ephemeris: None,
+    };
+    let mut rows = Vec::new();
+    let (acq, guiding) =
+        guider.run_ob(mount, camera, &clock, &sky, &plan, &mut |r, _| rows.push(r)).map_err(|e| e.to_string())?;
+    let scale = setup.scale_arcsec();
+    let target_px = acq.last_error.map_or(f64::NAN, |(x, y, _)| x.hypot(y) / scale);
+    let guided: Vec<_> =
+        rows.iter().filter(|r| r.phase == ag_telemetry::Phase::Guiding && r.dx_arcsec.is_finite()).collect();
+    let rms = (guided.iter().map(|r| r.dx_arcsec.powi(2) + r.dy_arcsec.powi(2)).sum::<f64>()
+        / guided.len().max(1) as f64)
+        .sqrt();
+    Ok(FieldRun {
+        acquired: acq.success,
+        failure: acq.failure.clone(),
+        iterations: acq.iterations,
+        acq_s: acq.duration_s,
+        target_px,
+        guided: guided.len(),
+        lost: guiding.map_or(0, |g| g.n_lost),
+        rms_px: rms / scale,
+        calibration,
+    })
+}
+
+/// Blind acquisition and guiding on INDI's simulators, through the AG's own engine. One field in
+/// the test command; `WEAVE_AG_INDI_FIELDS=20` runs twenty (random fields, pointing errors up to
+/// 5 arcmin; the simulators run in real time, about a minute a field) and prints a line each.
+#[test]
+fn indi_fields_are_acquired_blind_to_the_chosen_pixel_and_guided() {
+    use rand::{Rng, SeedableRng};
+    let n: usize = std::env::var("WEAVE_AG_INDI_FIELDS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    let (server, c) = start("acquire");
+    let clock: Arc<dyn ag_devices::Clock> = Arc::new(ag_devices::SystemClock);
+    let mut mount = IndiMount::new(c.clone(), SCOPE, clock).unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
+    // INDI's simulated sky has no air: no refraction.
+    mount.weather.pressure_hpa = 0.0;
+    let setup = imaging_setup(&c, mount.site_deg);
+    let cards_from = mount.clone();
+    let mut camera = IndiCamera::new(c.clone(), CCD, &setup.name, Box::new(move || cards_from.header_cards())).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20);
+    let mut good = 0;
+    for k in 0..n {
+        // The first field 3 arcmin off; then random fields, errors uniform in a 5 arcmin disc.
+        let (field, error) = if k == 0 {
+            (ag_astrometry::Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 0.0 }, (150.0, -100.0))
+        } else {
+            let (r, a): (f64, f64) = (300.0 * rng.gen::<f64>().sqrt(), rng.gen_range(0.0..std::f64::consts::TAU));
+            // A field at least 30 deg above the simulated site's horizon now.
+            let field = loop {
+                let p = ag_astrometry::Pointing {
+                    ra_deg: rng.gen_range(0.0..360.0),
+                    dec_deg: rng.gen_range(-60.0..75.0),
+                    sky_pa_deg: 0.0,
+                };
+                let now = ag_devices::Clock::now(&ag_devices::SystemClock);
+                if ag_indi::mount::horizon(p.ra_deg, p.dec_deg, now, mount.site_deg).is_ok_and(|(zd, _, _)| zd < 60.0) {
+                    break p;
+                }
+            };
+            (field, (r * a.sin(), r * a.cos()))
+        };
+        let t0 = std::time::Instant::now();
+        let run = run_field(&mut mount, &mut camera, &setup, field, error, 20.0);
+        let line = match &run {
+            Ok(r) => format!(
+                "acquired {} after {} iterations ({:.0} s), target {:.2} px from the chosen pixel; {} guide frames, {} lost, rms {:.2} px {}; {}",
+                r.acquired, r.iterations, r.acq_s, r.target_px, r.guided, r.lost, r.rms_px, if r.acquired { "" } else { &r.failure }, r.calibration
+            ),
+            Err(e) => format!("error: {e}"),
+        };
+        eprintln!(
+            "INDI field {k}: ({:.2}, {:.2}) error ({:.0}, {:.0}) arcsec, {:.0} s wall: {line}",
+            field.ra_deg,
+            field.dec_deg,
+            error.0,
+            error.1,
+            t0.elapsed().as_secs_f64()
+        );
+        if let Ok(r) = &run {
+            if r.acquired && r.target_px < 1.0 && r.lost == 0 && r.rms_px < 0.5 && r.guided >= 10 {
+                good += 1;
+            }
+        }
+    }
+    eprintln!("INDI fields: {good} of {n} acquired within 1 px and guided within 0.5 px rms");
+    // The bar: 19 of 20 (95 %); one field in the test command must succeed.
+    assert!(good as f64 >= 0.95 * n as f64, "{good} of {n} fields\n{}", server.log());
 }

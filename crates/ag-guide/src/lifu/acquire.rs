@@ -181,13 +181,15 @@ impl LifuGuider<'_> {
                 self.frame, pe.pa_deg, c.encoder_fault_deg
             ));
         }
-        let mut converged = size < c.converge_arcsec && pe.pa_deg.abs() < c.converge_rot_deg;
+        // Without a rotator, rotation cannot be corrected and does not hold convergence back.
+        let rot_within = |k: f64| !c.rotator || pe.pa_deg.abs() < k * c.converge_rot_deg;
+        let mut converged = size < c.converge_arcsec && rot_within(1.0);
         // Tracking drift during the exposures can hold the error at the limit; from frame
         // `hold_after_frames`, `hold_factor` times the limit is close enough for guiding.
         if !converged
             && self.acq.iteration >= c.hold_after_frames
             && size < c.hold_factor * c.converge_arcsec
-            && pe.pa_deg.abs() < c.hold_factor * c.converge_rot_deg
+            && rot_within(c.hold_factor)
         {
             converged = true;
             self.acq.log.warnings.push(format!(
@@ -196,9 +198,9 @@ impl LifuGuider<'_> {
             ));
         }
         let f = c.close_factor;
-        self.acq.close = size < f * c.converge_arcsec && pe.pa_deg.abs() < f * c.converge_rot_deg;
+        self.acq.close = size < f * c.converge_arcsec && rot_within(f);
         // Apply the correction (the last, small one too: it costs nothing).
-        let drot_deg = if pe.pa_deg.abs() > 1e-5 { -pe.pa_deg } else { 0.0 };
+        let drot_deg = if c.rotator && pe.pa_deg.abs() > 1e-5 { -pe.pa_deg } else { 0.0 };
         self.acq.wait =
             AcqWait::Correction { row: Box::new(row), pe: (pe.east_arcsec, pe.north_arcsec, pe.pa_deg), converged };
         (Vec::new(), AcqStep::Move { dx_arcsec: -pe.east_arcsec, dy_arcsec: -pe.north_arcsec, drot_deg })

@@ -179,7 +179,7 @@ impl LifuGuider<'_> {
         let pe =
             pointing_error_at_target(profile, fa, est.rotation_rad, est.translation_mm, sign, est.rotation_variance);
         // Rotation is corrected only once the algorithm knows it well (conditioning monitor).
-        let drot_deg = if est.rotation_usable { pe.pa_deg } else { 0.0 };
+        let drot_deg = if est.rotation_usable && self.config.rotator { pe.pa_deg } else { 0.0 };
         let wild = g.limits.refuses(pe.east_arcsec, pe.north_arcsec, drot_deg);
         let mut correction = GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg };
         if !wild {

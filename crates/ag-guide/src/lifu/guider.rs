@@ -70,6 +70,9 @@ pub struct LifuConfig {
     pub max_offset_arcsec: f64,
     /// A PA correction larger than this (deg) is reported as a possible rotator-encoder fault.
     pub encoder_fault_deg: f64,
+    /// Whether the telescope has a rotator the AG may move. Without one (a camera fixed on an
+    /// equatorial mount, as over INDI) rotation is still measured and reported, never sent.
+    pub rotator: bool,
     /// Guide exposure (s).
     pub guide_exposure_s: f64,
     /// Camera readout and processing between guide frames (s).
@@ -162,6 +165,7 @@ impl LifuConfig {
             converge_rot_deg: 0.02,
             max_offset_arcsec: 120.0,
             encoder_fault_deg: 1.0,
+            rotator: true,
             guide_exposure_s: 5.0,
             frame_overhead_s: 0.5,
             guide_algorithm: GuideAlgorithmKind::MultiStarKalman,

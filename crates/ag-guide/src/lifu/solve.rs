@@ -784,3 +784,23 @@ pub fn transparency(matches: &[MatchRow], zero_point_g: f64, exptime_s: f64) -> 
     }
     median(matches.iter().map(|m| m.flux / (10f64.powf(-0.4 * (m.g_mag - zero_point_g)) * exptime_s)))
 }
+
+/// Solve one LIFU frame (its header gives the context) against a catalogue, as `weave-ag solve`
+/// does: for a calibration that needs a frame's pointing error, outside any OB.
+pub fn solve_image(
+    profile: &InstrumentProfile,
+    image: &ag_imaging::Image,
+    catalogue: &dyn CatalogueSource,
+    origin: &str,
+) -> crate::Result<Solution> {
+    use crate::error::Context;
+    let ctx = crate::context::frame_context(&image.header, profile, origin)?;
+    let exposure_s = image.header.get_f64("EXPTIME").unwrap_or(f64::NAN);
+    let geometry = profile.lifu.plate_geometry(&profile.optics);
+    let fa =
+        FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &geometry).context(format!("{origin}: astrometry"))?;
+    let config = SolveConfig::lifu(profile);
+    let refs = reference_stars(profile, &fa, catalogue, config.mag_range.1, 150.0)?;
+    let view = FrameView { data: &image.data, nx: image.nx, ny: image.ny, exposure_s };
+    Ok(Solver::new(config).solve(profile, view, &ctx, &refs))
+}
