@@ -53,6 +53,10 @@ pub struct IndiMount {
     pub max_offset_pulse_ms: f64,
     /// How the pulses move the pointing: assumed from GUIDE_RATE until [`IndiMount::calibrate`].
     pub calibration: crate::PulseCalibration,
+    /// Gotos sent in all for one move (see `goto`), and how close counts as there (arcsec).
+    pub goto_attempts: usize,
+    /// See `goto_attempts`.
+    pub goto_tolerance_arcsec: f64,
     /// The fraction of each guide correction moved (PHD2's "aggressiveness"; the WHT's TCS
     /// integrates with 0.3).
     pub guide_gain: f64,
@@ -95,6 +99,8 @@ impl IndiMount {
             max_pulse_ms: 5000.0,
             max_offset_pulse_ms: 20_000.0,
             guide_gain: 0.7,
+            goto_attempts: 3,
+            goto_tolerance_arcsec: 5.0,
             calibration: crate::PulseCalibration::assumed(1.0, 1.0),
             site_deg: site,
             weather: Weather {
@@ -192,25 +198,37 @@ impl IndiMount {
         self.goto(here.offset_by(dx_arcsec, dy_arcsec))
     }
 
+    /// Go to an ICRS place and wait until the mount is there. A mount that reports itself
+    /// short of the target after a slew (INDI's simulator lets RA run at the sidereal rate while
+    /// Dec finishes: 126 arcsec after a 10 s slew) is sent again, up to `goto_attempts` times in
+    /// all, until within `goto_tolerance_arcsec`; then it is left where it says it is, and the
+    /// AG's acquisition removes the rest.
     fn goto(&mut self, target: Pointing) -> Result<(), DeviceError> {
-        let (ra, dec) = ag_astrometry::icrs_to_equinox_of_date(target.ra_deg, target.dec_deg, self.clock.now())
-            .map_err(|e| refuse(e.to_string()))?;
         self.client
             .change(&self.device, "ON_COORD_SET", &[("TRACK", Value::Switch(true))], self.command_timeout)
             .map_err(dev)?;
-        let els = [("RA", Value::Number(ra / 15.0)), ("DEC", Value::Number(dec))];
-        match self.client.change_through_busy(
-            &self.device,
-            "EQUATORIAL_EOD_COORD",
-            &els,
-            Duration::from_secs(5),
-            self.slew_timeout,
-        ) {
-            Ok(_) => Ok(()),
-            // A move too short to be seen Busy: done if the mount is there.
-            Err(IndiError::Timeout { .. }) if self.near(ra / 15.0, dec, 2.0) => Ok(()),
-            Err(e) => Err(dev(e)),
+        for _ in 0..self.goto_attempts.max(1) {
+            let (ra, dec) = ag_astrometry::icrs_to_equinox_of_date(target.ra_deg, target.dec_deg, self.clock.now())
+                .map_err(|e| refuse(e.to_string()))?;
+            let els = [("RA", Value::Number(ra / 15.0)), ("DEC", Value::Number(dec))];
+            let moved = self.client.change_through_busy(
+                &self.device,
+                "EQUATORIAL_EOD_COORD",
+                &els,
+                Duration::from_secs(5),
+                self.slew_timeout,
+            );
+            match moved {
+                Ok(_) => {}
+                // A move too short to be seen Busy: done if the mount is there.
+                Err(IndiError::Timeout { .. }) if self.near(ra / 15.0, dec, self.goto_tolerance_arcsec) => {}
+                Err(e) => return Err(dev(e)),
+            }
+            if self.near(ra / 15.0, dec, self.goto_tolerance_arcsec) {
+                break;
+            }
         }
+        Ok(())
     }
 
     fn near(&self, ra_h: f64, dec: f64, arcsec: f64) -> bool {

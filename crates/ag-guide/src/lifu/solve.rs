@@ -74,7 +74,15 @@ impl SolveConfig {
                 overscan_columns: os.clone(),
                 ..DetectConfig::default()
             },
-            matching: MatchConfig { tolerance: 1.0, max_shift: 40.0, ..MatchConfig::default() },
+            matching: {
+                // Asterisms as wide as the detector's longest side (never under the default,
+                // 250 arcsec, about WEAVE's 245): a wide imaging camera's brightest stars are
+                // far apart.
+                let mut m = MatchConfig { tolerance: 1.0, max_shift: 40.0, ..MatchConfig::default() };
+                let side = det.nx.max(det.ny) as f64 * profile.lifu.pixel_scale_arcsec;
+                m.hash.max_separation = m.hash.max_separation.max(side);
+                m
+            },
             mag_range: (8.0, 20.5),
             max_reference: 150,
             margin_px: 20.0,
