@@ -51,7 +51,8 @@ pub struct IndiMount {
     pub max_pulse_ms: f64,
     /// Offsets needing pulses up to this long (ms) go as pulses; longer ones as a goto.
     pub max_offset_pulse_ms: f64,
-    /// How the pulses move the pointing: assumed from GUIDE_RATE until [`IndiMount::calibrate`].
+    /// How the pulses move the pointing, once measured by [`IndiMount::calibrate`]; until then
+    /// [`IndiMount::pulse_calibration`] assumes the stated guide rates.
     pub calibration: crate::PulseCalibration,
     /// Gotos sent in all for one move (see `goto`), and how close counts as there (arcsec).
     pub goto_attempts: usize,
@@ -111,9 +112,6 @@ impl IndiMount {
             },
         };
         m.demand().field = m.pointing_now()?;
-        let mut m = m;
-        let (e, n) = m.guide_rates();
-        m.calibration = crate::PulseCalibration::assumed(e, n);
         Ok(m)
     }
 
@@ -144,6 +142,16 @@ impl IndiMount {
         .map_err(|e| refuse(e.to_string()))?;
         self.calibration = cal;
         Ok(cal)
+    }
+
+    /// The calibration in use: the measured one, or else the mount's stated guide rates at the
+    /// field's declination now (the RA rate on the sky shrinks as cos Dec).
+    pub fn pulse_calibration(&self) -> crate::PulseCalibration {
+        if self.calibration.measured {
+            return self.calibration;
+        }
+        let (e, n) = self.guide_rates();
+        crate::PulseCalibration::assumed(e, n)
     }
 
     /// One pulse on one axis, waited for.
@@ -252,7 +260,7 @@ impl IndiMount {
     /// Move the pointing (arcsec East and North) by pulses on both axes at once, each at most
     /// `max_ms` long (refused unsent beyond), and wait until both end.
     fn pulses(&self, dx_arcsec: f64, dy_arcsec: f64, max_ms: f64) -> Result<(), DeviceError> {
-        let (e_ms, n_ms) = self.calibration.pulses_for(dx_arcsec, dy_arcsec);
+        let (e_ms, n_ms) = self.pulse_calibration().pulses_for(dx_arcsec, dy_arcsec);
         let (we_ms, ns_ms) = (e_ms.abs(), n_ms.abs());
         for ms in [we_ms, ns_ms] {
             if ms.is_nan() || ms > max_ms {
@@ -349,7 +357,7 @@ impl Tcs for IndiMount {
         // A small offset goes as pulses: a goto on the INDI telescope simulator leaves RA ahead
         // by the sidereal rate over part of the move (measured 46 arcsec for a 40 arcsec offset),
         // which no acquisition could iterate away. A large one is a goto.
-        let (e_ms, n_ms) = self.calibration.pulses_for(dx_arcsec, dy_arcsec);
+        let (e_ms, n_ms) = self.pulse_calibration().pulses_for(dx_arcsec, dy_arcsec);
         let small = e_ms.abs() <= self.max_offset_pulse_ms && n_ms.abs() <= self.max_offset_pulse_ms;
         let moved = if small {
             self.pulses(dx_arcsec, dy_arcsec, self.max_offset_pulse_ms)
