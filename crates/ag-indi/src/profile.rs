@@ -78,6 +78,22 @@ impl ImagingSetup {
         )
     }
 
+    /// The eight set-ups a camera of unknown orientation may be in: this one turned by 0, 90,
+    /// 180 and 270 deg, unmirrored and mirrored (a first frame tells which; see
+    /// `ag_guide::lifu::best_orientation`).
+    pub fn orientations(&self) -> Vec<ImagingSetup> {
+        [false, true]
+            .iter()
+            .flat_map(|&flip| {
+                (0..4).map(move |k| ImagingSetup {
+                    orientation_deg: (self.orientation_deg + 90.0 * k as f64) % 360.0,
+                    flip_x: flip ^ self.flip_x,
+                    ..self.clone()
+                })
+            })
+            .collect()
+    }
+
     /// The profile, validated as any profile file is.
     pub fn profile(&self) -> Result<InstrumentProfile, AstrometryError> {
         InstrumentProfile::from_toml_str(&self.to_toml())
@@ -117,6 +133,18 @@ mod tests {
             let px = p.lifu.detector.pixel(p.lifu.central_fibre_plate);
             assert!((px.x - target.0).abs() < 1e-9 && (px.y - target.1).abs() < 1e-9, "{ori} {flip}: {px:?}");
         }
+    }
+
+    #[test]
+    fn the_eight_orientations_are_distinct() {
+        let all = setup().orientations();
+        assert_eq!(all.len(), 8);
+        for (i, a) in all.iter().enumerate() {
+            for b in &all[i + 1..] {
+                assert!((a.orientation_deg, a.flip_x) != (b.orientation_deg, b.flip_x));
+            }
+        }
+        assert_eq!((all[0].orientation_deg, all[0].flip_x), (90.0, false));
     }
 
     #[test]

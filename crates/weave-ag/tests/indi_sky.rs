@@ -269,28 +269,11 @@ fn run_field(
         let _ = std::fs::write(&name, ag_imaging::write_fits(&first, ag_imaging::Storage::Float32, &[]));
         let _ = std::fs::write(format!("{dir}/profile.toml"), setup.to_toml());
     }
-    // Every orientation tried. The blind match is free in rotation, so a wrong orientation can
-    // match too, with the difference left as a rotation: the one that leaves the least rotation
-    // (and confirms ten stars or more) is the camera's.
-    let mut found: Option<(f64, ag_indi::profile::ImagingSetup)> = None;
-    for flip in [false, true] {
-        for k in 0..4 {
-            let s = ag_indi::profile::ImagingSetup {
-                orientation_deg: (setup.orientation_deg + 90.0 * k as f64) % 360.0,
-                flip_x: flip ^ setup.flip_x,
-                ..setup.clone()
-            };
-            let p = s.profile().map_err(|e| e.to_string())?;
-            if let Ok(sol) = ag_guide::lifu::solve_image(&p, &first, &sky, "INDI frame") {
-                if let Some(pe) = sol.pointing_error.filter(|_| sol.n_matched >= 10) {
-                    if found.as_ref().is_none_or(|(r, _)| pe.pa_deg.abs() < *r) {
-                        found = Some((pe.pa_deg.abs(), s));
-                    }
-                }
-            }
-        }
-    }
-    let found = found.map(|(_, s)| s);
+    // The camera's orientation, from the first frame (the one leaving the least rotation).
+    let candidates = setup.orientations();
+    let profiles: Vec<_> =
+        candidates.iter().map(|s| s.profile()).collect::<Result<_, _>>().map_err(|e| e.to_string())?;
+    let found = ag_guide::lifu::best_orientation(&profiles, &first, &sky, 10).map(|(k, _)| candidates[k].clone());
     let setup = &found.ok_or("no orientation of the camera matches the first frame")?;
     let profile = setup.profile().map_err(|e| e.to_string())?;
     let mut measure = || -> Result<(f64, f64), ag_devices::DeviceError> {

@@ -10,7 +10,7 @@ pub use guider::{
     dithered, AcquisitionResult, Ephemeris, GuidePositions, GuidingResult, LifuConfig, LifuGuider, ObPlan, Strategy,
 };
 pub use solve::{
-    expected_positions, free_scale, median, pa_rotation_sign, pointing_error_at, pointing_error_at_target,
-    prepare_reference_stars, reference_cone, reference_stars, seeing_estimate, solve_image, transparency, usable,
-    Expected, FrameView, MatchRow, PointingError, RefStar, Solution, SolveConfig, Solver,
+    best_orientation, expected_positions, free_scale, median, pa_rotation_sign, pointing_error_at,
+    pointing_error_at_target, prepare_reference_stars, reference_cone, reference_stars, seeing_estimate, solve_image,
+    transparency, usable, Expected, FrameView, MatchRow, PointingError, RefStar, Solution, SolveConfig, Solver,
 };

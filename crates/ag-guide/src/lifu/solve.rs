@@ -812,3 +812,27 @@ pub fn solve_image(
     let view = FrameView { data: &image.data, nx: image.nx, ny: image.ny, exposure_s };
     Ok(Solver::new(config).solve(profile, view, &ctx, &refs))
 }
+
+/// Which of several candidate profiles (the same camera at different orientations or parities)
+/// fits a frame: each frame solved blind against the catalogue, and the candidate whose solution
+/// confirms at least `min_stars` and leaves the least rotation kept. A blind match is free in
+/// rotation, so a wrong orientation can match too, with the difference left as a rotation: the
+/// count of stars does not tell them apart, the rotation does. The index and the solution.
+pub fn best_orientation(
+    candidates: &[InstrumentProfile],
+    image: &ag_imaging::Image,
+    catalogue: &dyn CatalogueSource,
+    min_stars: usize,
+) -> Option<(usize, Solution)> {
+    let mut best: Option<(usize, Solution)> = None;
+    for (k, profile) in candidates.iter().enumerate() {
+        let Ok(sol) = solve_image(profile, image, catalogue, "orientation search") else { continue };
+        let Some(pe) = sol.pointing_error.filter(|_| sol.n_matched >= min_stars) else { continue };
+        let better =
+            best.as_ref().is_none_or(|(_, b)| b.pointing_error.is_some_and(|q| pe.pa_deg.abs() < q.pa_deg.abs()));
+        if better {
+            best = Some((k, sol));
+        }
+    }
+    best
+}
