@@ -129,11 +129,16 @@ impl Camera for IndiCamera {
         }
         let window = self.set_window(r.window)?;
         let mount_cards = (self.cards)()?;
-        let before = self.client.get(&self.device, "CCD1").map_or(0, |h| h.updates);
+        let before = self.client.updates(&self.device, "CCD1").unwrap_or(0);
         self.client
             .start_change(&self.device, "CCD_EXPOSURE", &[("CCD_EXPOSURE_VALUE", Value::Number(r.exposure_s))])
             .map_err(dev)?;
-        let wait = Duration::from_secs_f64(r.exposure_s) + self.readout_timeout;
+        // Checked finite and non-negative above; a driver that states no range could still be
+        // asked for an exposure no Duration holds.
+        let wait = Duration::try_from_secs_f64(r.exposure_s).map_err(|_| DeviceError {
+            device: DEV,
+            reason: format!("exposure {} s is too long to wait for", r.exposure_s),
+        })? + self.readout_timeout;
         let frame = self.client.wait_for(&self.device, "CCD1", wait, "to send the frame", |h| h.updates > before);
         let blob = match frame {
             Ok(h) => h.vector,

@@ -94,6 +94,11 @@ impl Client {
         self.inner.lock().props.get(&key(device, name)).cloned()
     }
 
+    /// How many updates a property has had, without copying it (a BLOB property holds frames).
+    pub fn updates(&self, device: &str, name: &str) -> Option<u64> {
+        self.inner.lock().props.get(&key(device, name)).map(|h| h.updates)
+    }
+
     /// The devices the server has defined properties for.
     pub fn devices(&self) -> Vec<String> {
         let mut d: Vec<String> = self.inner.lock().props.keys().map(|(d, _)| d.clone()).collect();

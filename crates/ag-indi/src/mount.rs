@@ -125,6 +125,12 @@ impl IndiMount {
         min_arcsec: f64,
         measure: &mut dyn FnMut() -> Result<(f64, f64), DeviceError>,
     ) -> Result<crate::PulseCalibration, DeviceError> {
+        if !(pulse_ms.is_finite() && pulse_ms > 0.0 && pulse_ms <= self.max_offset_pulse_ms) {
+            return Err(refuse(format!(
+                "a calibration pulse of {pulse_ms} ms is not in (0, {}] ms",
+                self.max_offset_pulse_ms
+            )));
+        }
         let p0 = measure()?;
         self.raw_pulse("TELESCOPE_TIMED_GUIDE_WE", "TIMED_GUIDE_E", pulse_ms)?;
         let p1 = measure()?;
@@ -157,7 +163,7 @@ impl IndiMount {
     /// One pulse on one axis, waited for.
     fn raw_pulse(&self, property: &str, element: &str, ms: f64) -> Result<(), DeviceError> {
         let before = self.pulse(property, element, ms)?;
-        let t = Duration::from_secs_f64(ms / 1000.0) + self.command_timeout;
+        let t = pulse_wait(ms)? + self.command_timeout;
         self.client.finish_change(&self.device, property, before, t).map_err(dev)?;
         Ok(())
     }
@@ -277,7 +283,7 @@ impl IndiMount {
             sent.push(("TELESCOPE_TIMED_GUIDE_NS", self.pulse("TELESCOPE_TIMED_GUIDE_NS", el, ns_ms)?, ns_ms));
         }
         for (p, before, ms) in sent {
-            let t = Duration::from_secs_f64(ms / 1000.0) + self.command_timeout;
+            let t = pulse_wait(ms)? + self.command_timeout;
             let v = self.client.finish_change(&self.device, p, before, t).map_err(dev)?;
             if v.state == Some(PropState::Alert) {
                 return Err(refuse(format!("{}.{p} is in Alert", self.device)));
@@ -404,6 +410,11 @@ impl Tcs for IndiMount {
         }
         Err(refuse(format!("{} does not take offset rates ({dx}, {dy}) arcsec/s", self.device)))
     }
+}
+
+/// How long a pulse of `ms` lasts, refused when no Duration holds it (a limit set to infinity).
+fn pulse_wait(ms: f64) -> Result<Duration, DeviceError> {
+    Duration::try_from_secs_f64(ms / 1000.0).map_err(|_| refuse(format!("a pulse of {ms} ms cannot be timed")))
 }
 
 /// Zenith distance, azimuth (N = 0, E = 90) and parallactic angle (deg) of a place of date

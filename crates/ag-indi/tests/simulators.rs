@@ -54,7 +54,7 @@ fn the_simulators_slew_and_expose_and_the_frame_is_read() {
     let info = c.wait_for(CCD, "CCD_INFO", T, "to be defined", |_| true).unwrap().vector;
     let (nx, ny) = (info.number("CCD_MAX_X").unwrap() as usize, info.number("CCD_MAX_Y").unwrap() as usize);
     c.enable_blobs(CCD).unwrap();
-    let before = c.get(CCD, "CCD1").map_or(0, |h| h.updates);
+    let before = c.updates(CCD, "CCD1").unwrap_or(0);
     c.start_change(CCD, "CCD_EXPOSURE", &[("CCD_EXPOSURE_VALUE", Value::Number(1.0))]).unwrap();
     let blob = c.wait_for(CCD, "CCD1", T, "to send the frame", |h| h.updates > before).unwrap().vector;
     let Some(Value::Blob { format, data }) = blob.get("CCD1") else { panic!("no BLOB: {blob:?}") };

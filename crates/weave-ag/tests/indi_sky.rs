@@ -78,7 +78,7 @@ fn indis_ccd_simulator_draws_our_sky_and_the_ag_matches_it() {
     c.change_through_busy(SCOPE, "EQUATORIAL_EOD_COORD", &target, Duration::from_secs(5), Duration::from_secs(120))
         .unwrap();
     c.enable_blobs(CCD).unwrap();
-    let before = c.get(CCD, "CCD1").map_or(0, |h| h.updates);
+    let before = c.updates(CCD, "CCD1").unwrap_or(0);
     c.start_change(CCD, "CCD_EXPOSURE", &[("CCD_EXPOSURE_VALUE", Value::Number(2.0))]).unwrap();
     let blob = c.wait_for(CCD, "CCD1", T, "to send the frame", |h| h.updates > before).unwrap().vector;
     let Some(Value::Blob { data, .. }) = blob.get("CCD1") else { panic!("no BLOB") };
@@ -207,6 +207,8 @@ fn through_the_ag_device_traits_offsets_and_guide_pulses_move_the_stars_by_what_
         .reason
         .contains("limit"));
     assert!(camera.set_lamp(true).is_err());
+    let e = mount.calibrate(f64::NAN, 5.0, &mut || Ok((0.0, 0.0))).unwrap_err();
+    assert!(e.reason.contains("calibration pulse of NaN ms"), "{e}");
 }
 
 /// The imaging set-up of INDI's CCD simulator as the AG's generic imaging profile. Orientation
