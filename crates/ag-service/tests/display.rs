@@ -291,3 +291,42 @@ fn the_page_works_in_firefox_too() {
     assert_eq!(f.eval("window.agDisplay.errors.length"), 0, "{}", f.eval("window.agDisplay.errors"));
     s.stop();
 }
+
+/// Several viewers at once, one of them a second browser with a real 3840 x 2160 window opened
+/// while the OB guides: both pages load, show the same frames, and stay without errors. (A
+/// second Chromium at 4K twice never finished loading in fresh-clone CI runs under the earlier
+/// HTTP server, which gave every idle connection a thread; this test checks the case again.)
+#[test]
+fn two_viewers_at_once_one_on_a_4k_screen() {
+    let _serial = serial();
+    let s = start("127.0.0.1:0", None);
+    let base = format!("http://{}", s.addr);
+    assert_eq!(call("POST", &format!("{base}/api/v1/ob"), Some(common::OB), None).0, 201);
+    call("POST", &format!("{base}/api/v1/acquire"), Some("{}"), None);
+    let small = Chromium::start("display-viewer-a", 1280, 800);
+    let mut a = small.page();
+    a.navigate(&format!("{base}/"));
+    a.wait_for("the first viewer's stream", "window.agDisplay.connected", 30);
+    a.wait_for("guiding", "window.agDisplay.state === 'guiding'", 60);
+    let big = Chromium::start("display-viewer-4k", 3840, 2160);
+    let mut b = big.page();
+    b.navigate(&format!("{base}/"));
+    b.wait_for("the 4K viewer's stream", "window.agDisplay.connected", 30);
+    assert_eq!(b.eval("window.innerWidth").as_u64(), Some(3840));
+    b.wait_for("the frame laid out at 4K", "document.getElementById('frame').width > 2000", 30);
+    let overflow = "document.documentElement.scrollWidth <= window.innerWidth";
+    assert_eq!(b.eval(overflow), Value::Bool(true), "no horizontal scrolling at 3840 x 2160");
+    // Both show the same guide frame: wait in the 4K viewer for a frame the first has shown.
+    let shown = "window.agDisplay.frameShown";
+    b.wait_for("a guide frame in the 4K viewer", &format!("{shown} != null && {shown} > 0"), 60);
+    let target = b.eval(shown).as_u64().unwrap() + 1;
+    let both = format!("{shown} >= {target}");
+    a.wait_for("the next frame in the first viewer", &both, 60);
+    b.wait_for("the next frame in the 4K viewer", &both, 60);
+    assert_eq!(a.eval("window.agDisplay.state"), b.eval("window.agDisplay.state"));
+    for p in [&mut a, &mut b] {
+        assert!(p.console_errors.is_empty(), "console errors: {:?}", p.console_errors);
+        assert_eq!(p.eval("window.agDisplay.errors.length"), 0, "{}", p.eval("window.agDisplay.errors"));
+    }
+    s.stop();
+}
