@@ -25,6 +25,13 @@ pub struct IndiCamera {
     /// Timeout for property changes (the window).
     pub command_timeout: Duration,
     window: Option<Window>,
+    /// The client's count of the driver's losses when last connected.
+    losses: u64,
+    reconnections: u64,
+    /// The detector (CCD_INFO's size and pixel size) and the optics (SCOPE_INFO's focal length
+    /// and aperture, if stated) as first found: what the AG's profile was made from.
+    geometry: (usize, usize, f64),
+    optics: Option<(f64, f64)>,
 }
 
 const DEV: &str = "INDI camera";
@@ -47,15 +54,80 @@ impl IndiCamera {
             client.wait_for(device, p, t, "to be defined", |_| true).map_err(dev)?;
         }
         client.enable_blobs(device).map_err(dev)?;
+        let geometry = usable_geometry(&client, device, t)?;
+        let optics = optics_of(&client, device);
         Ok(IndiCamera {
-            client,
+            geometry,
+            optics,
             device: device.to_string(),
             profile_name: profile_name.to_string(),
             cards,
             readout_timeout: Duration::from_secs(60),
             command_timeout: Duration::from_secs(10),
             window: None,
+            losses: client.losses(device),
+            reconnections: 0,
+            client,
         })
+    }
+
+    /// The optics (focal length, aperture in mm) the frames must be drawn with: set back on a
+    /// driver that returns without them (by default, SCOPE_INFO as first found).
+    pub fn with_optics(mut self, focal_length_mm: f64, aperture_mm: f64) -> IndiCamera {
+        self.optics = Some((focal_length_mm, aperture_mm));
+        self
+    }
+
+    /// How many times the camera's driver went away and the camera was connected again.
+    pub fn reconnections(&self) -> u64 {
+        self.reconnections
+    }
+
+    /// A camera whose driver went away (stopped, killed, restarted by indiserver) is connected
+    /// again once it is back, its BLOBs asked for again and its window forgotten (a new driver
+    /// starts at full frame); while it is away, an error saying so at once. A driver that
+    /// returns with another focal length (a restarted driver forgets it) has it set back, so
+    /// that the frames match the profile; one with another detector is refused.
+    fn ensure_connected(&mut self) -> Result<(), DeviceError> {
+        let losses = self.client.losses(&self.device);
+        if losses == self.losses && self.client.is_connected(&self.device) {
+            return Ok(());
+        }
+        if self.client.get(&self.device, "CONNECTION").is_none() {
+            return Err(DeviceError {
+                device: DEV,
+                reason: format!("{} is not on the INDI server (its driver stopped?)", self.device),
+            });
+        }
+        self.client.connect_device(&self.device, self.command_timeout).map_err(dev)?;
+        for p in ["CCD_EXPOSURE", "CCD1", "CCD_INFO"] {
+            self.client.wait_for(&self.device, p, self.command_timeout, "to be defined", |_| true).map_err(dev)?;
+        }
+        // A freshly connected driver states its detector a moment after defining CCD_INFO.
+        let geometry = usable_geometry(&self.client, &self.device, self.command_timeout)?;
+        if geometry != self.geometry {
+            return Err(DeviceError {
+                device: DEV,
+                reason: format!(
+                    "{} came back with another detector ({geometry:?}, was {:?}: columns, rows, pixel um): \
+                     frames refused",
+                    self.device, self.geometry
+                ),
+            });
+        }
+        if let Some((focal, aperture)) = self.optics {
+            if optics_of(&self.client, &self.device) != self.optics {
+                let els = [("FOCAL_LENGTH", Value::Number(focal)), ("APERTURE", Value::Number(aperture))];
+                self.client.change(&self.device, "SCOPE_INFO", &els, self.command_timeout).map_err(dev)?;
+            }
+        }
+        self.client.enable_blobs(&self.device).map_err(dev)?;
+        self.window = None;
+        if losses != self.losses {
+            self.reconnections += 1;
+        }
+        self.losses = losses;
+        Ok(())
     }
 
     /// The detector's size (CCD_INFO's CCD_MAX_X, CCD_MAX_Y) and pixel size (um).
@@ -98,6 +170,26 @@ impl IndiCamera {
     }
 }
 
+/// CCD_INFO's size and pixel size once the driver states them (non-zero), within `t`.
+fn usable_geometry(client: &Client, device: &str, t: Duration) -> Result<(usize, usize, f64), DeviceError> {
+    let h = client
+        .wait_for(device, "CCD_INFO", t, "to state the detector's size", |h| {
+            ["CCD_MAX_X", "CCD_MAX_Y", "CCD_PIXEL_SIZE_X"]
+                .iter()
+                .all(|e| h.vector.number(e).is_some_and(|v| v.is_finite() && v > 0.0))
+        })
+        .map_err(dev)?;
+    let n = |e: &str| h.vector.number(e).unwrap_or(0.0);
+    Ok((n("CCD_MAX_X") as usize, n("CCD_MAX_Y") as usize, n("CCD_PIXEL_SIZE_X")))
+}
+
+/// SCOPE_INFO's focal length and aperture (mm), if the driver has them and states a focal length.
+fn optics_of(client: &Client, device: &str) -> Option<(f64, f64)> {
+    let h = client.get(device, "SCOPE_INFO")?;
+    let focal = h.vector.number("FOCAL_LENGTH").filter(|f| f.is_finite() && *f > 0.0)?;
+    Some((focal, h.vector.number("APERTURE").filter(|a| a.is_finite()).unwrap_or(0.0)))
+}
+
 fn card_of(v: &ag_imaging::fits::Value) -> CardValue {
     use ag_imaging::fits::Value as V;
     match v {
@@ -113,6 +205,7 @@ const STRUCTURAL: &[&str] = &["SIMPLE", "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "
 
 impl Camera for IndiCamera {
     fn expose(&mut self, r: &ExposeRequest) -> Result<Frame, DeviceError> {
+        self.ensure_connected()?;
         let held = self
             .client
             .get(&self.device, "CCD_EXPOSURE")

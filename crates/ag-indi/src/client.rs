@@ -28,6 +28,9 @@ pub struct Held {
 #[derive(Default)]
 struct State {
     props: HashMap<(String, String), Held>,
+    /// Per device, how many times its properties were all deleted (its driver stopped or
+    /// restarted).
+    losses: HashMap<String, u64>,
     messages: VecDeque<(Option<String>, String)>,
     closed: Option<IndiError>,
 }
@@ -112,8 +115,19 @@ impl Client {
         self.inner.lock().messages.iter().cloned().collect()
     }
 
-    /// Wait until the property exists and `ready` holds for it; an Alert, a closed connection or
-    /// the timeout is an error naming the property.
+    /// How many times the device's driver has gone away (all its properties deleted) since the
+    /// connection opened: a device whose count moved has lost whatever state was set on it.
+    pub fn losses(&self, device: &str) -> u64 {
+        self.inner.lock().losses.get(device).copied().unwrap_or(0)
+    }
+
+    /// Whether the device is on the server and connected (its CONNECTION switch on).
+    pub fn is_connected(&self, device: &str) -> bool {
+        self.get(device, "CONNECTION").and_then(|h| h.vector.switch("CONNECT")) == Some(true)
+    }
+
+    /// Wait until the property exists and `ready` holds for it; an Alert, a closed connection,
+    /// the property deleted meanwhile (its driver gone) or the timeout is an error naming it.
     pub fn wait_for(
         &self,
         device: &str,
@@ -125,11 +139,15 @@ impl Client {
         let deadline = Instant::now() + timeout;
         let k = key(device, name);
         let mut st = self.inner.lock();
+        let losses = st.losses.get(device).copied().unwrap_or(0);
         loop {
             if let Some(h) = st.props.get(&k) {
                 if ready(h) {
                     return Ok(h.clone());
                 }
+            }
+            if st.losses.get(device).copied().unwrap_or(0) != losses {
+                return Err(IndiError::Gone(format!("{device}.{name}")));
             }
             if let Some(e) = &st.closed {
                 return Err(e.clone());
@@ -282,7 +300,10 @@ fn apply(inner: &Inner, m: Message) {
             Some(n) => {
                 st.props.remove(&key(&device, &n));
             }
-            None => st.props.retain(|(d, _), _| *d != device),
+            None => {
+                st.props.retain(|(d, _), _| *d != device);
+                *st.losses.entry(device).or_insert(0) += 1;
+            }
         },
         Message::Text { device, text } => {
             if st.messages.len() >= MESSAGES_KEPT {

@@ -51,4 +51,7 @@ pub enum IndiError {
     /// The server has no such property (yet).
     #[error("{0}: no such property on the server")]
     Missing(String),
+    /// A property was deleted while it was awaited: its driver stopped or restarted.
+    #[error("{0} was deleted while awaited: its driver stopped or restarted")]
+    Gone(String),
 }

@@ -33,6 +33,11 @@ struct Demand {
     field: Pointing,
     offset: (f64, f64),
     guiding: bool,
+    /// Where the mount last said it pointed (RA h, Dec deg of date), to send it back there if
+    /// its driver restarts.
+    last_seen: Option<(f64, f64)>,
+    /// The client's count of the driver's losses when last connected.
+    losses: u64,
 }
 
 /// An INDI mount. Clones share one mount and one demand (the camera's header cards come from
@@ -87,13 +92,15 @@ impl IndiMount {
             None => [0.0, 0.0, 0.0],
         };
         let m = IndiMount {
-            client,
+            client: client.clone(),
             device: device.to_string(),
             clock,
             demand: Arc::new(std::sync::Mutex::new(Demand {
                 field: Pointing { ra_deg: 0.0, dec_deg: 0.0, sky_pa_deg: 0.0 },
                 offset: (0.0, 0.0),
                 guiding: false,
+                last_seen: None,
+                losses: client.losses(device),
             })),
             slew_timeout: Duration::from_secs(180),
             command_timeout: Duration::from_secs(10),
@@ -171,10 +178,42 @@ impl IndiMount {
     /// Slew to `field` but point `dx`, `dy` arcsec (East, North) away from it: a pointing
     /// error of known size, for rehearsals and tests (the AG's acquisition is to remove it).
     pub fn slew_with_error(&mut self, field: Pointing, dx_arcsec: f64, dy_arcsec: f64) -> Result<(), DeviceError> {
-        *self.demand() = Demand { field, offset: (dx_arcsec, dy_arcsec), guiding: false };
+        self.recover()?;
+        self.set_demand(field, (dx_arcsec, dy_arcsec));
         self.go()?;
         self.demand().offset = (0.0, 0.0);
         Ok(())
+    }
+
+    /// A new field and offset, the loop open.
+    fn set_demand(&self, field: Pointing, offset: (f64, f64)) {
+        let mut d = self.demand();
+        (d.field, d.offset, d.guiding) = (field, offset, false);
+    }
+
+    /// A mount whose driver went away and came back has lost its pointing (the simulator's
+    /// returns where it parks): connect it again and send it back to where it last said it
+    /// pointed (Ok(true) when it was). While it is away: an error saying so at once.
+    pub fn recover(&self) -> Result<bool, DeviceError> {
+        let losses = self.client.losses(&self.device);
+        if losses == self.demand().losses && self.client.is_connected(&self.device) {
+            return Ok(false);
+        }
+        if self.client.get(&self.device, "CONNECTION").is_none() {
+            return Err(refuse(format!("{} is not on the INDI server (its driver stopped?)", self.device)));
+        }
+        let back = self.demand().last_seen;
+        self.client.connect_device(&self.device, self.command_timeout).map_err(dev)?;
+        for p in ["EQUATORIAL_EOD_COORD", "ON_COORD_SET"] {
+            self.client.wait_for(&self.device, p, self.command_timeout, "to be defined", |_| true).map_err(dev)?;
+        }
+        self.demand().losses = losses;
+        if let Some((ra_h, dec)) = back {
+            let (ra, dec) = ag_astrometry::equinox_of_date_to_icrs(ra_h * 15.0, dec, self.clock.now())
+                .map_err(|e| refuse(e.to_string()))?;
+            self.goto(Pointing { ra_deg: ra, dec_deg: dec, sky_pa_deg: 0.0 })?;
+        }
+        Ok(true)
     }
 
     fn demand(&self) -> std::sync::MutexGuard<'_, Demand> {
@@ -195,11 +234,16 @@ impl IndiMount {
                 .number(&self.device, "EQUATORIAL_EOD_COORD", e)
                 .ok_or_else(|| refuse(format!("{}.EQUATORIAL_EOD_COORD has no {e}", self.device)))
         };
-        Ok((n("RA")?, n("DEC")?))
+        let here = (n("RA")?, n("DEC")?);
+        // Only a connected mount's place is where it points.
+        if self.client.is_connected(&self.device) && self.client.losses(&self.device) == self.demand().losses {
+            self.demand().last_seen = Some(here);
+        }
+        Ok(here)
     }
 
     /// Go to the field offset by the current offsets, and wait until the mount is there.
-    fn go(&mut self) -> Result<(), DeviceError> {
+    fn go(&self) -> Result<(), DeviceError> {
         let d = *self.demand();
         self.goto(d.field.offset_by(d.offset.0, d.offset.1))
     }
@@ -207,7 +251,7 @@ impl IndiMount {
     /// Move by (dx, dy) arcsec from where the mount is now: an offset is relative, so whatever
     /// error the pointing had stays what it was, as on a TCS (a goto to the field plus the
     /// offsets would undo the error the AG measured, and overshoot by it).
-    fn go_by(&mut self, dx_arcsec: f64, dy_arcsec: f64) -> Result<(), DeviceError> {
+    fn go_by(&self, dx_arcsec: f64, dy_arcsec: f64) -> Result<(), DeviceError> {
         let here = self.pointing_now()?;
         self.goto(here.offset_by(dx_arcsec, dy_arcsec))
     }
@@ -217,7 +261,7 @@ impl IndiMount {
     /// Dec finishes: 126 arcsec after a 10 s slew) is sent again, up to `goto_attempts` times in
     /// all, until within `goto_tolerance_arcsec`; then it is left where it says it is, and the
     /// AG's acquisition removes the rest.
-    fn goto(&mut self, target: Pointing) -> Result<(), DeviceError> {
+    fn goto(&self, target: Pointing) -> Result<(), DeviceError> {
         self.client
             .change(&self.device, "ON_COORD_SET", &[("TRACK", Value::Switch(true))], self.command_timeout)
             .map_err(dev)?;
@@ -345,11 +389,13 @@ impl Tcs for IndiMount {
     }
 
     fn slew(&mut self, field: Pointing) -> Result<(), DeviceError> {
-        *self.demand() = Demand { field, offset: (0.0, 0.0), guiding: false };
+        self.recover()?;
+        self.set_demand(field, (0.0, 0.0));
         self.go()
     }
 
     fn move_field(&mut self, field: Pointing) -> Result<(), DeviceError> {
+        self.recover()?;
         self.demand().field = field;
         self.go()
     }
@@ -358,6 +404,7 @@ impl Tcs for IndiMount {
         if !(dx_arcsec.is_finite() && dy_arcsec.is_finite()) {
             return Err(refuse(format!("offset ({dx_arcsec}, {dy_arcsec}) arcsec is not a number")));
         }
+        self.recover()?;
         let before = self.demand().offset;
         self.demand().offset = (before.0 + dx_arcsec, before.1 + dy_arcsec);
         // A small offset goes as pulses: a goto on the INDI telescope simulator leaves RA ahead
@@ -393,6 +440,12 @@ impl Tcs for IndiMount {
             return Err(refuse(format!(
                 "{} has no rotator: a rotation of {} deg cannot be guided",
                 self.device, c.drot_deg
+            )));
+        }
+        if self.recover()? {
+            return Err(refuse(format!(
+                "{}'s driver restarted: it was connected again and sent back to where it last pointed",
+                self.device
             )));
         }
         // The correction is the measured error of the pointing (East and North of where it

@@ -79,6 +79,9 @@ pub struct Api {
     pub(crate) ws_clients: AtomicUsize,
     /// The service is stopping: event clients are closed.
     pub(crate) closing: std::sync::atomic::AtomicBool,
+    /// How long loading an OB may take: it includes the slew (and on INDI devices the camera's
+    /// orientation and the pulse calibration), which simulated devices do at once.
+    pub(crate) load_timeout: Duration,
 }
 
 use std::sync::Mutex;
@@ -160,7 +163,7 @@ impl Api {
                     if !self.send(Control::Load(Box::new(ob), tx)) {
                         return error(req, 503, "the guide thread has stopped", json!({}));
                     }
-                    match rx.recv_timeout(Duration::from_secs(10)) {
+                    match rx.recv_timeout(self.load_timeout) {
                         Ok(Ok(id)) => reply_json(req, 201, &json!({"ob_id": id})),
                         Ok(Err((why, state))) => error(req, 409, &why, json!({"state": state})),
                         Err(_) => error(req, 503, "the guide thread did not answer", json!({})),

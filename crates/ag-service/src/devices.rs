@@ -24,7 +24,7 @@ use serde_json::json;
 use crate::runner::{Inbox, Operation, Shared};
 
 /// Which devices the service drives.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub enum Devices {
     /// The simulated TCS and camera in-process (a fresh telescope per OB, its errors drawn from
     /// the seed and the OB id).
@@ -42,6 +42,8 @@ pub enum Devices {
         /// The servers' shared secret, if they want one.
         token: Option<String>,
     },
+    /// A CCD and a mount on an INDI server, guided as an imaging guider (LIFU OBs).
+    Indi(crate::indi::IndiOptions),
 }
 
 /// A TCS the guide thread may read (`Sync`: its reads are shared with the engine's view).
@@ -51,9 +53,21 @@ pub type ReadTcs = Box<dyn Tcs + Sync>;
 /// WEAVE-Tumble-Less plate's three).
 pub type Fields = Vec<(Pointing, Vec<FibreTarget>)>;
 
-/// What a set-up found: a TCS handle for the guide thread's reads, and the fields with the MOS
-/// fibres in use.
-pub type SetupResult = Result<(ReadTcs, Fields), String>;
+/// What a set-up found.
+pub struct SetUp {
+    /// A TCS handle for the guide thread's reads.
+    pub tcs: ReadTcs,
+    /// The fields with the MOS fibres in use.
+    pub fields: Fields,
+    /// Which of the instrument's profiles the frames match (an imaging guider's orientation
+    /// solved on the first frame; 0 for WEAVE).
+    pub profile: usize,
+    /// What the set-up did that the operator should know (the orientation, the calibration).
+    pub note: Option<String>,
+}
+
+/// A set-up, or why the field cannot be observed.
+pub type SetupResult = Result<SetUp, String>;
 
 /// What the device worker sets up for an OB.
 pub struct SetupRequest {
@@ -152,6 +166,7 @@ pub fn device_worker(
     seed: u64,
     shared: Arc<Shared>,
     devices: Devices,
+    mut indi: Option<crate::indi::IndiRig>,
 ) {
     let profile = InstrumentProfile::weave();
     let sky = SyntheticSky::default();
@@ -172,23 +187,28 @@ pub fn device_worker(
                                 clock: sim_clock,
                                 faults,
                             });
-                            (Box::new(tcs) as ReadTcs, fields)
+                            SetUp { tcs: Box::new(tcs), fields, profile: 0, note: None }
                         })
                     }
-                    Devices::Remote { .. } if !request.faults.faults.is_empty() => {
+                    Devices::Remote { .. } | Devices::Indi(_) if !request.faults.faults.is_empty() => {
                         Err("fault plans are for the simulated devices (--devices sim)".into())
                     }
+                    Devices::Indi(options) => set_up_indi(&mut indi, options, &sky, request).map(|(r, set_up)| {
+                        rig = Some(r);
+                        set_up
+                    }),
                     Devices::Remote { tcs, camera, guide_link, token } => {
                         let servers = (tcs.as_str(), camera.as_str(), token.as_deref());
                         set_up_remote(servers, guide_link.as_deref(), request).map(|(r, reads, fields)| {
                             rig = Some(r);
-                            (reads, fields)
+                            SetUp { tcs: reads, fields, profile: 0, note: None }
                         })
                     }
                 };
-                // The simulated TCS publishes through the service; a remote TCS publishes itself
-                // (`sim tcs --redis`), or the AG falls back on its answers and says so.
-                if let (Some(r), Devices::Sim) = (&rig, &devices) {
+                // The simulated TCS and an INDI mount publish through the service; a remote TCS
+                // publishes itself (`sim tcs --redis`), or the AG falls back on its answers and
+                // says so.
+                if let (Some(r), true) = (&rig, publishes(&devices)) {
                     publish_tcs(&shared, &*r.tcs);
                 }
                 let _ = reply.send(r);
@@ -212,7 +232,7 @@ pub fn device_worker(
                             }
                             None => perform(request, &mut *r.tcs, &mut *r.camera, &*r.clock, Some(&sky)),
                         };
-                        if devices == Devices::Sim {
+                        if publishes(&devices) {
                             publish_tcs(&shared, &*r.tcs);
                         }
                         e
@@ -244,7 +264,7 @@ pub fn device_worker(
             DeviceMsg::Operation(id, op) => {
                 let result = match &devices {
                     Devices::Sim => run_operation(&op, &clock, seed ^ id.wrapping_mul(0x5851_F42D)),
-                    Devices::Remote { .. } => {
+                    Devices::Remote { .. } | Devices::Indi(_) => {
                         Err("focus runs and calibrations need the simulated devices (--devices sim)".into())
                     }
                 };
@@ -255,6 +275,43 @@ pub fn device_worker(
             DeviceMsg::Stop => return,
         }
     }
+}
+
+/// Whether the service publishes the TCS's state (the TCS cannot itself).
+fn publishes(devices: &Devices) -> bool {
+    matches!(devices, Devices::Sim | Devices::Indi(_))
+}
+
+/// The INDI devices for an OB: connected again if the server's connection closed, slewed, the
+/// camera's orientation solved and the pulses calibrated when due (`crate::indi`).
+fn set_up_indi(
+    indi: &mut Option<crate::indi::IndiRig>,
+    options: &crate::indi::IndiOptions,
+    sky: &SyntheticSky,
+    request: SetupRequest,
+) -> Result<(Rig, SetUp), String> {
+    if request.fibres.is_some() {
+        return Err("INDI devices guide as an imaging guider: LIFU OBs only".into());
+    }
+    if !indi.as_ref().is_some_and(|r| r.is_open()) {
+        *indi = Some(crate::indi::IndiRig::connect(options)?);
+    }
+    let Some(r) = indi.as_mut() else { return Err("no INDI connection".into()) };
+    let prepared = r.prepare(request.field, (0.0, 0.0), sky)?;
+    let clock: Arc<dyn Clock> = Arc::new(ag_devices::SystemClock);
+    let rig = Rig { tcs: Box::new(r.mount()), camera: Box::new(r.camera()?), clock, faults: None };
+    let note = format!(
+        "INDI: {}{}",
+        prepared.calibration,
+        if prepared.calibrated_now { " (calibrated now)" } else { " (kept from an earlier OB)" }
+    );
+    let set_up = SetUp {
+        tcs: Box::new(r.mount()),
+        fields: vec![(request.field, Vec::new())],
+        profile: prepared.orientation,
+        note: Some(note),
+    };
+    Ok((rig, set_up))
 }
 
 /// The TCS publishes its state and weather on the noticeboard, as the observatory's TCS does

@@ -15,6 +15,7 @@ pub mod api;
 pub mod devices;
 pub mod events;
 pub mod http;
+pub mod indi;
 pub mod noticeboard;
 pub mod ob;
 pub mod observatory;
@@ -136,21 +137,25 @@ impl Service {
             operations: Mutex::new(Default::default()),
             observatory,
         });
-        let (inbox, guide) = runner::spawn(config.sim.clone(), shared.clone()).map_err(ServiceError::Start)?;
+        let (inbox, guide, profile) = runner::spawn(config.sim.clone(), shared.clone()).map_err(ServiceError::Start)?;
         let api = Arc::new(api::Api {
             shared,
             inbox: Mutex::new(inbox.clone()),
             token: config.token.clone(),
             ws_clients: AtomicUsize::new(0),
             closing: std::sync::atomic::AtomicBool::new(false),
+            load_timeout: match config.sim.devices {
+                devices::Devices::Indi(_) => crate::indi::LOAD_TIMEOUT,
+                _ => std::time::Duration::from_secs(10),
+            },
         });
         let phd2 = match &config.phd2 {
             Some(listen) => {
                 let devices = match config.sim.devices {
                     devices::Devices::Sim => "simulated",
                     devices::Devices::Remote { .. } => "remote",
+                    devices::Devices::Indi(_) => "INDI",
                 };
-                let profile = ag_astrometry::InstrumentProfile::weave();
                 let started = phd2::Phd2Server::start(listen, api.shared.clone(), inbox.clone(), devices, &profile);
                 match started {
                     Ok(p) => Some(p),

@@ -208,8 +208,12 @@ pub struct SimSetup {
     pub devices: crate::devices::Devices,
 }
 
-/// Start the two threads; the inbox's sender is the API's way in.
-pub fn spawn(setup: SimSetup, shared: Arc<Shared>) -> Result<(Sender<Inbox>, std::thread::JoinHandle<()>), String> {
+/// The API's way in (the guide thread's inbox), the guide thread, and the instrument's first
+/// profile (its plate scale, for the PHD2 front end).
+pub type Spawned = (Sender<Inbox>, std::thread::JoinHandle<()>, InstrumentProfile);
+
+/// Start the two threads.
+pub fn spawn(setup: SimSetup, shared: Arc<Shared>) -> Result<Spawned, String> {
     let clock = Arc::new(SimulatedClock::new(setup.start, setup.speed).map_err(|e| e.to_string())?);
     let (inbox_tx, inbox_rx) = std::sync::mpsc::channel::<Inbox>();
     let (dev_tx, dev_rx) = std::sync::mpsc::channel::<DeviceMsg>();
@@ -218,15 +222,25 @@ pub fn spawn(setup: SimSetup, shared: Arc<Shared>) -> Result<(Sender<Inbox>, std
     let seed = setup.seed;
     let worker_shared = shared.clone();
     let devices = setup.devices.clone();
+    // INDI devices are connected now: the imaging guider's profiles come from the camera, and
+    // a server that cannot be reached stops the start with the reason.
+    let (instrument, indi) = match &devices {
+        crate::devices::Devices::Indi(o) => {
+            let rig = crate::indi::IndiRig::connect(o)?;
+            (Instrument::imaging(&rig)?, Some(rig))
+        }
+        _ => (Instrument::weave(), None),
+    };
+    let first_profile = instrument.profile(0).clone();
     std::thread::Builder::new()
         .name("ag-devices".into())
-        .spawn(move || device_worker(dev_rx, answers, worker_clock, seed, worker_shared, devices))
+        .spawn(move || device_worker(dev_rx, answers, worker_clock, seed, worker_shared, devices, indi))
         .map_err(|e| e.to_string())?;
     let guide = std::thread::Builder::new()
         .name("ag-guide".into())
-        .spawn(move || guide_thread(inbox_rx, dev_tx, shared, setup.out))
+        .spawn(move || guide_thread(inbox_rx, dev_tx, shared, setup.out, instrument))
         .map_err(|e| e.to_string())?;
-    Ok((inbox_tx, guide))
+    Ok((inbox_tx, guide, first_profile))
 }
 
 /// Step the engine with the TCS seen through the noticeboard; say when the weather's source
@@ -302,6 +316,8 @@ impl AnyEngine<'_> {
 /// One OB on the guide thread.
 struct Ob<'p> {
     engine: AnyEngine<'p>,
+    /// The instrument's profile the OB's frames match.
+    profile: usize,
     /// The TCS for the engine's reads (commands go to the device worker).
     tcs: ReadTcs,
     csv: Option<CsvWriter<std::io::BufWriter<std::fs::File>>>,
@@ -346,27 +362,61 @@ struct Wtl {
     advance: bool,
 }
 
-/// The engine of one field of an OB.
+/// What the AG guides: WEAVE (its profile), or an imaging guider on INDI devices (its eight
+/// orientations, the one in use solved per OB by the device set-up, and its engine settings).
+pub struct Instrument {
+    profiles: Vec<InstrumentProfile>,
+    imaging: Option<crate::indi::IndiOptions>,
+}
+
+impl Instrument {
+    /// WEAVE.
+    pub fn weave() -> Instrument {
+        Instrument { profiles: vec![InstrumentProfile::weave()], imaging: None }
+    }
+
+    /// The imaging guider on the INDI devices `rig` found.
+    pub fn imaging(rig: &crate::indi::IndiRig) -> Result<Instrument, String> {
+        let profiles = rig.setup().orientations().iter().map(|s| s.profile()).collect::<Result<_, _>>();
+        Ok(Instrument { profiles: profiles.map_err(|e| e.to_string())?, imaging: Some(rig.options().clone()) })
+    }
+
+    /// Profile `k`, or the first.
+    fn profile(&self, k: usize) -> &InstrumentProfile {
+        self.profiles.get(k).unwrap_or(&self.profiles[0])
+    }
+
+    fn lifu_config(&self, profile: &InstrumentProfile) -> LifuConfig {
+        match &self.imaging {
+            Some(o) => crate::indi::lifu_config(profile, o),
+            None => LifuConfig::new(profile),
+        }
+    }
+}
+
+/// The engine of one field of an OB, on the instrument's profile `k`.
 fn engine_for<'p>(
-    profile: &'p InstrumentProfile,
+    instrument: &'p Instrument,
+    k: usize,
     req: &ObRequest,
     field: Pointing,
     fibres: Vec<FibreTarget>,
     now: &UtcTime,
 ) -> AnyEngine<'p> {
+    let profile = instrument.profile(k);
     if req.is_mos() {
         let guider = MosGuider::new(profile, MosConfig::new(profile));
         let plan = ag_guide::mos::MosPlan { field, ..req.mos_plan(fibres) };
         AnyEngine::Mos(Box::new(guider.into_engine(&plan, req.auto_guide)))
     } else {
-        let guider = LifuGuider::new(profile, LifuConfig::new(profile));
+        let guider = LifuGuider::new(profile, instrument.lifu_config(profile));
         AnyEngine::Lifu(Box::new(guider.into_engine(&req.plan(now), req.auto_guide)))
     }
 }
 
 /// Go on to a WTL plate's next field: a blind slew, a fresh engine on its fibres, started.
 fn next_wtl_field<'p>(
-    profile: &'p InstrumentProfile,
+    instrument: &'p Instrument,
     shared: &Shared,
     devices: &Sender<DeviceMsg>,
     o: &mut Ob<'p>,
@@ -386,7 +436,7 @@ fn next_wtl_field<'p>(
     if let Err(e) = slewed {
         emit(shared, json!({"kind": "warning", "message": format!("WTL field {}: slew failed: {e}", w.field)}));
     }
-    o.engine = engine_for(profile, &w.request, field, fibres, &o.tcs.time());
+    o.engine = engine_for(instrument, o.profile, &w.request, field, fibres, &o.tcs.time());
     step_engine(shared, o, Event::Start)
 }
 
@@ -459,7 +509,7 @@ fn begin(shared: &Shared, name: &str, until: crate::operations::Until) -> u64 {
 /// Set up the devices for an OB and make its engine; the reason when the field cannot be
 /// observed.
 fn load<'p>(
-    profile: &'p InstrumentProfile,
+    instrument: &'p Instrument,
     shared: &Shared,
     devices: &Sender<DeviceMsg>,
     out: Option<&std::path::Path>,
@@ -470,11 +520,20 @@ fn load<'p>(
     let fibres = req.is_mos().then(|| req.fibre_targets());
     let request =
         SetupRequest { field: req.pointing(), ob_id: req.ob_id, fibres, wtl: req.wtl, faults: req.fault_plan() };
+    if instrument.imaging.is_some() {
+        event(json!({"kind": "info", "message": format!(
+            "OB {}: the INDI devices are being set up (the slew, the camera's orientation, the pulse calibration when due)",
+            req.ob_id)}));
+    }
     let _ = devices.send(DeviceMsg::Setup(request, tx));
-    let (tcs, fields) = rx
+    let set_up = rx
         .recv()
         .unwrap_or_else(|_| Err("the device worker is gone".into()))
-        .map_err(|e| format!("the simulated telescope cannot observe the field: {e}"))?;
+        .map_err(|e| format!("the telescope cannot observe the field: {e}"))?;
+    let crate::devices::SetUp { tcs, fields, profile, note } = set_up;
+    if let Some(note) = note {
+        event(json!({"kind": "info", "message": note}));
+    }
     // The TCS has published its state and weather: let the board thread read them back before
     // the engine first looks (a board that is down does not hold the OB up for long).
     let (read_tx, read_rx) = std::sync::mpsc::channel();
@@ -484,7 +543,7 @@ fn load<'p>(
         {
             let mut fields: std::collections::VecDeque<_> = fields.into();
             let (field, fibres) = fields.pop_front().ok_or("the set-up gave no field")?;
-            let engine = engine_for(profile, req, field, fibres, &tcs.time());
+            let engine = engine_for(instrument, profile, req, field, fibres, &tcs.time());
             let wtl = req.wtl.then(|| Wtl { field: 1, next: fields, request: Box::new(req.clone()), advance: false });
             // The OB's files, as `simulate` writes them: telemetry.csv (flushed per row), ag.log
             // (a line per frame, then the OB's end) and telemetry.fits at the end.
@@ -506,6 +565,7 @@ fn load<'p>(
             };
             let ob = Ob {
                 engine,
+                profile,
                 tcs,
                 csv,
                 files,
@@ -688,9 +748,14 @@ fn set_state(shared: &Shared, to: ServiceState, reason: String) {
     emit(shared, json!({"kind": "state_changed", "from": from, "to": to, "reason": reason}));
 }
 
-fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<Shared>, out: Option<PathBuf>) {
+fn guide_thread(
+    inbox: Receiver<Inbox>,
+    devices: Sender<DeviceMsg>,
+    shared: Arc<Shared>,
+    out: Option<PathBuf>,
+    instrument: Instrument,
+) {
     use crate::operations::Until;
-    let profile = InstrumentProfile::weave();
     let mut ob: Option<Ob<'_>> = None;
     let mut busy: Option<ServiceState> = None;
     let mut shutting_down = false;
@@ -712,7 +777,7 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
                     let _ = reply.send(Err((format!("the AG is {}: stop or abort it first", state.name()), state)));
                     continue;
                 }
-                match load(&profile, &shared, &devices, out.as_deref(), &req) {
+                match load(&instrument, &shared, &devices, out.as_deref(), &req) {
                     Ok(new) => {
                         ob = Some(new);
                         let _ = reply.send(Ok(req.ob_id));
@@ -813,7 +878,7 @@ fn guide_thread(inbox: Receiver<Inbox>, devices: Sender<DeviceMsg>, shared: Arc<
         let Some(o) = ob.as_mut() else { continue };
         apply_outputs(&shared, &devices, o, outputs);
         if o.wtl.as_ref().is_some_and(|w| w.advance) && !shutting_down {
-            let outputs = next_wtl_field(&profile, &shared, &devices, o);
+            let outputs = next_wtl_field(&instrument, &shared, &devices, o);
             apply_outputs(&shared, &devices, o, outputs);
         }
         {

@@ -39,9 +39,50 @@ impl IndiServer {
         format!("127.0.0.1:{}", self.port)
     }
 
+    fn fifo(&self) -> PathBuf {
+        self.dir.join("indififo")
+    }
+
+    /// Tell the server, through its FIFO, to stop a driver (`indi_simulator_ccd`): its devices'
+    /// properties are deleted for every client, and it is not restarted.
+    pub fn stop_driver(&self, driver: &str) {
+        self.control(&format!("stop {driver}"));
+    }
+
+    /// Tell the server to start a driver again.
+    pub fn start_driver(&self, driver: &str) {
+        self.control(&format!("start {driver}"));
+    }
+
+    fn control(&self, line: &str) {
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new().write(true).open(self.fifo()).expect("indiserver's FIFO");
+        writeln!(f, "{line}").expect("writing to indiserver's FIFO");
+    }
+
+    /// SIGKILL a driver's process (its latest pid in the server's log), as a crash: the server
+    /// deletes its devices' properties and restarts it at once. Whether a pid was found.
+    pub fn kill_driver(&self, driver: &str) -> bool {
+        let prefix = format!("Driver {driver}: pid=");
+        let pid = self
+            .log()
+            .lines()
+            .rev()
+            .filter_map(|l| l.split_once(&prefix))
+            .find_map(|(_, r)| r.split_whitespace().next().and_then(|p| p.parse::<u32>().ok()));
+        match pid {
+            Some(p) => Command::new("kill").args(["-KILL", &p.to_string()]).status().is_ok_and(|s| s.success()),
+            None => false,
+        }
+    }
+
     /// (Re)start on the same port.
     pub fn spawn(&mut self) {
         use std::os::unix::process::CommandExt;
+        if !self.fifo().exists() {
+            let made = Command::new("mkfifo").arg(self.fifo()).status();
+            assert!(made.is_ok_and(|s| s.success()), "mkfifo {}", self.fifo().display());
+        }
         let path = match &self.path_dir {
             Some(d) => format!("{}:{}", d.display(), std::env::var("PATH").unwrap_or_default()),
             None => std::env::var("PATH").unwrap_or_default(),
@@ -51,6 +92,9 @@ impl IndiServer {
             // Its own local (abstract) socket: the default, /tmp/indiserver, is one per machine.
             .args(["-p", &self.port.to_string(), "-v", "-u"])
             .arg(format!("/tmp/weave-ag-indiserver-{}", self.port))
+            // Its control FIFO: drivers stopped and started by name (`stop_driver`).
+            .arg("-f")
+            .arg(self.fifo())
             .args(&self.drivers)
             .env("HOME", &self.dir)
             .env("PATH", path)

@@ -37,14 +37,30 @@ pub struct ServeArgs {
     /// (N.I.N.A., Ekos, SGP, scripts) drive the AG; `--phd2` alone: 127.0.0.1:4400.
     #[arg(long, num_args = 0..=1, default_missing_value = ag_service::phd2::DEFAULT_ADDR)]
     pub phd2: Option<String>,
-    /// The devices: sim (in-process, the default) or remote (the `sim tcs` and `sim camera`
-    /// servers given by --tcs and --camera; LIFU OBs).
-    #[arg(long, value_parser = ["sim", "remote"])]
+    /// The devices: sim (in-process, the default), remote (the `sim tcs` and `sim camera`
+    /// servers given by --tcs and --camera; LIFU OBs) or indi (a CCD and a mount on the INDI
+    /// server given by --indi, named by --camera and --mount, guided as an imaging guider in
+    /// real time; LIFU OBs).
+    #[arg(long, value_parser = ["sim", "remote", "indi"])]
     pub devices: Option<String>,
+    /// INDI devices: the INDI server (host:port, usually 7624).
+    #[arg(long)]
+    pub indi: Option<String>,
+    /// INDI devices: the mount's device name (e.g. "Telescope Simulator").
+    #[arg(long)]
+    pub mount: Option<String>,
+    /// INDI devices: the pixel the target is brought to, X,Y (default the detector's centre).
+    #[arg(long, value_parser = parse_pixel)]
+    pub target_px: Option<(f64, f64)>,
+    /// INDI devices: the air pressure for the refraction (hPa; INDI reports no weather; default
+    /// a standard atmosphere at the site's height; 0 for INDI's simulators, which have no air).
+    #[arg(long)]
+    pub pressure_hpa: Option<f64>,
     /// Remote devices: the TCS server (host:port).
     #[arg(long)]
     pub tcs: Option<String>,
-    /// Remote devices: the camera server (host:port).
+    /// Remote devices: the camera server (host:port). INDI devices: the CCD's device name
+    /// (e.g. "CCD Simulator").
     #[arg(long)]
     pub camera: Option<String>,
     /// Remote devices: send guide corrections as packets on this tty (`sim tcs --pty`'s guide
@@ -69,6 +85,10 @@ struct ServeFile {
     redis: Option<String>,
     phd2: Option<String>,
     devices: Option<String>,
+    indi: Option<String>,
+    mount: Option<String>,
+    target_px: Option<[f64; 2]>,
+    pressure_hpa: Option<f64>,
     tcs: Option<String>,
     camera: Option<String>,
     guide_link: Option<String>,
@@ -98,8 +118,8 @@ impl ServeArgs {
         .transpose()
         .map_err(|e| anyhow::anyhow!("--config {}: speed {e}", path.display()))?;
         if let Some(d) = &f.devices {
-            if d != "sim" && d != "remote" {
-                anyhow::bail!("--config {}: devices {d:?}: sim or remote", path.display());
+            if !["sim", "remote", "indi"].contains(&d.as_str()) {
+                anyhow::bail!("--config {}: devices {d:?}: sim, remote or indi", path.display());
             }
         }
         Ok(ServeArgs {
@@ -113,6 +133,10 @@ impl ServeArgs {
             redis: self.redis.or(f.redis),
             phd2: self.phd2.or(f.phd2),
             devices: self.devices.or(f.devices),
+            indi: self.indi.or(f.indi),
+            mount: self.mount.or(f.mount),
+            target_px: self.target_px.or(f.target_px.map(|[x, y]| (x, y))),
+            pressure_hpa: self.pressure_hpa.or(f.pressure_hpa),
             tcs: self.tcs.or(f.tcs),
             camera: self.camera.or(f.camera),
             guide_link: self.guide_link.or(f.guide_link),
@@ -123,7 +147,33 @@ impl ServeArgs {
     /// The devices asked for.
     fn devices(&self) -> anyhow::Result<ag_service::devices::Devices> {
         use ag_service::devices::Devices;
-        match self.devices.as_deref().unwrap_or("sim") {
+        let indi_only =
+            [self.indi.is_some(), self.mount.is_some(), self.target_px.is_some(), self.pressure_hpa.is_some()];
+        let kind = self.devices.as_deref().unwrap_or("sim");
+        if kind != "indi" && indi_only.contains(&true) {
+            anyhow::bail!("--indi, --mount, --target-px and --pressure-hpa need --devices indi");
+        }
+        match kind {
+            "indi" => {
+                let (Some(server), Some(camera), Some(mount)) = (&self.indi, &self.camera, &self.mount) else {
+                    anyhow::bail!("--devices indi needs --indi HOST:PORT, --camera NAME and --mount NAME");
+                };
+                if self.tcs.is_some() || self.guide_link.is_some() || self.device_token_file.is_some() {
+                    anyhow::bail!("--tcs, --guide-link and --device-token-file are for --devices remote");
+                }
+                if self.speed.is_some_and(|s| s.0 != Some(1.0)) || self.start.is_some() {
+                    anyhow::bail!("--devices indi runs in real time: no --speed or --start");
+                }
+                if let Some(p) = self.pressure_hpa {
+                    if !(0.0..=1100.0).contains(&p) {
+                        anyhow::bail!("--pressure-hpa {p}: not in [0, 1100] hPa");
+                    }
+                }
+                let mut o = ag_service::indi::IndiOptions::new(server, camera, mount);
+                o.target_px = self.target_px;
+                o.pressure_hpa = self.pressure_hpa;
+                Ok(Devices::Indi(o))
+            }
             "remote" => match (&self.tcs, &self.camera) {
                 (Some(tcs), Some(camera)) => {
                     let token = crate::output::read_token("--device-token-file", self.device_token_file.as_deref())?;
@@ -144,6 +194,16 @@ impl ServeArgs {
                 Ok(Devices::Sim)
             }
         }
+    }
+}
+
+/// `X,Y` in pixels.
+fn parse_pixel(s: &str) -> Result<(f64, f64), String> {
+    let v: Vec<f64> =
+        s.split(',').map(|t| t.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("{s:?}: {e}"))?;
+    match v[..] {
+        [x, y] if x.is_finite() && y.is_finite() && x >= 0.0 && y >= 0.0 => Ok((x, y)),
+        _ => Err(format!("{s:?}: two pixel coordinates X,Y, not negative")),
     }
 }
 

@@ -104,15 +104,7 @@ fn serve_prints_where_it_listens_runs_an_ob_and_refuses_bad_options() {
     ureq::post(&format!("{base}/api/v1/ob")).set("Authorization", auth).send_string(ob).unwrap();
     ureq::post(&format!("{base}/api/v1/acquire")).set("Authorization", auth).send_string("{}").unwrap();
     // The OB runs to its end (120 s of guiding at 200 x real time).
-    let t0 = std::time::Instant::now();
-    let status = loop {
-        let s: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
-        if s["outcome"].is_object() {
-            break s;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(60), "the OB did not end: {s}");
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let status = common::wait_outcome(&base, 60);
     assert_eq!(status["state"], "done", "{status}");
     let csv = std::fs::read_to_string(dir.join("ob_5").join("telemetry.csv")).unwrap();
     assert_eq!(csv.lines().count() as u64, status["frames"].as_u64().unwrap() + 1, "every frame on disk");
@@ -235,11 +227,7 @@ fn serve_on_remote_devices_from_a_config_file_reads_the_tcs_from_the_noticeboard
     // The command line wins over the file (its listen address would be refused).
     let (_s, l) = start(&["serve", "--config", config.to_str().unwrap(), "--listen", "127.0.0.1:0"], 1);
     let base = addr(&l[0]);
-    let post = |path: &str, body: &str| match ureq::post(&format!("{base}{path}")).send_string(body) {
-        Ok(r) => (r.status(), r.into_json::<serde_json::Value>().unwrap()),
-        Err(ureq::Error::Status(c, r)) => (c, r.into_json::<serde_json::Value>().unwrap()),
-        Err(e) => panic!("{path}: {e}"),
-    };
+    let post = |path: &str, body: &str| common::post(&base, path, body);
     let mos = r#"{"mode":"mos","ob_id":8,"fibres":"auto","field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":120}"#;
     let (code, v) = post("/api/v1/ob", mos);
     assert_eq!(code, 409, "{v}");
@@ -247,15 +235,7 @@ fn serve_on_remote_devices_from_a_config_file_reads_the_tcs_from_the_noticeboard
     let ob = r#"{"mode":"lifu","ob_id":7,"field":{"ra_deg":165,"dec_deg":35,"sky_pa_deg":40},"exposures":1,"exposure_s":200,"readout_s":0}"#;
     assert_eq!(post("/api/v1/ob", ob).0, 201);
     assert_eq!(post("/api/v1/acquire", "{}").0, 202);
-    let t0 = std::time::Instant::now();
-    let status = loop {
-        let s: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
-        if s["outcome"].is_object() {
-            break s;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(120), "the OB did not end: {s}");
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let status = common::wait_outcome(&base, 120);
     assert_eq!(status["state"], "done", "{status}");
     let outcome = &status["outcome"]["outcome"];
     assert_eq!(outcome["acquisition"]["success"], true, "blind acquisition from (9, -6) arcsec: {outcome}");

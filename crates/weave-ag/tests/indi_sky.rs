@@ -6,6 +6,11 @@
 //!    (206.3 arcsec per mm of focal length times the pixel size).
 //! 2. Through the AG's device traits (`IndiMount`, `IndiCamera`): a slew, an offset and guide
 //!    pulses move the stars on the CCD by what was asked.
+//! 3. Blind acquisition to a chosen pixel and guiding through the AG's engine, on one field (or
+//!    twenty, `WEAVE_AG_INDI_FIELDS=20`).
+//! 4. `weave-ag serve --devices indi`: an OB posted to the service's API on the simulators.
+
+mod common;
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -212,26 +217,6 @@ fn through_the_ag_device_traits_offsets_and_guide_pulses_move_the_stars_by_what_
 }
 
 /// The imaging set-up of INDI's CCD simulator as the AG's generic imaging profile. Orientation
-/// 90 deg without mirror: what the solver finds on the simulator's frames (rows as the driver
-/// stores them), as its code predicts ((xi, eta) drawn at (-eta, xi)).
-fn imaging_setup(c: &Client, site: [f64; 3]) -> ag_indi::profile::ImagingSetup {
-    let (nx, ny) = (
-        c.number(CCD, "CCD_INFO", "CCD_MAX_X").unwrap() as usize,
-        c.number(CCD, "CCD_INFO", "CCD_MAX_Y").unwrap() as usize,
-    );
-    ag_indi::profile::ImagingSetup {
-        name: "INDI CCD Simulator".into(),
-        site_deg: site,
-        focal_length_mm: FOCAL_MM,
-        pixel_um: c.number(CCD, "CCD_INFO", "CCD_PIXEL_SIZE_X").unwrap(),
-        nx,
-        ny,
-        orientation_deg: 90.0,
-        flip_x: false,
-        target_px: (400.0, 600.0),
-    }
-}
-
 /// What one field gave.
 struct FieldRun {
     acquired: bool,
@@ -243,64 +228,29 @@ struct FieldRun {
     lost: usize,
     rms_px: f64,
     calibration: String,
+    /// The guiding's warnings.
+    warnings: Vec<String>,
+    /// Every row.
+    rows: Vec<ag_telemetry::TelemetryRow>,
 }
 
-/// Slew to `field` with a pointing error (arcsec East, North), calibrate the pulses on the AG's
-/// own solutions of INDI's frames (as PHD2 calibrates), then one OB: blind acquisition to the
-/// chosen pixel and `guide_s` seconds of 1 s guide frames.
+/// Slew to `field` with a pointing error (arcsec East, North), let the service's INDI set-up
+/// solve the camera's orientation on a first frame and calibrate the pulses when due (as
+/// PHD2 calibrates, on the AG's own solutions of INDI's frames), then one OB through the LIFU
+/// engine: blind acquisition to the chosen pixel and `guide_s` seconds of 1 s guide frames.
 fn run_field(
-    mount: &mut IndiMount,
-    camera: &mut IndiCamera,
-    setup: &ag_indi::profile::ImagingSetup,
+    rig: &mut ag_service::indi::IndiRig,
     field: ag_astrometry::Pointing,
     error: (f64, f64),
     guide_s: f64,
+    on_guide_row: &mut dyn FnMut(usize),
 ) -> Result<FieldRun, String> {
     let clock = ag_devices::SystemClock;
-    mount.slew_with_error(field, error.0, error.1).map_err(|e| e.to_string())?;
     let sky = ag_sim::sky::SyntheticSky::default();
-    // The camera's orientation and parity on this side of the pier: solved on the first frame
-    // (the simulator turns its image by 180 deg with the pier side, as a German mount does).
-    let first = ag_guide::frame::to_image(
-        &camera.expose(&ExposeRequest { exposure_s: 2.0, window: None }).map_err(|e| e.to_string())?,
-    );
-    if let Ok(dir) = std::env::var("WEAVE_AG_INDI_DUMP") {
-        // For diagnosis: the first frame of each field, for `weave-ag solve`.
-        let name = format!("{dir}/field_{:.2}_{:.2}.fits", field.ra_deg, field.dec_deg);
-        let _ = std::fs::create_dir_all(&dir);
-        let _ = std::fs::write(&name, ag_imaging::write_fits(&first, ag_imaging::Storage::Float32, &[]));
-        let _ = std::fs::write(format!("{dir}/profile.toml"), setup.to_toml());
-    }
-    // The camera's orientation, from the first frame (the one leaving the least rotation).
-    let candidates = setup.orientations();
-    let profiles: Vec<_> =
-        candidates.iter().map(|s| s.profile()).collect::<Result<_, _>>().map_err(|e| e.to_string())?;
-    let found = ag_guide::lifu::best_orientation(&profiles, &first, &sky, 10).map(|(k, _)| candidates[k].clone());
-    let setup = &found.ok_or("no orientation of the camera matches the first frame")?;
+    let prepared = rig.prepare(field, error, &sky)?;
+    let setup = &rig.setup().orientations()[prepared.orientation];
     let profile = setup.profile().map_err(|e| e.to_string())?;
-    let mut measure = || -> Result<(f64, f64), ag_devices::DeviceError> {
-        let f = camera.expose(&ExposeRequest { exposure_s: 2.0, window: None })?;
-        let solution = ag_guide::lifu::solve_image(&profile, &ag_guide::frame::to_image(&f), &sky, "INDI frame")
-            .map_err(|e| ag_devices::DeviceError { device: "calibration", reason: e.to_string() })?;
-        let pe = solution
-            .pointing_error
-            .ok_or_else(|| ag_devices::DeviceError { device: "calibration", reason: solution.message.clone() })?;
-        Ok((pe.east_arcsec, pe.north_arcsec))
-    };
-    let calibration = format!(
-        "camera at {} deg{}; {}",
-        setup.orientation_deg,
-        if setup.flip_x { " mirrored" } else { "" },
-        mount.calibrate(3000.0, 5.0, &mut measure).map_err(|e| format!("calibration: {e}"))?.describe()
-    );
-    let mut config = ag_guide::lifu::LifuConfig::new(&profile);
-    config.acq_exposure_s = 2.0;
-    config.max_acq_exposure_s = 8.0;
-    config.guide_exposure_s = 1.0;
-    config.max_offset_arcsec = 400.0;
-    // No rotator: the camera's angle is the profile's, and rotation is not corrected.
-    config.rotator = false;
-    config.converge_arcsec = 0.5;
+    let config = ag_service::indi::lifu_config(&profile, rig.options());
     let mut guider = ag_guide::lifu::LifuGuider::new(&profile, config);
     let plan = ag_guide::lifu::ObPlan {
         ob_id: 1,
@@ -312,9 +262,16 @@ fn run_field(
         dithers: vec![],
         ephemeris: None,
     };
-    let mut rows = Vec::new();
-    let (acq, guiding) =
-        guider.run_ob(mount, camera, &clock, &sky, &plan, &mut |r, _| rows.push(r)).map_err(|e| e.to_string())?;
+    let mut rows: Vec<ag_telemetry::TelemetryRow> = Vec::new();
+    let (mut mount, mut camera) = (rig.mount(), rig.camera()?);
+    let (acq, guiding) = guider
+        .run_ob(&mut mount, &mut camera, &clock, &sky, &plan, &mut |r, _| {
+            if r.phase == ag_telemetry::Phase::Guiding {
+                on_guide_row(rows.iter().filter(|r| r.phase == ag_telemetry::Phase::Guiding).count() + 1);
+            }
+            rows.push(r)
+        })
+        .map_err(|e| e.to_string())?;
     let scale = setup.scale_arcsec();
     let target_px = acq.last_error.map_or(f64::NAN, |(x, y, _)| x.hypot(y) / scale);
     let guided: Vec<_> =
@@ -329,9 +286,15 @@ fn run_field(
         acq_s: acq.duration_s,
         target_px,
         guided: guided.len(),
-        lost: guiding.map_or(0, |g| g.n_lost),
+        lost: guiding.as_ref().map_or(0, |g| g.n_lost),
+        warnings: guiding.map(|g| g.warnings).unwrap_or_default(),
         rms_px: rms / scale,
-        calibration,
+        calibration: format!(
+            "{}{}",
+            prepared.calibration,
+            if prepared.calibrated_now { " (calibrated now)" } else { "" }
+        ),
+        rows,
     })
 }
 
@@ -342,14 +305,13 @@ fn run_field(
 fn indi_fields_are_acquired_blind_to_the_chosen_pixel_and_guided() {
     use rand::{Rng, SeedableRng};
     let n: usize = std::env::var("WEAVE_AG_INDI_FIELDS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-    let (server, c) = start("acquire");
-    let clock: Arc<dyn ag_devices::Clock> = Arc::new(ag_devices::SystemClock);
-    let mut mount = IndiMount::new(c.clone(), SCOPE, clock).unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
-    // INDI's simulated sky has no air: no refraction.
-    mount.weather.pressure_hpa = 0.0;
-    let setup = imaging_setup(&c, mount.site_deg);
-    let cards_from = mount.clone();
-    let mut camera = IndiCamera::new(c.clone(), CCD, &setup.name, Box::new(move || cards_from.header_cards())).unwrap();
+    let (server, _c) = start("acquire");
+    let mut options = ag_service::indi::IndiOptions::new(&server.addr(), CCD, SCOPE);
+    // INDI's simulated sky has no air: no refraction. The target 250 px from the centre.
+    options.pressure_hpa = Some(0.0);
+    options.target_px = Some((400.0, 600.0));
+    let mut rig = ag_service::indi::IndiRig::connect(&options).unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
+    let site = rig.mount().site_deg;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20);
     let mut good = 0;
     for k in 0..n {
@@ -366,14 +328,14 @@ fn indi_fields_are_acquired_blind_to_the_chosen_pixel_and_guided() {
                     sky_pa_deg: 0.0,
                 };
                 let now = ag_devices::Clock::now(&ag_devices::SystemClock);
-                if ag_indi::mount::horizon(p.ra_deg, p.dec_deg, now, mount.site_deg).is_ok_and(|(zd, _, _)| zd < 60.0) {
+                if ag_indi::mount::horizon(p.ra_deg, p.dec_deg, now, site).is_ok_and(|(zd, _, _)| zd < 60.0) {
                     break p;
                 }
             };
             (field, (r * a.sin(), r * a.cos()))
         };
         let t0 = std::time::Instant::now();
-        let run = run_field(&mut mount, &mut camera, &setup, field, error, 20.0);
+        let run = run_field(&mut rig, field, error, 20.0, &mut |_| {});
         let line = match &run {
             Ok(r) => format!(
                 "acquired {} after {} iterations ({:.0} s), target {:.2} px from the chosen pixel; {} guide frames, {} lost, rms {:.2} px {}; {}",
@@ -404,4 +366,195 @@ fn indi_fields_are_acquired_blind_to_the_chosen_pixel_and_guided() {
     eprintln!("INDI fields: {good} of {n} acquired blind to within 1 px of the chosen pixel and guided");
     // The issue's bar: 19 of 20 (95 %); one field in the test command must succeed.
     assert!(good as f64 >= 0.95 * n as f64, "{good} of {n} fields\n{}", server.log());
+}
+
+/// `weave-ag serve --devices indi` on INDI's simulators: an OB posted to the API is acquired
+/// (the target brought from wherever the slew left it to the chosen pixel, 400 x 600, about
+/// 250 px from the detector's centre) and guided; the service says what the set-up found (the
+/// camera's orientation, the pulse calibration); a MOS OB is refused by name; a server that
+/// is not there stops the start with its address.
+#[test]
+fn serve_on_indi_devices_acquires_and_guides_an_ob_posted_to_its_api() {
+    let (server, _c) = start("serve");
+    let addr = server.addr();
+    let args = [
+        "serve",
+        "--devices",
+        "indi",
+        "--indi",
+        &addr,
+        "--camera",
+        CCD,
+        "--mount",
+        SCOPE,
+        "--pressure-hpa",
+        "0",
+        "--target-px",
+        "400,600",
+        "--listen",
+        "127.0.0.1:0",
+    ];
+    let (_service, lines) = common::start(&args, 1);
+    let base =
+        lines[0].strip_prefix("listening on ").unwrap_or_else(|| panic!("{lines:?}\n{}", server.log())).to_string();
+    let post = |path: &str, body: &str| common::post(&base, path, body);
+    let mos = r#"{"mode":"mos","ob_id":8,"fibres":"auto","field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":120}"#;
+    let (code, v) = post("/api/v1/ob", mos);
+    assert_eq!(code, 409, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("LIFU OBs only"), "{v}");
+    let ob =
+        r#"{"mode":"lifu","ob_id":7,"field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":20,"readout_s":0}"#;
+    let (code, v) = post("/api/v1/ob", ob);
+    assert_eq!(code, 201, "{v}\n{}", server.log());
+    assert_eq!(post("/api/v1/acquire", "{}").0, 202);
+    let status = common::wait_outcome(&base, 240);
+    let outcome = &status["outcome"]["outcome"];
+    eprintln!("serve on INDI: {outcome}");
+    assert_eq!(status["state"], "done", "{status}");
+    assert_eq!(outcome["acquisition"]["success"], true, "{outcome}");
+    assert!(outcome["guiding"]["n_frames"].as_u64().unwrap() >= 8, "{outcome}");
+    assert_eq!(outcome["guiding"]["n_lost"], 0, "{outcome}");
+    let events: serde_json::Value =
+        ureq::get(&format!("{base}/api/v1/events?since=0")).call().unwrap().into_json().unwrap();
+    let events = events["events"].as_array().unwrap();
+    let note = events.iter().find(|e| e["message"].as_str().is_some_and(|m| m.starts_with("INDI: camera at")));
+    assert!(note.is_some_and(|n| n["message"].as_str().unwrap().contains("calibrated now")), "{events:?}");
+    assert!(events.iter().filter(|e| e["kind"] == "correction").count() >= 8);
+    // The last guide frames: the target on the chosen pixel to well within a pixel.
+    let rows: serde_json::Value = ureq::get(&format!("{base}/api/v1/telemetry")).call().unwrap().into_json().unwrap();
+    let scale = scale_arcsec(&_c);
+    let guided: Vec<f64> = rows["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["phase"] == "guiding" && r["dx_arcsec"].is_f64())
+        .map(|r| r["dx_arcsec"].as_f64().unwrap().hypot(r["dy_arcsec"].as_f64().unwrap()) / scale)
+        .collect();
+    let rms = (guided.iter().map(|e| e * e).sum::<f64>() / guided.len() as f64).sqrt();
+    eprintln!("serve on INDI: {} guide frames, rms {rms:.2} px", guided.len());
+    assert!(guided.len() >= 8 && rms < 0.5, "{} guide frames at {rms:.2} px rms", guided.len());
+    // No INDI server: the start fails, naming it.
+    let o = common::run(&["serve", "--devices", "indi", "--indi", "127.0.0.1:1", "--camera", CCD, "--mount", SCOPE]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("INDI server 127.0.0.1:1"), "{o:?}");
+}
+
+/// Unplugged mid-run: with guiding under way, the CCD's driver is stopped for 15 s (indiserver's
+/// FIFO) and started again, then the mount's driver is killed (SIGKILL; indiserver restarts it
+/// at once, its pointing lost). Each gives a warning that says which device and why; no
+/// correction is sent while a device is away; the camera is connected again when it returns,
+/// and the mount connected again and sent back to where it last pointed; guiding then goes on
+/// to the end, the star back on the chosen pixel.
+#[test]
+fn a_driver_stopped_or_killed_mid_guiding_is_reported_and_recovered_from() {
+    // The restarted CCD driver forgets the focal length the test set (SCOPE_INFO: 0, and it
+    // then draws at the mount's 900 mm): the camera sets it back when it connects again.
+    let (server, _c) = start("unplug");
+    let mut options = ag_service::indi::IndiOptions::new(&server.addr(), CCD, SCOPE);
+    options.pressure_hpa = Some(0.0);
+    options.target_px = Some((400.0, 600.0));
+    let mut rig = ag_service::indi::IndiRig::connect(&options).unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
+    let server = Arc::new(server);
+    let field = ag_astrometry::Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 0.0 };
+    let s2 = server.clone();
+    let mut outages = Vec::new();
+    let mut events = |n: usize| {
+        if n == 10 && outages.is_empty() {
+            let s = s2.clone();
+            std::thread::spawn(move || {
+                s.stop_driver("indi_simulator_ccd");
+                std::thread::sleep(Duration::from_secs(15));
+                s.start_driver("indi_simulator_ccd");
+            });
+            outages.push(n);
+        }
+        if n == 20 && outages.len() == 1 {
+            assert!(s2.kill_driver("indi_simulator_telescope"), "the mount driver's pid\n{}", s2.log());
+            outages.push(n);
+        }
+    };
+    let run = run_field(&mut rig, field, (150.0, -100.0), 90.0, &mut events)
+        .unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
+    let scale = rig.setup().scale_arcsec();
+    eprintln!(
+        "unplugged: acquired {} ({} iterations), {} guide frames, {} lost, rms {:.2} px; warnings {:?}",
+        run.acquired, run.iterations, run.guided, run.lost, run.rms_px, run.warnings
+    );
+    assert!(run.acquired, "{}", run.failure);
+    assert_eq!(outages, [10, 20], "both outages were made");
+    let said = |what: &str| run.warnings.iter().any(|w| w.contains(what));
+    assert!(said("CCD Simulator"), "a warning names the camera: {:?}", run.warnings);
+    assert!(said("Telescope Simulator"), "a warning names the mount: {:?}", run.warnings);
+    // Never a wild pulse: every correction applied while guiding is a guiding-sized one.
+    let guiding: Vec<_> = run.rows.iter().filter(|r| r.phase == ag_telemetry::Phase::Guiding).collect();
+    let worst = guiding
+        .iter()
+        .filter(|r| r.applied_dx_arcsec.is_finite())
+        .map(|r| r.applied_dx_arcsec.hypot(r.applied_dy_arcsec))
+        .fold(0.0, f64::max);
+    eprintln!("unplugged: largest correction applied while guiding {worst:.2} arcsec");
+    assert!(worst < 3.0 * scale, "a correction of {worst:.2} arcsec while guiding");
+    // Guiding went on after both: the last ten frames on the chosen pixel.
+    let last: Vec<f64> = guiding
+        .iter()
+        .rev()
+        .filter(|r| r.dx_arcsec.is_finite())
+        .take(10)
+        .map(|r| r.dx_arcsec.hypot(r.dy_arcsec) / scale)
+        .collect();
+    let rms = (last.iter().map(|e| e * e).sum::<f64>() / last.len().max(1) as f64).sqrt();
+    eprintln!("unplugged: the last {} guide frames at {rms:.2} px rms", last.len());
+    assert!(last.len() == 10 && rms < 0.5, "after the outages: {} frames at {rms:.2} px rms", last.len());
+}
+
+/// Guiding through periodic error and drift: the CCD simulator's periodic error (SIM_PEMAX
+/// 2 arcsec in RA over SIM_PEPERIOD 60 s, the longest period it takes: at Dec 35 a sine of
+/// 1.6 arcsec on the sky, up to 0.17 arcsec/s, a typical mount's 10 arcsec over 8 minutes is
+/// 0.13) and the mount simulator tracking off sidereal (TRACK_CUSTOM, +0.05 arcsec/s in RA and
+/// +0.03 in Dec: 3 and 1.8 arcsec a minute). Unguided, the periodic error alone would move the
+/// star by 1.1 px rms. One minute of guiding in the test command; `WEAVE_AG_INDI_GUIDE_MINUTES=20`
+/// gives the issue's twenty (the simulators run in real time). The bar: within 0.5 px rms,
+/// no frame lost.
+#[test]
+fn guiding_holds_the_star_through_periodic_error_and_drift() {
+    let minutes: f64 = std::env::var("WEAVE_AG_INDI_GUIDE_MINUTES").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0);
+    let (server, c) = start("drift");
+    let pe = [("SIM_PEPERIOD", Value::Number(60.0)), ("SIM_PEMAX", Value::Number(2.0))];
+    c.change(CCD, "SIMULATOR_SETTINGS", &pe, T).unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
+    let sidereal = 15.041067;
+    let rates = [("TRACK_RATE_RA", Value::Number(sidereal + 0.05)), ("TRACK_RATE_DE", Value::Number(0.03))];
+    c.change(SCOPE, "TELESCOPE_TRACK_RATE", &rates, T).unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
+    let mut options = ag_service::indi::IndiOptions::new(&server.addr(), CCD, SCOPE);
+    options.pressure_hpa = Some(0.0);
+    options.target_px = Some((400.0, 600.0));
+    let mut rig = ag_service::indi::IndiRig::connect(&options).unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
+    let field = ag_astrometry::Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 0.0 };
+    // The drift starts with the slew (tracking at the custom rates from then on).
+    let custom = [("TRACK_SIDEREAL", Value::Switch(false)), ("TRACK_CUSTOM", Value::Switch(true))];
+    c.change(SCOPE, "TELESCOPE_TRACK_MODE", &custom, T).unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
+    let run = run_field(&mut rig, field, (150.0, -100.0), minutes * 60.0, &mut |_| {})
+        .unwrap_or_else(|e| panic!("{e}\n{}", server.log()));
+    assert_eq!(c.get(SCOPE, "TELESCOPE_TRACK_MODE").and_then(|h| h.vector.switch("TRACK_CUSTOM")), Some(true));
+    let scale = rig.setup().scale_arcsec();
+    // Per minute, so that a 20-minute run shows whether any stretch was worse.
+    let guided: Vec<_> = run
+        .rows
+        .iter()
+        .filter(|r| r.phase == ag_telemetry::Phase::Guiding && r.dx_arcsec.is_finite())
+        .map(|r| (r.dx_arcsec / scale, r.dy_arcsec / scale))
+        .collect();
+    let per_minute: Vec<String> = guided
+        .chunks((guided.len() as f64 / minutes).ceil().max(1.0) as usize)
+        .map(|c| format!("{:.2}", (c.iter().map(|(x, y)| x * x + y * y).sum::<f64>() / c.len() as f64).sqrt()))
+        .collect();
+    let rms_axis =
+        |f: fn(&(f64, f64)) -> f64| (guided.iter().map(|p| f(p).powi(2)).sum::<f64>() / guided.len() as f64).sqrt();
+    eprintln!(
+        "PE and drift, {minutes} min: acquired {} in {} iterations; {} guide frames, {} lost, rms {:.2} px (x {:.2}, y {:.2}); per minute {:?}; warnings {:?}",
+        run.acquired, run.iterations, run.guided, run.lost, run.rms_px, rms_axis(|p| p.0), rms_axis(|p| p.1), per_minute, run.warnings
+    );
+    assert!(run.acquired, "{}", run.failure);
+    assert_eq!(run.lost, 0);
+    assert!(run.guided as f64 >= 15.0 * minutes, "{} guide frames in {minutes} min", run.guided);
+    assert!(run.rms_px < 0.5, "guided at {:.2} px rms through PE and drift", run.rms_px);
 }

@@ -43,3 +43,25 @@ pub fn start(args: &[&str], lines: usize) -> (Server, Vec<String>) {
         .collect();
     (Server(child), got)
 }
+
+/// POST `body` to the service at `base`: the status and the JSON answer.
+pub fn post(base: &str, path: &str, body: &str) -> (u16, serde_json::Value) {
+    match ureq::post(&format!("{base}{path}")).send_string(body) {
+        Ok(r) => (r.status(), r.into_json::<serde_json::Value>().unwrap()),
+        Err(ureq::Error::Status(c, r)) => (c, r.into_json::<serde_json::Value>().unwrap()),
+        Err(e) => panic!("{path}: {e}"),
+    }
+}
+
+/// Poll the service's status until the OB in hand has an outcome (within `secs`); that status.
+pub fn wait_outcome(base: &str, secs: u64) -> serde_json::Value {
+    let t0 = std::time::Instant::now();
+    loop {
+        let s: serde_json::Value = ureq::get(&format!("{base}/api/v1/status")).call().unwrap().into_json().unwrap();
+        if s["outcome"].is_object() {
+            return s;
+        }
+        assert!(t0.elapsed() < std::time::Duration::from_secs(secs), "the OB did not end: {s}");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+}
