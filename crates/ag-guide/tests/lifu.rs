@@ -323,3 +323,81 @@ fn the_free_scale_fit_sees_a_catalogue_one_per_cent_too_large() {
     assert!((free_scale(&rows(1.0)).unwrap() - 1.0).abs() < 1e-9);
     assert_eq!(free_scale(&rows(1.01)[..5]), None, "fewer than six stars: unknown");
 }
+
+/// A catalogue whose stars are shifted at random by `sigma_arcsec` in each axis (poor
+/// astrometry, as the older catalogues' 0.3-1 arcsec), from the synthetic sky.
+struct PoorAstrometry(SyntheticSky, f64);
+
+impl ag_catalog::CatalogueSource for PoorAstrometry {
+    fn name(&self) -> String {
+        "synthetic sky, shifted".into()
+    }
+    fn cone(
+        &self,
+        ra: f64,
+        dec: f64,
+        radius: f64,
+        g_max: Option<f64>,
+    ) -> Result<Vec<ag_catalog::GaiaStar>, ag_catalog::CatalogError> {
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let n = rand_distr::Normal::new(0.0, self.1 / 3600.0).unwrap();
+        let mut stars = self.0.cone(ra, dec, radius, g_max)?;
+        for s in &mut stars {
+            s.star.ra_deg += n.sample(&mut rng) / s.star.dec_deg.to_radians().cos();
+            s.star.dec_deg += n.sample(&mut rng);
+        }
+        Ok(stars)
+    }
+}
+
+/// Residuals and fluxes tested before a LIFU solution is believed (issue 18): on a simulated
+/// frame, the right catalogue fits (chi-square per degree of freedom near or below 1, the
+/// fluxes following the magnitudes to a few hundredths); the same catalogue with its stars
+/// shifted by 1 arcsec rms is refused by the chi-square; with its ids (and magnitudes) shuffled
+/// among the positions, the positions fit but the fluxes do not follow the magnitudes, and the
+/// solution is refused rather than naming the wrong stars.
+#[test]
+fn a_catalogue_with_poor_astrometry_or_shuffled_ids_is_refused_not_matched() {
+    let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 0.0 };
+    let config =
+        SimTcsConfig { pointing_error_arcsec: (12.0, -7.0), rotator_error_deg: 0.2, ..SimTcsConfig::default() };
+    let mut r = rig(config, field, 1.0);
+    let frame = r.camera.expose(&ExposeRequest { exposure_s: 10.0, window: None }).unwrap();
+    let image = to_image(&frame);
+    let ctx = frame_context(&image.header, &r.profile, "test").unwrap();
+    let fa = FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &r.profile.lifu.plate_geometry(&r.profile.optics))
+        .unwrap();
+    let solve = |refs: &[ag_guide::lifu::RefStar]| {
+        Solver::new(SolveConfig::lifu(&r.profile)).solve(
+            &r.profile,
+            FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: 10.0 },
+            &ctx,
+            refs,
+        )
+    };
+    let refs = reference_stars(&r.profile, &fa, &r.sky, 20.5, 150.0).unwrap();
+    let good = solve(&refs);
+    assert_eq!(good.status, "matched", "{}", good.message);
+    let chi2 = good.chi2_dof.unwrap();
+    let phot = ag_guide::lifu::photometric_scatter(&good.matches).unwrap();
+    eprintln!("right catalogue: {} matched, chi2/dof {chi2:.3}, photometric scatter {phot:.3} mag", good.n_matched);
+    assert!(chi2 < 1.5 && phot < 0.2, "chi2/dof {chi2}, scatter {phot} mag");
+    let poor = reference_stars(&r.profile, &fa, &PoorAstrometry(r.sky, 1.0), 20.5, 150.0).unwrap();
+    let s = solve(&poor);
+    eprintln!("1 arcsec catalogue: {} {}", s.status, s.message);
+    assert_ne!(s.status, "matched", "a catalogue 1 arcsec rms off was believed: rms {} arcsec", s.rms_arcsec);
+    assert!(s.message.contains("chi-square"), "{}", s.message);
+    // Ids and magnitudes moved one place along (sorted by brightness, so each star takes a
+    // neighbour's name and magnitude, and the bright ones the faint ones').
+    let mut shuffled = refs.clone();
+    let n = shuffled.len();
+    for k in 0..n {
+        shuffled[k].source_id = refs[(k + n / 2) % n].source_id;
+        shuffled[k].g_mag = refs[(k + n / 2) % n].g_mag;
+    }
+    let s = solve(&shuffled);
+    eprintln!("shuffled ids: {} {}", s.status, s.message);
+    assert_ne!(s.status, "matched", "shuffled ids were believed: {:?}", s.matches.iter().take(3).collect::<Vec<_>>());
+}

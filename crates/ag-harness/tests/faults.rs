@@ -125,3 +125,42 @@ fn a_trail_a_saturated_star_and_a_rotator_glitch_in_the_header_are_measured_thro
     ridden("saturated@600+60", false, &["guide star not measured (saturated", "guide star measured again"]);
     ridden("rotator_glitch@600+30", false, &[]);
 }
+
+/// The largest change (arcsec) a fault made to the measured error of a guide frame, against
+/// the same OB without it (same seed: the same sky, noise and telescope), frame for frame, over
+/// guide frames from `t0_s` to `t1_s` after the first row (the fault plan's clock starts at the
+/// set-up, some seconds before the first frame); and how many frames were compared.
+fn largest_change(faulted: &[TelemetryRow], clean: &[TelemetryRow], t0_s: f64, t1_s: f64) -> (f64, usize) {
+    let start = ag_astrometry::UtcTime::parse_iso(&clean[0].time_utc).unwrap();
+    let mut worst = (0.0f64, 0);
+    for c in clean.iter().filter(|r| r.phase == Phase::Guiding && r.dx_arcsec.is_finite()) {
+        let t = ag_astrometry::UtcTime::parse_iso(&c.time_utc).unwrap().seconds_since(&start).unwrap();
+        if !(t0_s..t1_s).contains(&t) {
+            continue;
+        }
+        if let Some(f) = faulted.iter().find(|f| f.frame == c.frame && f.dx_arcsec.is_finite()) {
+            worst = (worst.0.max((f.dx_arcsec - c.dx_arcsec).hypot(f.dy_arcsec - c.dy_arcsec)), worst.1 + 1);
+        }
+    }
+    worst
+}
+
+/// A cosmic ray on the guide star in every frame for a minute, and an aircraft across it (a
+/// broad band and its lights): guiding holds, every correction within the gate, and no frame's
+/// measured error moves by more than 0.2 arcsec (two thirds of the 0.3 arcsec requirement)
+/// against the same OB without the fault (LIFU and MOS). The change includes the closed loop's:
+/// once one correction differs, the telescope is elsewhere for every later frame.
+#[test]
+fn a_cosmic_ray_on_the_guide_star_and_an_aircraft_across_it_do_not_throw_guiding() {
+    for mos in [false, true] {
+        let (_, clean) = run("", mos, 3);
+        for plan in ["cosmic@600+60", "aircraft@600+8"] {
+            let (_, rows) = ridden(plan, mos, &[]);
+            let (change, n) = largest_change(&rows, &clean, 580.0, 700.0);
+            let mode = if mos { "MOS" } else { "LIFU" };
+            eprintln!("{plan} ({mode}): largest change of a frame's measured error {change:.3} arcsec over {n} frames");
+            assert!(n >= 5 && change > 0.0, "{plan} ({mode}): the fault reached no frame compared ({n})");
+            assert!(change < 0.2, "{plan} ({mode}): a frame's error moved by {change:.3} arcsec");
+        }
+    }
+}

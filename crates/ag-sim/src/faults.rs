@@ -18,6 +18,8 @@
 //! | `trail` | a satellite trail: a streak 6 px wide across the frame through its brightest pixel (the guide star, as a rule) |
 //! | `saturated` | the light above the bias times 200, clipped at the camera's saturation |
 //! | `rotator_glitch` | the frame header's ROTANGLE off by 1.5 deg (an encoder fault) |
+//! | `cosmic` | a cosmic ray on the guide star in every frame: three pixels 1-2 px from its brightest pixel raised by 30 000 ADU (clipped), a different place each frame |
+//! | `aircraft` | an aircraft across the frame through its brightest pixel: a band 16 px wide raised by 3000 ADU with three navigation lights (7 x 7 px, saturated) along it, one near the star |
 
 use std::sync::Arc;
 
@@ -47,9 +49,13 @@ pub enum FaultKind {
     Saturated,
     /// A rotator-encoder glitch in the header.
     RotatorGlitch,
+    /// A cosmic ray on the guide star.
+    Cosmic,
+    /// An aircraft (a broad band and its lights).
+    Aircraft,
 }
 
-const KINDS: [(&str, FaultKind); 10] = [
+const KINDS: [(&str, FaultKind); 12] = [
     ("camera_timeout", FaultKind::CameraTimeout),
     ("camera_restart", FaultKind::CameraRestart),
     ("blank_frame", FaultKind::BlankFrame),
@@ -60,6 +66,8 @@ const KINDS: [(&str, FaultKind); 10] = [
     ("trail", FaultKind::Trail),
     ("saturated", FaultKind::Saturated),
     ("rotator_glitch", FaultKind::RotatorGlitch),
+    ("cosmic", FaultKind::Cosmic),
+    ("aircraft", FaultKind::Aircraft),
 ];
 
 impl FaultKind {
@@ -131,7 +139,8 @@ impl FaultPlan {
             .map(|_| {
                 let kind = KINDS[rng.gen_range(0..KINDS.len())].1;
                 let at_s = (rng.gen_range(0.2..0.95) * span_s).round();
-                let duration_s = if kind == FaultKind::Trail { 8.0 } else { rng.gen_range(5.0..240.0f64).round() };
+                let one_frame = [FaultKind::Trail, FaultKind::Aircraft].contains(&kind);
+                let duration_s = if one_frame { 8.0 } else { rng.gen_range(5.0..240.0f64).round() };
                 Fault { kind, at_s, duration_s }
             })
             .collect();
@@ -240,21 +249,23 @@ impl Camera for FaultyCamera<'_> {
         }
         if s.on(FaultKind::Trail) {
             // A line through the brightest pixel at an angle that changes frame to frame.
-            let k = (0..frame.data.len())
-                .filter(|&k| frame.data[k].is_finite())
-                .max_by(|&a, &b| frame.data[a].total_cmp(&frame.data[b]))
-                .unwrap_or(0);
-            let (x0, y0) = ((k % frame.nx.max(1)) as f64, (k / frame.nx.max(1)) as f64);
-            let a = (self.frames as f64 * 0.7).sin() * std::f64::consts::PI;
-            let (c, sn) = (a.cos(), a.sin());
-            for y in 0..frame.ny {
-                for x in 0..frame.nx {
-                    let d = ((x as f64 - x0) * sn - (y as f64 - y0) * c).abs();
-                    if d < 3.0 {
-                        let p = &mut frame.data[y * frame.nx + x];
-                        *p = (*p + 20_000.0).min(self.saturation_adu);
-                    }
-                }
+            band(&mut frame, self.frames, 3.0, 20_000.0, self.saturation_adu);
+        }
+        if s.on(FaultKind::Aircraft) {
+            // A broad band (the aircraft's lit body and glow) and three navigation lights.
+            let (x0, y0, c, sn) = band(&mut frame, self.frames, 8.0, 3000.0, self.saturation_adu);
+            let size = frame.nx.max(frame.ny) as f64;
+            for t in [-0.3 * size, 0.05 * size, 0.3 * size] {
+                let (lx, ly) = (x0 + t * c, y0 + t * sn);
+                raise(&mut frame, (lx, ly), 3, self.saturation_adu, self.saturation_adu);
+            }
+        }
+        if s.on(FaultKind::Cosmic) {
+            // Three touching pixels on the star's core, 1-2 px from its peak.
+            let (x0, y0) = brightest(&frame);
+            let (dx, dy) = [(1.0, 0.0), (-2.0, 1.0), (0.0, -2.0), (1.0, 1.0)][(self.frames % 4) as usize];
+            for (ex, ey) in [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)] {
+                raise(&mut frame, (x0 + dx + ex, y0 + dy + ey), 0, 30_000.0, self.saturation_adu);
             }
         }
         if s.on(FaultKind::CorruptFrame) {
@@ -286,6 +297,46 @@ impl Camera for FaultyCamera<'_> {
     fn set_internal_focus(&mut self, mm: f64) -> Result<(), DeviceError> {
         self.inner.set_internal_focus(mm)
     }
+}
+
+/// The brightest finite pixel (x, y).
+fn brightest(frame: &Frame) -> (f64, f64) {
+    let k = (0..frame.data.len())
+        .filter(|&k| frame.data[k].is_finite())
+        .max_by(|&a, &b| frame.data[a].total_cmp(&frame.data[b]))
+        .unwrap_or(0);
+    ((k % frame.nx.max(1)) as f64, (k / frame.nx.max(1)) as f64)
+}
+
+/// Raise every pixel within `half` px (a square) of `at` by `add`, clipped at `sat`.
+fn raise(frame: &mut Frame, at: (f64, f64), half: i64, add: f32, sat: f32) {
+    let (cx, cy) = (at.0.round() as i64, at.1.round() as i64);
+    for y in cy - half..=cy + half {
+        for x in cx - half..=cx + half {
+            if x >= 0 && y >= 0 && (x as usize) < frame.nx && (y as usize) < frame.ny {
+                let p = &mut frame.data[y as usize * frame.nx + x as usize];
+                *p = (*p + add).min(sat);
+            }
+        }
+    }
+}
+
+/// A band `half_width` px either side of a line through the brightest pixel, at an angle that
+/// changes frame to frame, raised by `add` (clipped at `sat`); the line's point and direction.
+fn band(frame: &mut Frame, n: u64, half_width: f64, add: f32, sat: f32) -> (f64, f64, f64, f64) {
+    let (x0, y0) = brightest(frame);
+    let a = (n as f64 * 0.7).sin() * std::f64::consts::PI;
+    let (c, sn) = (a.cos(), a.sin());
+    for y in 0..frame.ny {
+        for x in 0..frame.nx {
+            let d = ((x as f64 - x0) * sn - (y as f64 - y0) * c).abs();
+            if d < half_width {
+                let p = &mut frame.data[y * frame.nx + x];
+                *p = (*p + add).min(sat);
+            }
+        }
+    }
+    (x0, y0, c, sn)
 }
 
 /// A TCS with the plan's TCS faults.
@@ -424,6 +475,10 @@ mod camera_tests {
             ("corrupt_frame", |f: &Frame| f.data.len() < 64 * 64 && f.data.iter().any(|v| v.is_nan())),
             ("blank_frame", |f: &Frame| f.data.iter().all(|v| *v < 1030.0)),
             ("rotator_glitch", |f: &Frame| f.card("ROTANGLE") == Some(&CardValue::Real(11.5))),
+            ("cosmic", |f: &Frame| f.data.iter().filter(|v| **v > 30_000.0).count() == 3),
+            ("aircraft", |f: &Frame| {
+                f.data.iter().filter(|v| **v > 3900.0 && **v < 4100.0).count() > 64 * 12 && f.data.contains(&65535.0)
+            }),
         ] {
             let clock: Arc<dyn Clock> = Arc::new(ag_devices::SimulatedClock::new(start, None).unwrap());
             let plan: FaultPlan = format!("{kind}@0+100").parse().unwrap();

@@ -256,13 +256,14 @@ fn a_catalogue_at_the_wrong_scale_is_refused() {
     };
     let good = solve("cat.csv");
     assert_eq!(good["status"], "matched", "{good}");
-    // Refused either by the free-scale check or, where the scaled catalogue fits two ways about
+    // Refused by the chi-square or the free-scale check or, where the scaled catalogue fits two ways about
     // equally well (this field since the sky model of issue 17), as ambiguous. The free-scale
     // check itself is tested in ag-guide (tests/lifu.rs).
     let bad = solve("scaled.csv");
     let msg = bad["message"].as_str().unwrap();
     match bad["status"].as_str().unwrap() {
-        "no_match" => assert!(msg.contains("free-scale fit gives scale 0.99"), "{bad}"),
+        // The chi-square (residuals against the centroid errors) is tested before the scale.
+        "no_match" => assert!(msg.contains("free-scale fit gives scale 0.99") || msg.contains("chi-square"), "{bad}"),
         "ambiguous" => assert!(msg.contains("two distinct solutions"), "{bad}"),
         other => panic!("the scaled catalogue gave {other}: {bad}"),
     }

@@ -10,7 +10,8 @@ pub use guider::{
     dithered, AcquisitionResult, Ephemeris, GuidePositions, GuidingResult, LifuConfig, LifuGuider, ObPlan, Strategy,
 };
 pub use solve::{
-    best_orientation, expected_positions, free_scale, median, pa_rotation_sign, pointing_error_at,
-    pointing_error_at_target, prepare_reference_stars, reference_cone, reference_stars, seeing_estimate, solve_image,
-    transparency, usable, Expected, FrameView, MatchRow, PointingError, RefStar, Solution, SolveConfig, Solver,
+    best_orientation, chi2_dof, expected_positions, free_scale, median, pa_rotation_sign, photometric_scatter,
+    pointing_error_at, pointing_error_at_target, prepare_reference_stars, reference_cone, reference_stars,
+    seeing_estimate, solve_image, transparency, usable, Expected, FrameView, MatchRow, PointingError, RefStar,
+    Solution, SolveConfig, Solver,
 };

@@ -58,6 +58,18 @@ pub struct SolveConfig {
     /// scale free) departs from scale 1 by more than this fraction is refused: the catalogue,
     /// the plate scale or the identification is wrong, however small the rigid fit's rms.
     pub max_scale_error: f64,
+    /// A matched solution whose chi-square per degree of freedom exceeds this is refused: its
+    /// residuals are far above the errors expected (see `chi2_dof`).
+    pub max_chi2_dof: f64,
+    /// What the chi-square adds (in quadrature) to each star's centroid error, in arcsec: what
+    /// no centroid error knows (the atmosphere's differential image motion over the field in
+    /// one exposure, a few hundredths of an arcsec; catalogue and distortion errors).
+    pub chi2_floor_arcsec: f64,
+    /// A matched solution whose stars' fluxes scatter about their catalogue magnitudes by more
+    /// than this (robust sigma, mag; six stars or more) is refused: the positions fit, but the
+    /// stars are not the ones the catalogue names there (ids shuffled, another epoch's or
+    /// band's catalogue).
+    pub max_photometric_scatter_mag: f64,
 }
 
 impl SolveConfig {
@@ -93,6 +105,9 @@ impl SolveConfig {
             // 0.2 %: 20 times what centroids of 0.1 px allow over the detector for 6 stars,
             // 20 times the field's differential refraction; a 1 % wrong catalogue is 5 times it.
             max_scale_error: 0.002,
+            max_chi2_dof: MAX_CHI2_DOF,
+            chi2_floor_arcsec: 0.1,
+            max_photometric_scatter_mag: MAX_PHOTOMETRIC_SCATTER_MAG,
         }
     }
 }
@@ -202,6 +217,11 @@ pub struct Solution<M = MatchRow> {
     /// Rotation variance inflation factor of the fit (large: rotation poorly determined).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rotation_vif: Option<f64>,
+    /// The fit's chi-square per degree of freedom: the residuals against the centroid errors
+    /// the detection states (with the floors of `centroid_sigma_px`; about 1 when the model
+    /// fits; LIFU).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub chi2_dof: Option<f64>,
 }
 
 impl<M> Solution<M> {
@@ -234,6 +254,7 @@ impl<M> Solution<M> {
             fwhm_arcsec: None,
             transparency: None,
             rotation_vif: None,
+            chi2_dof: None,
         }
     }
 }
@@ -459,10 +480,11 @@ impl Solver {
         expected: &[Expected],
         refs: &[RefStar],
         (measured, reference): (&[Point], &[Point]),
-    ) -> RigidFit {
+    ) -> (RigidFit, Vec<f64>) {
         let px_arcsec = profile.lifu.pixel_scale_arcsec;
         let fwhm = self.config.detect.fwhm_px;
         let all: Vec<(PixelXY, f64)> = expected.iter().map(|e| (e.pixel, refs[e.index].g_mag)).collect();
+        let mut sigmas = Vec::with_capacity(pairs.len());
         let pairs: Vec<PointPair> = pairs
             .iter()
             .map(|&(mi, ri)| {
@@ -470,6 +492,7 @@ impl Solver {
                 let e = &expected[ri];
                 let blend = blend_shift_px(e.pixel, refs[e.index].g_mag, &all, fwhm);
                 let sig = centroid_sigma_px(s).hypot(blend) * px_arcsec;
+                sigmas.push(sig);
                 let w = 1.0 / (sig * sig);
                 PointPair {
                     rx: reference[ri].x,
@@ -482,12 +505,46 @@ impl Solver {
             })
             .collect();
         let rc = RigidConfig { weights_are_inverse_variances: true, clip_sigma: Some(3.0), ..RigidConfig::default() };
-        match fit_rigid(&pairs, &rc) {
+        let fit = match fit_rigid(&pairs, &rc) {
             Ok(refined) if refined.rotation_rad.is_finite() && (refined.rotation_rad - f.rotation_rad).abs() < 0.01 => {
                 refined
             }
             _ => f.clone(),
+        };
+        (fit, sigmas)
+    }
+
+    /// Why a matched solution cannot be believed, if it cannot: residuals far above the errors
+    /// expected (`chi2`), fluxes that do not follow the catalogue's magnitudes, a free-scale fit
+    /// away from 1 (each with its bound in the config).
+    fn doubt(&self, matches: &[MatchRow], chi2: Option<f64>) -> Option<String> {
+        let c = &self.config;
+        let n = matches.len();
+        if let Some(x) = chi2.filter(|x| *x > c.max_chi2_dof) {
+            return Some(format!(
+                "{n} stars matched, but the residuals are {:.1} times the errors expected (chi-square per degree \
+                 of freedom {x:.1}, at most {}, the centroid errors with {} arcsec added): the catalogue, the plate \
+                 model or the identification does not fit the frame",
+                x.sqrt(),
+                c.max_chi2_dof,
+                c.chi2_floor_arcsec
+            ));
         }
+        if let Some(m) = photometric_scatter(matches).filter(|m| *m > c.max_photometric_scatter_mag) {
+            return Some(format!(
+                "{n} stars matched in position, but their fluxes scatter about the catalogue's magnitudes by \
+                 {m:.2} mag (at most {}): they are not the stars the catalogue names there",
+                c.max_photometric_scatter_mag
+            ));
+        }
+        if let Some(s) = free_scale(matches).filter(|s| (s - 1.0).abs() > c.max_scale_error) {
+            return Some(format!(
+                "{n} stars matched, but a free-scale fit gives scale {s:.4} (1 within {} %): the catalogue, the \
+                 plate scale or the identification does not fit the frame",
+                c.max_scale_error * 100.0
+            ));
+        }
+        None
     }
 
     /// Solve one frame taken in `ctx`, against `refs`.
@@ -574,7 +631,7 @@ impl Solver {
             Ok(r) => r,
             Err(e) => return Solution::failed("error", format!("matching: {e}"), n_det, n_ref, t0),
         };
-        let fit = match (result.status, &result.fit) {
+        let (fit, sigmas) = match (result.status, &result.fit) {
             // Refine on the identified pairs with inverse-variance weights (the matcher's fit
             // weighs every star alike; bright stars know the rotation far better), with a floor
             // of 0.02 px for what the centroid error does not know, and 3-sigma clipping.
@@ -615,13 +672,8 @@ impl Solver {
                 }
             })
             .collect();
-        if let Some(s) = free_scale(&matches).filter(|s| (s - 1.0).abs() > self.config.max_scale_error) {
-            let msg = format!(
-                "{} stars matched, but a free-scale fit gives scale {s:.4} (1 within {} %): the catalogue, the plate \
-                 scale or the identification does not fit the frame",
-                matches.len(),
-                self.config.max_scale_error * 100.0
-            );
+        let chi2 = chi2_dof(&fit, &sigmas, self.config.chi2_floor_arcsec);
+        if let Some(msg) = self.doubt(&matches, chi2) {
             return Solution::failed("no_match", msg, n_det, n_ref, t0);
         }
         let sign = pa_rotation_sign(&fa, &ctx.pointing, &geometry);
@@ -647,8 +699,53 @@ impl Solver {
             matches,
             pointing_error: Some(pe),
             rotation_vif: Some(fit.rotation_vif),
+            chi2_dof: chi2,
         }
     }
+}
+
+/// The default of `SolveConfig::max_chi2_dof`. See BENCHMARKS ("chi-square of the LIFU fit").
+pub const MAX_CHI2_DOF: f64 = 9.0;
+/// The default of `SolveConfig::max_photometric_scatter_mag`.
+pub const MAX_PHOTOMETRIC_SCATTER_MAG: f64 = 0.75;
+
+/// A fit's chi-square per degree of freedom: the stars it kept, each residual (arcsec, both
+/// axes) against its sigma (per axis, with `floor_arcsec` added in quadrature), over 2 per
+/// star less the fit's 3 parameters; none with fewer than three stars kept.
+pub fn chi2_dof(fit: &RigidFit, sigmas: &[f64], floor_arcsec: f64) -> Option<f64> {
+    let kept: Vec<f64> = (0..fit.residuals.len().min(sigmas.len()))
+        .filter(|&i| fit.used.get(i).copied().unwrap_or(false))
+        .map(|i| (fit.residuals[i] / sigmas[i].hypot(floor_arcsec)).powi(2))
+        .filter(|v| v.is_finite())
+        .collect();
+    let dof = 2 * kept.len() as i64 - 3;
+    (kept.len() >= 3 && dof > 0).then(|| kept.iter().sum::<f64>() / dof as f64)
+}
+
+/// The robust scatter (1.4826 x the median absolute deviation, mag) of the matched stars'
+/// zero points (catalogue G plus 2.5 log10 of the measured flux); none with fewer than six
+/// stars of positive flux.
+pub fn photometric_scatter(matches: &[MatchRow]) -> Option<f64> {
+    let mut zp: Vec<f64> = matches
+        .iter()
+        .filter(|m| m.flux.is_finite() && m.flux > 0.0 && m.g_mag.is_finite())
+        .map(|m| m.g_mag + 2.5 * m.flux.log10())
+        .collect();
+    if zp.len() < 6 {
+        return None;
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            0.5 * (v[n / 2 - 1] + v[n / 2])
+        }
+    };
+    let m = median(&mut zp);
+    let mut dev: Vec<f64> = zp.iter().map(|z| (z - m).abs()).collect();
+    Some(1.4826 * median(&mut dev))
 }
 
 /// The centroid error to weigh a star by (px): its measured error, with a floor of 0.02 px for

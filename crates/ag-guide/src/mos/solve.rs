@@ -174,6 +174,7 @@ pub fn solve_mos(
         matches,
         pointing_error: Some(pe),
         rotation_vif: Some(fit.rotation_vif),
+        chi2_dof: None,
     }
 }
 
