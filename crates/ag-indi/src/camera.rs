@@ -54,6 +54,7 @@ impl IndiCamera {
             client.wait_for(device, p, t, "to be defined", |_| true).map_err(dev)?;
         }
         client.enable_blobs(device).map_err(dev)?;
+        unbinned(&client, device, t)?;
         let geometry = usable_geometry(&client, device, t)?;
         let optics = optics_of(&client, device);
         Ok(IndiCamera {
@@ -103,6 +104,7 @@ impl IndiCamera {
         for p in ["CCD_EXPOSURE", "CCD1", "CCD_INFO"] {
             self.client.wait_for(&self.device, p, self.command_timeout, "to be defined", |_| true).map_err(dev)?;
         }
+        unbinned(&self.client, &self.device, self.command_timeout)?;
         // A freshly connected driver states its detector a moment after defining CCD_INFO.
         let geometry = usable_geometry(&self.client, &self.device, self.command_timeout)?;
         if geometry != self.geometry {
@@ -168,6 +170,21 @@ impl IndiCamera {
             let _ = self.client.start_change(&self.device, "CCD_ABORT_EXPOSURE", &[("ABORT", Value::Switch(true))]);
         }
     }
+}
+
+/// The profile is for unbinned pixels: a camera binned (CCD_BINNING) is set to 1 x 1.
+fn unbinned(client: &Client, device: &str, t: Duration) -> Result<(), DeviceError> {
+    let Some(h) = client.get(device, "CCD_BINNING") else { return Ok(()) };
+    if h.vector.number("HOR_BIN") == Some(1.0) && h.vector.number("VER_BIN") == Some(1.0) {
+        return Ok(());
+    }
+    let els = [("HOR_BIN", Value::Number(1.0)), ("VER_BIN", Value::Number(1.0))];
+    client.change(device, "CCD_BINNING", &els, t).map_err(dev)?;
+    // The answer taken may be a late echo of an earlier change: wait for the values asked.
+    let one =
+        |h: &crate::client::Held| h.vector.number("HOR_BIN") == Some(1.0) && h.vector.number("VER_BIN") == Some(1.0);
+    client.wait_for(device, "CCD_BINNING", t, "to be 1 x 1", one).map_err(dev)?;
+    Ok(())
 }
 
 /// CCD_INFO's size and pixel size once the driver states them (non-zero), within `t`.

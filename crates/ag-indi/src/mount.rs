@@ -262,6 +262,12 @@ impl IndiMount {
     /// all, until within `goto_tolerance_arcsec`; then it is left where it says it is, and the
     /// AG's acquisition removes the rest.
     fn goto(&self, target: Pointing) -> Result<(), DeviceError> {
+        if self.parked() {
+            return Err(refuse(format!(
+                "{} is parked: unpark it (TELESCOPE_PARK) before the AG moves it",
+                self.device
+            )));
+        }
         self.client
             .change(&self.device, "ON_COORD_SET", &[("TRACK", Value::Switch(true))], self.command_timeout)
             .map_err(dev)?;
@@ -280,12 +286,38 @@ impl IndiMount {
                 Ok(_) => {}
                 // A move too short to be seen Busy: done if the mount is there.
                 Err(IndiError::Timeout { .. }) if self.near(ra / 15.0, dec, self.goto_tolerance_arcsec) => {}
+                // A slew that overran its time is stopped, not left running.
+                Err(e @ IndiError::Timeout { .. }) => {
+                    let stopped = self.abort();
+                    return Err(refuse(format!(
+                        "{e}; {}",
+                        match stopped {
+                            Ok(()) => "the motion was aborted (TELESCOPE_ABORT_MOTION)".to_string(),
+                            Err(a) => format!("aborting it failed too: {}", a.reason),
+                        }
+                    )));
+                }
                 Err(e) => return Err(dev(e)),
             }
             if self.near(ra / 15.0, dec, self.goto_tolerance_arcsec) {
                 break;
             }
         }
+        Ok(())
+    }
+
+    /// Whether the mount says it is parked (TELESCOPE_PARK's PARK on).
+    pub fn parked(&self) -> bool {
+        self.client.get(&self.device, "TELESCOPE_PARK").and_then(|h| h.vector.switch("PARK")) == Some(true)
+    }
+
+    /// Stop any motion (TELESCOPE_ABORT_MOTION), waiting for the driver's answer.
+    pub fn abort(&self) -> Result<(), DeviceError> {
+        if self.client.get(&self.device, "TELESCOPE_ABORT_MOTION").is_none() {
+            return Err(refuse(format!("{} has no TELESCOPE_ABORT_MOTION", self.device)));
+        }
+        let els = [("ABORT", Value::Switch(true))];
+        self.client.change(&self.device, "TELESCOPE_ABORT_MOTION", &els, self.command_timeout).map_err(dev)?;
         Ok(())
     }
 

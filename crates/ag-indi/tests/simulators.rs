@@ -82,3 +82,55 @@ fn a_change_the_driver_refuses_is_an_alert_with_its_message_and_a_dead_server_is
     assert!(e.to_string().contains("closed"), "{e}");
     assert!(!c.is_open());
 }
+
+/// The mount's park state and abort, and the camera's binning, on the simulators: a parked
+/// mount is not slewed (refused by name, nothing sent); a slew that overruns its time is
+/// stopped with TELESCOPE_ABORT_MOTION, not left running; a camera found binned 2 x 2 is set
+/// back to 1 x 1, and its frames are full size.
+#[test]
+fn a_parked_mount_is_not_slewed_an_overrunning_slew_is_aborted_and_a_binned_camera_unbinned() {
+    use ag_devices::{Camera, ExposeRequest, Tcs};
+    use std::sync::Arc;
+    let server = IndiServer::start("park-abort-bin", &["indi_simulator_telescope", "indi_simulator_ccd"], None);
+    let c = Arc::new(connected(&server));
+    let clock: Arc<dyn ag_devices::Clock> = Arc::new(ag_devices::SystemClock);
+    let mut mount = ag_indi::IndiMount::new(c.clone(), SCOPE, clock).unwrap();
+    let park = [("PARK", Value::Switch(true)), ("UNPARK", Value::Switch(false))];
+    c.wait_for(SCOPE, "TELESCOPE_PARK", T, "to be defined", |_| true).unwrap();
+    c.change_through_busy(SCOPE, "TELESCOPE_PARK", &park, Duration::from_secs(5), Duration::from_secs(120))
+        .or_else(|_| {
+            c.wait_for(SCOPE, "TELESCOPE_PARK", T, "to park", |h| h.vector.switch("PARK") == Some(true))
+                .map(|h| h.vector)
+        })
+        .unwrap_or_else(|e| panic!("parking: {e}\n{}", server.log()));
+    assert!(mount.parked());
+    let field = ag_astrometry::Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 0.0 };
+    let e = mount.slew(field).unwrap_err();
+    assert!(e.reason.contains("is parked"), "{e}");
+    std::thread::sleep(Duration::from_millis(500));
+    assert_ne!(c.get(SCOPE, "EQUATORIAL_EOD_COORD").unwrap().vector.state, Some(PropState::Busy), "nothing was sent");
+    let unpark = [("PARK", Value::Switch(false)), ("UNPARK", Value::Switch(true))];
+    c.change(SCOPE, "TELESCOPE_PARK", &unpark, T).unwrap();
+    assert!(!mount.parked());
+    // A slew of tens of degrees given one second: stopped when its time is up.
+    mount.slew_timeout = Duration::from_secs(1);
+    let e = mount.slew(field).unwrap_err();
+    assert!(e.reason.contains("motion was aborted"), "{e}");
+    let at =
+        |c: &Client| (c.number(SCOPE, "EQUATORIAL_EOD_COORD", "RA"), c.number(SCOPE, "EQUATORIAL_EOD_COORD", "DEC"));
+    std::thread::sleep(Duration::from_secs(2));
+    let (p1, s1) = (at(&c), c.get(SCOPE, "EQUATORIAL_EOD_COORD").unwrap().vector.state);
+    std::thread::sleep(Duration::from_secs(2));
+    let p2 = at(&c);
+    assert_ne!(s1, Some(PropState::Busy), "still slewing after the abort");
+    let moved = (p2.1.unwrap() - p1.1.unwrap()).abs() * 3600.0;
+    assert!(moved < 1.0, "Dec moved {moved} arcsec in 2 s after the abort: {p1:?} -> {p2:?}");
+    // The camera, found binned.
+    c.wait_for(CCD, "CCD_BINNING", T, "to be defined", |_| true).unwrap();
+    c.change(CCD, "CCD_BINNING", &[("HOR_BIN", Value::Number(2.0)), ("VER_BIN", Value::Number(2.0))], T).unwrap();
+    c.wait_for(CCD, "CCD_BINNING", T, "to be 2 x 2", |h| h.vector.number("HOR_BIN") == Some(2.0)).unwrap();
+    let mut cam = ag_indi::IndiCamera::new(c.clone(), CCD, "test", Box::new(|| Ok(Vec::new()))).unwrap();
+    assert_eq!(c.number(CCD, "CCD_BINNING", "HOR_BIN"), Some(1.0));
+    let f = cam.expose(&ExposeRequest { exposure_s: 0.5, window: None }).unwrap();
+    assert_eq!((f.nx, f.ny), (1280, 1024));
+}

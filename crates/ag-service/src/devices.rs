@@ -166,10 +166,19 @@ pub fn device_worker(
     seed: u64,
     shared: Arc<Shared>,
     devices: Devices,
-    mut indi: Option<crate::indi::IndiRig>,
+    indi: Option<(crate::indi::IndiRig, Box<dyn ag_catalog::CatalogueSource + Send>)>,
 ) {
     let profile = InstrumentProfile::weave();
     let sky = SyntheticSky::default();
+    // INDI devices: the connection and the catalogue their frames are solved against.
+    let (mut indi, indi_catalogue) = match indi {
+        Some((r, c)) => (Some(r), Some(c)),
+        None => (None, None),
+    };
+    let catalogue: &dyn ag_catalog::CatalogueSource = match &indi_catalogue {
+        Some(c) => c.as_ref(),
+        None => &sky,
+    };
     let mut rig: Option<Rig> = None;
     while let Ok(msg) = rx.recv() {
         match msg {
@@ -193,7 +202,7 @@ pub fn device_worker(
                     Devices::Remote { .. } | Devices::Indi(_) if !request.faults.faults.is_empty() => {
                         Err("fault plans are for the simulated devices (--devices sim)".into())
                     }
-                    Devices::Indi(options) => set_up_indi(&mut indi, options, &sky, request).map(|(r, set_up)| {
+                    Devices::Indi(options) => set_up_indi(&mut indi, options, catalogue, request).map(|(r, set_up)| {
                         rig = Some(r);
                         set_up
                     }),
@@ -228,9 +237,9 @@ pub fn device_worker(
                                 let sat = CameraConfig::default().saturation_adu;
                                 let mut tcs = ag_sim::faults::FaultyTcs::new(&mut *r.tcs, schedule.clone());
                                 let mut cam = ag_sim::faults::FaultyCamera::new(&mut *r.camera, schedule.clone(), sat);
-                                perform(request, &mut tcs, &mut cam, &*r.clock, Some(&sky))
+                                perform(request, &mut tcs, &mut cam, &*r.clock, Some(catalogue))
                             }
-                            None => perform(request, &mut *r.tcs, &mut *r.camera, &*r.clock, Some(&sky)),
+                            None => perform(request, &mut *r.tcs, &mut *r.camera, &*r.clock, Some(catalogue)),
                         };
                         if publishes(&devices) {
                             publish_tcs(&shared, &*r.tcs);
@@ -287,7 +296,7 @@ fn publishes(devices: &Devices) -> bool {
 fn set_up_indi(
     indi: &mut Option<crate::indi::IndiRig>,
     options: &crate::indi::IndiOptions,
-    sky: &SyntheticSky,
+    catalogue: &dyn ag_catalog::CatalogueSource,
     request: SetupRequest,
 ) -> Result<(Rig, SetUp), String> {
     if request.fibres.is_some() {
@@ -297,7 +306,7 @@ fn set_up_indi(
         *indi = Some(crate::indi::IndiRig::connect(options)?);
     }
     let Some(r) = indi.as_mut() else { return Err("no INDI connection".into()) };
-    let prepared = r.prepare(request.field, (0.0, 0.0), sky)?;
+    let prepared = r.prepare(request.field, (0.0, 0.0), catalogue)?;
     let clock: Arc<dyn Clock> = Arc::new(ag_devices::SystemClock);
     let rig = Rig { tcs: Box::new(r.mount()), camera: Box::new(r.camera()?), clock, faults: None };
     let note = format!(

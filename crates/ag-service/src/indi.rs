@@ -43,6 +43,9 @@ pub struct IndiOptions {
     pub guide_exposure_s: f64,
     /// Length of each calibration pulse (ms).
     pub calibration_pulse_ms: f64,
+    /// The catalogue the frames are solved against: a Gaia CSV (`ag_catalog::GaiaCsv`), or
+    /// none for the synthetic sky (what `weave-ag sim gsc` gives INDI's CCD simulator).
+    pub catalogue: Option<std::path::PathBuf>,
 }
 
 impl IndiOptions {
@@ -58,6 +61,15 @@ impl IndiOptions {
             acquisition_exposure_s: 2.0,
             guide_exposure_s: 1.0,
             calibration_pulse_ms: 3000.0,
+            catalogue: None,
+        }
+    }
+
+    /// The catalogue to solve against (opened now, so a bad file stops the start).
+    pub fn open_catalogue(&self) -> Result<Box<dyn CatalogueSource + Send>, String> {
+        match &self.catalogue {
+            Some(p) => Ok(Box::new(ag_catalog::GaiaCsv::from_path(p).map_err(|e| format!("{}: {e}", p.display()))?)),
+            None => Ok(Box::new(ag_sim::sky::SyntheticSky::default())),
         }
     }
 }
@@ -249,4 +261,47 @@ impl IndiRig {
     pub fn time(&self) -> ag_astrometry::UtcTime {
         self.mount.time()
     }
+}
+
+/// One OB on the INDI devices, as `weave-ag simulate` runs one on simulated ones.
+pub struct Observed {
+    /// What the set-up found.
+    pub prepared: Prepared,
+    /// The acquisition.
+    pub acquisition: ag_guide::lifu::AcquisitionResult,
+    /// The guiding, if it began.
+    pub guiding: Option<ag_guide::lifu::GuidingResult>,
+    /// Plate scale (arcsec per pixel).
+    pub scale_arcsec: f64,
+}
+
+/// Slew to `field` (`error`: arcsec East, North off it), set up as for an OB of the service
+/// (`IndiRig::prepare`), then acquire blind and guide for `exposures` x `exposure_s` seconds
+/// through the LIFU engine; each telemetry row to `record` as it comes.
+pub fn observe(
+    rig: &mut IndiRig,
+    catalogue: &dyn CatalogueSource,
+    field: Pointing,
+    error: (f64, f64),
+    (exposures, exposure_s): (u32, f64),
+    record: &mut dyn FnMut(ag_telemetry::TelemetryRow),
+) -> Result<Observed, String> {
+    let prepared = rig.prepare(field, error, catalogue)?;
+    let setup = &rig.setup().orientations()[prepared.orientation];
+    let profile = setup.profile().map_err(text)?;
+    let mut guider = ag_guide::lifu::LifuGuider::new(&profile, lifu_config(&profile, rig.options()));
+    let plan = ag_guide::lifu::ObPlan {
+        ob_id: 1,
+        field,
+        guide_star: None,
+        exposures,
+        exposure_s,
+        readout_s: 0.0,
+        dithers: vec![],
+        ephemeris: None,
+    };
+    let (mut mount, mut camera) = (rig.mount(), rig.camera()?);
+    let (acquisition, guiding) =
+        guider.run_ob(&mut mount, &mut camera, &SystemClock, catalogue, &plan, &mut |r, _| record(r)).map_err(text)?;
+    Ok(Observed { prepared, acquisition, guiding, scale_arcsec: setup.scale_arcsec() })
 }

@@ -226,8 +226,9 @@ pub fn spawn(setup: SimSetup, shared: Arc<Shared>) -> Result<Spawned, String> {
     // a server that cannot be reached stops the start with the reason.
     let (instrument, indi) = match &devices {
         crate::devices::Devices::Indi(o) => {
+            let catalogue = o.open_catalogue()?;
             let rig = crate::indi::IndiRig::connect(o)?;
-            (Instrument::imaging(&rig)?, Some(rig))
+            (Instrument::imaging(&rig)?, Some((rig, catalogue)))
         }
         _ => (Instrument::weave(), None),
     };

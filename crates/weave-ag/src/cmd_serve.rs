@@ -56,6 +56,10 @@ pub struct ServeArgs {
     /// a standard atmosphere at the site's height; 0 for INDI's simulators, which have no air).
     #[arg(long)]
     pub pressure_hpa: Option<f64>,
+    /// INDI devices: solve the frames against this Gaia CSV (default: the synthetic sky, which
+    /// `weave-ag sim gsc` gives INDI's CCD simulator).
+    #[arg(long)]
+    pub catalog: Option<PathBuf>,
     /// Remote devices: the TCS server (host:port).
     #[arg(long)]
     pub tcs: Option<String>,
@@ -89,6 +93,7 @@ struct ServeFile {
     mount: Option<String>,
     target_px: Option<[f64; 2]>,
     pressure_hpa: Option<f64>,
+    catalog: Option<PathBuf>,
     tcs: Option<String>,
     camera: Option<String>,
     guide_link: Option<String>,
@@ -137,6 +142,7 @@ impl ServeArgs {
             mount: self.mount.or(f.mount),
             target_px: self.target_px.or(f.target_px.map(|[x, y]| (x, y))),
             pressure_hpa: self.pressure_hpa.or(f.pressure_hpa),
+            catalog: self.catalog.or(f.catalog),
             tcs: self.tcs.or(f.tcs),
             camera: self.camera.or(f.camera),
             guide_link: self.guide_link.or(f.guide_link),
@@ -150,8 +156,8 @@ impl ServeArgs {
         let indi_only =
             [self.indi.is_some(), self.mount.is_some(), self.target_px.is_some(), self.pressure_hpa.is_some()];
         let kind = self.devices.as_deref().unwrap_or("sim");
-        if kind != "indi" && indi_only.contains(&true) {
-            anyhow::bail!("--indi, --mount, --target-px and --pressure-hpa need --devices indi");
+        if kind != "indi" && (indi_only.contains(&true) || self.catalog.is_some()) {
+            anyhow::bail!("--indi, --mount, --target-px, --pressure-hpa and --catalog need --devices indi");
         }
         match kind {
             "indi" => {
@@ -164,15 +170,8 @@ impl ServeArgs {
                 if self.speed.is_some_and(|s| s.0 != Some(1.0)) || self.start.is_some() {
                     anyhow::bail!("--devices indi runs in real time: no --speed or --start");
                 }
-                if let Some(p) = self.pressure_hpa {
-                    if !(0.0..=1100.0).contains(&p) {
-                        anyhow::bail!("--pressure-hpa {p}: not in [0, 1100] hPa");
-                    }
-                }
-                let mut o = ag_service::indi::IndiOptions::new(server, camera, mount);
-                o.target_px = self.target_px;
-                o.pressure_hpa = self.pressure_hpa;
-                Ok(Devices::Indi(o))
+                let names = (server.as_str(), camera.as_str(), mount.as_str());
+                Ok(Devices::Indi(indi_options(names, self.target_px, self.pressure_hpa, self.catalog.as_ref())?))
             }
             "remote" => match (&self.tcs, &self.camera) {
                 (Some(tcs), Some(camera)) => {
@@ -197,8 +196,28 @@ impl ServeArgs {
     }
 }
 
+/// The INDI options `serve` and `simulate` share: the server, camera and mount names, and the
+/// target pixel, air pressure and catalogue if given (each checked).
+pub fn indi_options(
+    (server, camera, mount): (&str, &str, &str),
+    target_px: Option<(f64, f64)>,
+    pressure_hpa: Option<f64>,
+    catalog: Option<&PathBuf>,
+) -> anyhow::Result<ag_service::indi::IndiOptions> {
+    if let Some(p) = pressure_hpa {
+        if !(0.0..=1100.0).contains(&p) {
+            anyhow::bail!("--pressure-hpa {p}: not in [0, 1100] hPa");
+        }
+    }
+    let mut o = ag_service::indi::IndiOptions::new(server, camera, mount);
+    o.target_px = target_px;
+    o.pressure_hpa = pressure_hpa;
+    o.catalogue = catalog.cloned();
+    Ok(o)
+}
+
 /// `X,Y` in pixels.
-fn parse_pixel(s: &str) -> Result<(f64, f64), String> {
+pub fn parse_pixel(s: &str) -> Result<(f64, f64), String> {
     let v: Vec<f64> =
         s.split(',').map(|t| t.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("{s:?}: {e}"))?;
     match v[..] {

@@ -72,15 +72,19 @@ pub fn run(scenario: &Scenario, out: &Path, survey: Option<&str>) -> Result<()> 
     let mut summary = outcome.summary;
     summary.wall_s = Some(wall.elapsed().as_secs_f64());
     summary.finding_chart = finding_chart(&summary, outcome.first.as_ref(), survey, out)?;
-    // The telemetry as a FITS binary table too (an empty primary image, then AGTELEM).
-    let table = fits_table(&outcome.rows);
+    write_ob_end(out, &outcome.rows, &summary)
+}
+
+/// An OB's last files: telemetry.fits (an empty primary image, then the AGTELEM table of
+/// `rows`) and summary.json; the summary printed.
+pub fn write_ob_end(out: &Path, rows: &[ag_telemetry::TelemetryRow], summary: &impl serde::Serialize) -> Result<()> {
     let empty = Image { nx: 0, ny: 0, data: vec![], header: Default::default() };
     let mut f = AtomicFile::create(&out.join("telemetry.fits"))?;
-    std::io::Write::write_all(f.writer(), &write_fits(&empty, Storage::Float32, &[table]))?;
+    std::io::Write::write_all(f.writer(), &write_fits(&empty, Storage::Float32, &[fits_table(rows)]))?;
     f.commit()?;
     let mut f = AtomicFile::create(&out.join("summary.json"))?;
-    serde_json::to_writer_pretty(&mut *f.writer(), &summary)?;
+    serde_json::to_writer_pretty(&mut *f.writer(), summary)?;
     f.commit()?;
-    crate::output::print_line(&serde_json::to_string_pretty(&summary)?)?;
+    crate::output::print_line(&serde_json::to_string_pretty(summary)?)?;
     Ok(())
 }

@@ -16,6 +16,7 @@ mod cmd_sequencer;
 mod cmd_serve;
 mod cmd_sim;
 mod cmd_simulate;
+mod cmd_simulate_indi;
 mod cmd_solve;
 mod output;
 mod plot;
@@ -580,7 +581,8 @@ struct SimulateArgs {
     wtl: bool,
     /// Faults between the AG and its simulated devices: KIND@START+DURATION[,...] (seconds from
     /// the OB's start; kinds camera_timeout, camera_restart, blank_frame, corrupt_frame,
-    /// tcs_refuses, tcs_drop, cloud, trail, saturated, rotator_glitch). The replay line keeps them.
+    /// tcs_refuses, tcs_drop, cloud, trail, saturated, rotator_glitch, cosmic, aircraft). The
+    /// replay line keeps them.
     #[arg(long, default_value = "", value_parser = parse_faults)]
     faults: ag_sim::faults::FaultPlan,
     /// Replay the OB described by this line (DIR/replay.txt of an earlier run, or a
@@ -591,6 +593,30 @@ struct SimulateArgs {
     /// catalogue; so it is also when the service cannot be reached).
     #[arg(long, default_value = ag_catalog::HIPS2FITS)]
     survey: String,
+    /// The devices: sim (the simulated telescope and camera, in simulated time; the default) or
+    /// indi (a CCD and a mount on the INDI server given by --indi, in real time: LIFU, --field
+    /// required, --pointing-error in a direction drawn from the seed, guiding for --exposures x
+    /// --exposure-time seconds).
+    #[arg(long, default_value = "sim", value_parser = ["sim", "indi"])]
+    devices: String,
+    /// INDI devices: the INDI server (host:port).
+    #[arg(long)]
+    indi: Option<String>,
+    /// INDI devices: the CCD's device name.
+    #[arg(long)]
+    camera: Option<String>,
+    /// INDI devices: the mount's device name.
+    #[arg(long)]
+    mount: Option<String>,
+    /// INDI devices: the pixel the target is brought to, X,Y (default the detector's centre).
+    #[arg(long, value_parser = cmd_serve::parse_pixel)]
+    target_px: Option<(f64, f64)>,
+    /// INDI devices: the air pressure for the refraction (hPa; 0 for INDI's simulators).
+    #[arg(long)]
+    pressure_hpa: Option<f64>,
+    /// INDI devices: solve against this Gaia CSV (default: the synthetic sky).
+    #[arg(long)]
+    catalog: Option<PathBuf>,
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
@@ -703,6 +729,13 @@ fn parse_faults(s: &str) -> Result<ag_sim::faults::FaultPlan, String> {
 
 /// `simulate`: the scenario from the replay line or drawn from the options, then one OB.
 fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
+    if a.devices == "indi" {
+        return run_simulate_indi(a);
+    }
+    let indi_only = [a.indi.is_some(), a.camera.is_some(), a.mount.is_some(), a.target_px.is_some()];
+    if indi_only.contains(&true) || a.pressure_hpa.is_some() || a.catalog.is_some() {
+        anyhow::bail!("--indi, --camera, --mount, --target-px, --pressure-hpa and --catalog need --devices indi");
+    }
     let mos = parse_mos_mode(&a.mode)?;
     if a.wtl && !mos {
         anyhow::bail!("--wtl is a MOS mode: add --mode mos");
@@ -730,6 +763,50 @@ fn run_simulate(a: SimulateArgs) -> anyhow::Result<()> {
     };
     let survey = (a.survey != "none").then_some(a.survey.as_str());
     cmd_simulate::run(&scenario, &a.out, survey)
+}
+
+/// `simulate --devices indi`: the options that apply checked, the rest refused by name.
+fn run_simulate_indi(a: SimulateArgs) -> anyhow::Result<()> {
+    use rand::{Rng, SeedableRng};
+    let (Some(server), Some(camera), Some(mount), Some(field)) = (&a.indi, &a.camera, &a.mount, &a.field) else {
+        anyhow::bail!("--devices indi needs --indi HOST:PORT, --camera NAME, --mount NAME and --field RA,DEC");
+    };
+    let simulated_only = [
+        ("--mode mos", a.mode != "lifu"),
+        ("--wtl", a.wtl),
+        ("--baseline", a.baseline),
+        ("--faults", !a.faults.faults.is_empty()),
+        ("--replay", a.replay.is_some()),
+        ("--start", a.start.is_some()),
+        ("--seeing", a.seeing.is_some()),
+        ("--guide-mag", a.guide_mag.is_some()),
+        ("--rotation-error", a.rotation_error.is_some()),
+        ("--dither", a.dither != 0.0),
+    ];
+    if let Some((name, _)) = simulated_only.iter().find(|(_, given)| *given) {
+        anyhow::bail!("{name} is for the simulated devices (--devices sim)");
+    }
+    let (ra, dec) = cmd_sim::parse_field(field)?;
+    let error = match a.pointing_error {
+        Some(e) if !(e.is_finite() && (0.0..=3600.0).contains(&e)) => {
+            anyhow::bail!("--pointing-error {e}: not in [0, 3600] arcsec")
+        }
+        Some(e) => {
+            let a = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed).gen_range(0.0..std::f64::consts::TAU);
+            (e * a.sin(), e * a.cos())
+        }
+        None => (0.0, 0.0),
+    };
+    if !(a.exposure_time.is_finite() && a.exposure_time > 0.0) {
+        anyhow::bail!("--exposure-time {}: not a positive number of seconds", a.exposure_time);
+    }
+    let o = cmd_serve::indi_options((server, camera, mount), a.target_px, a.pressure_hpa, a.catalog.as_ref())?;
+    let ob = cmd_simulate_indi::IndiOb {
+        field: ag_astrometry::Pointing { ra_deg: ra, dec_deg: dec, sky_pa_deg: 0.0 },
+        error,
+        exposures: (a.exposures, a.exposure_time),
+    };
+    cmd_simulate_indi::run(&o, &ob, &a.out)
 }
 
 fn run_sim(command: SimCommand) -> anyhow::Result<()> {

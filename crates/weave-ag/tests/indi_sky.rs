@@ -245,34 +245,17 @@ fn run_field(
     guide_s: f64,
     on_guide_row: &mut dyn FnMut(usize),
 ) -> Result<FieldRun, String> {
-    let clock = ag_devices::SystemClock;
     let sky = ag_sim::sky::SyntheticSky::default();
-    let prepared = rig.prepare(field, error, &sky)?;
-    let setup = &rig.setup().orientations()[prepared.orientation];
-    let profile = setup.profile().map_err(|e| e.to_string())?;
-    let config = ag_service::indi::lifu_config(&profile, rig.options());
-    let mut guider = ag_guide::lifu::LifuGuider::new(&profile, config);
-    let plan = ag_guide::lifu::ObPlan {
-        ob_id: 1,
-        field,
-        guide_star: None,
-        exposures: 1,
-        exposure_s: guide_s,
-        readout_s: 0.0,
-        dithers: vec![],
-        ephemeris: None,
-    };
     let mut rows: Vec<ag_telemetry::TelemetryRow> = Vec::new();
-    let (mut mount, mut camera) = (rig.mount(), rig.camera()?);
-    let (acq, guiding) = guider
-        .run_ob(&mut mount, &mut camera, &clock, &sky, &plan, &mut |r, _| {
-            if r.phase == ag_telemetry::Phase::Guiding {
-                on_guide_row(rows.iter().filter(|r| r.phase == ag_telemetry::Phase::Guiding).count() + 1);
-            }
-            rows.push(r)
-        })
-        .map_err(|e| e.to_string())?;
-    let scale = setup.scale_arcsec();
+    let mut record = |r: ag_telemetry::TelemetryRow| {
+        if r.phase == ag_telemetry::Phase::Guiding {
+            on_guide_row(rows.iter().filter(|r| r.phase == ag_telemetry::Phase::Guiding).count() + 1);
+        }
+        rows.push(r)
+    };
+    let ag_service::indi::Observed { prepared, acquisition: acq, guiding, scale_arcsec } =
+        ag_service::indi::observe(rig, &sky, field, error, (1, guide_s), &mut record)?;
+    let scale = scale_arcsec;
     let target_px = acq.last_error.map_or(f64::NAN, |(x, y, _)| x.hypot(y) / scale);
     let guided: Vec<_> =
         rows.iter().filter(|r| r.phase == ag_telemetry::Phase::Guiding && r.dx_arcsec.is_finite()).collect();
@@ -368,35 +351,50 @@ fn indi_fields_are_acquired_blind_to_the_chosen_pixel_and_guided() {
     assert!(good as f64 >= 0.95 * n as f64, "{good} of {n} fields\n{}", server.log());
 }
 
+/// The options that put a command on the simulators at `addr` (whose sky has no air).
+fn on_indi(addr: &str) -> [&str; 10] {
+    ["--devices", "indi", "--indi", addr, "--camera", CCD, "--mount", SCOPE, "--pressure-hpa", "0"]
+}
+
+/// One JSON-RPC call to a PHD2 event server: the answer with the call's id (events skipped).
+fn phd2_call(addr: &str, call: &str) -> serde_json::Value {
+    use std::io::{BufRead, Write};
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(s, "{call}\r\n").unwrap();
+    let mut r = std::io::BufReader::new(s);
+    loop {
+        let mut line = String::new();
+        assert!(r.read_line(&mut line).unwrap() > 0, "the PHD2 server closed");
+        let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
+        if v.get("id").is_some() {
+            return v;
+        }
+    }
+}
+
 /// `weave-ag serve --devices indi` on INDI's simulators: an OB posted to the API is acquired
 /// (the target brought from wherever the slew left it to the chosen pixel, 400 x 600, about
 /// 250 px from the detector's centre) and guided; the service says what the set-up found (the
-/// camera's orientation, the pulse calibration); a MOS OB is refused by name; a server that
-/// is not there stops the start with its address.
+/// camera's orientation, the pulse calibration); a MOS OB is refused by name; the PHD2 front
+/// end states the camera's plate scale; a server that is not there stops the start with its
+/// address.
 #[test]
 fn serve_on_indi_devices_acquires_and_guides_an_ob_posted_to_its_api() {
     let (server, _c) = start("serve");
     let addr = server.addr();
-    let args = [
-        "serve",
-        "--devices",
-        "indi",
-        "--indi",
-        &addr,
-        "--camera",
-        CCD,
-        "--mount",
-        SCOPE,
-        "--pressure-hpa",
-        "0",
-        "--target-px",
-        "400,600",
-        "--listen",
-        "127.0.0.1:0",
-    ];
-    let (_service, lines) = common::start(&args, 1);
+    let on_indi = on_indi(&addr);
+    let args =
+        [&["serve"][..], &on_indi, &["--target-px", "400,600", "--listen", "127.0.0.1:0", "--phd2", "127.0.0.1:0"]]
+            .concat();
+    let (_service, lines) = common::start(&args, 2);
     let base =
         lines[0].strip_prefix("listening on ").unwrap_or_else(|| panic!("{lines:?}\n{}", server.log())).to_string();
+    // The PHD2 front end states the INDI camera's plate scale (PHD2's get_pixel_scale).
+    let phd2 = lines[1].strip_prefix("PHD2 event server on ").unwrap_or_else(|| panic!("{lines:?}"));
+    let scale = phd2_call(phd2, r#"{"method":"get_pixel_scale","id":1}"#);
+    let expected = 206.264_806 * _c.number(CCD, "CCD_INFO", "CCD_PIXEL_SIZE_X").unwrap() / FOCAL_MM;
+    assert!((scale["result"].as_f64().unwrap() - expected).abs() < 1e-3, "{scale} against {expected}");
     let post = |path: &str, body: &str| common::post(&base, path, body);
     let mos = r#"{"mode":"mos","ob_id":8,"fibres":"auto","field":{"ra_deg":165,"dec_deg":35},"exposures":1,"exposure_s":120}"#;
     let (code, v) = post("/api/v1/ob", mos);
@@ -557,4 +555,41 @@ fn guiding_holds_the_star_through_periodic_error_and_drift() {
     assert_eq!(run.lost, 0);
     assert!(run.guided as f64 >= 15.0 * minutes, "{} guide frames in {minutes} min", run.guided);
     assert!(run.rms_px < 0.5, "guided at {:.2} px rms through PE and drift", run.rms_px);
+}
+
+/// `weave-ag simulate --devices indi`: one OB on INDI's simulators from the command line, with
+/// a rehearsed pointing error of 2 arcmin; its files as a simulated OB's (telemetry.csv a row
+/// per frame, ag.log, telemetry.fits, summary.json); options for the simulated devices only
+/// refused by name.
+#[test]
+fn simulate_on_indi_devices_writes_an_obs_files() {
+    let (server, _c) = start("simulate");
+    let out = common::tmpdir("simulate-indi");
+    let addr = server.addr();
+    let on_indi = on_indi(&addr);
+    let args = [
+        &["simulate"][..],
+        &on_indi,
+        &["--field", "165,35", "--pointing-error", "120", "--exposures", "1", "--exposure-time", "15", "--out"],
+    ]
+    .concat();
+    let o = common::run(&[&args[..], &[out.to_str().unwrap()]].concat());
+    assert!(o.status.success(), "{}\n{}", String::from_utf8_lossy(&o.stderr), server.log());
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    eprintln!("simulate on INDI: {summary}");
+    assert_eq!(summary["acquisition"]["success"], true, "{summary}");
+    assert!(summary["acquisition"]["final_error_px"].as_f64().unwrap() < 1.0, "{summary}");
+    let g = &summary["guiding"];
+    assert!(g["n_frames"].as_u64().unwrap() >= 5 && g["n_lost"] == 0, "{summary}");
+    assert!(g["rms_xy_px"].as_f64().unwrap() < 0.5, "{summary}");
+    let csv = std::fs::read_to_string(out.join("telemetry.csv")).unwrap();
+    let frames = summary["acquisition"]["iterations"].as_u64().unwrap() + g["n_frames"].as_u64().unwrap();
+    assert!(csv.lines().count() as u64 > frames, "a row per frame and the header: {} lines", csv.lines().count());
+    assert!(std::fs::read_to_string(out.join("ag.log")).unwrap().contains("weave-ag INDI OB end"));
+    assert!(std::fs::metadata(out.join("telemetry.fits")).unwrap().len() > 2880);
+    let o = common::run(&[&args[..], &[out.to_str().unwrap(), "--faults", "cloud@0+10"]].concat());
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--faults is for the simulated"));
+    let o = common::run(&["simulate", "--camera", CCD, "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("need --devices indi"));
 }

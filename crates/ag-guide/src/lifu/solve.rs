@@ -63,7 +63,11 @@ pub struct SolveConfig {
     pub max_chi2_dof: f64,
     /// What the chi-square adds (in quadrature) to each star's centroid error, in arcsec: what
     /// no centroid error knows (the atmosphere's differential image motion over the field in
-    /// one exposure, a few hundredths of an arcsec; catalogue and distortion errors).
+    /// one exposure, a few hundredths of an arcsec; catalogue and distortion errors). 0.1
+    /// arcsec or 0.4 px, whichever is larger: WEAVE's 0.229 arcsec pixels give 0.1; a coarse
+    /// camera whose profile models no distortion gets more (the generic imaging guider on
+    /// INDI's CCD simulator, 1.07 arcsec pixels: 0.43; with 0.1, one field in twenty of its
+    /// frames gave 10.6 and was refused, about 0.35 arcsec of residuals per axis).
     pub chi2_floor_arcsec: f64,
     /// A matched solution whose stars' fluxes scatter about their catalogue magnitudes by more
     /// than this (robust sigma, mag; six stars or more) is refused: the positions fit, but the
@@ -106,7 +110,7 @@ impl SolveConfig {
             // 20 times the field's differential refraction; a 1 % wrong catalogue is 5 times it.
             max_scale_error: 0.002,
             max_chi2_dof: MAX_CHI2_DOF,
-            chi2_floor_arcsec: 0.1,
+            chi2_floor_arcsec: (0.4 * profile.lifu.pixel_scale_arcsec).max(0.1),
             max_photometric_scatter_mag: MAX_PHOTOMETRIC_SCATTER_MAG,
         }
     }
