@@ -188,7 +188,7 @@ impl ServeArgs {
             _ => {
                 let remote_only = [self.tcs.is_some(), self.camera.is_some(), self.guide_link.is_some()];
                 if remote_only.contains(&true) || self.device_token_file.is_some() {
-                    anyhow::bail!("--tcs, --camera, --guide-link and --device-token-file need --devices remote");
+                    anyhow::bail!("--tcs, --guide-link and --device-token-file need --devices remote; --camera needs remote or indi");
                 }
                 Ok(Devices::Sim)
             }

@@ -772,7 +772,6 @@ fn run_simulate_indi(a: SimulateArgs) -> anyhow::Result<()> {
         anyhow::bail!("--devices indi needs --indi HOST:PORT, --camera NAME, --mount NAME and --field RA,DEC");
     };
     let simulated_only = [
-        ("--mode mos", a.mode != "lifu"),
         ("--wtl", a.wtl),
         ("--baseline", a.baseline),
         ("--faults", !a.faults.faults.is_empty()),
@@ -783,6 +782,9 @@ fn run_simulate_indi(a: SimulateArgs) -> anyhow::Result<()> {
         ("--rotation-error", a.rotation_error.is_some()),
         ("--dither", a.dither != 0.0),
     ];
+    if a.mode != "lifu" {
+        anyhow::bail!("--mode {}: INDI devices guide as an imaging guider, LIFU only", a.mode);
+    }
     if let Some((name, _)) = simulated_only.iter().find(|(_, given)| *given) {
         anyhow::bail!("{name} is for the simulated devices (--devices sim)");
     }

@@ -67,7 +67,7 @@ pub struct SolveConfig {
     /// arcsec or 0.4 px, whichever is larger: WEAVE's 0.229 arcsec pixels give 0.1; a coarse
     /// camera whose profile models no distortion gets more (the generic imaging guider on
     /// INDI's CCD simulator, 1.07 arcsec pixels: 0.43; with 0.1, one field in twenty of its
-    /// frames gave 10.6 and was refused, about 0.35 arcsec of residuals per axis).
+    /// frames gave 10.6 and was refused: residuals of about 0.35 arcsec per axis, inferred from it).
     pub chi2_floor_arcsec: f64,
     /// A matched solution whose stars' fluxes scatter about their catalogue magnitudes by more
     /// than this (robust sigma, mag; six stars or more) is refused: the positions fit, but the
