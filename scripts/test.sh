@@ -44,9 +44,19 @@ if ! command -v indiserver >/dev/null 2>&1 || ! command -v indi_simulator_ccd >/
     export DEBIAN_FRONTEND=noninteractive
     $sudo apt-get install -y --no-install-recommends indi-bin >/dev/null 2>&1 || { $sudo apt-get update >/dev/null && $sudo apt-get install -y --no-install-recommends indi-bin >/dev/null; }
 fi
-log=$(mktemp)
-trap 'rm -f "$log"' EXIT
-cargo test --workspace --all-targets 2>&1 | tee "$log"
+# Every scratch file of the tests (their directories, Redis and INDI state, Chromium's profiles
+# and shared-memory files) goes under one directory of this run, removed afterwards unless a test
+# failed: left behind, fifty runs once filled the disk a CI run then needed.
+scratch=$(mktemp -d "${TMPDIR:-/tmp}/weave-ag-tests.XXXXXX")
+log="$scratch/test.log"
+status=0
+TMPDIR="$scratch" cargo test --workspace --all-targets 2>&1 | tee "$log" || status=$?
 passed=$(grep -E '^test result:' "$log" | sed -E 's/.* ([0-9]+) passed.*/\1/' | awk '{s+=$1} END {print s+0}')
 failed=$(grep -E '^test result:' "$log" | sed -E 's/.* ([0-9]+) failed.*/\1/' | awk '{s+=$1} END {print s+0}')
 echo "tests: ${passed} passed, ${failed} failed"
+if [ "$status" = 0 ]; then
+    rm -rf "$scratch"
+else
+    echo "scratch files of the failed run kept in $scratch"
+fi
+exit "$status"
