@@ -69,6 +69,9 @@ pub fn run_scenario(
     let truth = sky.truth_cone(field.ra_deg, field.dec_deg, 0.65, None)?;
     let mut camera =
         SimCamera::new(tcs.clone(), profile.clone(), camera_config, CameraMode::Lifu, truth, seeing, sc.seed);
+    if let Some(clouds) = &sc.clouds {
+        camera.set_clouds(clouds.clone(), clock.now());
+    }
     let mut config = LifuConfig::new(&profile);
     config.apply(if sc.baseline { Strategy::Baseline } else { Strategy::Improved });
     // The AG is not told the seeing: its solver measures it on the first frame and follows it.
@@ -149,6 +152,9 @@ fn run_mos(
         seeing,
         sc.seed,
     );
+    if let Some(clouds) = &sc.clouds {
+        camera.set_clouds(clouds.clone(), clock.now());
+    }
     let mut config = MosConfig::new(&profile);
     if sc.baseline {
         // The paper's MOS loop: every measured error sent as it is, the TCS integrating at 0.3;

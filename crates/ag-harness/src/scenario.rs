@@ -29,8 +29,11 @@ pub struct Scenario {
     pub rotator_drift: f64,
     /// Wind speed (m/s).
     pub wind: f64,
-    /// Transparency (1 = clear).
+    /// Transparency (1 = clear); the value at the start when `clouds` is given.
     pub transparency: f64,
+    /// Clouds that come and go (transparency against time since the OB's start); `None`: the
+    /// transparency all along.
+    pub clouds: Option<ag_sim::clouds::Clouds>,
     /// Weather.
     pub weather: (f64, f64, f64),
     /// Guide star magnitude wanted (0 = the AG's choice).
@@ -94,6 +97,7 @@ impl Scenario {
             self.fibres,
             self.wtl
         ) + &if self.faults.faults.is_empty() { String::new() } else { format!(" faults={}", self.faults) }
+            + &self.clouds.as_ref().map(|c| format!(" clouds={c}")).unwrap_or_default()
     }
 
     /// Refuse a scenario the simulator cannot honestly run, naming the value at fault.
@@ -183,6 +187,10 @@ impl Scenario {
             rotator_drift: nums("rotator_drift", 1)?[0],
             wind: nums("wind", 1)?[0],
             transparency: nums("transparency", 1)?[0],
+            clouds: match map.get("clouds") {
+                Some(v) => Some(v.parse().map_err(|e| HarnessError::Invalid(format!("--replay: {e}")))?),
+                None => None,
+            },
             weather: (w[0], w[1], w[2]),
             guide_mag: nums("guide_mag", 1)?[0],
             exposures: (e[0] as u32, e[1]),
@@ -401,6 +409,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
         rotator_drift: rng.gen_range(-0.05..0.05),
         wind: rng.gen_range(0.0..12.0),
         transparency: 1.0,
+        clouds: None,
         weather: (rng.gen_range(0.0..15.0), rng.gen_range(765.0..780.0), rng.gen_range(0.1..0.8)),
         guide_mag,
         exposures: (o.exposures, o.exposure_time),
@@ -413,7 +422,9 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
     };
     // Drawn last, so that every other value of a seed stays what it was before clouds came in.
     if paper && !o.mos {
-        sc.transparency = ag_sim::twin::draw_transparency(&mut rng);
+        let clouds = ag_sim::twin::draw_clouds(&mut rng);
+        sc.transparency = clouds.at(0.0);
+        sc.clouds = (clouds.nodes().len() > 1).then_some(clouds);
     }
     sc.validate()?;
     Ok(sc)

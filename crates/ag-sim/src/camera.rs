@@ -75,6 +75,10 @@ pub struct CameraConfig {
     /// end of an exposure and the frame reaching the AG. ILLUSTRATIVE: 3 s, so that the AG's
     /// 5 s guide exposures give a cadence of 8.5 s, within the paper's 8-10 s (Table 2).
     pub readout_s: f64,
+    /// MOS: the share of the atmospheric image motion's variance that all guide fibres see
+    /// alike (the turbulence close to the ground, whose footprints of the different fibres
+    /// overlap); the rest each fibre sees on its own. See [`crate::twin::MOS_COMMON_TILT_FRACTION`].
+    pub mos_common_tilt_fraction: f64,
 }
 
 impl Default for CameraConfig {
@@ -99,6 +103,7 @@ impl Default for CameraConfig {
             internal_best_focus_mm: 0.0,
             relay_defocus_factor: 2.8,
             readout_s: 3.0,
+            mos_common_tilt_fraction: crate::twin::MOS_COMMON_TILT_FRACTION,
         }
     }
 }
@@ -135,6 +140,11 @@ pub struct Exposure {
     pub blur_rms_arcsec: f64,
     /// Telescope focus minus best focus (mm).
     pub defocus_mm: f64,
+    /// MOS: atmospheric image motion drawn for each guide fibre on its own (rms arcsec per
+    /// axis), on top of `actual`'s common part. The fibres lie 0.1-2 deg apart, far beyond the
+    /// few arcminutes over which the atmosphere's tilt is correlated, so each sees its own.
+    /// Drawn from `seed` and the fibre's id; none without a seed.
+    pub fibre_motion_rms_arcsec: f64,
     /// Noise seed; `None` renders without noise.
     pub seed: Option<u64>,
 }
@@ -156,8 +166,24 @@ impl Exposure {
             seeing_arcsec,
             blur_rms_arcsec: 0.0,
             defocus_mm: 0.0,
+            fibre_motion_rms_arcsec: 0.0,
             seed,
         }
+    }
+
+    /// This exposure's own image motion in fibre `id` (mm on the plate, x and y).
+    fn fibre_motion_mm(&self, id: u32, mm_per_arcsec: f64) -> (f64, f64) {
+        let (Some(seed), s) = (self.seed, self.fibre_motion_rms_arcsec) else { return (0.0, 0.0) };
+        if s <= 0.0 {
+            return (0.0, 0.0);
+        }
+        // Two normal deviates by Box-Muller from the hash of (seed, fibre).
+        let h = mix(seed ^ mix(0xF1B2_E000 ^ id as u64));
+        let u1 = ((h >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
+        let u2 = ((mix(h) >> 11) as f64) / (1u64 << 53) as f64;
+        let r = (-2.0 * u1.ln()).sqrt() * s * mm_per_arcsec;
+        let a = std::f64::consts::TAU * u2;
+        (r * a.cos(), r * a.sin())
     }
 
     /// The PSF FWHM on the sky (arcsec) at a defocus of `defocus_mm`: seeing, blur and the
@@ -613,13 +639,15 @@ pub fn render_mos_cached(
             exposure.fwhm_arcsec(profile, camera.focal_ratio, exposure.defocus_mm + f.focus_offset_mm) * px_per_arcsec;
         let psf = Moffat::new(fwhm_px, camera.moffat_beta);
         let reach_mm = radius_mm + 5.0 * fwhm_px / mos.px_per_mm();
+        let (ox, oy) = exposure.fibre_motion_mm(f.id, profile.optics.focal_plane_scale_um_per_arcsec * 1e-3);
+        let moved = |p: &PlateXY| PlateXY { x_mm: p.x_mm + ox, y_mm: p.y_mm + oy };
         for (s, track) in stars.iter().zip(&tracks) {
-            let Some((p0, p1)) = track else { continue };
+            let Some((p0, p1)) = track.as_ref().map(|(a, b)| (moved(a), moved(b))) else { continue };
             let near = |p: &PlateXY| (p.x_mm - f.plate.x_mm).hypot(p.y_mm - f.plate.y_mm) < reach_mm;
-            if !near(p0) && !near(p1) {
+            if !near(&p0) && !near(&p1) {
                 continue;
             }
-            let (a, b) = (map.pixel(*p0), map.pixel(*p1));
+            let (a, b) = (map.pixel(p0), map.pixel(p1));
             let flux = flux_e(camera, exposure, s.g_mag);
             // Light only where the fibre is (the window keeps the work to the fibre's square).
             let window = ((cx - r).max(0), (cy - r).max(0), (cx + r).min(nx as i64 - 1), (cy + r).min(ny as i64 - 1));
@@ -873,6 +901,36 @@ pub fn image_motion_rms_arcsec(seeing_arcsec: f64, exposure_s: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each fibre's own image motion has the rms asked for on each axis, is independent of the
+    /// next fibre's, and is absent without a seed.
+    #[test]
+    fn each_fibre_sees_its_own_image_motion() {
+        let conditions = ObservingConditions {
+            utc: ag_astrometry::UtcTime::parse_iso("2026-03-10T22:30:00Z").unwrap(),
+            site: ag_astrometry::Site::wht(),
+            eop: ag_astrometry::EarthOrientation::from_arcsec(0.0, 0.0, 0.0),
+            weather: ag_astrometry::Weather::wht_mean(0.65),
+        };
+        let actual = Pointing { ra_deg: 10.0, dec_deg: 20.0, sky_pa_deg: 0.0 };
+        let mut e = Exposure::still(conditions, actual, 5.0, 0.7, None);
+        e.fibre_motion_rms_arcsec = 0.05;
+        assert_eq!(e.fibre_motion_mm(3, 0.06), (0.0, 0.0));
+        let n = 20_000;
+        let (mut sxx, mut syy, mut sxy12) = (0.0, 0.0, 0.0);
+        for k in 0..n {
+            e.seed = Some(k);
+            let (x1, y1) = e.fibre_motion_mm(1, 1.0);
+            let (x2, _) = e.fibre_motion_mm(2, 1.0);
+            sxx += x1 * x1;
+            syy += y1 * y1;
+            sxy12 += x1 * x2;
+        }
+        let (rx, ry) = ((sxx / n as f64).sqrt(), (syy / n as f64).sqrt());
+        // 20 000 draws: the rms is known to 0.5 %, the correlation to 0.007 (1 sigma).
+        assert!((rx / 0.05 - 1.0).abs() < 0.03 && (ry / 0.05 - 1.0).abs() < 0.03, "{rx} {ry}");
+        assert!((sxy12 / n as f64 / 0.05f64.powi(2)).abs() < 0.04);
+    }
 
     /// The AVX2 builds of the row kernels give the same bits as the portable ones, so a frame
     /// (and a replay) does not depend on the machine.

@@ -7,7 +7,7 @@
 //! it renders and writes the header: its own keywords (DATE-OBS, EXPTIME, AGMODE, SEEING, AGPROF,
 //! GAIN, RDNOISE, and for LIFU a TAN WCS from the demanded pointing) and the TCS's.
 
-use ag_astrometry::{FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, Pointing};
+use ag_astrometry::{FrameAstrometry, InstrumentProfile, ObservingConditions, PixelXY, Pointing, UtcTime};
 use ag_catalog::GaiaStar;
 use ag_devices::{Camera, CardValue, DeviceError, ExposeRequest, Frame, Plate};
 use rand::SeedableRng;
@@ -18,6 +18,7 @@ use crate::camera::{
     image_motion_rms_arcsec, render_lifu_cached, render_mos_cached, CameraConfig, Exposure, FibreSetup, LifuCcd,
     PropagatedStars, RenderedStar, Seeing,
 };
+use crate::clouds::Clouds;
 use crate::server::Telescope;
 use crate::sky::SyntheticSky;
 #[cfg(doc)]
@@ -57,6 +58,8 @@ pub struct SimCamera {
     /// Those stars propagated to the epoch of the frames.
     propagated: PropagatedStars,
     last_truth: Vec<RenderedStar>,
+    /// Clouds that come and go, and the time their series counts from.
+    clouds: Option<(Clouds, UtcTime)>,
 }
 
 fn err(reason: impl Into<String>) -> DeviceError {
@@ -93,7 +96,14 @@ impl SimCamera {
             near: None,
             propagated: PropagatedStars::default(),
             last_truth: Vec::new(),
+            clouds: None,
         }
+    }
+
+    /// Clouds: from now on each exposure is rendered with the series' mean transparency over
+    /// it, counting from `start` (the OB's start), in place of the configured one.
+    pub fn set_clouds(&mut self, clouds: Clouds, start: UtcTime) {
+        self.clouds = Some((clouds, start));
     }
 
     /// Render without noise (and without image motion): for checking positions.
@@ -293,16 +303,28 @@ impl Camera for SimCamera {
         self.tcs.sleep(t_exp);
         let end = self.tcs.now();
         let mid = start.plus_seconds(t_exp / 2.0).map_err(|e| err(e.to_string()))?;
+        if let Some((clouds, t0)) = &self.clouds {
+            let since = |t: &UtcTime| t.seconds_since(t0).map_err(|e| err(e.to_string()));
+            self.config.transparency = clouds.mean(since(&start)?, since(&end)?);
+        }
         let truth = self.tcs.truth_over(&start, &end)?;
         self.frames += 1;
         let frame_seed = self.seed ^ self.frames.wrapping_mul(0xD1B5_4A32_D192_ED03);
         let mut rng = ChaCha8Rng::seed_from_u64(frame_seed);
         let seeing = self.seeing.draw(&mut rng);
         let mut actual = truth.pointing;
+        let mut fibre_motion_rms_arcsec = 0.0;
         if self.image_motion && !self.lamp {
             let s = image_motion_rms_arcsec(seeing, t_exp);
-            let g = Normal::new(0.0, s).map_err(|e| err(e.to_string()))?;
+            // A LIFU frame's stars lie within a few arcminutes: one tilt moves them all. MOS
+            // fibres lie up to 2 deg apart: only part of it is common.
+            let common = match self.mode {
+                CameraMode::Lifu => 1.0,
+                CameraMode::Mos(_) => self.config.mos_common_tilt_fraction.clamp(0.0, 1.0),
+            };
+            let g = Normal::new(0.0, s * common.sqrt()).map_err(|e| err(e.to_string()))?;
             actual = actual.offset_by(g.sample(&mut rng), g.sample(&mut rng));
+            fibre_motion_rms_arcsec = s * (1.0 - common).sqrt();
         }
         let conditions = ObservingConditions { utc: mid, site, eop, weather: self.tcs.weather()? };
         let exposure = Exposure {
@@ -315,6 +337,7 @@ impl Camera for SimCamera {
             // The relay's own defocus, in telescope-beam terms (its beam is faster).
             defocus_mm: truth.defocus_mm
                 + (self.internal_focus_mm - self.config.internal_best_focus_mm) * self.config.relay_defocus_factor,
+            fibre_motion_rms_arcsec,
             seed: self.noise.then_some(frame_seed),
         };
         if !self.lamp {

@@ -7,6 +7,7 @@
 #![deny(missing_docs)]
 
 pub mod camera;
+pub mod clouds;
 pub mod device;
 pub mod faults;
 pub mod galaxy;

@@ -8,11 +8,13 @@
 //! | [`MOS_POINTING_SIGMA_ARCSEC`], [`MOS_ROTATOR_SIGMA_DEG`]: the MOS pointing error after a slew, normal per axis; the rotator error, normal | section 5.2: no star visible in any guide fibre at the first frame in 41 of 149 MOS OBs (28 %) |
 //! | [`FPI_MEDIAN_S`], [`FPI_SIGMA_LN`]: the operator's FPI acquisition, log-normal | section 3.5: "generally takes under three minutes"; Table 2: MOS acquisition with the FPI 309 (756) s |
 //! | [`FPI_RESIDUAL_ARCSEC`], [`FPI_RESIDUAL_DEG`]: what the FPI leaves | ILLUSTRATIVE: a star or two put in their 4.8-arcsec fibres by eye |
-//! | [`draw_transparency`]: clear (78 %, 0.85-1), thin cirrus (15 %, 0.1-0.85, log-uniform), thick cloud ([`THICK_CLOUD_FRACTION`], 0.001-0.1, log-uniform) per LIFU OB | section 5.2: 24 of 592 LIFU acquisitions (4 %) failed, "primarily in sparse fields or under cloudy conditions"; the fractions are ILLUSTRATIVE, the thick-cloud share CALIBRATED to the 96 % success. MOS OBs stay clear: the paper's MOS sample has no failures but empty fibres |
+//! | [`draw_clouds`]: a LIFU OB's transparency against time. Clear (78 %, 0.85-1, constant); thin cirrus (15 %, a level 0.1-0.85 log-uniform, varying by [`CIRRUS_SIGMA_LN`] every [`CIRRUS_STEP_S`]); thick cloud ([`THICK_CLOUD_FRACTION`], 0.001-0.1 log-uniform) from the start for [`THICK_CLOUD_DURATION_S`], then clearing to cirrus over [`CLOUD_CLEARING_S`] | section 5.2: 24 of 592 LIFU acquisitions (4 %) failed, "primarily in sparse fields or under cloudy conditions"; the fractions, levels and durations are ILLUSTRATIVE, the thick-cloud share CALIBRATED to the 96 % success. MOS OBs stay clear: the paper's MOS sample has no failures but empty fibres |
+//! | [`MOS_COMMON_TILT_FRACTION`]: the share of the atmosphere's image motion all MOS guide fibres see alike; the rest each fibre sees on its own (they lie 0.1-2 deg apart, the tilt is correlated over arcminutes) | ILLUSTRATIVE (half): physics the twin lacked (Table 2's MOS guiding rms in rotation, 0.77 (1.71) mdeg, against 0.19 with a common image motion alone; 0.37 with this) |
 //!
 //! The split between the fixed and the size-dependent parts, and between offset and rotator, is
 //! ILLUSTRATIVE: the paper gives the cadence, not its parts.
 
+use crate::clouds::Clouds;
 use crate::tcs::MoveTimes;
 
 /// How long the WHT takes to offset and to move the rotator during acquisition (see the table).
@@ -35,18 +37,55 @@ pub const FPI_RESIDUAL_ARCSEC: f64 = 1.0;
 /// Rotator error left by the FPI (deg). ILLUSTRATIVE.
 pub const FPI_RESIDUAL_DEG: f64 = 0.01;
 
+/// The share of the atmospheric image motion's variance that the MOS guide fibres see alike;
+/// each sees the rest on its own. ILLUSTRATIVE: the turbulence within a few hundred metres of
+/// the telescope (whose footprints for fibres a degree apart still overlap on the 4.2 m pupil)
+/// taken as half the tilt. It raises the MOS rotation rms while guiding from 0.19 to 0.37 mdeg
+/// (median of 150 baseline OBs), short of Table 2's 0.77.
+pub const MOS_COMMON_TILT_FRACTION: f64 = 0.5;
+
 /// Share of LIFU OBs under thick cloud. CALIBRATED to Table 2's 96 % LIFU success.
 pub const THICK_CLOUD_FRACTION: f64 = 0.07;
 
-/// An OB's transparency (fraction of the clear-sky flux), as the table says.
-pub fn draw_transparency<R: rand::Rng>(rng: &mut R) -> f64 {
+/// How long a thick cloud lasts from the OB's start: log-uniform between these (s). ILLUSTRATIVE:
+/// the paper gives no durations; banks of cloud at La Palma pass in minutes to an hour.
+pub const THICK_CLOUD_DURATION_S: (f64, f64) = (60.0, 3600.0);
+/// A thick cloud clears to a cirrus level over this long (s). ILLUSTRATIVE.
+pub const CLOUD_CLEARING_S: f64 = 120.0;
+/// Cirrus varies: a new level every this many seconds (s)... ILLUSTRATIVE.
+pub const CIRRUS_STEP_S: f64 = 600.0;
+/// ... each the OB's level times exp(N(0, this)) (at most 1). ILLUSTRATIVE.
+pub const CIRRUS_SIGMA_LN: f64 = 0.3;
+/// How long a drawn series runs (s): beyond it the last value holds (an OB of three 1020 s
+/// exposures with acquisition takes about an hour).
+pub const CLOUD_SERIES_S: f64 = 14_400.0;
+
+/// An OB's transparency against time (fraction of the clear-sky flux), as the table says.
+pub fn draw_clouds<R: rand::Rng>(rng: &mut R) -> Clouds {
     let u: f64 = rng.gen_range(0.0..1.0);
     let log_uniform = |rng: &mut R, lo: f64, hi: f64| (lo.ln() + rng.gen_range(0.0..1.0) * (hi / lo).ln()).exp();
+    let series = |nodes: Vec<(f64, f64)>| Clouds::new(nodes).expect("the twin draws valid series");
+    let cirrus = |rng: &mut R, from: f64, level: f64, nodes: &mut Vec<(f64, f64)>| {
+        let mut t = from;
+        while t <= CLOUD_SERIES_S {
+            let z: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, rng);
+            nodes.push((t, (level * (CIRRUS_SIGMA_LN * z).exp()).clamp(crate::clouds::MIN_TRANSPARENCY, 1.0)));
+            t += CIRRUS_STEP_S;
+        }
+    };
     if u < THICK_CLOUD_FRACTION {
-        log_uniform(rng, 0.001, 0.1)
+        let thick = log_uniform(rng, 0.001, 0.1);
+        let until = log_uniform(rng, THICK_CLOUD_DURATION_S.0, THICK_CLOUD_DURATION_S.1);
+        let after = log_uniform(rng, 0.1, 0.85);
+        let mut nodes = vec![(0.0, thick), (until, thick)];
+        cirrus(rng, until + CLOUD_CLEARING_S, after, &mut nodes);
+        series(nodes)
     } else if u < THICK_CLOUD_FRACTION + 0.15 {
-        log_uniform(rng, 0.1, 0.85)
+        let level = log_uniform(rng, 0.1, 0.85);
+        let mut nodes = Vec::new();
+        cirrus(rng, 0.0, level, &mut nodes);
+        series(nodes)
     } else {
-        rng.gen_range(0.85..1.0)
+        series(vec![(0.0, rng.gen_range(0.85..1.0))])
     }
 }
