@@ -2,7 +2,7 @@
 //! field), then solve, offset and rotate until the error is below the convergence limits,
 //! lengthening the exposure when stars are missing (clouds) and once close to the target.
 
-use ag_astrometry::FrameAstrometry;
+use ag_astrometry::{FrameAstrometry, UtcTime};
 use ag_devices::{DeviceError, Frame, Tcs};
 
 use super::guider::{dithered, AcquisitionResult, LifuGuider};
@@ -18,8 +18,17 @@ pub(super) enum AcqWait {
     Nothing,
     /// The offset to a richer field of a sparse one: (dx, dy, stars here, stars there).
     Sparse(f64, f64, usize, usize),
-    /// A correction, with the frame's row (recorded once the move is done) and its verdict.
-    Correction { row: Box<TelemetryRow>, pe: (f64, f64, f64), converged: bool },
+    /// A correction, with the frame's row (recorded once the move is done), its verdict, the
+    /// move sent (arcsec E, N), the frame's mid-exposure and whether its rotation move was
+    /// small enough for the drift estimate.
+    Correction {
+        row: Box<TelemetryRow>,
+        pe: (f64, f64, f64),
+        converged: bool,
+        moved: (f64, f64),
+        mid: UtcTime,
+        clean: bool,
+    },
     /// The blind offset back from the sparse-field offset.
     Back,
 }
@@ -35,6 +44,62 @@ pub(super) struct Acquisition {
     pub(super) iteration: usize,
     pub(super) t_exp: f64,
     pub(super) wait: AcqWait,
+    /// Since when the longest exposures have shown no stars (waiting for a cloud to pass).
+    pub(super) cloud_since: Option<UtcTime>,
+    pub(super) drift: DriftLead,
+}
+
+/// A correction as the drift estimate keeps it (see [`DriftLead`]'s `last`).
+type Sent = (UtcTime, (f64, f64), (f64, f64), bool);
+
+/// The tracking drift as acquisition sees it: what each correction left, over time.
+#[derive(Debug, Clone, Default)]
+pub(super) struct DriftLead {
+    /// The last correction: its frame's mid-exposure, the error measured there (E, N), the move
+    /// sent after it (E, N) and whether its rotation move was small.
+    last: Option<Sent>,
+    /// Residuals summed (arcsec E, N) over this much time (s).
+    residual: (f64, f64),
+    time_s: f64,
+    /// The last cycle (s).
+    cycle_s: f64,
+}
+
+impl DriftLead {
+    /// A rotation move of this much (deg) moves the LIFU's error by up to 0.14 arcsec at its
+    /// 94 mm from the axis: larger ones leave a residual that is not drift.
+    const CLEAN_ROT_DEG: f64 = 0.005;
+
+    /// A frame measured `m` at `mid`: what the last correction left is drift.
+    fn observe(&mut self, mid: UtcTime, m: (f64, f64)) {
+        let Some((t0, m0, moved, clean)) = self.last else { return };
+        let Ok(dt) = mid.seconds_since(&t0) else { return };
+        if clean && dt > 0.0 {
+            self.residual.0 += m.0 - m0.0 - moved.0;
+            self.residual.1 += m.1 - m0.1 - moved.1;
+            self.time_s += dt;
+            self.cycle_s = dt;
+        }
+    }
+
+    /// The drift expected over one more cycle (arcsec E, N), if at least `min` and clamped
+    /// to `limit` per axis; none before an estimate.
+    fn lead(&self, min: f64, limit: f64) -> (f64, f64) {
+        if !(min > 0.0 && self.time_s > 0.0) {
+            return (0.0, 0.0);
+        }
+        let l = (self.residual.0 / self.time_s * self.cycle_s, self.residual.1 / self.time_s * self.cycle_s);
+        if l.0.hypot(l.1) < min || !l.0.is_finite() || !l.1.is_finite() {
+            return (0.0, 0.0);
+        }
+        (l.0.clamp(-limit, limit), l.1.clamp(-limit, limit))
+    }
+
+    /// The correction after the frame of `mid` (which measured `m`) moved the telescope by
+    /// `moved`; `clean`: with a rotation move below [`Self::CLEAN_ROT_DEG`].
+    fn sent(&mut self, mid: UtcTime, m: (f64, f64), moved: (f64, f64), clean: bool) {
+        self.last = Some((mid, m, moved, clean));
+    }
 }
 
 impl LifuGuider<'_> {
@@ -149,6 +214,14 @@ impl LifuGuider<'_> {
                         (exposure * 2.0).min(max)
                     ));
                     self.acq.exposure = (exposure * 2.0).min(max);
+                    if !self.config.count_unmatched_frames {
+                        self.acq.iteration -= 1;
+                    }
+                    self.next_acquisition_exposure(tcs)
+                }
+                "no_stars" | "no_match" | "sparse" if self.cloud_wait_left(tcs) => {
+                    // This frame does not count against the iteration limit.
+                    self.acq.iteration -= 1;
                     self.next_acquisition_exposure(tcs)
                 }
                 "ambiguous" if self.acq.ambiguous == 0 => {
@@ -158,6 +231,10 @@ impl LifuGuider<'_> {
                 _ => {
                     let why = match sol.status {
                         "sparse" => format!("sparse field: {}", sol.message),
+                        "no_stars" if self.acq.cloud_since.is_some() => format!(
+                            "no stars even in {exposure:.0} s exposures for {:.0} s (cloud?): {}",
+                            self.config.cloud_wait_s, sol.message
+                        ),
                         "no_stars" => format!("no stars even in {exposure:.0} s exposures (cloud?): {}", sol.message),
                         _ => format!("{}: {}", sol.status, sol.message),
                     };
@@ -166,6 +243,10 @@ impl LifuGuider<'_> {
             };
             return (vec![row], step);
         };
+        let reset = self.config.exposure_reset_stars;
+        if reset > 0 && sol.n_matched >= reset {
+            self.acq.exposure = self.config.acq_exposure_s;
+        }
         self.acq.log.last = Some((pe.east_arcsec, pe.north_arcsec, pe.pa_deg));
         row.dx_arcsec = pe.east_arcsec;
         row.dy_arcsec = pe.north_arcsec;
@@ -199,11 +280,52 @@ impl LifuGuider<'_> {
         }
         let f = c.close_factor;
         self.acq.close = size < f * c.converge_arcsec && rot_within(f);
-        // Apply the correction (the last, small one too: it costs nothing).
+        // Apply the correction (the last, small one too: it costs nothing), leading the drift
+        // over the next cycle when it is large.
         let drot_deg = if c.rotator && pe.pa_deg.abs() > 1e-5 { -pe.pa_deg } else { 0.0 };
-        self.acq.wait =
-            AcqWait::Correction { row: Box::new(row), pe: (pe.east_arcsec, pe.north_arcsec, pe.pa_deg), converged };
-        (Vec::new(), AcqStep::Move { dx_arcsec: -pe.east_arcsec, dy_arcsec: -pe.north_arcsec, drot_deg })
+        let mid = ctx.conditions.utc;
+        self.acq.drift.observe(mid, (pe.east_arcsec, pe.north_arcsec));
+        let lead = if converged {
+            (0.0, 0.0)
+        } else {
+            self.acq.drift.lead(c.drift_lead_min_arcsec, c.drift_lead_limit_arcsec)
+        };
+        if lead != (0.0, 0.0) {
+            self.acq.log.warnings.push(format!(
+                "frame {}: leading the tracking drift by ({:+.2}, {:+.2}) arcsec over the next cycle",
+                self.frame, lead.0, lead.1
+            ));
+        }
+        let moved = (-pe.east_arcsec - lead.0, -pe.north_arcsec - lead.1);
+        let clean = drot_deg.abs() < DriftLead::CLEAN_ROT_DEG;
+        self.acq.wait = AcqWait::Correction {
+            row: Box::new(row),
+            pe: (pe.east_arcsec, pe.north_arcsec, pe.pa_deg),
+            converged,
+            moved,
+            mid,
+            clean,
+        };
+        (Vec::new(), AcqStep::Move { dx_arcsec: moved.0, dy_arcsec: moved.1, drot_deg })
+    }
+
+    /// Whether acquisition may go on waiting for a cloud to pass (the first such frame starts
+    /// the wait and says so).
+    fn cloud_wait_left(&mut self, tcs: &dyn Tcs) -> bool {
+        let wait = self.config.cloud_wait_s;
+        if wait.is_nan() || wait <= 0.0 {
+            return false;
+        }
+        let now = tcs.time();
+        let Some(since) = self.acq.cloud_since else {
+            self.acq.cloud_since = Some(now);
+            self.acq.log.warnings.push(format!(
+                "frame {}: nothing to match even in {:.0} s exposures (cloud?); waiting up to {wait:.0} s for it to pass",
+                self.frame, self.acq.exposure
+            ));
+            return true;
+        };
+        now.seconds_since(&since).is_ok_and(|s| s < wait)
     }
 
     /// The telescope moved (or refused to).
@@ -230,12 +352,13 @@ impl LifuGuider<'_> {
                 }
                 (Vec::new(), self.next_acquisition_exposure(tcs))
             }
-            AcqWait::Correction { mut row, pe, converged } => {
+            AcqWait::Correction { mut row, pe, converged, moved, mid, clean } => {
                 if let Err(e) = result {
                     return (vec![*row], self.fail(format!("TCS refused the offset: {e}"), tcs));
                 }
-                row.applied_dx_arcsec = -pe.0;
-                row.applied_dy_arcsec = -pe.1;
+                row.applied_dx_arcsec = moved.0;
+                row.applied_dy_arcsec = moved.1;
+                self.acq.drift.sent(mid, (pe.0, pe.1), moved, clean);
                 row.applied_drot_mdeg = -pe.2 * 1e3;
                 let sparse = self.acq.sparse;
                 let step = if converged && sparse != (0.0, 0.0) {
@@ -316,5 +439,33 @@ impl LifuGuider<'_> {
             _ => Vec::new(),
         };
         (rows, self.fail(why, tcs))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(s: f64) -> UtcTime {
+        UtcTime::parse_iso("2026-03-10T22:30:00Z").unwrap().plus_seconds(s).unwrap()
+    }
+
+    /// A drift of 18 arcsec/h East (0.005 arcsec/s) over 100-s cycles: each correction leaves
+    /// 0.5 arcsec, which the lead then sends ahead; small, unclean or clamped cases as documented.
+    #[test]
+    fn the_drift_lead_is_what_the_corrections_left_over_one_more_cycle() {
+        let mut d = DriftLead::default();
+        assert_eq!(d.lead(0.3, 2.0), (0.0, 0.0), "no estimate before a second frame");
+        d.sent(at(0.0), (3.0, -1.0), (-3.0, 1.0), true);
+        d.observe(at(100.0), (0.5, 0.0));
+        let (e, n) = d.lead(0.3, 2.0);
+        assert!((e - 0.5).abs() < 1e-9 && n.abs() < 1e-9, "{e} {n}");
+        assert_eq!(d.lead(0.6, 2.0), (0.0, 0.0), "below the minimum: no lead");
+        assert_eq!(d.lead(0.3, 0.2), (0.2, 0.0), "clamped per axis");
+        // After a large rotation move, what is left is not drift: not used.
+        let mut r = DriftLead::default();
+        r.sent(at(0.0), (3.0, -1.0), (-3.0, 1.0), false);
+        r.observe(at(100.0), (2.0, 0.0));
+        assert_eq!(r.lead(0.3, 2.0), (0.0, 0.0));
     }
 }

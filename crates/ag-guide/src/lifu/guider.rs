@@ -57,6 +57,26 @@ pub struct LifuConfig {
     pub acq_exposure_s: f64,
     /// Longest acquisition exposure when stars are missing (clouds) (s).
     pub max_acq_exposure_s: f64,
+    /// With no stars (or no match) even in the longest exposures, acquisition keeps exposing
+    /// for this long (s) before it gives up, waiting for a cloud to pass; those frames do not
+    /// count against `max_iterations`. 0: give up at once (the paper's AG).
+    pub cloud_wait_s: f64,
+    /// Once a frame matches this many stars, acquisition goes back to its first exposure time:
+    /// a passing cloud's long exposures do not go on after it, when the tracking drift over
+    /// their longer cycle would hold the error above the limit. 0: a lengthened exposure stays
+    /// (the paper's AG).
+    pub exposure_reset_stars: usize,
+    /// Whether frames without a match (lengthened exposures, cloud waits) count against
+    /// `max_iterations` (the paper's AG); if not, only frames that move the telescope do.
+    pub count_unmatched_frames: bool,
+    /// Acquisition leads the tracking drift: from the second correction on, the drift rate is
+    /// estimated from what each correction left (residual over time), and the next move adds
+    /// the drift expected over one more cycle when that exceeds this (arcsec); 0: never (the
+    /// paper's AG). It matters for long cycles (exposures lengthened by cloud), where the drift
+    /// of one cycle exceeds the convergence limit.
+    pub drift_lead_min_arcsec: f64,
+    /// The lead is at most this per axis (arcsec).
+    pub drift_lead_limit_arcsec: f64,
     /// Once the error is within 4 x the convergence limits, the next frame is this many times
     /// longer (image motion averages as 1/sqrt(t)).
     pub final_exposure_factor: f64,
@@ -158,7 +178,12 @@ impl LifuConfig {
         LifuConfig {
             solve: SolveConfig::lifu(profile),
             acq_exposure_s: 10.0,
-            max_acq_exposure_s: 40.0,
+            max_acq_exposure_s: 120.0,
+            cloud_wait_s: 600.0,
+            exposure_reset_stars: 10,
+            count_unmatched_frames: false,
+            drift_lead_min_arcsec: 0.3,
+            drift_lead_limit_arcsec: 2.0,
             final_exposure_factor: 2.0,
             max_iterations: 8,
             converge_arcsec: 0.25,
@@ -206,18 +231,29 @@ impl LifuConfig {
 }
 
 impl LifuConfig {
-    /// Set the guiding choices of a preset (the rest of the configuration is kept).
+    /// Set the choices of a preset: the guide algorithm and positions, the drift integral, and
+    /// how long acquisition persists through cloud (the rest of the configuration is kept).
     pub fn apply(&mut self, preset: Strategy) {
         match preset {
             Strategy::Baseline => {
                 self.guide_algorithm = GuideAlgorithmKind::GuideStarXy;
                 self.guide_positions = GuidePositions::PerExposure;
                 self.drift_gain = 0.0;
+                self.max_acq_exposure_s = 40.0;
+                self.cloud_wait_s = 0.0;
+                self.exposure_reset_stars = 0;
+                self.count_unmatched_frames = true;
+                self.drift_lead_min_arcsec = 0.0;
             }
             Strategy::Improved => {
                 self.guide_algorithm = GuideAlgorithmKind::MultiStarKalman;
                 self.guide_positions = GuidePositions::PerFrame;
                 self.drift_gain = 0.05;
+                self.max_acq_exposure_s = 120.0;
+                self.cloud_wait_s = 600.0;
+                self.exposure_reset_stars = 10;
+                self.count_unmatched_frames = false;
+                self.drift_lead_min_arcsec = 0.3;
             }
         }
     }
