@@ -252,7 +252,9 @@ fn a_mos_ob_shows_its_fibres_and_a_failed_ob_shows_failed() {
     assert_eq!(call("POST", &format!("{base}/api/v1/ob"), Some(ob), None).0, 201);
     call("POST", &format!("{base}/api/v1/acquire"), Some("{}"), None);
     p.wait_for("failed", "window.agDisplay.state === 'failed'", 30);
-    assert_eq!(p.eval("document.getElementById('banner').dataset.state"), "failed");
+    // The banner says so too: within a few seconds, as it shows 'disconnected' while the page
+    // reconnects its event stream (once seen with the machine loaded).
+    p.wait_for("the banner says failed", "document.getElementById('banner').dataset.state === 'failed'", 10);
     assert!(p.eval("window.agDisplay.alerts.some(a => a.kind === 'error')") == Value::Bool(true));
     std::thread::sleep(Duration::from_millis(300));
     p.screenshot(&shots().join("failed.png"));
