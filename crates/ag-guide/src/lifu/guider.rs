@@ -346,7 +346,8 @@ pub fn dithered(field: &Pointing, dx_arcsec: f64, dy_arcsec: f64) -> Pointing {
 pub struct AcquisitionResult {
     /// Converged.
     pub success: bool,
-    /// Acquisition frames taken.
+    /// Acquisition frames taken; without `count_unmatched_frames`, only those that matched
+    /// (moved the telescope).
     pub iterations: usize,
     /// From the first exposure to convergence (s).
     pub duration_s: f64,
