@@ -213,11 +213,16 @@ fn mos_frames_are_solved_fibre_by_fibre_and_a_mos_ob_runs_end_to_end() {
     for k in ["fibre_id", "source_id", "x_px", "y_px", "expected_x_px", "expected_y_px", "snr"] {
         assert!(m[0][k].is_number(), "matches[0].{k}");
     }
-    // The telescope pointed exactly: measured on expected within a fraction of a pixel.
+    // The telescope pointed exactly: measured on expected within the centroid's 0.3 px and the
+    // atmosphere's image motion that each fibre sees on its own (per axis, in the default 0.8
+    // arcsec seeing and 5 s; 0.229 arcsec pixels), to 3.5 sigma of its radial distribution.
+    let own = ag_sim::camera::image_motion_rms_arcsec(0.8, 5.0) * (1.0 - ag_sim::twin::MOS_COMMON_TILT_FRACTION).sqrt()
+        / 0.229;
+    let limit = 0.3f64.hypot(3.5 * own);
     for f in m {
         let d = (f["x_px"].as_f64().unwrap() - f["expected_x_px"].as_f64().unwrap())
             .hypot(f["y_px"].as_f64().unwrap() - f["expected_y_px"].as_f64().unwrap());
-        assert!(d < 0.3, "fibre {}: {d} px", f["fibre_id"]);
+        assert!(d < limit, "fibre {}: {d} px (limit {limit:.2} px)", f["fibre_id"]);
     }
     // Missing set-up or a broken calibration file is named.
     let o = run(&["solve", &p("m.fits")]);
