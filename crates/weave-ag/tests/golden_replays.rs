@@ -1,7 +1,11 @@
 //! Regression: replay lines recorded on the main branch before the engine redesign (issue 14),
 //! re-recorded once when the simulator became the calibrated twin of issue 17 (a new star-count
 //! model gives every field other stars; acquisition offsets and rotator moves take time; the
-//! baseline MOS AG has no spiral search, the operator acquires with the FPI instead), must
+//! baseline MOS AG has no spiral search, the operator acquires with the FPI instead), and for
+//! the MOS lines and two LIFU ones when each MOS fibre got its own share of the image motion and
+//! the improved LIFU acquisition its drift lead and longer cloud exposures (`lifug17` now leads
+//! a drift of 35 arcsec/h; `cloudfail` acquired at transparency 0.003 in 120-s exposures, so it
+//! is now at 0.0003, where it still fails, after its 600 s wait), must
 //! reproduce their telemetry bit for bit. `tests/data/golden_replays.tsv` holds, per line,
 //! a name, the FNV-1a-64 digest of `telemetry.csv` as that main wrote it, its line count and the
 //! replay line. The set covers LIFU (plain, paper baseline, blended, dithers, ephemeris,
