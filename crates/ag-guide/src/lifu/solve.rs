@@ -458,9 +458,23 @@ impl Solver {
     fn detect_following_seeing(&mut self, data: &[f32], nx: usize, ny: usize) -> Detection {
         let mut detection = self.detect(data, nx, ny);
         if self.config.adapt_fwhm > 0.0 {
-            let measured = median(
-                detection.sources.iter().filter(|s| usable(s) && s.snr >= 10.0 && s.flags & 2 == 0).map(|s| s.fwhm),
-            );
+            let bright = |s: &&Source| s.snr >= 10.0 && s.flags & 2 == 0 && s.fwhm.is_finite();
+            let mut widths: Vec<f64> =
+                detection.sources.iter().filter(|s| usable(s)).filter(bright).map(|s| s.fwhm).collect();
+            // A filter far from the stars' width fails their fits, and then no usable star is
+            // left to say so (seen after cloud in 2-arcsec seeing: 1 usable of 90 sources at a
+            // 3.5 px filter, 26 at 8.7). Then the widths of the failed fits that are not hot
+            // pixels, saturated or on bad pixels decide.
+            if widths.len() < 3 {
+                widths = detection
+                    .sources
+                    .iter()
+                    .filter(|s| s.flags & (1 | 4 | 16) == 0)
+                    .filter(bright)
+                    .map(|s| s.fwhm)
+                    .collect();
+            }
+            let measured = median(widths.into_iter());
             if let Some(m) = measured.filter(|m| (m / self.config.detect.fwhm_px - 1.0).abs() > self.config.adapt_fwhm)
             {
                 self.set_fwhm_px(m);
