@@ -45,7 +45,7 @@ pub const FPI_RESIDUAL_DEG: f64 = 0.01;
 pub const MOS_COMMON_TILT_FRACTION: f64 = 0.5;
 
 /// Share of LIFU OBs under thick cloud. CALIBRATED to Table 2's 96 % LIFU success (500
-/// baseline OBs: 96.2 % with the clouds passing, 96.4 % when they stayed the whole OB).
+/// baseline OBs: 96.6 % with the clouds passing, 96.4 % when they stayed the whole OB).
 pub const THICK_CLOUD_FRACTION: f64 = 0.07;
 
 /// How long a thick cloud lasts from the OB's start: log-uniform between these (s). ILLUSTRATIVE:
