@@ -401,3 +401,35 @@ fn a_catalogue_with_poor_astrometry_or_shuffled_ids_is_refused_not_matched() {
     eprintln!("shuffled ids: {} {}", s.status, s.message);
     assert_ne!(s.status, "matched", "shuffled ids were believed: {:?}", s.matches.iter().take(3).collect::<Vec<_>>());
 }
+
+/// A detection filter far narrower than the stars fails every star's fit, and then no usable
+/// star is left to re-measure the seeing: the solver follows the widths of the failed fits
+/// instead (2.5-arcsec seeing against the filter for 0.8 arcsec it starts with) and matches.
+/// Before that fallback this frame gave `no_stars`: "only 1 usable star detected where 18 were
+/// expected (115 sources in all)".
+#[test]
+fn a_filter_far_narrower_than_the_stars_still_follows_the_seeing() {
+    let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 40.0 };
+    let config = SimTcsConfig { pointing_error_arcsec: (12.0, -7.0), ..SimTcsConfig::default() };
+    let mut r = rig(config, field, 1.0);
+    r.camera.set_sky(1.0, CameraConfig::default().sky_e_per_px_s, Seeing::Fixed(2.5));
+    let frame = r.camera.expose(&ExposeRequest { exposure_s: 10.0, window: None }).unwrap();
+    let image = to_image(&frame);
+    let ctx = frame_context(&image.header, &r.profile, "test").unwrap();
+    let fa = FrameAstrometry::new(&ctx.conditions, &ctx.pointing, &r.profile.lifu.plate_geometry(&r.profile.optics))
+        .unwrap();
+    let refs = reference_stars(&r.profile, &fa, &r.sky, 20.5, 150.0).unwrap();
+    let mut solver = Solver::new(SolveConfig::lifu(&r.profile));
+    let start = solver.fwhm_px();
+    let sol = solver.solve(
+        &r.profile,
+        FrameView { data: &frame.data, nx: frame.nx, ny: frame.ny, exposure_s: 10.0 },
+        &ctx,
+        &refs,
+    );
+    assert_eq!(sol.status, "matched", "{}", sol.message);
+    // 2.5 arcsec is 10.9 px; the filter started at 3.5.
+    assert!(solver.fwhm_px() > 2.0 * start, "filter {start:.1} -> {:.1} px", solver.fwhm_px());
+    let pe = sol.pointing_error.unwrap();
+    assert!((pe.east_arcsec - 12.0).abs() < 0.5 && (pe.north_arcsec + 7.0).abs() < 0.5, "{pe:?}");
+}

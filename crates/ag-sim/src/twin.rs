@@ -90,3 +90,37 @@ pub fn draw_clouds<R: rand::Rng>(rng: &mut R) -> Clouds {
         series(vec![(0.0, rng.gen_range(0.85..1.0))])
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// The drawn skies come in the documented shares, and a thick cloud holds its level for its
+    /// drawn duration, then clears above 0.1 (20 000 draws: shares known to 0.3 % at 1 sigma).
+    #[test]
+    fn clouds_are_drawn_in_the_documented_shares_and_thick_ones_clear() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        let n = 20_000;
+        let (mut clear, mut cirrus, mut thick) = (0, 0, 0);
+        for _ in 0..n {
+            let c = draw_clouds(&mut rng);
+            let t0 = c.at(0.0);
+            if c.nodes().len() == 1 {
+                assert!((0.85..1.0).contains(&t0));
+                clear += 1;
+            } else if t0 <= 0.1 && c.nodes()[1].1 == t0 {
+                let until = c.nodes()[1].0;
+                assert!((THICK_CLOUD_DURATION_S.0..=THICK_CLOUD_DURATION_S.1).contains(&until));
+                assert!(c.at(until + CLOUD_CLEARING_S) > 0.1 * (-4.0 * CIRRUS_SIGMA_LN).exp());
+                thick += 1;
+            } else {
+                cirrus += 1;
+            }
+        }
+        let share = |k: usize| k as f64 / n as f64;
+        assert!((share(thick) - THICK_CLOUD_FRACTION).abs() < 0.01, "thick {}", share(thick));
+        assert!((share(cirrus) - 0.15).abs() < 0.01, "cirrus {}", share(cirrus));
+        assert!((share(clear) - (0.85 - THICK_CLOUD_FRACTION)).abs() < 0.01, "clear {}", share(clear));
+    }
+}

@@ -462,9 +462,10 @@ impl Solver {
             let mut widths: Vec<f64> =
                 detection.sources.iter().filter(|s| usable(s)).filter(bright).map(|s| s.fwhm).collect();
             // A filter far from the stars' width fails their fits, and then no usable star is
-            // left to say so (seen after cloud in 2-arcsec seeing: 1 usable of 90 sources at a
-            // 3.5 px filter, 26 at 8.7). Then the widths of the failed fits that are not hot
-            // pixels, saturated or on bad pixels decide.
+            // left to say so (seen in a campaign after cloud in 2-arcsec seeing: 90 sources, 1
+            // usable; a rendered frame in that seeing: 1-3 usable at a 3.5 px filter, 17-26 at
+            // 8.7). Then the widths of the failed fits that are not hot pixels, saturated or on
+            // bad pixels decide (tests/lifu.rs: a_filter_far_narrower_than_the_stars_...).
             if widths.len() < 3 {
                 widths = detection
                     .sources
