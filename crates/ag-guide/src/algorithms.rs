@@ -108,6 +108,20 @@ pub struct KalmanSettings {
     pub max_sigma_deg: f64,
     /// Rotation is corrected only once the filter's sigma is below this (deg).
     pub enable_sigma_deg: f64,
+    /// The rotation error as guiding begins: 0 (acquisition has just removed what it measured)
+    /// to this 1 sigma (deg), what acquisition knew; `None`: the first measurement starts the
+    /// filter. The translation is taken at the filter's rotation from the first frame, so a
+    /// guide frame of three stars must not set it alone: at the LIFU's 94 mm from the AG
+    /// detector 23 mdeg taken from one such frame put the target 0.7 arcsec off (the twin,
+    /// seed 368 of the paper's dataset).
+    pub start_sigma_deg: Option<f64>,
+    /// Each star's position error that every frame shares (plate mm, 1 sigma): a catalogue
+    /// entry at an unresolved binary's photocentre, a blend, a galaxy listed as a star. Frames
+    /// cannot average it away; through the fit's weights
+    /// ([`systematic_rotation_variance`]) it is the prior of the rotation it puts into every
+    /// fit of the same stars ([`BiasedRotationKalman`]'s `b`), large where two bright stars
+    /// close together outweigh the rest.
+    pub systematic_mm: f64,
 }
 
 impl GuideAlgorithmKind {
@@ -148,21 +162,26 @@ impl GuideAlgorithm for GuideStarXy {
     fn dithered(&mut self) {}
 }
 
-/// Every measured star: the rotation from a weighted rigid fit, through a [`RotationKalman`]
-/// (predicted by what the TCS removed, gated at 4 sigma, corrected only once its sigma is below
+/// Every measured star: the rotation from a weighted rigid fit, through a
+/// [`BiasedRotationKalman`] (predicted by what the TCS removed, gated at 4 sigma, the guide
+/// stars' shared error kept apart from the rotation, corrected only once its sigma is below
 /// `enable_sigma_deg`: the conditioning monitor), and the translation as the weighted mean at
 /// the filtered rotation.
 #[derive(Debug, Clone)]
 pub struct MultiStarKalman {
     settings: KalmanSettings,
-    filter: RotationKalman,
+    filter: BiasedRotationKalman,
     last_sent: f64,
 }
 
 impl MultiStarKalman {
     /// A fresh filter.
     pub fn new(settings: KalmanSettings) -> Self {
-        MultiStarKalman { settings, filter: RotationKalman::default(), last_sent: 0.0 }
+        let filter = match settings.start_sigma_deg {
+            Some(s) if s.is_finite() && s > 0.0 => BiasedRotationKalman::starting(0.0, s.to_radians().powi(2)),
+            _ => BiasedRotationKalman::default(),
+        };
+        MultiStarKalman { settings, filter, last_sent: 0.0 }
     }
 
     /// Predict, then update from this frame's rigid fit; the frame's status.
@@ -198,11 +217,31 @@ impl MultiStarKalman {
         if !good {
             return FrameStatus::RotDegenerate;
         }
-        match self.filter.update(fit.rotation_rad, var) {
+        let shared = systematic_rotation_variance(&pp, &fit.used, c.systematic_mm);
+        match self.filter.update(fit.rotation_rad, var, if shared.is_finite() { shared } else { 0.0 }) {
             RotationUpdate::Used => FrameStatus::Guiding,
             RotationUpdate::Outlier => FrameStatus::RotOutlier,
         }
     }
+}
+
+/// The variance (rad^2) a rigid fit's rotation gets from an error of `sigma_mm` per axis on
+/// each star, the same in every frame, with the fit's weights: sigma^2 sum(w^2 r^2) /
+/// (sum(w r^2))^2, radii about the weighted centroid of the stars used.
+pub fn systematic_rotation_variance(pairs: &[PointPair], used: &[bool], sigma_mm: f64) -> f64 {
+    let kept = || pairs.iter().zip(used).filter(|(_, u)| **u).map(|(p, _)| p);
+    let w: f64 = kept().map(|p| p.wx).sum();
+    if w.is_nan() || w <= 0.0 {
+        return f64::INFINITY;
+    }
+    let (gx, gy) = (kept().map(|p| p.wx * p.rx).sum::<f64>() / w, kept().map(|p| p.wx * p.ry).sum::<f64>() / w);
+    let r2 = |p: &PointPair| (p.rx - gx).powi(2) + (p.ry - gy).powi(2);
+    let s1: f64 = kept().map(|p| p.wx * r2(p)).sum();
+    let s2: f64 = kept().map(|p| p.wx * p.wx * r2(p)).sum();
+    if s1.is_nan() || s1 <= 0.0 {
+        return f64::INFINITY;
+    }
+    sigma_mm * sigma_mm * s2 / (s1 * s1)
 }
 
 /// Translation with the rotation fixed at `rot` (weighted mean of the stars' offsets).
@@ -230,14 +269,18 @@ impl GuideAlgorithm for MultiStarKalman {
     }
     fn estimate(&mut self, pairs: &[StarPair], _guide: usize, dt: f64, centre_mm: (f64, f64)) -> Estimate {
         let status = self.update_rotation(pairs, dt, centre_mm);
-        let rot = self.filter.rotation();
         let var = self.filter.variance();
+        let usable = self.filter.initialised() && var.sqrt().to_degrees() < self.settings.enable_sigma_deg;
+        // A rotation not known well enough for the rotator is not known well enough to move
+        // the translation at the LIFU centre, 94 mm away, either: there, 0 (what acquisition
+        // left).
+        let rot = if usable { self.filter.rotation() } else { 0.0 };
         Estimate {
             rotation_rad: rot,
             rotation_variance: var,
             translation_mm: weighted_translation(pairs, rot),
             status,
-            rotation_usable: self.filter.initialised() && var.sqrt().to_degrees() < self.settings.enable_sigma_deg,
+            rotation_usable: usable,
         }
     }
     fn sent(&mut self, plate_rotation_rad: f64) {
@@ -320,6 +363,11 @@ impl RotationKalman {
     /// Outliers in a row after which a measurement is believed.
     pub const MAX_REJECTED: u32 = 3;
 
+    /// A filter that knows the rotation to be `x` with variance `p` before any measurement.
+    pub fn starting(x: f64, p: f64) -> Self {
+        RotationKalman { x, p, initialised: true, rejected: 0 }
+    }
+
     /// The estimate (plate rad), 0 before the first measurement.
     pub fn rotation(&self) -> f64 {
         if self.initialised {
@@ -368,6 +416,110 @@ impl RotationKalman {
     }
 }
 
+/// The rotation error `x` (plate rad) and the rotation `b` that the guide stars' shared errors
+/// put into every fit of them, which the frames measure together, `z = x + b`. `b` stays (the
+/// same stars, the same errors); `x` is a random walk moved by what the TCS removes. Started
+/// from what acquisition knew of `x` (its full-frame fits: longer exposures, more stars), a
+/// configuration whose two bright stars disagree with the catalogue reads the constant
+/// disagreement as `b` and the rotator's drift, a change, as `x`: the loop holds the rotation
+/// acquisition left instead of nulling a biased reading (in the twin, seed 294 of the paper's
+/// dataset: a constant -80 mdeg read as rotation took the rotator to +78 mdeg). The gate and the
+/// three-outlier restart are [`RotationKalman`]'s; a restart believes the rotator moved and keeps
+/// `b`. Without a start, the first measurement is all rotation.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BiasedRotationKalman {
+    /// (x, b).
+    s: (f64, f64),
+    /// Covariance of (x, b).
+    p: [[f64; 2]; 2],
+    /// `x` known (a start or a first measurement).
+    initialised: bool,
+    /// `b`'s variance set (at the first measurement).
+    biased: bool,
+    rejected: u32,
+}
+
+impl BiasedRotationKalman {
+    /// Knowing `x` with variance `px` before any measurement.
+    pub fn starting(x: f64, px: f64) -> Self {
+        BiasedRotationKalman { s: (x, 0.0), p: [[px, 0.0], [0.0, 0.0]], initialised: true, ..Self::default() }
+    }
+
+    /// The rotation estimate (plate rad), 0 before the first measurement.
+    pub fn rotation(&self) -> f64 {
+        if self.initialised {
+            self.s.0
+        } else {
+            0.0
+        }
+    }
+
+    /// The rotation's variance (rad^2).
+    pub fn variance(&self) -> f64 {
+        self.p[0][0]
+    }
+
+    /// The shared error's rotation (plate rad).
+    pub fn bias(&self) -> f64 {
+        self.s.1
+    }
+
+    /// Whether the rotation is known.
+    pub fn initialised(&self) -> bool {
+        self.initialised
+    }
+
+    /// See [`RotationKalman::predict`].
+    pub fn predict(&mut self, removed: f64, q_per_s: f64, dt: f64) {
+        if self.initialised {
+            self.s.0 -= removed;
+            self.p[0][0] += q_per_s * dt;
+        }
+    }
+
+    /// Update with a fit's rotation `z` of variance `var`, whose stars' shared error turns it
+    /// with the variance `shared` (rad^2: `b`'s prior, at the first measurement).
+    pub fn update(&mut self, z: f64, var: f64, shared: f64) -> RotationUpdate {
+        let shared = if shared.is_finite() { shared.max(0.0) } else { 0.0 };
+        if !self.initialised {
+            *self = BiasedRotationKalman {
+                s: (z, 0.0),
+                p: [[var, 0.0], [0.0, shared]],
+                initialised: true,
+                biased: true,
+                rejected: 0,
+            };
+            return RotationUpdate::Used;
+        }
+        if !self.biased {
+            self.biased = true;
+            self.p[1][1] = shared;
+        }
+        let p = self.p;
+        let nu = z - self.s.0 - self.s.1;
+        let s = p[0][0] + p[0][1] + p[1][0] + p[1][1] + var;
+        if nu * nu > 16.0 * s && self.rejected < RotationKalman::MAX_REJECTED {
+            self.rejected += 1;
+            return RotationUpdate::Outlier;
+        }
+        if self.rejected >= RotationKalman::MAX_REJECTED {
+            // Believed: the rotator moved; the shared error stays.
+            self.s.0 = z - self.s.1;
+            self.p = [[var + p[1][1], -p[1][1]], [-p[1][1], p[1][1]]];
+            self.rejected = 0;
+            return RotationUpdate::Used;
+        }
+        let k = ((p[0][0] + p[0][1]) / s, (p[1][0] + p[1][1]) / s);
+        self.s.0 += k.0 * nu;
+        self.s.1 += k.1 * nu;
+        // P = (I - K H) P with H = [1, 1].
+        let hp = (p[0][0] + p[1][0], p[0][1] + p[1][1]);
+        self.p = [[p[0][0] - k.0 * hp.0, p[0][1] - k.0 * hp.1], [p[1][0] - k.1 * hp.0, p[1][1] - k.1 * hp.1]];
+        self.rejected = 0;
+        RotationUpdate::Used
+    }
+}
+
 /// The correction limits. The maximum step is a gate: an error beyond it is not sent (a
 /// misidentification or a jump, not a guide error the loop should chase). The maximum rate,
 /// when set, cuts a correction to what the rate allows over the time since the previous frame
@@ -402,6 +554,20 @@ impl CorrectionLimits {
             false
         }
     }
+}
+
+/// A unit normal deviate from a xorshift state (twelve uniforms less six): noise for tests.
+#[cfg(test)]
+pub(crate) fn test_normal(state: &mut u64) -> f64 {
+    (0..12)
+        .map(|_| {
+            *state ^= *state << 13;
+            *state ^= *state >> 7;
+            *state ^= *state << 17;
+            (*state >> 11) as f64 / (1u64 << 53) as f64
+        })
+        .sum::<f64>()
+        - 6.0
 }
 
 #[cfg(test)]
@@ -463,6 +629,8 @@ mod tests {
             clip_sigma: 3.0,
             max_sigma_deg: 0.1,
             enable_sigma_deg: 0.01,
+            start_sigma_deg: None,
+            systematic_mm: 0.0,
         };
         let mut b = GuideAlgorithmKind::GuideStarXy.build(k);
         let e = b.estimate(&pairs, 1, 5.0, (0.0, 0.0));
@@ -473,6 +641,107 @@ mod tests {
         assert!(!m.guide_star_only() && m.measures_rotation());
         assert!(e.translation_mm.0 > 0.0099 && e.translation_mm.0 < 0.0301, "a mean of all three: {e:?}");
         assert!("kalman".parse::<GuideAlgorithmKind>().is_err());
+    }
+
+    /// Three stars 10 mm apart turned by 23 mdeg, each 3-4 um off: a fit of about 20 mdeg sigma.
+    /// Alone it would set the rotation (and, once usable, at the LIFU's 94 mm lever arm the
+    /// translation there); started from what acquisition knew (0 +/- 2 mdeg), the filter moves
+    /// by the Kalman gain only.
+    #[test]
+    fn guiding_starts_from_what_acquisition_knew_of_the_rotation() {
+        let rot = 23e-3_f64.to_radians();
+        let (sn, cs) = rot.sin_cos();
+        let p = |index, x: f64, y: f64, n: (f64, f64)| StarPair {
+            index,
+            expected: PlateXY { x_mm: x, y_mm: y },
+            measured: PlateXY { x_mm: cs * x - sn * y + n.0, y_mm: sn * x + cs * y + n.1 },
+            sigma_mm: 0.003,
+            snr: 30.0,
+            fwhm_px: 3.0,
+            expected_px: PixelXY { x: 0.0, y: 0.0 },
+            flux: 1e4,
+        };
+        let pairs =
+            [p(0, -10.0, 0.0, (0.004, -0.003)), p(1, 10.0, 0.0, (-0.003, 0.004)), p(2, 0.0, 10.0, (0.002, -0.004))];
+        let settings = |start_sigma_deg| KalmanSettings {
+            tcs_gain: 0.3,
+            process_rad2_per_s: 1e-12,
+            min_stars: 3,
+            clip_sigma: 5.0,
+            max_sigma_deg: 0.1,
+            enable_sigma_deg: 0.01,
+            start_sigma_deg,
+            systematic_mm: 0.0,
+        };
+        let mut m = MultiStarKalman::new(settings(None));
+        let alone = m.estimate(&pairs, 0, 5.0, (0.0, 0.0));
+        let (own, v) = (m.filter.rotation(), alone.rotation_variance);
+        assert!(own.abs() > 10e-3_f64.to_radians() && !alone.rotation_usable, "{own} {alone:?}");
+        // Not usable: the translation is taken at acquisition's rotation, not at this one.
+        assert_eq!((alone.rotation_rad, alone.translation_mm), (0.0, weighted_translation(&pairs, 0.0)));
+        // The prior, grown by the random walk over the frame's 5 s.
+        let prior = 2e-3_f64.to_radians().powi(2) + 1e-12 * 5.0;
+        let e = MultiStarKalman::new(settings(Some(2e-3))).estimate(&pairs, 0, 5.0, (0.0, 0.0));
+        let gained = own * prior / (prior + v);
+        assert!((e.rotation_rad - gained).abs() < 1e-9, "{} against {gained}", e.rotation_rad);
+        assert!(e.rotation_rad.abs() < 0.2 * own.abs() && e.rotation_usable, "{e:?}");
+    }
+
+    /// With equal weights the shared error's rotation variance is the fit's own for that error
+    /// (ag-match's covariance, weights as inverse variances). Two bright stars 2 mm apart
+    /// outweigh four faint ones (1/300 the weight, 8.5 mm out): these halve it, where with equal
+    /// weights they would lower it a hundredfold.
+    #[test]
+    fn a_shared_error_turns_the_fit_by_what_its_weights_say() {
+        let pp = |x: f64, y: f64, w: f64| PointPair { rx: x, ry: y, mx: x, my: y, wx: w, wy: w };
+        let s = 0.002_f64;
+        let equal: Vec<PointPair> = [(-3.0, 1.0), (2.0, -4.0), (5.0, 5.0), (-6.0, -2.0)]
+            .iter()
+            .map(|&(x, y)| pp(x, y, 1.0 / (s * s)))
+            .collect();
+        let rc = RigidConfig { weights_are_inverse_variances: true, ..RigidConfig::default() };
+        let fit = fit_rigid(&equal, &rc).unwrap();
+        let shared = systematic_rotation_variance(&equal, &fit.used, s);
+        assert!((shared / fit.covariance[0][0] - 1.0).abs() < 1e-6, "{shared} against {}", fit.covariance[0][0]);
+        let bright = [pp(0.0, -1.0, 1.0), pp(0.0, 1.0, 1.0)];
+        let faint = [pp(-6.0, -6.0, 3e-3), pp(6.0, 6.0, 3e-3), pp(-6.0, 6.0, 3e-3), pp(6.0, -6.0, 3e-3)];
+        let two = systematic_rotation_variance(&bright, &[true; 2], s);
+        assert!((two - s * s / 2.0).abs() < 1e-15, "two stars 2 mm apart: {two}");
+        let all: Vec<PointPair> = bright.iter().chain(faint.iter()).copied().collect();
+        let weighted = systematic_rotation_variance(&all, &[true; 6], s);
+        let mut alike = all.clone();
+        alike.iter_mut().for_each(|p| (p.wx, p.wy) = (1.0, 1.0));
+        let unweighted = systematic_rotation_variance(&alike, &[true; 6], s);
+        assert!(weighted > 0.3 * two && unweighted < two / 30.0, "{weighted} {unweighted} against {two}");
+        assert!(systematic_rotation_variance(&all, &[false; 6], s).is_infinite());
+    }
+
+    /// The twin's seed 294 in miniature: guide frames read the rotation 80 mdeg low (two bright
+    /// stars that disagree with the catalogue), 35 mdeg noise each, while the rotator drifts 0.1
+    /// mdeg per frame; acquisition left the rotation 0 +/- 2 mdeg; the TCS removes 0.3 of each
+    /// correction. A filter of the rotation alone nulls the reading and turns the rotator 80
+    /// mdeg; keeping the shared error apart holds it within the drift's lag.
+    #[test]
+    fn a_constant_misreading_is_not_taken_for_rotation() {
+        let mdeg = |v: f64| (v * 1e-3).to_radians();
+        let (bias, noise, drift, q) = (mdeg(-80.0), mdeg(35.0), mdeg(0.1), mdeg(0.29).powi(2));
+        let run = |shared_prior: f64| {
+            let mut rng = 0x9e37_79b9_7f4a_7c15_u64;
+            let mut f = BiasedRotationKalman::starting(0.0, mdeg(2.0).powi(2));
+            let (mut truth, mut worst, mut sent) = (0.0_f64, 0.0_f64, 0.0);
+            for _ in 0..360 {
+                truth += drift - 0.3 * sent;
+                f.predict(0.3 * sent, q, 1.0);
+                f.update(truth + bias + noise * test_normal(&mut rng), noise * noise, shared_prior);
+                sent = f.rotation();
+                worst = worst.max(truth.abs());
+            }
+            worst.to_degrees() * 1e3
+        };
+        let alone = run(0.0);
+        let apart = run(mdeg(50.0).powi(2));
+        assert!(alone > 60.0, "the rotation alone: the rotator taken {alone:.1} mdeg");
+        assert!(apart < 25.0, "kept apart: at most {apart:.1} mdeg (alone {alone:.1})");
     }
 
     #[test]

@@ -171,6 +171,52 @@ fn a_move_the_frame_trusts_ends_acquisition_and_a_doubtful_one_is_confirmed() {
     }
 }
 
+/// The twin's telescope holds the field's PA about where it points. A first frame 25 arcsec
+/// East of a field at declination 70 deg, measured against the field's prediction, shows the
+/// rotator's error less the meridians' convergence over those 25 arcsec (25 tan 70 deg arcsec,
+/// 19.1 mdeg); the offset back takes that away again. The improved AG's first rotator move
+/// leaves almost nothing; the paper's, as the twin models it, the 19 mdeg (0.55 arcsec at the
+/// LIFU centre, 94 mm away, until a second frame finds it).
+#[test]
+fn the_pa_error_is_taken_where_the_telescope_points() {
+    let field = Pointing { ra_deg: 165.0, dec_deg: 70.0, sky_pa_deg: 40.0 };
+    let convergence_deg = 25.0 * 70f64.to_radians().tan() / 3600.0;
+    for at_actual in [true, false] {
+        let config =
+            SimTcsConfig { pointing_error_arcsec: (25.0, 0.0), rotator_error_deg: 0.1, ..SimTcsConfig::default() };
+        let mut r = rig(config, field, 1.0);
+        r.camera.set_image_motion(false);
+        let mut lifu = LifuConfig::new(&r.profile);
+        lifu.apply(Strategy::Improved);
+        lifu.pa_at_actual_pointing = at_actual;
+        // One 40-s frame and its correction, then stop: what the first rotator move left.
+        lifu.max_iterations = 1;
+        lifu.handover_after_move = None;
+        lifu.short_first_exposure = None;
+        lifu.acq_exposure_s = 40.0;
+        let mut guider = LifuGuider::new(&r.profile, lifu);
+        let truth = r.tcs.clone();
+        let mut after_first = None;
+        guider
+            .run_ob(&mut r.tcs, &mut r.camera, r.clock.as_ref(), &r.sky, &plan(field), &mut |row, _| {
+                if row.phase == ag_guide::telemetry::Phase::Acquisition && after_first.is_none() {
+                    after_first = truth.pointing_error();
+                }
+            })
+            .unwrap();
+        let (_, _, drot) = after_first.expect("a first acquisition frame");
+        let expected = if at_actual { 0.0 } else { convergence_deg };
+        // 4 mdeg: the rotation one 40-s frame in 0.8 arcsec seeing measures to (1.1-2.9 mdeg off
+        // for rotator errors of 0, 0.1 and 0.2 deg).
+        assert!(
+            (drot - expected).abs() < 0.004,
+            "PA at the actual pointing {at_actual}: the rotator is left {:.2} mdeg off, expected {:.2}",
+            drot * 1e3,
+            expected * 1e3
+        );
+    }
+}
+
 #[test]
 fn clouds_stop_acquisition_with_a_reason_and_the_telescope_untouched() {
     let field = Pointing { ra_deg: 165.0, dec_deg: 35.0, sky_pa_deg: 40.0 };

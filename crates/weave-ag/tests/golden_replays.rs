@@ -13,7 +13,11 @@
 //! baseline LIFU AG the paper's placement limits (0.3 arcsec, 0.01 deg), and every line but
 //! `cloudfail` and `moscloud` once more when the sky got its background galaxies and asteroids
 //! and the MOS fibres the relay's blur (the LIFU frames have other sources, every MOS fibre a
-//! wider PSF; no line's frame count changed), must reproduce their telemetry bit for bit. `tests/data/golden_replays.tsv` holds, per line,
+//! wider PSF; no line's frame count changed), and the ten improved LIFU lines when that AG took
+//! its acquisition PA where the telescope points, filtered it across frames and started
+//! guiding's rotation filter from it, with the guide stars' shared error kept apart (the
+//! baseline and MOS lines unchanged; no frame count changed), must reproduce their telemetry
+//! bit for bit. `tests/data/golden_replays.tsv` holds, per line,
 //! a name, the FNV-1a-64 digest of `telemetry.csv` as that main wrote it, its line count and the
 //! replay line. The set covers LIFU (plain, paper baseline, blended, dithers, ephemeris,
 //! rotator-encoder fault, cloud, a failed acquisition) and MOS (plain, baseline, blended,

@@ -7,6 +7,7 @@ use ag_devices::{DeviceError, Frame, Tcs};
 
 use super::guider::{dithered, AcquisitionResult, LifuGuider};
 use super::solve::{median, FrameView, PointingError, RefStar, Solution};
+use crate::algorithms::RotationKalman;
 use crate::engine::{AcqStep, AcquisitionLog};
 use crate::error::Result;
 use crate::telemetry::{Phase, TelemetryRow};
@@ -28,6 +29,8 @@ pub(super) enum AcqWait {
         moved: (f64, f64),
         mid: UtcTime,
         clean: bool,
+        /// The rotator move sent (deg).
+        drot: f64,
     },
     /// The blind offset back from the sparse-field offset.
     Back,
@@ -47,6 +50,79 @@ pub(super) struct Acquisition {
     /// Since when the longest exposures have shown no stars (waiting for a cloud to pass).
     pub(super) cloud_since: Option<UtcTime>,
     pub(super) drift: DriftLead,
+    pub(super) pa: PaFilter,
+}
+
+/// The PA error as acquisition follows it from frame to frame (the improved AG): a Kalman
+/// filter ([`RotationKalman`], in deg of PA) predicted by the rotator moves sent and updated by
+/// each matched frame's PA and its sigma from the fit; the frame's pointing error is then taken
+/// at the filtered PA, its translation moved along the fit's own coupling
+/// ([`PointingError::at_pa`]). One frame of a sparse field knows the rotation poorly, and the
+/// LIFU centre's 94 mm from the AG detector turns that into the target's error (10 mdeg, 0.29
+/// arcsec); the frames of one acquisition share the rotator, so their PA errors differ only by
+/// what was sent. The filter's 4-sigma gate keeps a misidentified frame's rotation out.
+#[derive(Debug, Clone, Default)]
+pub(super) struct PaFilter {
+    k: RotationKalman,
+    /// The last update's mid-exposure.
+    last: Option<UtcTime>,
+    /// Rotator moves sent since (deg).
+    sent: f64,
+    /// The last frame's stars' shared error as a PA variance (deg^2): what no number of frames
+    /// of the same stars averages away.
+    shared_deg2: f64,
+}
+
+impl PaFilter {
+    /// The rotator's accuracy the AG assumes, 1 sigma as a fraction of the move. ILLUSTRATIVE
+    /// (no measurement at hand; the twin's rotator moves exactly).
+    pub(super) const MOVE_SIGMA_FRACTION: f64 = 0.01;
+
+    /// A frame's pointing error `pe` at `mid`, at the filtered PA; `q_deg2_per_s`: the PA's
+    /// random walk (deg^2/s). Without a usable sigma the frame's own.
+    pub(super) fn filter(&mut self, pe: PointingError, mid: UtcTime, q_deg2_per_s: f64) -> PointingError {
+        let var = pe.pa_sigma_deg.powi(2);
+        if !(var.is_finite() && var > 0.0 && pe.pa_deg.is_finite()) {
+            return pe;
+        }
+        let dt = self.last.and_then(|t| mid.seconds_since(&t).ok()).unwrap_or(0.0).max(0.0);
+        // Sending d turns the PA error by d (sending -error removes it).
+        let grown = q_deg2_per_s.max(0.0) * dt + (Self::MOVE_SIGMA_FRACTION * self.sent).powi(2);
+        self.k.predict(-self.sent, grown, 1.0);
+        self.sent = 0.0;
+        self.last = Some(mid);
+        self.k.update(pe.pa_deg, var);
+        pe.at_pa(self.k.rotation(), self.k.variance().sqrt())
+    }
+
+    /// The filtered PA's 1 sigma (deg), once a frame has been taken.
+    pub(super) fn sigma_deg(&self) -> Option<f64> {
+        let moved = (Self::MOVE_SIGMA_FRACTION * self.sent).powi(2);
+        self.k.initialised().then(|| (self.k.variance() + moved + self.shared_deg2).sqrt())
+    }
+
+    /// The stars of the frame just filtered share an error of `sigma_px` each: their fit's PA
+    /// is that much less certain than the frames' average says (the sigma handed to guiding).
+    pub(super) fn shared(&mut self, matches: &[super::solve::MatchRow], sigma_px: f64) {
+        let pairs: Vec<ag_match::PointPair> = matches
+            .iter()
+            .map(|m| {
+                let w = 2.0 / (m.err_px.0.powi(2) + m.err_px.1.powi(2));
+                let (x, y) = (m.expected_x_px, m.expected_y_px);
+                ag_match::PointPair { rx: x, ry: y, mx: x, my: y, wx: w, wy: w }
+            })
+            .filter(|p| p.wx.is_finite() && p.wx > 0.0)
+            .collect();
+        let v = crate::algorithms::systematic_rotation_variance(&pairs, &vec![true; pairs.len()], sigma_px);
+        self.shared_deg2 = if v.is_finite() { v.to_degrees().to_degrees() } else { 0.0 };
+    }
+
+    /// A rotator move of `drot_deg` was made.
+    pub(super) fn sent(&mut self, drot_deg: f64) {
+        if drot_deg.is_finite() {
+            self.sent += drot_deg;
+        }
+    }
 }
 
 /// A correction as the drift estimate keeps it (see [`DriftLead`]'s `last`).
@@ -100,6 +176,16 @@ impl DriftLead {
     fn sent(&mut self, mid: UtcTime, m: (f64, f64), moved: (f64, f64), clean: bool) {
         self.last = Some((mid, m, moved, clean));
     }
+}
+
+/// How much the direction of North turns (deg) between the field's centre at declination
+/// `dec_deg` and a point `east_arcsec` East of it: E tan(dec), to first order in E (the
+/// meridians converge towards the pole). The telescope holds the field's PA about where it
+/// points; a frame taken `east_arcsec` East of the field, measured against the field's own
+/// prediction, shows the rotator's error less this, and the offset back takes it away. Without
+/// it, a first frame 20 arcsec East at declination 60 deg sends the rotator 9.6 mdeg wrong.
+pub(super) fn meridian_convergence_deg(east_arcsec: f64, dec_deg: f64) -> f64 {
+    east_arcsec * dec_deg.to_radians().tan() / 3600.0
 }
 
 impl LifuGuider<'_> {
@@ -201,9 +287,17 @@ impl LifuGuider<'_> {
         row.fwhm_arcsec = sol.fwhm_arcsec.unwrap_or(f64::NAN);
         row.transparency = sol.transparency.unwrap_or(f64::NAN);
         row.snr = median(sol.matches.iter().map(|m| m.snr)).unwrap_or(f64::NAN);
-        let Some(pe) = sol.pointing_error.filter(|_| sol.status == "matched") else {
+        let Some(mut pe) = sol.pointing_error.filter(|_| sol.status == "matched") else {
             return (vec![row], self.unmatched_frame(&sol, tcs));
         };
+        if self.config.pa_at_actual_pointing {
+            pe.pa_deg += meridian_convergence_deg(pe.east_arcsec, ctx.pointing.dec_deg);
+        }
+        if self.config.filter_acquisition_pa {
+            pe = self.acq.pa.filter(pe, ctx.conditions.utc, self.config.rotation_process_deg2_per_s);
+            let sigma_px = self.config.rotation_systematic_arcsec / self.profile.lifu.pixel_scale_arcsec;
+            self.acq.pa.shared(&sol.matches, sigma_px);
+        }
         let reset = self.config.exposure_reset_stars;
         if reset > 0 && sol.n_matched >= reset {
             self.acq.exposure = self.config.acq_exposure_s;
@@ -274,6 +368,7 @@ impl LifuGuider<'_> {
             moved,
             mid,
             clean,
+            drot: drot_deg,
         };
         (Vec::new(), AcqStep::Move { dx_arcsec: moved.0, dy_arcsec: moved.1, drot_deg })
     }
@@ -404,10 +499,11 @@ impl LifuGuider<'_> {
                 }
                 (Vec::new(), self.next_acquisition_exposure(tcs))
             }
-            AcqWait::Correction { mut row, pe, converged, moved, mid, clean } => {
+            AcqWait::Correction { mut row, pe, converged, moved, mid, clean, drot } => {
                 if let Err(e) = result {
                     return (vec![*row], self.fail(format!("TCS refused the offset: {e}"), tcs));
                 }
+                self.acq.pa.sent(drot);
                 row.applied_dx_arcsec = moved.0;
                 row.applied_dy_arcsec = moved.1;
                 self.acq.drift.sent(mid, (pe.0, pe.1), moved, clean);
@@ -521,6 +617,51 @@ mod tests {
 
     fn at(s: f64) -> UtcTime {
         UtcTime::parse_iso("2026-03-10T22:30:00Z").unwrap().plus_seconds(s).unwrap()
+    }
+
+    /// Four frames of one acquisition, each measuring the PA error with 5 mdeg noise, the
+    /// rotator sent the estimate's opposite each time: over 400 acquisitions the error the last
+    /// move leaves is about half the noise with the filter (the mean of four), the noise itself
+    /// without. A frame 100 mdeg off (a misidentification) is gated out, and the translation
+    /// moves with the PA along the frame's coupling.
+    #[test]
+    fn the_pa_filter_averages_the_frames_of_one_acquisition() {
+        let mut rng = 0x2545_f491_4f6c_dd1d_u64;
+        let mut normal = || crate::algorithms::test_normal(&mut rng);
+        let sigma = 5e-3;
+        let pe = |pa: f64| PointingError {
+            east_arcsec: 0.0,
+            north_arcsec: 0.0,
+            pa_deg: pa,
+            pa_sigma_deg: sigma,
+            translation_per_pa: (10.0, -28.0),
+        };
+        let (mut raw, mut filtered) = (0.0, 0.0);
+        for _ in 0..400 {
+            let (mut truth_raw, mut truth_f) = (0.15, 0.15);
+            let mut f = PaFilter::default();
+            for frame in 0..4 {
+                let noise = sigma * normal();
+                truth_raw -= truth_raw + noise;
+                let est = f.filter(pe(truth_f + noise), at(30.0 * frame as f64), 0.0);
+                f.sent(-est.pa_deg);
+                truth_f -= est.pa_deg;
+            }
+            raw += truth_raw * truth_raw / 400.0;
+            filtered += truth_f * truth_f / 400.0;
+        }
+        let (raw, filtered) = (raw.sqrt(), filtered.sqrt());
+        assert!((raw / sigma - 1.0).abs() < 0.15, "raw {raw}");
+        // The first frame carries the large error; the three after it average with it.
+        assert!(filtered < 0.6 * sigma && filtered > 0.4 * sigma, "filtered {filtered}, raw {raw}");
+        // A wild frame after two good ones: not believed, and the translation moves with the PA.
+        let mut f = PaFilter::default();
+        f.filter(pe(0.002), at(0.0), 0.0);
+        f.filter(pe(-0.001), at(30.0), 0.0);
+        let wild = f.filter(pe(0.1), at(60.0), 0.0);
+        assert!(wild.pa_deg.abs() < 0.005, "{wild:?}");
+        assert!((wild.east_arcsec - 10.0 * (wild.pa_deg - 0.1)).abs() < 1e-9, "{wild:?}");
+        assert!((wild.north_arcsec + 28.0 * (wild.pa_deg - 0.1)).abs() < 1e-9, "{wild:?}");
     }
 
     /// A drift of 18 arcsec/h East (0.005 arcsec/s) over 100-s cycles: each correction leaves

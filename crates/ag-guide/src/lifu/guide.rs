@@ -61,6 +61,8 @@ impl LifuGuider<'_> {
             clip_sigma: c.rotation_clip_sigma,
             max_sigma_deg: c.rotation_max_sigma_deg,
             enable_sigma_deg: c.rotation_enable_sigma_deg,
+            start_sigma_deg: self.acq.pa.sigma_deg().or(Some(c.converge_rot_deg)),
+            systematic_mm: c.rotation_systematic_arcsec * self.profile.optics.focal_plane_scale_um_per_arcsec * 1e-3,
         });
         self.guide = Some(GuideState {
             c,

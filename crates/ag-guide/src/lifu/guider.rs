@@ -90,6 +90,15 @@ pub struct LifuConfig {
     /// T^(-1/2), the common tilt as T^(-1/6). 1: the same exposure throughout (the paper's AG,
     /// which lengthens its exposures only when stars are missing).
     pub final_exposure_factor: f64,
+    /// Take the PA error where the telescope points, not at the field's centre: add the
+    /// meridians' convergence over the measured East error (see
+    /// `acquire::meridian_convergence_deg`); false: the PA against the field's prediction (the
+    /// paper's AG as the twin models it).
+    pub pa_at_actual_pointing: bool,
+    /// Follow the PA error across acquisition frames with a Kalman filter and take each frame's
+    /// pointing error at the filtered PA (see `acquire::PaFilter`); false: each frame's own (the
+    /// paper's AG).
+    pub filter_acquisition_pa: bool,
     /// Hand over to guiding right after a move, without a frame to confirm it, when the frame
     /// that asked for it predicts the error after the move below the convergence limits
     /// (see [`HandoverAfterMove`]); `None`: always confirm (the paper's AG).
@@ -126,6 +135,18 @@ pub struct LifuConfig {
     pub rotation_max_sigma_deg: f64,
     /// Rotation is corrected only once the filter's sigma is below this (deg).
     pub rotation_enable_sigma_deg: f64,
+    /// Each star's position error common to every frame (arcsec, 1 sigma): a catalogue entry at
+    /// an unresolved binary's photocentre, a blend, a galaxy listed as a star. It sets the prior
+    /// of the guide stars' shared rotation error (`KalmanSettings::systematic_mm`) and is added
+    /// to what acquisition hands guiding of its own fit (`acquire::PaFilter::shared`).
+    /// ILLUSTRATIVE, 0.01 (Gaia's positions of G 17-19 stars carried to 2026 are good to a few
+    /// mas; the tail is wider): in the twin, the two brightest guide stars of the paper's
+    /// dataset's seed 294 (G 17.8 and 18.1, 51 arcsec apart) disagree with their catalogue by
+    /// 0.045 arcsec, which a loop on the rotation alone took for 80 mdeg of rotation. 0.03 kept
+    /// that OB better (0.51 against 0.30 arcsec true rms with 0.01 and without acquisition's
+    /// share) but held the real rotation acquisition left in others (7.5 % of 589 OBs worse by
+    /// more than 0.01 arcsec, 1.7 % better).
+    pub rotation_systematic_arcsec: f64,
     /// Improved guiding: gain of the AG's own integral of the measured error (removes the
     /// fixed-gain TCS loop's lag behind steady drifts; 0 disables).
     pub drift_gain: f64,
@@ -238,6 +259,8 @@ impl LifuConfig {
             drift_lead_min_arcsec: 0.3,
             drift_lead_limit_arcsec: 2.0,
             final_exposure_factor: 2.0,
+            filter_acquisition_pa: true,
+            pa_at_actual_pointing: true,
             handover_after_move: Some(HandoverAfterMove::WHT),
             max_iterations: 8,
             converge_arcsec: 0.25,
@@ -254,6 +277,7 @@ impl LifuConfig {
             rotation_process_deg2_per_s: 1e-8,
             rotation_max_sigma_deg: 0.1,
             rotation_enable_sigma_deg: 0.01,
+            rotation_systematic_arcsec: 0.01,
             drift_gain: 0.05,
             drift_integral_limit_arcsec: 1.0,
             guide_search_arcsec: 2.5,
@@ -301,6 +325,8 @@ impl LifuConfig {
                 self.count_unmatched_frames = true;
                 self.drift_lead_min_arcsec = 0.0;
                 self.handover_after_move = None;
+                self.filter_acquisition_pa = false;
+                self.pa_at_actual_pointing = false;
                 // The paper's AG exposes alike until done ("additional acquisition steps are
                 // simply performed until all errors fall below their limits"); the hold, which
                 // it does not describe, only from the fifth frame.
@@ -323,6 +349,8 @@ impl LifuConfig {
                 self.count_unmatched_frames = false;
                 self.drift_lead_min_arcsec = 0.3;
                 self.handover_after_move = Some(HandoverAfterMove::WHT);
+                self.filter_acquisition_pa = true;
+                self.pa_at_actual_pointing = true;
                 self.final_exposure_factor = 2.0;
                 self.hold_after_frames = 4;
                 self.converge_arcsec = 0.25;

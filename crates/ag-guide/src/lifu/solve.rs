@@ -175,6 +175,26 @@ pub struct PointingError {
     pub pa_deg: f64,
     /// 1-sigma of the PA error (deg), from the fit.
     pub pa_sigma_deg: f64,
+    /// How the error's translation follows its PA when the PA is taken elsewhere (East, North
+    /// arcsec per deg of PA): the fit's translation moves with its rotation as the fit's
+    /// covariance says, and the target is 94 mm from the LIFU AG. (0, 0) where not computed.
+    #[serde(skip)]
+    pub translation_per_pa: (f64, f64),
+}
+
+impl PointingError {
+    /// The error at PA `pa_deg` (known to `pa_sigma_deg`) instead of the frame's own: the
+    /// translation moved along [`Self::translation_per_pa`].
+    pub fn at_pa(&self, pa_deg: f64, pa_sigma_deg: f64) -> PointingError {
+        let d = pa_deg - self.pa_deg;
+        PointingError {
+            east_arcsec: self.east_arcsec + self.translation_per_pa.0 * d,
+            north_arcsec: self.north_arcsec + self.translation_per_pa.1 * d,
+            pa_deg,
+            pa_sigma_deg,
+            ..*self
+        }
+    }
 }
 
 /// The result of solving one frame (the contract's JSON, plus the correction for the loop).
@@ -684,10 +704,12 @@ impl Solver {
             }
         };
         // Back to plate mm about the plate origin: m = R r + (c - R c + t).
-        let (sn, cs) = fit.rotation_rad.sin_cos();
-        let rc = (cs * centre.x_mm - sn * centre.y_mm, sn * centre.x_mm + cs * centre.y_mm);
-        let tx_mm = centre.x_mm - rc.0 + fit.tx * scale;
-        let ty_mm = centre.y_mm - rc.1 + fit.ty * scale;
+        let to_plate = |rot: f64, t: (f64, f64)| {
+            let (sn, cs) = rot.sin_cos();
+            let rc = (cs * centre.x_mm - sn * centre.y_mm, sn * centre.x_mm + cs * centre.y_mm);
+            (centre.x_mm - rc.0 + t.0 * scale, centre.y_mm - rc.1 + t.1 * scale)
+        };
+        let (tx_mm, ty_mm) = to_plate(fit.rotation_rad, (fit.tx, fit.ty));
         let matches: Vec<MatchRow> = result
             .pairs
             .iter()
@@ -713,7 +735,12 @@ impl Solver {
             return Solution::failed("no_match", msg, n_det, n_ref, t0);
         }
         let sign = pa_rotation_sign(&fa, &ctx.pointing, &geometry);
-        let pe = pointing_error_at_target(profile, &fa, fit.rotation_rad, (tx_mm, ty_mm), sign, fit.covariance[0][0]);
+        let at =
+            |rot: f64, t_mm: (f64, f64)| pointing_error_at_target(profile, &fa, rot, t_mm, sign, fit.covariance[0][0]);
+        let mut pe = at(fit.rotation_rad, (tx_mm, ty_mm));
+        if let Some(slope) = translation_per_pa(&fit, &at, &to_plate, sign) {
+            pe.translation_per_pa = slope;
+        }
         let pixel_scale = profile.lifu.pixel_scale_arcsec;
         Solution {
             status: "matched",
@@ -738,6 +765,32 @@ impl Solver {
             chi2_dof: chi2,
         }
     }
+}
+
+/// How the pointing error's translation follows its PA (East, North arcsec per deg), the
+/// fit's translation moving with its rotation by its covariance's regression, by central
+/// difference over +/-1e-5 rad (0.017 arcsec at the LIFU centre): `at` gives the error of a
+/// plate transform, `to_plate` the plate translation of the fit's (rotation, translation).
+fn translation_per_pa(
+    fit: &RigidFit,
+    at: &dyn Fn(f64, (f64, f64)) -> PointingError,
+    to_plate: &dyn Fn(f64, (f64, f64)) -> (f64, f64),
+    sign: f64,
+) -> Option<(f64, f64)> {
+    let c = &fit.covariance;
+    if !(c[0][0] > 0.0 && c[0][0].is_finite()) {
+        return None;
+    }
+    let k = (c[1][0] / c[0][0], c[2][0] / c[0][0]);
+    let moved = |d: f64| {
+        let rot = fit.rotation_rad + d;
+        at(rot, to_plate(rot, (fit.tx + k.0 * d, fit.ty + k.1 * d)))
+    };
+    let h = 1e-5_f64;
+    let (p, m) = (moved(h), moved(-h));
+    let dpa = 2.0 * sign * h.to_degrees();
+    let slope = ((p.east_arcsec - m.east_arcsec) / dpa, (p.north_arcsec - m.north_arcsec) / dpa);
+    (slope.0.is_finite() && slope.1.is_finite()).then_some(slope)
 }
 
 /// The default of `SolveConfig::max_chi2_dof`. See BENCHMARKS ("chi-square of the LIFU fit").
@@ -850,6 +903,7 @@ pub fn pointing_error_at(
         north_arcsec: -(s.eta - s0.eta) * ARCSEC_PER_RAD,
         pa_deg: pa_sign * rot_rad.to_degrees(),
         pa_sigma_deg: rot_variance.max(0.0).sqrt().to_degrees(),
+        translation_per_pa: (0.0, 0.0),
     }
 }
 
