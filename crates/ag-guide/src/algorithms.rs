@@ -70,6 +70,10 @@ pub trait GuideAlgorithm: std::fmt::Debug + Send {
     fn sent(&mut self, plate_rotation_rad: f64);
     /// The field moved (a dither): what followed the old positions no longer applies.
     fn dithered(&mut self);
+    /// Something the operator should know, once (after the estimate that showed it).
+    fn notice(&mut self) -> Option<String> {
+        None
+    }
 }
 
 /// The guide algorithms by name.
@@ -110,10 +114,9 @@ pub struct KalmanSettings {
     pub enable_sigma_deg: f64,
     /// The rotation error as guiding begins: 0 (acquisition has just removed what it measured)
     /// to this 1 sigma (deg), what acquisition knew; `None`: the first measurement starts the
-    /// filter. The translation is taken at the filter's rotation from the first frame, so a
-    /// guide frame of three stars must not set it alone: at the LIFU's 94 mm from the AG
-    /// detector 23 mdeg taken from one such frame put the target 0.7 arcsec off (the twin,
-    /// seed 368 of the paper's dataset).
+    /// filter. A guide frame of three stars must not set the rotation alone: at the LIFU's 94
+    /// mm from the AG detector, 23 mdeg taken from one such frame and used for the translation
+    /// there put the target 0.7 arcsec off (the twin, seed 368 of the paper's dataset).
     pub start_sigma_deg: Option<f64>,
     /// Each star's position error that every frame shares (plate mm, 1 sigma): a catalogue
     /// entry at an unresolved binary's photocentre, a blend, a galaxy listed as a star. Frames
@@ -172,6 +175,8 @@ pub struct MultiStarKalman {
     settings: KalmanSettings,
     filter: BiasedRotationKalman,
     last_sent: f64,
+    /// The shared rotation has been reported.
+    told: bool,
 }
 
 impl MultiStarKalman {
@@ -181,7 +186,7 @@ impl MultiStarKalman {
             Some(s) if s.is_finite() && s > 0.0 => BiasedRotationKalman::starting(0.0, s.to_radians().powi(2)),
             _ => BiasedRotationKalman::default(),
         };
-        MultiStarKalman { settings, filter, last_sent: 0.0 }
+        MultiStarKalman { settings, filter, last_sent: 0.0, told: false }
     }
 
     /// Predict, then update from this frame's rigid fit; the frame's status.
@@ -289,6 +294,21 @@ impl GuideAlgorithm for MultiStarKalman {
     fn dithered(&mut self) {
         self.last_sent = 0.0;
     }
+    /// Once the guide stars' shared rotation is three times its prior and above the enabling
+    /// sigma: the loop holds a rotation its stars disagree with, which the operator should know.
+    fn notice(&mut self) -> Option<String> {
+        let (b, prior) = (self.filter.bias(), self.filter.bias_prior());
+        let big = b.abs() > 3.0 * prior.sqrt() && b.abs().to_degrees() > self.settings.enable_sigma_deg;
+        (big && !self.told).then(|| {
+            self.told = true;
+            format!(
+                "the guide stars read the rotation at least {:.0} mdeg from acquisition's, frame after frame: taken as their \
+                 shared error (a binary, a blend, a galaxy among them?); the rotation is held at acquisition's and only \
+                 its changes are followed",
+                b.abs().to_degrees() * 1e3
+            )
+        })
+    }
 }
 
 /// The AG's own slow integral of the measured error, added to each correction, so that a steady
@@ -363,11 +383,6 @@ impl RotationKalman {
     /// Outliers in a row after which a measurement is believed.
     pub const MAX_REJECTED: u32 = 3;
 
-    /// A filter that knows the rotation to be `x` with variance `p` before any measurement.
-    pub fn starting(x: f64, p: f64) -> Self {
-        RotationKalman { x, p, initialised: true, rejected: 0 }
-    }
-
     /// The estimate (plate rad), 0 before the first measurement.
     pub fn rotation(&self) -> f64 {
         if self.initialised {
@@ -437,6 +452,8 @@ pub struct BiasedRotationKalman {
     /// `b`'s variance set (at the first measurement).
     biased: bool,
     rejected: u32,
+    /// `b`'s prior variance.
+    b_prior: f64,
 }
 
 impl BiasedRotationKalman {
@@ -464,6 +481,11 @@ impl BiasedRotationKalman {
         self.s.1
     }
 
+    /// Its prior variance (rad^2; 0 before the first measurement).
+    pub fn bias_prior(&self) -> f64 {
+        self.b_prior
+    }
+
     /// Whether the rotation is known.
     pub fn initialised(&self) -> bool {
         self.initialised
@@ -488,12 +510,14 @@ impl BiasedRotationKalman {
                 initialised: true,
                 biased: true,
                 rejected: 0,
+                b_prior: shared,
             };
             return RotationUpdate::Used;
         }
         if !self.biased {
             self.biased = true;
             self.p[1][1] = shared;
+            self.b_prior = shared;
         }
         let p = self.p;
         let nu = z - self.s.0 - self.s.1;
@@ -719,8 +743,9 @@ mod tests {
     /// The twin's seed 294 in miniature: guide frames read the rotation 80 mdeg low (two bright
     /// stars that disagree with the catalogue), 35 mdeg noise each, while the rotator drifts 0.1
     /// mdeg per frame; acquisition left the rotation 0 +/- 2 mdeg; the TCS removes 0.3 of each
-    /// correction. A filter of the rotation alone nulls the reading and turns the rotator 80
-    /// mdeg; keeping the shared error apart holds it within the drift's lag.
+    /// correction. A filter of the rotation alone nulls the reading and turns the rotator 85
+    /// mdeg; keeping the shared error apart (its prior 8 mdeg, as seed 294's stars give it)
+    /// 34 mdeg (the rotator drifts 36 over the run, followed through 35 mdeg of noise).
     #[test]
     fn a_constant_misreading_is_not_taken_for_rotation() {
         let mdeg = |v: f64| (v * 1e-3).to_radians();
@@ -736,12 +761,30 @@ mod tests {
                 sent = f.rotation();
                 worst = worst.max(truth.abs());
             }
-            worst.to_degrees() * 1e3
+            (worst.to_degrees() * 1e3, f)
         };
-        let alone = run(0.0);
-        let apart = run(mdeg(50.0).powi(2));
+        let (alone, _) = run(0.0);
+        // The shared rotation's prior as seed 294's stars give it at 0.01 arcsec each.
+        let (apart, filter) = run(mdeg(8.0).powi(2));
         assert!(alone > 60.0, "the rotation alone: the rotator taken {alone:.1} mdeg");
-        assert!(apart < 25.0, "kept apart: at most {apart:.1} mdeg (alone {alone:.1})");
+        assert!(apart < 40.0 && apart < 0.5 * alone, "kept apart: at most {apart:.1} mdeg (alone {alone:.1})");
+        // The operator is told once that the stars and acquisition disagree.
+        let settings = KalmanSettings {
+            tcs_gain: 0.3,
+            process_rad2_per_s: q,
+            min_stars: 3,
+            clip_sigma: 3.0,
+            max_sigma_deg: 0.1,
+            enable_sigma_deg: 0.01,
+            start_sigma_deg: Some(2e-3),
+            systematic_mm: 0.0,
+        };
+        let mut m = MultiStarKalman::new(settings);
+        assert_eq!(m.notice(), None, "nothing to say before a frame");
+        m.filter = filter;
+        let told = m.notice().unwrap_or_default();
+        assert!(told.contains("from acquisition's") && told.contains("mdeg"), "{told}");
+        assert_eq!(m.notice(), None, "said once");
     }
 
     #[test]

@@ -529,7 +529,10 @@ impl<M: ModeLogic> Engine<M> {
     }
 
     fn guide_frame_done(&mut self, tcs: &dyn Tcs, out: &mut Vec<Output>) {
-        let Some(g) = self.frame.take() else { return self.next_guide_frame(tcs, out) };
+        let Some(mut g) = self.frame.take() else { return self.next_guide_frame(tcs, out) };
+        if let Some(n) = g.notice.take() {
+            self.warn(n, out);
+        }
         let status = g.row.status;
         // The guide star unmeasured on a guided frame (saturated or flagged: the others carried
         // the frame): said when it starts and when it ends.

@@ -107,6 +107,9 @@ pub struct GuideFrame {
     pub correction: Option<GuideCorrection>,
     /// What became of it.
     pub kind: GuideFrameKind,
+    /// Something the operator should know from this frame on (the engine says it as a
+    /// warning); `None` mostly.
+    pub notice: Option<String>,
 }
 
 /// A guide frame's verdict, for the engine's bookkeeping.

@@ -522,6 +522,8 @@ impl LifuGuider<'_> {
             }
             AcqWait::Back => match result {
                 Ok(()) => {
+                    // Unconfirmed: what the return left is seen by the first guide frame.
+                    self.acq.log.handed_over_after_move = true;
                     let it = self.acq.iteration;
                     (Vec::new(), AcqStep::Finished(self.acq_result(true, it, String::new(), tcs)))
                 }

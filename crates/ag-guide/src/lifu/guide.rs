@@ -164,7 +164,7 @@ impl LifuGuider<'_> {
             row.status = if found_any { FrameStatus::Lost } else { FrameStatus::NoStars };
             g.fixed = fixed;
             self.guide = Some(g);
-            return Ok(GuideFrame { row, correction: None, kind: GuideFrameKind::Lost });
+            return Ok(GuideFrame { row, correction: None, kind: GuideFrameKind::Lost, notice: None });
         }
         // Shift for the next frame's search.
         let n = pairs.len() as f64;
@@ -178,6 +178,7 @@ impl LifuGuider<'_> {
         let sign = pa_rotation_sign(fa, &ctx.pointing, &geometry);
         let centre = det.plate(PixelXY { x: (det.nx as f64 - 1.0) / 2.0, y: (det.ny as f64 - 1.0) / 2.0 });
         let est = g.algorithm.estimate(&pairs, guide, dt, (centre.x_mm, centre.y_mm));
+        let notice = g.algorithm.notice();
         let pe =
             pointing_error_at_target(profile, fa, est.rotation_rad, est.translation_mm, sign, est.rotation_variance);
         // Rotation is corrected only once the algorithm knows it well (conditioning monitor).
@@ -201,13 +202,13 @@ impl LifuGuider<'_> {
         row.drot_mdeg = if g.algorithm.measures_rotation() { pe.pa_deg * 1e3 } else { f64::NAN };
         let out = if wild {
             row.status = FrameStatus::RefusedWild;
-            GuideFrame { row, correction: None, kind: GuideFrameKind::Refused }
+            GuideFrame { row, correction: None, kind: GuideFrameKind::Refused, notice }
         } else {
             row.applied_dx_arcsec = correction.dx_arcsec;
             row.applied_dy_arcsec = correction.dy_arcsec;
             row.applied_drot_mdeg = correction.drot_deg * 1e3;
             row.status = status;
-            GuideFrame { row, correction: Some(correction), kind: GuideFrameKind::Guided }
+            GuideFrame { row, correction: Some(correction), kind: GuideFrameKind::Guided, notice }
         };
         g.fixed = fixed;
         self.guide = Some(g);

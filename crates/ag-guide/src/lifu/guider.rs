@@ -459,7 +459,8 @@ pub struct AcquisitionResult {
     /// Last measured pointing error (arcsec, East/North) and PA error (deg).
     pub last_error: Option<(f64, f64, f64)>,
     /// Whether the AG handed over after its last move without a frame to confirm it
-    /// (`LifuConfig::handover_after_move`): `last_error` is then the error that move corrected.
+    /// (`LifuConfig::handover_after_move`, or the blind return from a sparse field's offset):
+    /// `last_error` is then the error that move corrected (for the return, the offset field's).
     #[serde(default)]
     pub handed_over_after_move: bool,
     /// The first frame's context and solution (for the finding chart).

@@ -371,13 +371,13 @@ impl<'a> MosGuider<'a> {
         let sol = self.solve(&frame, &ctx, c.guide_exposure_s, &c);
         let mut row = self.row(exposure, Phase::Guiding, &ctx, &sol);
         let out = match sol.pointing_error.filter(|_| sol.status == "matched") {
-            None => GuideFrame { row, correction: None, kind: GuideFrameKind::Lost },
+            None => GuideFrame { row, correction: None, kind: GuideFrameKind::Lost, notice: None },
             Some(pe) => {
                 let rot = if sol.n_detected >= 2 { pe.pa_deg } else { 0.0 };
                 let mut corr = GuideCorrection { dx_arcsec: pe.east_arcsec, dy_arcsec: pe.north_arcsec, drot_deg: rot };
                 if gate.refuses(pe.east_arcsec, pe.north_arcsec, rot) {
                     row.status = FrameStatus::RefusedWild;
-                    GuideFrame { row, correction: None, kind: GuideFrameKind::Refused }
+                    GuideFrame { row, correction: None, kind: GuideFrameKind::Refused, notice: None }
                 } else {
                     // As for LIFU: a slow integral removes the fixed-gain loop's lag behind drifts.
                     integral.apply(pe.east_arcsec, pe.north_arcsec, rot, &mut corr);
@@ -385,7 +385,7 @@ impl<'a> MosGuider<'a> {
                     row.applied_dy_arcsec = corr.dy_arcsec;
                     row.applied_drot_mdeg = corr.drot_deg * 1e3;
                     row.status = FrameStatus::Guiding;
-                    GuideFrame { row, correction: Some(corr), kind: GuideFrameKind::Guided }
+                    GuideFrame { row, correction: Some(corr), kind: GuideFrameKind::Guided, notice: None }
                 }
             }
         };
