@@ -435,7 +435,7 @@ impl RotationKalman {
 /// put into every fit of them, which the frames measure together, `z = x + b`. `b` stays (the
 /// same stars, the same errors); `x` is a random walk moved by what the TCS removes. Started
 /// from what acquisition knew of `x` (its full-frame fits: longer exposures, more stars), a
-/// configuration whose two bright stars disagree with the catalogue reads the constant
+/// configuration whose two bright stars disagree with their predicted places reads the constant
 /// disagreement as `b` and the rotator's drift, a change, as `x`: the loop holds the rotation
 /// acquisition left instead of nulling a biased reading (in the twin, seed 294 of the paper's
 /// dataset: a constant -80 mdeg read as rotation took the rotator to +78 mdeg). The gate and the
@@ -741,7 +741,7 @@ mod tests {
     }
 
     /// The twin's seed 294 in miniature: guide frames read the rotation 80 mdeg low (two bright
-    /// stars that disagree with the catalogue), 35 mdeg noise each, while the rotator drifts 0.1
+    /// stars that disagree with their predicted places), 35 mdeg noise each, while the rotator drifts 0.1
     /// mdeg per frame; acquisition left the rotation 0 +/- 2 mdeg; the TCS removes 0.3 of each
     /// correction. A filter of the rotation alone nulls the reading and turns the rotator 85
     /// mdeg; keeping the shared error apart (its prior 8 mdeg, as seed 294's stars give it)

@@ -4,8 +4,9 @@
 
 use ag_astrometry::*;
 use ag_catalog::GaiaStar;
-use ag_imaging::{DetectConfig, Detector};
 use ag_sim::camera::{render_lifu, CameraConfig, Exposure};
+
+mod common;
 
 /// Seven stars placed on a grid of detector pixels (well apart), given as ICRS positions, and a
 /// noise-free exposure of them.
@@ -40,14 +41,7 @@ fn grid() -> (InstrumentProfile, Vec<GaiaStar>, Vec<(f64, f64)>, Exposure) {
 
 /// Sources measured by ag-imaging's detector in a rendered frame.
 fn measured(profile: &InstrumentProfile, data: &[f32]) -> Vec<(f64, f64)> {
-    let region = Some([24, profile.lifu.detector.nx - 24, 0, profile.lifu.detector.ny]);
-    let det = Detector::new(DetectConfig { fwhm_px: 0.8 / 0.229, region, ..DetectConfig::default() }).detect(
-        data,
-        profile.lifu.detector.nx,
-        profile.lifu.detector.ny,
-        None,
-    );
-    det.sources.iter().map(|s| (s.x, s.y)).collect()
+    common::detect_lifu(profile, data).sources.iter().map(|s| (s.x, s.y)).collect()
 }
 
 fn nearest(sources: &[(f64, f64)], x: f64, y: f64) -> (f64, f64) {
@@ -138,13 +132,7 @@ fn a_galaxy_is_found_where_it_is_wider_than_a_star_and_as_bright() {
         .unwrap();
     stars[3].source_id = id;
     let (data, _) = render_lifu(&profile, &CameraConfig::ideal(), &exposure, &stars).unwrap();
-    let region = Some([24, profile.lifu.detector.nx - 24, 0, profile.lifu.detector.ny]);
-    let det = Detector::new(DetectConfig { fwhm_px: 0.8 / 0.229, region, ..DetectConfig::default() }).detect(
-        &data,
-        profile.lifu.detector.nx,
-        profile.lifu.detector.ny,
-        None,
-    );
+    let det = common::detect_lifu(&profile, &data);
     let near = |x: f64, y: f64| {
         det.sources
             .iter()

@@ -5,10 +5,11 @@
 
 use ag_astrometry::*;
 use ag_catalog::GaiaStar;
-use ag_imaging::{DetectConfig, Detector};
 use ag_sim::camera::{render_lifu, CameraConfig, Exposure};
 use ag_sim::moving::{self, density_per_deg2, ecliptic_latitude_deg, is_asteroid};
 use ag_sim::sky::SyntheticSky;
+
+mod common;
 
 #[test]
 fn the_density_along_the_equator_is_ivezic_s_and_peaks_on_the_ecliptic() {
@@ -96,13 +97,7 @@ fn the_camera_draws_an_asteroid_where_it_has_got_to() {
     let later = ObservingConditions { utc: utc.plus_seconds(600.0).unwrap(), ..conditions };
     let exposure = Exposure::still(later, actual, 5.0, 0.8, None);
     let (data, _) = render_lifu(&profile, &CameraConfig::ideal(), &exposure, &[asteroid, star]).unwrap();
-    let region = Some([24, profile.lifu.detector.nx - 24, 0, profile.lifu.detector.ny]);
-    let det = Detector::new(DetectConfig { fwhm_px: 0.8 / 0.229, region, ..DetectConfig::default() }).detect(
-        &data,
-        profile.lifu.detector.nx,
-        profile.lifu.detector.ny,
-        None,
-    );
+    let det = common::detect_lifu(&profile, &data);
     let fa_later = FrameAstrometry::new(&later, &actual, &profile.lifu.plate_geometry(&profile.optics)).unwrap();
     let pixel = |ra: f64, dec: f64| {
         let p = PreparedStar::propagate(&CatalogueStar::fixed(ra, dec), later.utc.tt().unwrap()).unwrap();

@@ -198,8 +198,10 @@ impl LifuGuider<'_> {
         let status = est.status;
         row.dx_arcsec = pe.east_arcsec;
         row.dy_arcsec = pe.north_arcsec;
-        // An algorithm that measures no rotation (one star) reports none, not zero.
-        row.drot_mdeg = if g.algorithm.measures_rotation() { pe.pa_deg * 1e3 } else { f64::NAN };
+        // An algorithm that measures no rotation (one star) reports none, not zero; nor does one
+        // whose rotation is not yet known well enough to use (its pointing error is then taken
+        // at acquisition's rotation, 0, which is no measurement).
+        row.drot_mdeg = if g.algorithm.measures_rotation() && est.rotation_usable { pe.pa_deg * 1e3 } else { f64::NAN };
         let out = if wild {
             row.status = FrameStatus::RefusedWild;
             GuideFrame { row, correction: None, kind: GuideFrameKind::Refused, notice }

@@ -139,13 +139,14 @@ pub struct LifuConfig {
     /// an unresolved binary's photocentre, a blend, a galaxy listed as a star. It sets the prior
     /// of the guide stars' shared rotation error (`KalmanSettings::systematic_mm`) and is added
     /// to what acquisition hands guiding of its own fit (`acquire::PaFilter::shared`).
-    /// ILLUSTRATIVE, 0.01 (Gaia's positions of G 17-19 stars carried to 2026 are good to a few
-    /// mas; the tail is wider): in the twin, the two brightest guide stars of the paper's
-    /// dataset's seed 294 (G 17.8 and 18.1, 51 arcsec apart) disagree with their catalogue by
-    /// 0.045 arcsec, which a loop on the rotation alone took for 80 mdeg of rotation. 0.03 kept
-    /// that OB better (0.51 against 0.30 arcsec true rms with 0.01 and without acquisition's
-    /// share) but held the real rotation acquisition left in others (7.5 % of 589 OBs worse by
-    /// more than 0.01 arcsec, 1.7 % better).
+    /// ILLUSTRATIVE, 0.01 (the twin's catalogue positions are good to 0.2 mas at G 18; its
+    /// binaries, blends and listed galaxies are the tail): in the twin, the two brightest guide
+    /// stars of the paper's dataset's seed 294 (G 17.8 and 18.1, 51 arcsec apart) sit 0.045
+    /// arcsec apart from their predicted places against each other, frame after frame, which a
+    /// loop on the rotation alone took for 80 mdeg of rotation. 0.03 held more of the real
+    /// rotation acquisition left in other OBs (13.2 % of 589 worse by more than 0.01 arcsec
+    /// against 7.5 % at 0.01, both without acquisition's share) and did not keep seed 294
+    /// better (0.51 against 0.30 arcsec true rms).
     pub rotation_systematic_arcsec: f64,
     /// Improved guiding: gain of the AG's own integral of the measured error (removes the
     /// fixed-gain TCS loop's lag behind steady drifts; 0 disables).
