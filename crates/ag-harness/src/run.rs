@@ -63,7 +63,10 @@ pub fn run_scenario(
     let sky = SyntheticSky::default();
     let camera_config = CameraConfig { transparency: sc.transparency, ..CameraConfig::default() };
     let sat = camera_config.saturation_adu;
-    let seeing = Seeing::Range(sc.seeing * 0.9, sc.seeing * 1.1);
+    // The scenario's seeing is the DIMM's at the start; it wanders through the OB as the twin says.
+    let t0 = ag_sim::camera::SeeingWander::time_s(&clock.now());
+    let draw = if sc.mos { &ag_sim::twin::MOS_SEEING } else { &ag_sim::twin::LIFU_SEEING };
+    let seeing = ag_sim::twin::ob_seeing(draw, sc.seeing, t0, sc.seed ^ 0x5EE1);
     if sc.mos && sc.wtl {
         return crate::wtl::run_wtl(sc, ob_id, sink, tcs, clock, camera_config, seeing);
     }

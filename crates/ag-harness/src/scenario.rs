@@ -259,8 +259,8 @@ impl Scenario {
 pub enum Conditions {
     /// Good conditions: seeing 0.5-1.5 arcsec, altitude above 35 deg, the AG's own guide star.
     Nominal,
-    /// Spread like the paper's dataset (section 5.1): seeing 0.35-4.5 arcsec (log-normal about
-    /// the WHT's 0.69-arcsec median, sigma 0.45 in ln), airmass 1.0-2.1 for the whole OB
+    /// Spread like the paper's dataset (section 5.1): seeing as Table 2's per mode
+    /// (`ag_sim::twin::LIFU_SEEING`, `MOS_SEEING`), airmass 1.0-2.1 for the whole OB
     /// (altitude above 28.6 deg), guide stars G 14.5-20 (LIFU) or 14.5-18 (MOS fibres); the
     /// twin's calibrated MOS slew errors and LIFU clouds (`ag_sim::twin`). The default of
     /// `simulate` and `campaign`.
@@ -424,13 +424,7 @@ pub fn draw(o: &SimulateOptions) -> Result<Scenario> {
     let seeing = if let Some(s) = o.seeing {
         s
     } else if paper {
-        let ln = rand_distr::Normal::new(0.69f64.ln(), 0.45).map_err(|e| HarnessError::Invalid(e.to_string()))?;
-        loop {
-            let s = rand_distr::Distribution::sample(&ln, &mut rng).exp();
-            if (0.35..=4.5).contains(&s) {
-                break s;
-            }
-        }
+        if o.mos { ag_sim::twin::MOS_SEEING } else { ag_sim::twin::LIFU_SEEING }.draw(&mut rng)
     } else {
         rng.gen_range(0.5..1.5)
     };

@@ -39,7 +39,9 @@ pub struct DetectConfig {
     pub min_separation_px: f64,
     /// Sources closer than this to the edge of the valid region are flagged (px).
     pub edge_px: f64,
-    /// Largest ratio of the peak pixel to the mean of its four neighbours for a star.
+    /// Largest ratio of the peak pixel to the mean of its four neighbours for a star, or twice
+    /// the ratio of a star of `fwhm_px` centred on a pixel when that is more (a PSF narrower than
+    /// about 2 px is that sharp itself: 0.3 arcsec seeing on 0.23 arcsec pixels).
     pub max_sharpness: f64,
     /// Background mesh box (px).
     pub box_size: usize,
@@ -374,6 +376,22 @@ fn window_centroid(
     (x, y, (k * k * vx + floor2).sqrt(), (k * k * vy + floor2).sqrt(), converged)
 }
 
+/// Above this peak-to-neighbours ratio a detection is a hot pixel or a cosmic ray (see
+/// [`DetectConfig::max_sharpness`]).
+fn sharpness_limit(cfg: &DetectConfig) -> f64 {
+    cfg.max_sharpness.max(2.0 * psf_sharpness(cfg.fwhm_px))
+}
+
+/// The peak-to-neighbour ratio of a pixel-integrated Gaussian star of `fwhm_px` (at least 1)
+/// centred on a pixel, the sharpest a star of that width looks: the share of its light in the
+/// central pixel column over that in the next (midpoint sums of 32 steps per pixel).
+fn psf_sharpness(fwhm_px: f64) -> f64 {
+    let sigma = if fwhm_px.is_finite() { fwhm_px.max(1.0) } else { 1.0 } / (8.0 * std::f64::consts::LN_2).sqrt();
+    let share =
+        |k: f64| (0..32).map(|i| (-0.5 * ((k - 0.5 + (i as f64 + 0.5) / 32.0) / sigma).powi(2)).exp()).sum::<f64>();
+    share(0.0) / share(1.0)
+}
+
 /// Measure one source at integer peak (px, py) in the background-subtracted image.
 #[allow(clippy::too_many_arguments)]
 fn measure(
@@ -435,7 +453,7 @@ fn measure(
         }
     }
     let mean_nb = s / n.max(1) as f64;
-    if c > 0.0 && (mean_nb <= 0.0 || c / mean_nb > cfg.max_sharpness) {
+    if c > 0.0 && (mean_nb <= 0.0 || c / mean_nb > sharpness_limit(cfg)) {
         fl |= flags::SHARP;
     }
     let (x0, x1, y0, y1) = match cfg.region {

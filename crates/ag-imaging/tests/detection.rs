@@ -195,6 +195,55 @@ fn bias_comes_from_the_overscan() {
     assert!((d.sky_level.unwrap() - 50.0).abs() < 1.0, "{:?}", d.sky_level);
 }
 
+/// A star in 0.3 arcsec seeing on the LIFU AG's 0.23 arcsec pixels (FWHM 1.3 px) is as sharp as
+/// a hot pixel by the fixed peak-to-neighbours limit of 2.6 (3.6 when centred on a pixel): told
+/// the PSF's width, the detector keeps such stars, centred on a pixel or between two, and still
+/// flags single hot pixels (noise-free frame, sky 50 e-/px, stars of 20 000 e-, hot pixels of
+/// 5000 e-).
+#[test]
+fn undersampled_stars_are_kept_and_hot_pixels_are_not() {
+    let (nx, ny, fwhm) = (200usize, 200usize, 1.3f64);
+    let sigma = fwhm / (8.0 * std::f64::consts::LN_2).sqrt();
+    let mut img = vec![1050.0f32; nx * ny];
+    let stars = [(50.0, 50.0), (120.5, 60.0), (80.3, 140.7), (150.0, 150.5)];
+    let hot = [(30usize, 170usize), (170, 30), (100, 100)];
+    // Pixel-integrated Gaussian: 8 x 8 samples per pixel.
+    for &(sx, sy) in &stars {
+        for y in (sy as usize - 6)..(sy as usize + 7) {
+            for x in (sx as usize - 6)..(sx as usize + 7) {
+                let mut v = 0.0;
+                for i in 0..64 {
+                    let (u, w) =
+                        (x as f64 - 0.5 + ((i % 8) as f64 + 0.5) / 8.0, y as f64 - 0.5 + ((i / 8) as f64 + 0.5) / 8.0);
+                    v += (-0.5 * ((u - sx).powi(2) + (w - sy).powi(2)) / (sigma * sigma)).exp();
+                }
+                img[y * nx + x] += (20_000.0 * v / 64.0 / (std::f64::consts::TAU * sigma * sigma)) as f32;
+            }
+        }
+    }
+    for &(x, y) in &hot {
+        img[y * nx + x] += 5000.0;
+    }
+    let found = |cfg: DetectConfig| Detector::new(cfg).detect(&img, nx, ny, None).sources;
+    let near = |s: &ag_imaging::Source, p: (f64, f64)| (s.x - p.0).hypot(s.y - p.1) < 1.0;
+    let told = found(DetectConfig { fwhm_px: fwhm, box_size: 32, ..DetectConfig::default() });
+    for p in stars {
+        let s = told.iter().find(|s| near(s, p)).unwrap_or_else(|| panic!("star at {p:?} not found: {told:?}"));
+        assert_eq!(s.flags & flags::SHARP, 0, "star at {p:?} flagged sharp: {s:?}");
+    }
+    for (x, y) in hot {
+        let p = (x as f64, y as f64);
+        if let Some(s) = told.iter().find(|s| near(s, p)) {
+            assert_ne!(s.flags & flags::SHARP, 0, "hot pixel at {p:?} taken for a star: {s:?}");
+        }
+    }
+    // Told a 3.5 px PSF, the centred star is a hot pixel to the fixed limit: the case above.
+    let untold = found(DetectConfig { box_size: 32, ..DetectConfig::default() });
+    if let Some(s) = untold.iter().find(|s| near(s, stars[0])) {
+        assert_ne!(s.flags & flags::SHARP, 0, "{s:?}");
+    }
+}
+
 mod never_panics {
     use ag_imaging::{measure_fibres, DetectConfig, Detector, FibreRegion};
     use proptest::prelude::*;

@@ -1054,6 +1054,8 @@ pub struct SeeingWander {
     pub jitter: f64,
     /// Seed of the modes.
     pub seed: u64,
+    /// The values a frame's seeing is kept within (arcsec; `(0, inf)`: any).
+    pub range: (f64, f64),
 }
 
 /// Cosines in a [`SeeingWander`].
@@ -1103,28 +1105,24 @@ impl Seeing {
             Seeing::Range(a, _) => a,
             Seeing::Wander(w) => {
                 let j = if w.jitter > 0.0 { rng.gen_range(1.0 - w.jitter..1.0 + w.jitter) } else { 1.0 };
-                w.start * w.ln_factor(t_s).exp() * j
+                (w.start * w.ln_factor(t_s).exp() * j).clamp(w.range.0, w.range.1)
             }
         }
     }
 }
 
-/// Rms atmospheric image motion per axis (arcsec) averaged over an exposure: 0.08 arcsec for a
-/// 1 s exposure in 0.7 arcsec seeing, scaling as seeing^(5/6) (Kolmogorov tilt, fixed aperture)
-/// and as exposure^(-1/6). The tilt's temporal spectrum goes as f^(-2/3) below about 0.3 v/D
-/// (Conan, Rousset & Madec 1995, JOSA A 12, 1559): for a 4.2 m aperture and 10 m/s winds, below
-/// about 0.7 Hz, down to where the outer scale flattens it (tens of metres: hundredths of a Hz),
-/// so an average over 1-60 s keeps variance as T^(-1/3), not the T^(-1) of white noise (which
-/// gave a 5 s guide frame 0.045 arcsec, and the twin's LIFU guiding 85 % under 0.3 arcsec
-/// against Table 2's 75 %). The amplitude was CALIBRATED to the LIFU guiding rms while the
-/// twin's drift was 10-40 arcsec/h (0.1 gave 0.248 arcsec median and 73.8 % under 0.3, 0.08
-/// gave 0.234 and 80.0 %, 500 baseline OBs); that rms is now the telescope's jitter's
-/// (`ag_sim::twin::TRACKING_JITTER`), and this part gives its dependence on seeing. The
-/// tilt of a 4.2 m aperture in 0.7 arcsec seeing is 0.17 arcsec rms at an instant, less with
-/// the outer scale. Each frame draws its own: the low-frequency correlation between frames,
-/// which a loop could follow, is not modelled.
+/// Rms atmospheric image motion per axis (arcsec) averaged over an exposure:
+/// [`crate::twin::IMAGE_MOTION_1S_ARCSEC`] for a 1 s exposure in 0.7 arcsec seeing, scaling as
+/// seeing^(5/6) (Kolmogorov tilt, fixed aperture) and as exposure^(-1/6). The tilt's temporal
+/// spectrum goes as f^(-2/3) below about 0.3 v/D (Conan, Rousset & Madec 1995, JOSA A 12,
+/// 1559): for a 4.2 m aperture and 10 m/s winds, below about 0.7 Hz, down to where the outer
+/// scale flattens it (tens of metres: hundredths of a Hz), so an average over 1-60 s keeps
+/// variance as T^(-1/3), not the T^(-1) of white noise. The tilt of a 4.2 m aperture in 0.7
+/// arcsec seeing is 0.17 arcsec rms at an instant, less with the outer scale. Each frame draws
+/// its own: the low-frequency correlation between frames, which a loop could follow, is not
+/// modelled.
 pub fn image_motion_rms_arcsec(seeing_arcsec: f64, exposure_s: f64) -> f64 {
-    0.08 * (seeing_arcsec / 0.7).powf(5.0 / 6.0) * exposure_s.max(0.1).powf(-1.0 / 6.0)
+    crate::twin::IMAGE_MOTION_1S_ARCSEC * (seeing_arcsec / 0.7).powf(5.0 / 6.0) * exposure_s.max(0.1).powf(-1.0 / 6.0)
 }
 
 /// Rms of the diagonal elements of the LIFU AG's tilt gradient (differential image motion per

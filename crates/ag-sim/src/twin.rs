@@ -10,12 +10,12 @@
 //! | [`FPI_MEDIAN_S`], [`FPI_SIGMA_LN`]: the operator's FPI acquisition, log-normal | section 3.5: "generally takes under three minutes"; Table 2: MOS acquisition with the FPI 309 (756) s |
 //! | [`FPI_RESIDUAL_ARCSEC`], [`FPI_RESIDUAL_DEG`]: what the FPI leaves | ILLUSTRATIVE: a star or two put in their 4.8-arcsec fibres by eye |
 //! | [`draw_clouds`]: a LIFU OB's transparency against time. Clear (78 %, 0.85-1, constant); thin cirrus (15 %, a level 0.1-0.85 log-uniform, varying by [`CIRRUS_SIGMA_LN`] every [`CIRRUS_STEP_S`]); thick cloud ([`THICK_CLOUD_FRACTION`], 0.001-0.1 log-uniform) from the start for [`THICK_CLOUD_DURATION_S`], then clearing to cirrus over [`CLOUD_CLEARING_S`] | section 5.2: 24 of 592 LIFU acquisitions (4 %) failed, "primarily in sparse fields or under cloudy conditions"; the fractions, levels and durations are ILLUSTRATIVE, the thick-cloud share CALIBRATED to the 96 % success. MOS OBs stay clear: the paper's MOS sample has no failures but empty fibres |
-//! | [`crate::camera::image_motion_rms_arcsec`]: atmospheric image motion per axis over an exposure, 0.08 arcsec for 1 s in 0.7 arcsec seeing, as seeing^(5/6) and exposure^(-1/6) (the tilt's f^(-2/3) spectrum below 0.3 v/D) | below the 4.2-m tilt's 0.17 arcsec per axis at an instant in 0.7 arcsec seeing, as an average over 1 s should be; once CALIBRATED to Table 2's LIFU guiding rms, which [`TRACKING_JITTER`] now carries; with the PSF's width it is what ties the rms to seeing (R^2 0.19 against section 5.4's 0.22) |
-//! | [`TRACKING_DRIFT_ARCSEC_H`]: the telescope's tracking drift, log-uniform 1-12 arcsec/h | section 5.3: cumulative guide offsets of "up to a few tens of arcsec" over an OB in the OBs with the largest drifts, residuals centred on zero |
-//! | [`TRACKING_JITTER`]: slow broadband pointing jitter, per axis 0.095 + 0.007 per m/s, x a log-normal (0.4) per OB, periods 15-300 s | CALIBRATED: Table 2's LIFU guiding rms 0.24 (0.36) and 75 % met (twin: 0.234 (0.361), 76.8 %) and section 5.4's R^2 against wind, 0.09 (0.08); the cause ILLUSTRATIVE |
+//! | [`IMAGE_MOTION_1S_ARCSEC`]: atmospheric image motion per axis over an exposure ([`crate::camera::image_motion_rms_arcsec`]), 0.11 arcsec for 1 s in 0.7 arcsec seeing, as seeing^(5/6) and exposure^(-1/6) (the tilt's f^(-2/3) spectrum below 0.3 v/D); each MOS fibre sees [`MOS_COMMON_TILT_FRACTION`] of its variance alike, the LIFU's stars all of it | CALIBRATED with the two below to Table 2's guiding rms in both modes at once: the paper's MOS rms is smaller than the LIFU's and has "far fewer outliers" because "using multiple centroids tends to cancel out centroiding errors and noise" (section 5.3.2), so the telescope's own motion must stay below the MOS's 0.21 (0.28) arcsec and the LIFU's excess be each star's. Below the 4.2-m tilt's 0.17 arcsec per axis at an instant, as an average over 1 s should be |
+//! | [`TRACKING_JITTER`]: slow broadband pointing jitter, per axis 0.085 + 0.007 per m/s, x a log-normal (0.15) per OB, periods 15-300 s | CALIBRATED with the above: baseline, the paper's 592 LIFU OBs 0.251 (0.346) arcsec and 76.5 % met (Table 2: 0.24 (0.36), 75 %), its 149 MOS OBs 0.212 (0.282) and 93.3 % (0.21 (0.28), 96 %); the cause ILLUSTRATIVE |
 //! | [`LIFU_TILT_GRADIENT_SCALE`]: the differential image motion across the LIFU AG (Shao & Colavita 1992), 0 | NOT KEPT: with the published amplitude, 42 % of baseline LIFU acquisitions in 2 iterations against Table 2's 51 % (then with the larger drift); with the jitter 35 % |
-//! | [`MOS_COMMON_TILT_FRACTION`]: the share of the atmosphere's image motion all MOS guide fibres see alike; the rest each fibre sees on its own (they lie 0.1-2 deg apart, the tilt is correlated over arcminutes) | ILLUSTRATIVE (half): physics the twin lacked (Table 2's MOS guiding rms in rotation, 0.77 (1.71) mdeg, against 0.19 with a common image motion alone; 0.37 with this; 0.46 (0.70) with the image motion as exposure^(-1/6), 150 baseline OBs) |
+//! | [`MOS_COMMON_TILT_FRACTION`]: the share of the atmosphere's image motion all MOS guide fibres see alike; the rest each fibre sees on its own (they lie 0.1-2 deg apart, the tilt is correlated over arcminutes) | CALIBRATED (a quarter) with the two above to Table 2's MOS guiding rms in rotation, 0.77 (1.71) mdeg: 0.76 (1.56) in the paper's 149 MOS OBs (half, with the image motion at 0.08 arcsec: 0.51 (0.75)); the cause ILLUSTRATIVE (the ground layer's share of the tilt) |
 //! | [`draw_fibre_placement`]: where each MOS guide fibre lands on the plate against where it was sent: [`FIBRE_PLACEMENT_SIGMA_ARCSEC`] per axis, and [`FIBRE_MISPLACED_FRACTION`] of fibres misplaced by [`FIBRE_MISPLACED_ARCSEC`] | section 3.5: "misplacements of up to ~1 arcsec have been observed on rare occasions", which "explain occasional cases where the MOS AG does not reach the 0.3-arcsec rms"; the sigma, the share and the sizes are ILLUSTRATIVE |
+//! | [`LIFU_SEEING`], [`MOS_SEEING`]: the seeing (DIMM) an OB starts in, log-normal per mode, then wandering within the OB as below | Table 2's DIMM seeing, median (range): LIFU 0.81 (0.35-4.56), MOS 0.76 (0.36-2.28) arcsec; the spreads ILLUSTRATIVE (section 5.3: MOS "almost exclusively" below 1.3 arcsec) |
 //! | [`SEEING_WANDER_SIGMA_LN`], [`SEEING_WANDER_TAU_S`]: the seeing wandering within an OB or a focus run ([`crate::camera::SeeingWander`]) | Racine (1996, PASP 108, 372), Mauna Kea: the mean ratio of two seeing values (the larger over the smaller) taken dt apart grows with an e-folding time of 17 min and saturates at about 1.6. The twin gives 1.137, 1.373 and 1.595 at 5, 17 and 60 min against that law's 1.153, 1.379 and 1.582 (4000 seeds, the test below); the site differs from La Palma |
 //! | [`MOS_OPTICS_FWHM_ARCSEC`]: the MOS AG relay's own blur, 0.4 arcsec FWHM in quadrature | the paper's "effective broadening of only ~0.4 arcsec" (section "Measuring the internal AG focus") |
 //! | [`MOS_FIBRE_HEIGHT_SIGMA_MM`], [`draw_fibre_heights`]: each guide fibre's output-end height as a relay defocus, normal 0.11 mm (telescope beam), so that the PSF differs from fibre to fibre | CALIBRATED: the same section's MOS FWHM "exceeding ... DIMM ... seeing by ~20-25 per cent", blamed on "small variations in the heights of the MOS guide fibres": +23 % at 0.8 arcsec with the optics |
@@ -59,11 +59,19 @@ pub const FPI_RESIDUAL_ARCSEC: f64 = 1.0;
 pub const FPI_RESIDUAL_DEG: f64 = 0.01;
 
 /// The share of the atmospheric image motion's variance that the MOS guide fibres see alike;
-/// each sees the rest on its own. ILLUSTRATIVE: the turbulence within a few hundred metres of
-/// the telescope (whose footprints for fibres a degree apart still overlap on the 4.2 m pupil)
-/// taken as half the tilt. It raises the MOS rotation rms while guiding from 0.19 to 0.37 mdeg
-/// (median of 150 baseline OBs), short of Table 2's 0.77.
-pub const MOS_COMMON_TILT_FRACTION: f64 = 0.5;
+/// each sees the rest on its own. CALIBRATED (see the table): the turbulence within a few
+/// hundred metres of the telescope (whose footprints for fibres a degree apart still overlap on
+/// the 4.2 m pupil) taken as a quarter of the tilt. With [`IMAGE_MOTION_1S_ARCSEC`] it gives
+/// the MOS rotation rms while guiding 0.76 (1.56) mdeg (149 baseline OBs; Table 2: 0.77
+/// (1.71)); half with 0.08 arcsec gave 0.51 (0.75), every fibre one tilt 0.19.
+pub const MOS_COMMON_TILT_FRACTION: f64 = 0.25;
+
+/// The atmospheric image motion per axis over a 1-s exposure in 0.7 arcsec seeing (arcsec; see
+/// [`crate::camera::image_motion_rms_arcsec`] for its scaling). CALIBRATED with
+/// [`TRACKING_JITTER`] and [`MOS_COMMON_TILT_FRACTION`] (see the table): 0.08, with the jitter
+/// carrying the rest, gave the MOS guiding rms the LIFU's spread (84 % under 0.3 arcsec against
+/// Table 2's 96 %); 0.11 leaves the LIFU's excess over the MOS to each star's own motion.
+pub const IMAGE_MOTION_1S_ARCSEC: f64 = 0.11;
 
 /// The telescope's tracking drift under the paper's conditions: log-uniform between these
 /// (arcsec/h), in a uniform direction. Section 5.3: the cumulative sum of the measured guide
@@ -76,19 +84,21 @@ pub const MOS_COMMON_TILT_FRACTION: f64 = 0.5;
 /// "centred around zero", do not show.
 pub const TRACKING_DRIFT_ARCSEC_H: (f64, f64) = (1.0, 12.0);
 
-/// The telescope's slow pointing jitter ([`crate::tcs::Jitter`]): per axis 0.095 arcsec + 0.007
-/// per m/s of wind, times a log-normal factor per OB (sigma 0.4), at periods of 15-300 s, in
-/// every mode (the same telescope). CALIBRATED to Table 2's LIFU guiding rms, 0.24 (0.36)
-/// arcsec (MOS: 0.21 (0.28), not calibrated to), which section 5.3 finds "dominated by broadband stochastic
-/// processes" over periods of 20-3000 s with residuals centred on zero, and to section 5.4's
-/// R^2 of the rms against wind, 0.09. Its cause (dome seeing, the mount's servo, wind on the
-/// tube) and the split of its amplitude are ILLUSTRATIVE. Baseline, 500 LIFU OBs: rms 0.234
-/// (0.361), 76.8 % under 0.3, R^2 against seeing 0.19 and wind 0.08; 150 MOS OBs: 0.219
-/// (0.343), 84 %. The spread per OB serves LIFU: 0.25 gave MOS 0.220 (0.297) and 90.7 %, but
-/// LIFU 0.228 (0.317) and 85.7 %. One telescope cannot give both modes' spreads; the LIFU's
-/// wider one is, by section 5.4, "guide star SNR", which in the twin varies too little.
+/// The telescope's slow pointing jitter ([`crate::tcs::Jitter`]): per axis 0.085 arcsec + 0.007
+/// per m/s of wind, times a log-normal factor per OB (sigma 0.15), at periods of 15-300 s, in
+/// every mode (the same telescope). CALIBRATED with [`IMAGE_MOTION_1S_ARCSEC`] to Table 2's
+/// guiding rms in both modes (see the table), which section 5.3 finds "dominated by broadband
+/// stochastic processes" over periods of 20-3000 s with residuals centred on zero, and to
+/// section 5.4's R^2 of the rms against wind, 0.09. Its cause (dome seeing, the mount's servo,
+/// wind on the tube) and the split of its amplitude are ILLUSTRATIVE. It was 0.095 + 0.007 x
+/// log-normal 0.4 with the image motion at 0.08 arcsec: the LIFU's 0.232 (0.360) and 77 %, but
+/// the MOS's 0.222 (0.344) and 84 % met, the telescope carrying a spread that the paper puts in
+/// the LIFU's single star. With Table 2's seeing per mode: sigma 0.25 (image motion 0.08, a
+/// quarter of it common to the MOS fibres) gave MOS 90.6 %; sigma 0.15 with the image motion at
+/// 0.11, 0.095 arcsec 91.3 % (0.226 median), 0.085 93.3 % (0.212 (0.282)) and the LIFU 76.5 %,
+/// 0.251 (0.346) (the paper's 592 LIFU and 149 MOS OBs, baseline, each).
 pub const TRACKING_JITTER: crate::tcs::Jitter =
-    crate::tcs::Jitter { arcsec: 0.095, arcsec_per_m_s: 0.007, sigma_ln: 0.4, periods_s: (15.0, 300.0) };
+    crate::tcs::Jitter { arcsec: 0.085, arcsec_per_m_s: 0.007, sigma_ln: 0.15, periods_s: (15.0, 300.0) };
 
 /// The LIFU AG's differential image motion as a multiple of Shao & Colavita's narrow-angle
 /// limit ([`crate::camera::tilt_gradient_rms`]). Physics the twin lacks: the paper (section
@@ -134,6 +144,47 @@ pub const SEEING_WANDER_TAU_S: f64 = 840.0;
 /// (4.2 m pupil, wind 10 m/s), each some 20 % off in width, so about 4 % is left.
 pub const FOCUS_FRAME_SEEING_JITTER: f64 = 0.05;
 
+/// Per-frame scatter of the seeing in the 5-10 s frames of an acquisition or guiding, on top of
+/// its wander (fraction, uniform within +-). ILLUSTRATIVE: as [`FOCUS_FRAME_SEEING_JITTER`]
+/// for a 10-s frame, about 1.4 times more for a 5-s one.
+pub const FRAME_SEEING_JITTER: f64 = 0.07;
+
+/// How the seeing an OB starts in (the site monitor's, DIMM) is drawn: log-normal about
+/// `median` with `sigma_ln`, drawn again until within `range` (arcsec).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SeeingDraw {
+    /// Median of the log-normal (arcsec).
+    pub median: f64,
+    /// Its sigma in ln.
+    pub sigma_ln: f64,
+    /// The values kept (arcsec).
+    pub range: (f64, f64),
+}
+
+/// The LIFU OBs' seeing. CALIBRATED to Table 2's "DIMM seeing, median (range)" of the LIFU
+/// dataset, 0.81 (0.35-4.56) arcsec; the sigma ILLUSTRATIVE (section 5.4: "a small fraction of
+/// the LIFU OBs are observed under worse conditions (DIMM seeing above 2 arcsec ...)"; 0.45 puts
+/// 8 % above 1.5 arcsec and 1 % above 2.3).
+pub const LIFU_SEEING: SeeingDraw = SeeingDraw { median: 0.81, sigma_ln: 0.45, range: (0.35, 4.56) };
+/// The MOS OBs' seeing. CALIBRATED to Table 2's MOS dataset, 0.76 (0.36-2.28) arcsec; the sigma
+/// ILLUSTRATIVE, from section 5.3's "MOS is almost exclusively used when the seeing is below 1.3
+/// arcsec" (0.3: 4 % above).
+pub const MOS_SEEING: SeeingDraw = SeeingDraw { median: 0.76, sigma_ln: 0.30, range: (0.36, 2.28) };
+
+impl SeeingDraw {
+    /// One OB's starting seeing (arcsec).
+    pub fn draw<R: rand::Rng>(&self, rng: &mut R) -> f64 {
+        use rand_distr::Distribution;
+        let ln = rand_distr::Normal::new(self.median.ln(), self.sigma_ln).expect("a positive sigma");
+        loop {
+            let s = ln.sample(rng).exp();
+            if (self.range.0..=self.range.1).contains(&s) {
+                return s;
+            }
+        }
+    }
+}
+
 /// The twin's seeing: `start` arcsec at `t0_s`, then wandering as Racine found, with `jitter`
 /// per frame on top.
 pub fn seeing_wander(start: f64, t0_s: f64, jitter: f64, seed: u64) -> crate::camera::Seeing {
@@ -144,7 +195,20 @@ pub fn seeing_wander(start: f64, t0_s: f64, jitter: f64, seed: u64) -> crate::ca
         tau_s: SEEING_WANDER_TAU_S,
         jitter,
         seed,
+        range: (0.0, f64::INFINITY),
     })
+}
+
+/// An OB's seeing: `start` (the DIMM's) at `t0_s`, wandering as Racine found, each frame
+/// scattered by [`FRAME_SEEING_JITTER`], and kept within the mode's range (widened to hold
+/// `start`): Table 2's extremes are the site's (left alone, a 0.44-arcsec start wandered to
+/// 0.28 arcsec within 10 minutes, seed 37 of the paper's LIFU OBs).
+pub fn ob_seeing(draw: &SeeingDraw, start: f64, t0_s: f64, seed: u64) -> crate::camera::Seeing {
+    let mut seeing = seeing_wander(start, t0_s, FRAME_SEEING_JITTER, seed);
+    if let crate::camera::Seeing::Wander(w) = &mut seeing {
+        w.range = (draw.range.0.min(start), draw.range.1.max(start));
+    }
+    seeing
 }
 
 /// A guide fibre's placement error on the plate: normal, this sigma per axis (arcsec).
@@ -289,6 +353,27 @@ mod tests {
     /// 1 + 0.6 (1 - exp(-dt / 17 min)), at 5, 17 and 60 min, over 4000 seeds (the mean's
     /// sampling error is about 0.005; the tolerance 0.03 is twice the model's own misfit to
     /// that law), and starts from the seeing it was given.
+    /// The seeing OBs start in: Table 2's medians per mode to 0.03 arcsec (the LIFU's cut at
+    /// 0.35 arcsec removes 3 % of the draws and raises its median by 0.014; a median of 20 000
+    /// draws is within 0.01 of the distribution's), within Table 2's ranges, and MOS "almost exclusively" below
+    /// 1.3 arcsec while a small fraction of LIFU OBs sees more than 2.
+    #[test]
+    fn obs_start_in_table_2s_seeing_per_mode() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for (draw, median, range, above_13, above_2) in [
+            (LIFU_SEEING, 0.81, (0.35, 4.56), (0.05, 0.25), (0.01, 0.06)),
+            (MOS_SEEING, 0.76, (0.36, 2.28), (0.0, 0.06), (0.0, 0.01)),
+        ] {
+            let mut v: Vec<f64> = (0..20_000).map(|_| draw.draw(&mut rng)).collect();
+            v.sort_by(f64::total_cmp);
+            let share = |x: f64| v.iter().filter(|s| **s > x).count() as f64 / v.len() as f64;
+            assert!((v[v.len() / 2] - median).abs() < 0.03, "median {} against {median}", v[v.len() / 2]);
+            assert!(v[0] >= range.0 && v[v.len() - 1] <= range.1);
+            assert!((above_13.0..above_13.1).contains(&share(1.3)), "{} above 1.3 arcsec", share(1.3));
+            assert!((above_2.0..above_2.1).contains(&share(2.0)), "{} above 2 arcsec", share(2.0));
+        }
+    }
+
     #[test]
     fn the_seeing_wanders_as_racine_measured() {
         let seeds = 4000;

@@ -16,7 +16,13 @@
 //! wider PSF; no line's frame count changed), and the ten improved LIFU lines when that AG took
 //! its acquisition PA where the telescope points, filtered it across frames and started
 //! guiding's rotation filter from it, with the guide stars' shared error kept apart (the
-//! baseline and MOS lines unchanged; no frame count changed), must reproduce their telemetry
+//! baseline and MOS lines unchanged; no frame count changed), and every line when the twin's
+//! seeing began to wander through each OB and the split of the guiding residual between the
+//! telescope's jitter and each star's image motion was calibrated to both modes of Table 2 at
+//! once (`twin::TRACKING_JITTER`, `IMAGE_MOTION_1S_ARCSEC`, `MOS_COMMON_TILT_FRACTION`), the
+//! LIFU guider began to follow the seeing and the detector to keep stars narrower than 2 px
+//! (other frames everywhere; `mosb4` converged 9 frames sooner, `moswtl5` 5, three others by 1 or 2,
+//! `cloud0.03` one later), must reproduce their telemetry
 //! bit for bit. `tests/data/golden_replays.tsv` holds, per line,
 //! a name, the FNV-1a-64 digest of `telemetry.csv` as that main wrote it, its line count and the
 //! replay line. The set covers LIFU (plain, paper baseline, blended, dithers, ephemeris,
