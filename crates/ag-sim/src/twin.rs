@@ -11,9 +11,9 @@
 //! | [`FPI_RESIDUAL_ARCSEC`], [`FPI_RESIDUAL_DEG`]: what the FPI leaves | ILLUSTRATIVE: a star or two put in their 4.8-arcsec fibres by eye |
 //! | [`draw_clouds`]: a LIFU OB's transparency against time. Clear (78 %, 0.85-1, constant); thin cirrus (15 %, a level 0.1-0.85 log-uniform, varying by [`CIRRUS_SIGMA_LN`] every [`CIRRUS_STEP_S`]); thick cloud ([`THICK_CLOUD_FRACTION`], 0.001-0.1 log-uniform) from the start for [`THICK_CLOUD_DURATION_S`], then clearing to cirrus over [`CLOUD_CLEARING_S`] | section 5.2: 24 of 592 LIFU acquisitions (4 %) failed, "primarily in sparse fields or under cloudy conditions"; the fractions, levels and durations are ILLUSTRATIVE, the thick-cloud share CALIBRATED to the 96 % success. MOS OBs stay clear: the paper's MOS sample has no failures but empty fibres |
 //! | [`IMAGE_MOTION_1S_ARCSEC`]: atmospheric image motion per axis over an exposure ([`crate::camera::image_motion_rms_arcsec`]), 0.11 arcsec for 1 s in 0.7 arcsec seeing, as seeing^(5/6) and exposure^(-1/6) (the tilt's f^(-2/3) spectrum below 0.3 v/D); each MOS fibre sees [`MOS_COMMON_TILT_FRACTION`] of its variance alike, the LIFU's stars all of it | CALIBRATED with the two below to Table 2's guiding rms in both modes at once: the paper's MOS rms is smaller than the LIFU's and has "far fewer outliers" because "using multiple centroids tends to cancel out centroiding errors and noise" (section 5.3.2), so the telescope's own motion must stay below the MOS's 0.21 (0.28) arcsec and the LIFU's excess be each star's. Below the 4.2-m tilt's 0.17 arcsec per axis at an instant, as an average over 1 s should be |
-//! | [`TRACKING_JITTER`]: slow broadband pointing jitter, per axis 0.085 + 0.007 per m/s, x a log-normal (0.15) per OB, periods 15-300 s | CALIBRATED with the above: baseline, the paper's 592 LIFU OBs 0.251 (0.346) arcsec and 76.5 % met (Table 2: 0.24 (0.36), 75 %), its 149 MOS OBs 0.212 (0.282) and 93.3 % (0.21 (0.28), 96 %); the cause ILLUSTRATIVE |
+//! | [`TRACKING_JITTER`]: slow broadband pointing jitter, per axis 0.085 + 0.007 per m/s, x a log-normal (0.15) per OB, periods 15-300 s | CALIBRATED with the above: baseline, the paper's 592 LIFU OBs 0.251 (0.352) arcsec and 76.1 % met (Table 2: 0.24 (0.36), 75 %), its 149 MOS OBs 0.214 (0.273) and 95.3 % (0.21 (0.28), 96 %) (`campaign --mode paper --compare`); the cause ILLUSTRATIVE |
 //! | [`LIFU_TILT_GRADIENT_SCALE`]: the differential image motion across the LIFU AG (Shao & Colavita 1992), 0 | NOT KEPT: with the published amplitude, 42 % of baseline LIFU acquisitions in 2 iterations against Table 2's 51 % (then with the larger drift); with the jitter 35 % |
-//! | [`MOS_COMMON_TILT_FRACTION`]: the share of the atmosphere's image motion all MOS guide fibres see alike; the rest each fibre sees on its own (they lie 0.1-2 deg apart, the tilt is correlated over arcminutes) | CALIBRATED (a quarter) with the two above to Table 2's MOS guiding rms in rotation, 0.77 (1.71) mdeg: 0.76 (1.56) in the paper's 149 MOS OBs (half, with the image motion at 0.08 arcsec: 0.51 (0.75)); the cause ILLUSTRATIVE (the ground layer's share of the tilt) |
+//! | [`MOS_COMMON_TILT_FRACTION`]: the share of the atmosphere's image motion all MOS guide fibres see alike; the rest each fibre sees on its own (they lie 0.1-2 deg apart, the tilt is correlated over arcminutes) | CALIBRATED (a quarter) with the two above to Table 2's MOS guiding rms in rotation, 0.77 (1.71) mdeg: 0.76 (1.47) in the paper's 149 MOS OBs (half, with the image motion at 0.08 arcsec: 0.51 (0.75)); the cause ILLUSTRATIVE (the ground layer's share of the tilt) |
 //! | [`draw_fibre_placement`]: where each MOS guide fibre lands on the plate against where it was sent: [`FIBRE_PLACEMENT_SIGMA_ARCSEC`] per axis, and [`FIBRE_MISPLACED_FRACTION`] of fibres misplaced by [`FIBRE_MISPLACED_ARCSEC`] | section 3.5: "misplacements of up to ~1 arcsec have been observed on rare occasions", which "explain occasional cases where the MOS AG does not reach the 0.3-arcsec rms"; the sigma, the share and the sizes are ILLUSTRATIVE |
 //! | [`LIFU_SEEING`], [`MOS_SEEING`]: the seeing (DIMM) an OB starts in, log-normal per mode, then wandering within the OB as below | Table 2's DIMM seeing, median (range): LIFU 0.81 (0.35-4.56), MOS 0.76 (0.36-2.28) arcsec; the spreads ILLUSTRATIVE (section 5.3: MOS "almost exclusively" below 1.3 arcsec) |
 //! | [`SEEING_WANDER_SIGMA_LN`], [`SEEING_WANDER_TAU_S`]: the seeing wandering within an OB or a focus run ([`crate::camera::SeeingWander`]) | Racine (1996, PASP 108, 372), Mauna Kea: the mean ratio of two seeing values (the larger over the smaller) taken dt apart grows with an e-folding time of 17 min and saturates at about 1.6. The twin gives 1.137, 1.373 and 1.595 at 5, 17 and 60 min against that law's 1.153, 1.379 and 1.582 (4000 seeds, the test below); the site differs from La Palma |
@@ -62,7 +62,7 @@ pub const FPI_RESIDUAL_DEG: f64 = 0.01;
 /// each sees the rest on its own. CALIBRATED (see the table): the turbulence within a few
 /// hundred metres of the telescope (whose footprints for fibres a degree apart still overlap on
 /// the 4.2 m pupil) taken as a quarter of the tilt. With [`IMAGE_MOTION_1S_ARCSEC`] it gives
-/// the MOS rotation rms while guiding 0.76 (1.56) mdeg (149 baseline OBs; Table 2: 0.77
+/// the MOS rotation rms while guiding 0.76 (1.47) mdeg (149 baseline OBs; Table 2: 0.77
 /// (1.71)); half with 0.08 arcsec gave 0.51 (0.75), every fibre one tilt 0.19.
 pub const MOS_COMMON_TILT_FRACTION: f64 = 0.25;
 
@@ -96,7 +96,9 @@ pub const TRACKING_DRIFT_ARCSEC_H: (f64, f64) = (1.0, 12.0);
 /// the LIFU's single star. With Table 2's seeing per mode: sigma 0.25 (image motion 0.08, a
 /// quarter of it common to the MOS fibres) gave MOS 90.6 %; sigma 0.15 with the image motion at
 /// 0.11, 0.095 arcsec 91.3 % (0.226 median), 0.085 93.3 % (0.212 (0.282)) and the LIFU 76.5 %,
-/// 0.251 (0.346) (the paper's 592 LIFU and 149 MOS OBs, baseline, each).
+/// 0.251 (0.346) (the paper's 592 LIFU and 149 MOS OBs, baseline, each); with the seeing kept
+/// within Table 2's range and the LIFU guider following it, kept: MOS 95.3 % (0.214 (0.273)),
+/// LIFU 76.1 % (0.251 (0.352)).
 pub const TRACKING_JITTER: crate::tcs::Jitter =
     crate::tcs::Jitter { arcsec: 0.085, arcsec_per_m_s: 0.007, sigma_ln: 0.15, periods_s: (15.0, 300.0) };
 
