@@ -445,17 +445,18 @@ fn a_killed_campaign_resumes_from_the_obs_it_finished() {
 /// stayed ambiguous on its second look (it now lengthens the exposure), and after a cloud
 /// lasting 857 s the 120-s frames' stars, trailed by the tracking drift, failed their profile
 /// fits (their centroids now count when fewer than three stars are usable). Since the twin's
-/// telescope jitters (`ag_sim::twin::TRACKING_JITTER`) the first no longer looks ambiguous: its
-/// frames find too few stars, then too weak a match, and it acquires by lengthening the
-/// exposure, as before. Seed 513 of the paper's dataset (thick cloud, transparency 0.007) is
+/// telescope jitters (`ag_sim::twin::TRACKING_JITTER`) the first no longer looks ambiguous, and
+/// since the twin's seeing wanders through the OB (`ag_sim::twin::ob_seeing`) it finds too few
+/// stars once, lengthens its exposure to 10 s and acquires (before: too few stars, then too weak
+/// a match, up to 40 s). Seed 513 of the paper's dataset (thick cloud, transparency 0.007) is
 /// ambiguous on its second and third frames, lengthens to 40 s and acquires. All three acquire;
-/// what they hand over is loose (0.21, 0.39 and 0.47 arcsec true error for 513, 14 and 39),
+/// what they hand over is loose (0.35, 0.41 and 0.30 arcsec true error for 513, 14 and 39),
 /// bounded here at 4 times the 0.25 arcsec limit.
 #[test]
 fn an_ambiguous_field_under_cloud_and_a_trailed_one_after_it_are_acquired() {
     let cases = [
         ("ambiguous", REPLAY_513, ["ambiguous (two distinct solutions", "lengthening the exposure to 40 s"]),
-        ("cloudy", REPLAY_14, ["no_match", "lengthening the exposure to 40 s"]),
+        ("cloudy", REPLAY_14, ["no_stars", "lengthening the exposure to 10 s"]),
         ("trailed", REPLAY_39, ["waiting up to 900 s", ""]),
     ];
     for (name, line, warning) in cases {
