@@ -404,6 +404,7 @@ fn measure(
     py: usize,
     sigma: f64,
     cfg: &DetectConfig,
+    sharp_limit: f64,
 ) -> Source {
     let fwhm = cfg.fwhm_px;
     let mut fl = 0;
@@ -453,7 +454,7 @@ fn measure(
         }
     }
     let mean_nb = s / n.max(1) as f64;
-    if c > 0.0 && (mean_nb <= 0.0 || c / mean_nb > sharpness_limit(cfg)) {
+    if c > 0.0 && (mean_nb <= 0.0 || c / mean_nb > sharp_limit) {
         fl |= flags::SHARP;
     }
     let (x0, x1, y0, y1) = match cfg.region {
@@ -829,9 +830,10 @@ fn detect_with(
         }
     }
     let peaks = kept;
+    let sharp_limit = sharpness_limit(cfg);
     let mut sources: Vec<Source> = peaks
         .iter()
-        .map(|&(_, x, y)| measure(sub, raw, &|i| bad.is_bad(i), nx, ny, x, y, sigma, cfg))
+        .map(|&(_, x, y)| measure(sub, raw, &|i| bad.is_bad(i), nx, ny, x, y, sigma, cfg, sharp_limit))
         .filter(|s| !(s.snr < cfg.min_snr))
         .collect();
     // Close neighbours.
@@ -924,6 +926,7 @@ pub fn measure_fibres(
     if raw.len() < nx.saturating_mul(ny) {
         return None;
     }
+    let sharp_limit = sharpness_limit(cfg);
     // Subsample the outside for speed: every 12th pixel in x and y (7000 of a 1072 x 977 CCD)
     // fixes the level to 0.015 sigma. The regions are painted onto the subsample grid once
     // (cost proportional to their area, not to regions x samples).
@@ -1027,6 +1030,7 @@ pub fn measure_fibres(
                 bi / w,
                 noise,
                 &DetectConfig { region: None, edge_px: 0.0, ..cfg.clone() },
+                sharp_limit,
             );
             // Near the fibre edge: part of the star is outside the core.
             if ((s.x + x0 as f64 - f.x).powi(2) + (s.y + y0 as f64 - f.y).powi(2)).sqrt() > r - cfg.fwhm_px {

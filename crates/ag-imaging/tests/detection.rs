@@ -233,15 +233,13 @@ fn undersampled_stars_are_kept_and_hot_pixels_are_not() {
     }
     for (x, y) in hot {
         let p = (x as f64, y as f64);
-        if let Some(s) = told.iter().find(|s| near(s, p)) {
-            assert_ne!(s.flags & flags::SHARP, 0, "hot pixel at {p:?} taken for a star: {s:?}");
-        }
+        let s = told.iter().find(|s| near(s, p)).unwrap_or_else(|| panic!("hot pixel at {p:?} not found"));
+        assert_ne!(s.flags & flags::SHARP, 0, "hot pixel at {p:?} taken for a star: {s:?}");
     }
     // Told a 3.5 px PSF, the centred star is a hot pixel to the fixed limit: the case above.
     let untold = found(DetectConfig { box_size: 32, ..DetectConfig::default() });
-    if let Some(s) = untold.iter().find(|s| near(s, stars[0])) {
-        assert_ne!(s.flags & flags::SHARP, 0, "{s:?}");
-    }
+    let s = untold.iter().find(|s| near(s, stars[0])).expect("the centred star found");
+    assert_ne!(s.flags & flags::SHARP, 0, "{s:?}");
 }
 
 mod never_panics {

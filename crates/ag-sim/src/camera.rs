@@ -1105,7 +1105,8 @@ impl Seeing {
             Seeing::Range(a, _) => a,
             Seeing::Wander(w) => {
                 let j = if w.jitter > 0.0 { rng.gen_range(1.0 - w.jitter..1.0 + w.jitter) } else { 1.0 };
-                (w.start * w.ln_factor(t_s).exp() * j).clamp(w.range.0, w.range.1)
+                // max, then min: a range the wrong way round gives its upper end, not a panic.
+                (w.start * w.ln_factor(t_s).exp() * j).max(w.range.0).min(w.range.1)
             }
         }
     }

@@ -89,7 +89,8 @@ pub const TRACKING_DRIFT_ARCSEC_H: (f64, f64) = (1.0, 12.0);
 /// every mode (the same telescope). CALIBRATED with [`IMAGE_MOTION_1S_ARCSEC`] to Table 2's
 /// guiding rms in both modes (see the table), which section 5.3 finds "dominated by broadband
 /// stochastic processes" over periods of 20-3000 s with residuals centred on zero, and to
-/// section 5.4's R^2 of the rms against wind, 0.09. Its cause (dome seeing, the mount's servo,
+/// section 5.4's R^2 of the rms against wind, 0.09 (which the re-split below no longer gives:
+/// LIFU 0.06, MOS 0.37, the paper's seeds, `campaign --mode paper --compare`). Its cause (dome seeing, the mount's servo,
 /// wind on the tube) and the split of its amplitude are ILLUSTRATIVE. It was 0.095 + 0.007 x
 /// log-normal 0.4 with the image motion at 0.08 arcsec: the LIFU's 0.232 (0.360) and 77 %, but
 /// the MOS's 0.222 (0.344) and 84 % met, the telescope carrying a spread that the paper puts in
@@ -164,13 +165,13 @@ pub struct SeeingDraw {
 }
 
 /// The LIFU OBs' seeing. CALIBRATED to Table 2's "DIMM seeing, median (range)" of the LIFU
-/// dataset, 0.81 (0.35-4.56) arcsec; the sigma ILLUSTRATIVE (section 5.4: "a small fraction of
+/// dataset, 0.81 (0.35-4.56) arcsec; the sigma ILLUSTRATIVE (section 5.3.2: "a small fraction of
 /// the LIFU OBs are observed under worse conditions (DIMM seeing above 2 arcsec ...)"; 0.45 puts
-/// 8 % above 1.5 arcsec and 1 % above 2.3).
+/// 8 % above 1.5 arcsec and 1 % above 2.3, computed from the log-normal).
 pub const LIFU_SEEING: SeeingDraw = SeeingDraw { median: 0.81, sigma_ln: 0.45, range: (0.35, 4.56) };
 /// The MOS OBs' seeing. CALIBRATED to Table 2's MOS dataset, 0.76 (0.36-2.28) arcsec; the sigma
 /// ILLUSTRATIVE, from section 5.3's "MOS is almost exclusively used when the seeing is below 1.3
-/// arcsec" (0.3: 4 % above).
+/// arcsec" (0.3: 4 % above, computed).
 pub const MOS_SEEING: SeeingDraw = SeeingDraw { median: 0.76, sigma_ln: 0.30, range: (0.36, 2.28) };
 
 impl SeeingDraw {
@@ -190,6 +191,18 @@ impl SeeingDraw {
 /// The twin's seeing: `start` arcsec at `t0_s`, then wandering as Racine found, with `jitter`
 /// per frame on top.
 pub fn seeing_wander(start: f64, t0_s: f64, jitter: f64, seed: u64) -> crate::camera::Seeing {
+    wander(start, t0_s, jitter, seed, (0.0, f64::INFINITY))
+}
+
+/// An OB's seeing: `start` (the DIMM's) at `t0_s`, wandering as Racine found, each frame
+/// scattered by [`FRAME_SEEING_JITTER`], and kept within the mode's range (widened to hold
+/// `start`): Table 2's extremes are the site's (left alone, seed 37 of the paper's LIFU OBs, a
+/// 0.44-arcsec start, had its stars measured at 0.28 arcsec FWHM eleven minutes into guiding).
+pub fn ob_seeing(draw: &SeeingDraw, start: f64, t0_s: f64, seed: u64) -> crate::camera::Seeing {
+    wander(start, t0_s, FRAME_SEEING_JITTER, seed, (draw.range.0.min(start), draw.range.1.max(start)))
+}
+
+fn wander(start: f64, t0_s: f64, jitter: f64, seed: u64, range: (f64, f64)) -> crate::camera::Seeing {
     crate::camera::Seeing::Wander(crate::camera::SeeingWander {
         start,
         t0_s,
@@ -197,20 +210,8 @@ pub fn seeing_wander(start: f64, t0_s: f64, jitter: f64, seed: u64) -> crate::ca
         tau_s: SEEING_WANDER_TAU_S,
         jitter,
         seed,
-        range: (0.0, f64::INFINITY),
+        range,
     })
-}
-
-/// An OB's seeing: `start` (the DIMM's) at `t0_s`, wandering as Racine found, each frame
-/// scattered by [`FRAME_SEEING_JITTER`], and kept within the mode's range (widened to hold
-/// `start`): Table 2's extremes are the site's (left alone, a 0.44-arcsec start wandered to
-/// 0.28 arcsec within 10 minutes, seed 37 of the paper's LIFU OBs).
-pub fn ob_seeing(draw: &SeeingDraw, start: f64, t0_s: f64, seed: u64) -> crate::camera::Seeing {
-    let mut seeing = seeing_wander(start, t0_s, FRAME_SEEING_JITTER, seed);
-    if let crate::camera::Seeing::Wander(w) = &mut seeing {
-        w.range = (draw.range.0.min(start), draw.range.1.max(start));
-    }
-    seeing
 }
 
 /// A guide fibre's placement error on the plate: normal, this sigma per axis (arcsec).
