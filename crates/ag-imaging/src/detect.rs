@@ -786,6 +786,7 @@ fn detect_with(
     // dips between them by at least the detection threshold; otherwise it is a noise bump on
     // the brighter star's wings (or its saturated plateau), not a star.
     let reach = 8.0 * cfg.fwhm_px;
+    let reach2 = (reach * 1.001).powi(2);
     // The filtered value at a pixel, recomputed from `sub` (the full filtered image is never
     // stored).
     let at = |x: f64, y: f64| -> f32 {
@@ -810,6 +811,10 @@ fn detect_with(
     for &(v, x, y) in &peaks {
         let blended = kept.iter().any(|&(_, bx, by)| {
             let (dx, dy) = (bx as f64 - x as f64, by as f64 - y as f64);
+            // Far beyond reach (a margin over the rounding of both sides): no square root.
+            if dx * dx + dy * dy > reach2 {
+                return false;
+            }
             let d = dx.hypot(dy);
             if d > reach {
                 return false;
@@ -819,6 +824,10 @@ fn detect_with(
             for k in 1..steps {
                 let t = k as f64 / steps as f64;
                 lowest = lowest.min(at(x as f64 + t * dx, y as f64 + t * dy));
+                // The lowest point only falls: once the dip is deep enough it stays so.
+                if v - lowest >= thr {
+                    return false;
+                }
             }
             v - lowest < thr
         });

@@ -14,21 +14,29 @@ pub struct ProfileFit {
     pub rel_rms: f64,
 }
 
-/// Levenberg-Marquardt for a model with up to 3 parameters over points (r2, value).
+/// Levenberg-Marquardt for a model with up to 3 parameters over points (r2, value). The model's
+/// values and gradients at the accepted parameters are kept from the cost that accepted them
+/// (the same numbers a fresh evaluation would give), so each iteration's normal equations cost no
+/// model evaluation of their own: for the Moffat, half the exponentials and logarithms.
 fn levmar<const N: usize>(
     pts: &[(f64, f64)],
     mut p: [f64; N],
     model: impl Fn(f64, &[f64; N]) -> (f64, [f64; N]),
     ok: impl Fn(&[f64; N]) -> bool,
 ) -> Option<([f64; N], f64)> {
-    let cost = |p: &[f64; N]| pts.iter().map(|&(r2, v)| (v - model(r2, p).0).powi(2)).sum::<f64>();
-    let mut c = cost(&p);
+    // The cost at `p`, the model's values and gradients left in `eval`.
+    let cost = |p: &[f64; N], eval: &mut Vec<(f64, [f64; N])>| {
+        eval.clear();
+        eval.extend(pts.iter().map(|&(r2, _)| model(r2, p)));
+        pts.iter().zip(eval.iter()).map(|(&(_, v), &(m, _))| (v - m).powi(2)).sum::<f64>()
+    };
+    let (mut at_p, mut at_q) = (Vec::with_capacity(pts.len()), Vec::with_capacity(pts.len()));
+    let mut c = cost(&p, &mut at_p);
     let mut lambda = 1e-3;
     for _ in 0..30 {
         let mut jtj = [[0.0; N]; N];
         let mut jtr = [0.0; N];
-        for &(r2, v) in pts {
-            let (m, g) = model(r2, &p);
+        for (&(_, v), &(m, g)) in pts.iter().zip(at_p.iter()) {
             let res = v - m;
             for a in 0..N {
                 jtr[a] += g[a] * res;
@@ -52,11 +60,12 @@ fn levmar<const N: usize>(
                 q[a] += step[a];
             }
             if ok(&q) {
-                let cq = cost(&q);
+                let cq = cost(&q, &mut at_q);
                 if cq < c {
                     let rel = (c - cq) / c.max(1e-300);
                     p = q;
                     c = cq;
+                    std::mem::swap(&mut at_p, &mut at_q);
                     lambda = (lambda * 0.3).max(1e-9);
                     improved = true;
                     if rel < 1e-10 {

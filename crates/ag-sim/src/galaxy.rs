@@ -167,6 +167,8 @@ pub fn cumulative_counts(l_deg: f64, b_deg: f64) -> Vec<f64> {
     let dln = (ln1 - ln0) / steps as f64;
     let mut a_v = 0.0;
     let mut prev_r = 0.0;
+    let table = bins();
+    let mut vertical = Vec::with_capacity(table.heights.len());
     for s in 0..steps {
         let r = (ln0 + (s as f64 + 0.5) * dln).exp();
         let z = r * sb;
@@ -180,15 +182,15 @@ pub fn cumulative_counts(l_deg: f64, b_deg: f64) -> Vec<f64> {
         // Stars in the shell: r^2 dr Omega (dr = r dln).
         let vol = omega * r * r * r * dln;
         let modulus = 5.0 * (r / 10.0).log10() + 0.83 * a_v;
-        let table = bins();
-        let vertical: Vec<f64> = table.heights.iter().map(|h| thin_radial * (-(z.abs()) / h).exp()).collect();
+        vertical.clear();
+        vertical.extend(table.heights.iter().map(|h| thin_radial * (-(z.abs()) / h).exp()));
         for bin in &table.bins {
             let g = bin.m_g + modulus;
             if g > G_GRID_MAX {
                 continue;
             }
             let rho = bin.thin * vertical[bin.h] + bin.thick * thick + bin.halo * halo;
-            let k = ((g - G_GRID_MIN) / G_GRID_STEP).ceil().max(0.0) as usize;
+            let k = ceil_index((g - G_GRID_MIN) / G_GRID_STEP);
             hist[k.min(n_grid - 1)] += rho * vol;
         }
     }
@@ -198,6 +200,20 @@ pub fn cumulative_counts(l_deg: f64, b_deg: f64) -> Vec<f64> {
         *h = acc;
     }
     hist
+}
+
+/// `t.ceil().max(0.0) as usize` without the library's `ceil`, which this target (no SSE4.1)
+/// computes in software: it was a third of the count grid's time.
+fn ceil_index(t: f64) -> usize {
+    if t.is_nan() || t <= 0.0 {
+        return 0;
+    }
+    let f = t as usize;
+    if (f as f64) < t {
+        f + 1
+    } else {
+        f
+    }
 }
 
 /// Dust extinction in V per parsec at height `z_pc` and Galactocentric radius `rg_pc`.
@@ -253,4 +269,21 @@ pub fn galactic_deg(ra_deg: f64, dec_deg: f64) -> (f64, f64) {
     let g: Vec<f64> = R.iter().map(|row| row[0] * v[0] + row[1] * v[1] + row[2] * v[2]).collect();
     let l = g[1].atan2(g[0]).to_degrees().rem_euclid(360.0);
     (l, g[2].clamp(-1.0, 1.0).asin().to_degrees())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ceil_index;
+
+    /// The grid index is the library's ceiling, clamped at zero, on the grid's own values
+    /// (whole and fractional steps, signed zeros, below the grid, NaN).
+    #[test]
+    fn ceil_index_is_the_clamped_ceiling() {
+        let mut values = vec![0.0, -0.0, -1.5, f64::NAN, 179.999_999_999, 180.0, 1e-300, 0.1, 0.9, 1.0];
+        values.extend((0..20_000).map(|i| (i as f64 - 1000.0) * 0.013_7));
+        values.extend((0..200).map(|i| ((4.0 + i as f64 * 0.1) - 4.0) / 0.1));
+        for t in values {
+            assert_eq!(ceil_index(t), t.ceil().max(0.0) as usize, "{t}");
+        }
+    }
 }
