@@ -23,5 +23,6 @@ pub mod frame;
 pub mod lifu;
 pub mod mos;
 pub mod mos_calib;
+pub mod seeing;
 pub use ag_telemetry as telemetry;
 pub use error::{GuideError, Result};

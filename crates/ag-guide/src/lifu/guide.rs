@@ -8,10 +8,11 @@ use ag_imaging::{measure_fibres, FibreRegion};
 
 use super::guider::{GuidePositions, LifuConfig, LifuGuider};
 use super::solve::{blend_shift_px, centroid_sigma_px, median, pa_rotation_sign, pointing_error_at_target};
-use super::solve::{seeing_estimate, usable, RefStar};
+use super::solve::{usable, RefStar};
 use crate::algorithms::{CorrectionLimits, DriftIntegral, GuideAlgorithm, KalmanSettings, StarPair};
 use crate::engine::{GuideFrame, GuideFrameKind};
 use crate::error::Result;
+use crate::seeing::{follow_fwhm, seeing_estimate};
 use crate::telemetry::{FrameStatus, Phase};
 
 /// Guiding's state between frames.
@@ -225,17 +226,6 @@ impl LifuGuider<'_> {
     }
 }
 
-/// The FWHM (px) to measure the next guide frame with: half-way (in log) from `current` to the
-/// median FWHM of the stars measured at SNR 20 or more, and at most 12 % from `current` a frame
-/// (one frame's widths, measured through the filter they were found with, move it only a
-/// little: fed back whole they ran away in testing); `None` without such stars.
-fn follow_fwhm(current: f64, stars: impl Iterator<Item = (f64, f64)>) -> Option<f64> {
-    let good = stars.filter(|&(snr, f)| snr >= 20.0 && f.is_finite() && f > 0.0).map(|(_, f)| f);
-    let measured = median(good)?;
-    let step = (measured / current).clamp(1.0 / 1.25, 1.25).sqrt();
-    (current.is_finite() && current > 0.0).then_some(current * step)
-}
-
 /// Measure the expected stars in regions of interest; the accepted pairs, and whether any
 /// region could be measured at all.
 fn measure_stars(
@@ -401,26 +391,4 @@ fn px_per_arcsec(
     };
     let (p0, pe, pn) = (at(0.0, 0.0)?, at(1.0, 0.0)?, at(0.0, 1.0)?);
     Some([[pe.x - p0.x, pn.x - p0.x], [pe.y - p0.y, pn.y - p0.y]])
-}
-
-#[cfg(test)]
-mod tests {
-    use super::follow_fwhm;
-
-    /// The seeing halving from 0.98 to 0.4 arcsec (4.3 to 1.75 px): the filter follows within
-    /// 20 frames (3 minutes of guiding), never more than 12 % a frame, and not on faint stars.
-    #[test]
-    fn guiding_follows_the_seeing_slowly_and_on_bright_stars_only() {
-        let mut f = 4.3;
-        let mut frames = 0;
-        while (f / 1.75 - 1.0f64).abs() > 0.02 {
-            let next = follow_fwhm(f, [(60.0, 1.75), (25.0, 1.8), (8.0, 9.0)].into_iter()).unwrap();
-            assert!(next < f && next >= f / 1.12, "{f} -> {next}");
-            f = next;
-            frames += 1;
-        }
-        assert!(frames <= 20, "{frames} frames");
-        assert_eq!(follow_fwhm(4.3, [(8.0, 1.75), (15.0, f64::NAN)].into_iter()), None);
-        assert_eq!(follow_fwhm(4.3, std::iter::empty()), None);
-    }
 }

@@ -12,7 +12,6 @@ pub use guider::{
 };
 pub use solve::{
     best_orientation, chi2_dof, expected_positions, free_scale, median, pa_rotation_sign, photometric_scatter,
-    pointing_error_at, pointing_error_at_target, prepare_reference_stars, reference_cone, reference_stars,
-    seeing_estimate, solve_image, transparency, usable, Expected, FrameView, MatchRow, PointingError, RefStar,
-    Solution, SolveConfig, Solver,
+    pointing_error_at, pointing_error_at_target, prepare_reference_stars, reference_cone, reference_stars, solve_image,
+    transparency, usable, Expected, FrameView, MatchRow, PointingError, RefStar, Solution, SolveConfig, Solver,
 };

@@ -19,6 +19,7 @@ use ag_match::{fit_rigid, MatchConfig, MatchStatus, Matcher, Point, PointPair, R
 use serde::Serialize;
 
 use crate::context::FrameContext;
+use crate::seeing::seeing_estimate;
 
 /// A reference star, prepared (space motion applied) for the night.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -958,18 +959,6 @@ pub fn median(values: impl Iterator<Item = f64>) -> Option<f64> {
     v.sort_by(f64::total_cmp);
     let n = v.len();
     Some(if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 })
-}
-
-/// The seeing from measured stars (SNR, FWHM arcsec): the median FWHM of the stars with SNR
-/// of at least 20 (fainter stars' windowed widths are biased high), or of the five best.
-pub fn seeing_estimate(stars: impl Iterator<Item = (f64, f64)>) -> Option<f64> {
-    let mut v: Vec<(f64, f64)> = stars.filter(|s| s.0.is_finite() && s.1.is_finite() && s.1 > 0.0).collect();
-    let good: Vec<f64> = v.iter().filter(|s| s.0 >= 20.0).map(|s| s.1).collect();
-    if !good.is_empty() {
-        return median(good.into_iter());
-    }
-    v.sort_by(|a, b| b.0.total_cmp(&a.0));
-    median(v.iter().take(5).map(|s| s.1))
 }
 
 /// Median ratio of measured to catalogue-predicted flux.

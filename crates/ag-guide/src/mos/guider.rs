@@ -12,8 +12,14 @@ use crate::engine::{
 };
 use crate::error::{invalid, Result};
 use crate::lifu::{median, AcquisitionResult, GuidingResult};
+use crate::seeing::follow_fwhm;
 use crate::telemetry::{FrameStatus, Mode, Phase, TelemetryRow};
 use ag_astrometry::InstrumentProfile;
+
+/// The widest filter FWHM guiding follows the seeing to, in fibre radii: the fibre's sky is
+/// measured outside 1.5 FWHM of the star and needs a quarter of the fibre
+/// (`ag_imaging::measure_fibres`), so a centred star leaves none beyond 0.577 radii.
+pub const FOLLOW_MAX_FIBRE_RADII: f64 = 0.55;
 
 /// What acquisition waits for after asking the telescope to move.
 #[derive(Debug, Clone, Default)]
@@ -365,11 +371,20 @@ impl<'a> MosGuider<'a> {
 
     fn measure_guide_frame(&mut self, frame: Frame, exposure: u32) -> Result<GuideFrame> {
         let ctx = self.context_of(&frame)?;
-        let Some((c, mut integral, gate)) = self.guide.take() else {
+        let Some((mut c, mut integral, gate)) = self.guide.take() else {
             return Err(invalid!("a guide frame came before guiding began"));
         };
         let sol = self.solve(&frame, &ctx, c.guide_exposure_s, &c);
         let mut row = self.row(exposure, Phase::Guiding, &ctx, &sol);
+        // Follow the seeing, as the LIFU guider does: a filter held at the DIMM's 0.52 arcsec
+        // masked too little of a 1.0-arcsec star for the fibre's sky, which then took its
+        // wings, and the stars were lost for minutes (seed 48 of the paper's MOS OBs). Never
+        // wider than `FOLLOW_MAX_FIBRE_RADII` of the fibre: beyond it the star's mask leaves no
+        // sky in the fibre, the sky's light is measured as the star's, which widens it, and the
+        // filter ran away to 4.6 arcsec (seed 137).
+        if let Some(f) = follow_fwhm(c.detect.fwhm_px, sol.matches.iter().map(|m| (m.snr, m.fwhm_px))) {
+            c.detect.fwhm_px = f.min(FOLLOW_MAX_FIBRE_RADII * self.profile.mos.fibre_diameter_px() / 2.0);
+        }
         let out = match sol.pointing_error.filter(|_| sol.status == "matched") {
             None => GuideFrame { row, correction: None, kind: GuideFrameKind::Lost, notice: None },
             Some(pe) => {

@@ -8,7 +8,8 @@ use ag_match::{fit_rigid, PointPair, RigidConfig, RigidFit};
 
 use super::{FibreCalibration, FibreMatch, FibreTarget, MosConfig, MosSolution};
 use crate::context::FrameContext;
-use crate::lifu::{median, pa_rotation_sign, pointing_error_at, seeing_estimate, Solution};
+use crate::lifu::{median, pa_rotation_sign, pointing_error_at, Solution};
+use crate::seeing::seeing_estimate;
 
 /// Solve one MOS frame.
 pub fn solve_mos(
