@@ -44,9 +44,9 @@ impl LifuGuider<'_> {
     /// Guiding begins (the loop is closed).
     pub(super) fn start_guiding(&mut self, tcs: &dyn Tcs) {
         let mut c = self.config.clone();
-        // The seeing as the acquisition measured it. (Not followed frame by frame: the FWHM
-        // measured in a region depends on the filter it was measured with, and feeding it back
-        // ran away in testing.)
+        // The seeing as the acquisition measured it, followed from there a little each frame
+        // (`follow_fwhm`: the FWHM measured in a region depends on the filter it was measured
+        // with, and fed back whole it ran away in testing).
         let fwhm_px = self.solver.fwhm_px();
         c.solve.set_fwhm_px(fwhm_px);
         let integral = DriftIntegral::new(c.drift_gain, c.drift_integral_limit_arcsec, c.drift_integral_limit_rot_deg);
