@@ -15,7 +15,11 @@ pub fn sigma_clipped_stats(values: &mut Vec<f32>, nsigma: f32) -> Option<(f32, f
         let sd = var.sqrt() as f32;
         let before = values.len();
         values.retain(|&v| (v - med).abs() <= nsigma * sd);
-        if values.len() == before || values.len() < 3 {
+        if values.len() == before {
+            // Nothing clipped: the same values, the same median.
+            return Some((med.max(f32::MIN), sd));
+        }
+        if values.len() < 3 {
             return Some((median_in_place(values).max(f32::MIN), sd));
         }
     }

@@ -530,6 +530,27 @@ fn moffat25_row_kernel(row: &mut [f32], x0: f32, dy2: f32, inv_a2: f32, norm: f3
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn core_sums25_avx2(xs: &[[f64; 8]], ys: &[f64], alpha2: f64) -> [f64; 8] {
+    core_sums25_kernel(xs, ys, alpha2)
+}
+
+/// [`Moffat::core_sums`] for beta = 2.5: `Moffat::point`'s closed form, lane by lane.
+#[inline(always)]
+fn core_sums25_kernel(xs: &[[f64; 8]], ys: &[f64], alpha2: f64) -> [f64; 8] {
+    let mut s = [0.0f64; 8];
+    for &y2 in ys {
+        for row in xs {
+            for (acc, &x2) in s.iter_mut().zip(row) {
+                let t = 1.0 + (x2 + y2) / alpha2;
+                *acc += 1.0 / (t * t * t.sqrt());
+            }
+        }
+    }
+    s
+}
+
 /// The per-pixel constants of [`adu_row`].
 pub struct RowConstants {
     /// Sky (e- per pixel in the exposure).
@@ -883,6 +904,30 @@ impl Moffat {
         }
     }
 
+    /// For one row of the 7 x 7 px pixel-integrated core, each column's sum of the profile over
+    /// its m x m sub-samples (`xs[kx][column]`, `ys[ky]`: squared offsets), summed in the order
+    /// ky, then kx, as one column alone would be: the columns run in lanes (AVX2 where the CPU
+    /// has it), the bits are those of a column summed by itself. The eighth lane is padding.
+    fn core_sums(&self, xs: &[[f64; 8]], ys: &[f64]) -> [f64; 8] {
+        if self.beta != 2.5 {
+            let mut s = [0.0f64; 8];
+            for &y2 in ys {
+                for row in xs {
+                    for (acc, &x2) in s.iter_mut().zip(row) {
+                        *acc += self.point(x2 + y2);
+                    }
+                }
+            }
+            return s;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { core_sums25_avx2(xs, ys, self.alpha2) };
+        }
+        core_sums25_kernel(xs, ys, self.alpha2)
+    }
+
     /// Add one star: pixel-integrated (up to 5 x 5 sub-samples within 3 px) if `fine`, out to where it
     /// falls below 0.1 e- per pixel (1 % of the sky noise of a typical frame) or to 40 px.
     #[allow(clippy::too_many_arguments)]
@@ -938,22 +983,25 @@ impl Moffat {
         let m = if fine { self.sub } else { 1 };
         if m > 1 {
             let mf = m as f64;
-            let (mut xs, mut ys) = ([0.0f64; 35], [0.0f64; 35]);
+            // Squared sub-sample offsets: xs[k][c] for column c of the stamp (laid out by
+            // sub-sample, so that the seven columns' sums run side by side), ys[c][k] by row.
+            let (mut xs, mut ys) = ([[0.0f64; 8]; 5], [[0.0f64; 5]; 7]);
             for c in 0..7 {
                 let (dx, dy) = ((cx - 3 + c as i64) as f64 - x, (cy - 3 + c as i64) as f64 - y);
                 for k in 0..m {
                     let (ddx, ddy) = (dx - 0.5 + (k as f64 + 0.5) / mf, dy - 0.5 + (k as f64 + 0.5) / mf);
-                    xs[c * m + k] = ddx * ddx;
-                    ys[c * m + k] = ddy * ddy;
+                    xs[k][c] = ddx * ddx;
+                    ys[c][k] = ddy * ddy;
                 }
             }
-            for rr in 0..7usize {
+            for (rr, ys_row) in ys.iter().enumerate() {
                 let py = cy - 3 + rr as i64;
                 if py < w.1 || py > w.3 {
                     continue;
                 }
                 let dy = py as f64 - y;
-                for c in 0..7usize {
+                let sums = self.core_sums(&xs[..m], &ys_row[..m]);
+                for (c, s) in sums.iter().take(7).enumerate() {
                     let px = cx - 3 + c as i64;
                     if px < xa || px > xb {
                         continue;
@@ -962,12 +1010,6 @@ impl Moffat {
                     let added = sample(px, dy);
                     if added == 0.0 {
                         continue;
-                    }
-                    let mut s = 0.0;
-                    for &y2 in &ys[rr * m..(rr + 1) * m] {
-                        for &x2 in &xs[c * m..(c + 1) * m] {
-                            s += self.point(x2 + y2);
-                        }
                     }
                     let i = py as usize * nx + px as usize;
                     img[i] += (norm * s / (mf * mf)) as f32 - added;
