@@ -500,6 +500,76 @@ fn measure(
     }
 }
 
+/// Deblending by prominence: of `peaks` (value, x, y; brightest first), a peak near a brighter
+/// kept one (within `reach` px) is kept only if the filtered image (`k` over `sub`, recomputed
+/// where needed: the full filtered image is never stored) dips between them by at least `thr`;
+/// otherwise it is a noise bump on the brighter star's wings (or its saturated plateau), not a
+/// star. At most `max_sources` are kept.
+#[allow(clippy::too_many_arguments)]
+fn deblend(
+    peaks: &[(f32, usize, usize)],
+    sub: &[f32],
+    nx: usize,
+    ny: usize,
+    k: &[f32],
+    reach: f64,
+    thr: f32,
+    max_sources: usize,
+) -> Vec<(f32, usize, usize)> {
+    let r = k.len() / 2;
+    let reach2 = (reach * 1.001).powi(2);
+    let at = |x: f64, y: f64| -> f32 {
+        let (cx, cy) = (x.round() as isize, y.round() as isize);
+        let mut acc = 0.0f32;
+        for (j, &wy) in k.iter().enumerate() {
+            let q = cy + j as isize - r as isize;
+            if q < 0 || q >= ny as isize {
+                continue;
+            }
+            let row = &sub[q as usize * nx..(q as usize + 1) * nx];
+            for (i, &wx) in k.iter().enumerate() {
+                let p = cx + i as isize - r as isize;
+                if p >= 0 && p < nx as isize {
+                    acc += wy * wx * row[p as usize];
+                }
+            }
+        }
+        acc
+    };
+    let mut kept: Vec<(f32, usize, usize)> = Vec::with_capacity(peaks.len());
+    for &(v, x, y) in peaks {
+        let blended = kept.iter().any(|&(_, bx, by)| {
+            let (dx, dy) = (bx as f64 - x as f64, by as f64 - y as f64);
+            // Far beyond reach (a margin over the rounding of both sides): no square root.
+            if dx * dx + dy * dy > reach2 {
+                return false;
+            }
+            let d = dx.hypot(dy);
+            if d > reach {
+                return false;
+            }
+            let steps = (2.0 * d).ceil().max(1.0) as usize;
+            let mut lowest = v;
+            for step in 1..steps {
+                let t = step as f64 / steps as f64;
+                lowest = lowest.min(at(x as f64 + t * dx, y as f64 + t * dy));
+                // The lowest point only falls: once the dip is deep enough it stays so.
+                if v - lowest >= thr {
+                    return false;
+                }
+            }
+            v - lowest < thr
+        });
+        if !blended {
+            kept.push((v, x, y));
+            if kept.len() == max_sources {
+                break;
+            }
+        }
+    }
+    kept
+}
+
 /// Detect and measure stars on a full frame. `mask`: known bad pixels (true = bad).
 /// (Allocates fresh buffers; an AG taking frame after frame keeps a [`Detector`].)
 pub fn detect(raw: &[f32], nx: usize, ny: usize, mask: Option<&[bool]>, cfg: &DetectConfig) -> Detection {
@@ -782,63 +852,7 @@ fn detect_with(
     }
     let sub: &[f32] = sub;
     peaks.sort_by(|a, b| b.0.total_cmp(&a.0));
-    // Deblending by prominence: a peak near a brighter one is kept only if the filtered image
-    // dips between them by at least the detection threshold; otherwise it is a noise bump on
-    // the brighter star's wings (or its saturated plateau), not a star.
-    let reach = 8.0 * cfg.fwhm_px;
-    let reach2 = (reach * 1.001).powi(2);
-    // The filtered value at a pixel, recomputed from `sub` (the full filtered image is never
-    // stored).
-    let at = |x: f64, y: f64| -> f32 {
-        let (cx, cy) = (x.round() as isize, y.round() as isize);
-        let mut acc = 0.0f32;
-        for (j, &wy) in k.iter().enumerate() {
-            let q = cy + j as isize - r as isize;
-            if q < 0 || q >= ny as isize {
-                continue;
-            }
-            let row = &sub[q as usize * nx..(q as usize + 1) * nx];
-            for (i, &wx) in k.iter().enumerate() {
-                let p = cx + i as isize - r as isize;
-                if p >= 0 && p < nx as isize {
-                    acc += wy * wx * row[p as usize];
-                }
-            }
-        }
-        acc
-    };
-    let mut kept: Vec<(f32, usize, usize)> = Vec::with_capacity(peaks.len());
-    for &(v, x, y) in &peaks {
-        let blended = kept.iter().any(|&(_, bx, by)| {
-            let (dx, dy) = (bx as f64 - x as f64, by as f64 - y as f64);
-            // Far beyond reach (a margin over the rounding of both sides): no square root.
-            if dx * dx + dy * dy > reach2 {
-                return false;
-            }
-            let d = dx.hypot(dy);
-            if d > reach {
-                return false;
-            }
-            let steps = (2.0 * d).ceil().max(1.0) as usize;
-            let mut lowest = v;
-            for k in 1..steps {
-                let t = k as f64 / steps as f64;
-                lowest = lowest.min(at(x as f64 + t * dx, y as f64 + t * dy));
-                // The lowest point only falls: once the dip is deep enough it stays so.
-                if v - lowest >= thr {
-                    return false;
-                }
-            }
-            v - lowest < thr
-        });
-        if !blended {
-            kept.push((v, x, y));
-            if kept.len() == cfg.max_sources {
-                break;
-            }
-        }
-    }
-    let peaks = kept;
+    let peaks = deblend(&peaks, sub, nx, ny, &k, 8.0 * cfg.fwhm_px, thr, cfg.max_sources);
     let sharp_limit = sharpness_limit(cfg);
     let mut sources: Vec<Source> = peaks
         .iter()
