@@ -168,9 +168,8 @@ impl GuideAlgorithm for GuideStarXy {
 /// Every measured star: the rotation from a weighted rigid fit, through a
 /// [`BiasedRotationKalman`] (predicted by what the TCS removed, gated at 4 sigma, the guide
 /// stars' shared error kept apart from the rotation, corrected only once its sigma is below
-/// `enable_sigma_deg`: the conditioning monitor), each star in the fit weighted by the larger of
-/// its position error and its own scatter about the frames' fits, and the translation as the
-/// weighted mean at the filtered rotation.
+/// `enable_sigma_deg`: the conditioning monitor), and the translation as the weighted mean at
+/// the filtered rotation.
 #[derive(Debug, Clone)]
 pub struct MultiStarKalman {
     settings: KalmanSettings,
@@ -178,9 +177,6 @@ pub struct MultiStarKalman {
     last_sent: f64,
     /// The shared rotation has been reported.
     told: bool,
-    /// Per reference star, the running mean of its squared residual per axis (mm^2) from the
-    /// frames' rigid fits.
-    scatter: std::collections::HashMap<usize, f64>,
 }
 
 impl MultiStarKalman {
@@ -190,7 +186,7 @@ impl MultiStarKalman {
             Some(s) if s.is_finite() && s > 0.0 => BiasedRotationKalman::starting(0.0, s.to_radians().powi(2)),
             _ => BiasedRotationKalman::default(),
         };
-        MultiStarKalman { settings, filter, last_sent: 0.0, told: false, scatter: Default::default() }
+        MultiStarKalman { settings, filter, last_sent: 0.0, told: false }
     }
 
     /// Predict, then update from this frame's rigid fit; the frame's status.
@@ -201,23 +197,15 @@ impl MultiStarKalman {
         if pairs.len() < c.min_stars {
             return FrameStatus::RotOff;
         }
-        // Each star weighs by the larger of its own position error and its scatter about the
-        // fits so far: a bright star whose centroid wanders with the seeing (an uncatalogued
-        // companion, a galaxy listed as a star) turned every fit of a sparse field by tens of
-        // mdeg, which the rotator then followed (seed 140 of the paper's LIFU OBs).
         let pp: Vec<PointPair> = pairs
             .iter()
-            .map(|p| {
-                let own = p.sigma_mm * p.sigma_mm;
-                let v = self.scatter.get(&p.index).map_or(own, |s| s.max(own));
-                PointPair {
-                    rx: p.expected.x_mm,
-                    ry: p.expected.y_mm,
-                    mx: p.measured.x_mm,
-                    my: p.measured.y_mm,
-                    wx: 1.0 / v,
-                    wy: 1.0 / v,
-                }
+            .map(|p| PointPair {
+                rx: p.expected.x_mm,
+                ry: p.expected.y_mm,
+                mx: p.measured.x_mm,
+                my: p.measured.y_mm,
+                wx: 1.0 / (p.sigma_mm * p.sigma_mm),
+                wy: 1.0 / (p.sigma_mm * p.sigma_mm),
             })
             .collect();
         let rc = RigidConfig {
@@ -229,14 +217,6 @@ impl MultiStarKalman {
             ..RigidConfig::default()
         };
         let Ok(fit) = fit_rigid(&pp, &rc) else { return FrameStatus::Guiding };
-        // The scatter: a running mean over about ten frames of each star's squared residual per
-        // axis (clipped stars included: their residual is what they do).
-        for (p, r) in pairs.iter().zip(&fit.residuals) {
-            if r.is_finite() {
-                let e = self.scatter.entry(p.index).or_insert(r * r / 2.0);
-                *e += 0.1 * (r * r / 2.0 - *e);
-            }
-        }
         let var = fit.covariance[0][0];
         let good = fit.rotation_solved && var.is_finite() && var.sqrt().to_degrees() < c.max_sigma_deg;
         if !good {
@@ -805,67 +785,6 @@ mod tests {
         let told = m.notice().unwrap_or_default();
         assert!(told.contains("from acquisition's") && told.contains("mdeg"), "{told}");
         assert_eq!(m.notice(), None, "said once");
-    }
-
-    /// A bright star whose centroid wanders by 0.26 arcsec (15 um) with the seeing (an
-    /// uncatalogued companion; seed 140 of the paper's LIFU OBs in the twin) among seven honest
-    /// ones and no true rotation: weighted by its own position error alone it turns every fit
-    /// (the filter then sends tens of mdeg), weighted by its scatter it is one star among eight.
-    #[test]
-    fn a_star_that_scatters_beyond_its_error_weighs_less_in_the_rotation() {
-        let settings = KalmanSettings {
-            tcs_gain: 0.3,
-            process_rad2_per_s: (1e-8f64).to_radians().to_radians(),
-            min_stars: 3,
-            clip_sigma: 4.0,
-            max_sigma_deg: 0.1,
-            enable_sigma_deg: 0.01,
-            start_sigma_deg: Some(2e-3),
-            systematic_mm: 0.01 * 56.7e-3,
-        };
-        let stars = [
-            (-6.3, -68.8),
-            (-5.5, -75.1),
-            (-0.5, -74.4),
-            (2.9, -80.0),
-            (-1.6, -69.9),
-            (-2.2, -76.6),
-            (4.0, -76.4),
-            (1.1, -76.1),
-        ];
-        let sigma = [0.001, 0.001, 0.002, 0.003, 0.004, 0.008, 0.009, 0.01];
-        let mut m = MultiStarKalman::new(settings);
-        let mut rng = 0x2545_f491_4f6c_dd1d_u64;
-        let mut worst = 0.0f64;
-        for frame in 0..300 {
-            let wander = 0.015 * (1.0 + (frame as f64 / 40.0).sin());
-            let pairs: Vec<StarPair> = stars
-                .iter()
-                .zip(sigma)
-                .enumerate()
-                .map(|(index, (&(x, y), s))| {
-                    let bad = if index == 1 { wander } else { 0.0 };
-                    let measured =
-                        PlateXY { x_mm: x + bad + s * test_normal(&mut rng), y_mm: y + s * test_normal(&mut rng) };
-                    StarPair {
-                        index,
-                        expected: PlateXY { x_mm: x, y_mm: y },
-                        measured,
-                        sigma_mm: s,
-                        snr: 0.1 / s,
-                        fwhm_px: 8.0,
-                        expected_px: PixelXY { x: 0.0, y: 0.0 },
-                        flux: 1e5,
-                    }
-                })
-                .collect();
-            let e = m.estimate(&pairs, 0, 8.5, (0.0, -75.0));
-            m.sent(0.0);
-            if frame >= 30 {
-                worst = worst.max(e.rotation_rad.abs().to_degrees() * 1e3);
-            }
-        }
-        assert!(worst < 5.0, "the filter's rotation reached {worst:.1} mdeg with none");
     }
 
     #[test]
