@@ -493,11 +493,11 @@ fn a_sparse_fields_hand_over_error_is_taken_after_the_return() {
 }
 
 /// The MOS guider follows the seeing: seed 48 of the paper's MOS OBs starts at the DIMM's 0.52
-/// arcsec and its stars widen to 1.2 arcsec under thin cloud half an hour in. With the filter
+/// arcsec and its stars widen to 1.2 arcsec under thin cloud twenty minutes in. With the filter
 /// held at 0.52 arcsec the fibre's sky mask (1.5 filter FWHM) left the star's wings in the sky and
 /// 57 of 374 guide frames lost every star. Seed 137's seeing goes from 1.0 to 2.2 arcsec: followed
 /// without a bound, the filter outgrew the fibre's sky, took the sky's light for the star's, ran
-/// away to 4.6 arcsec and lost every star for the last 147 frames. Now none is lost in either.
+/// away to 4.6 arcsec and lost every star in 147 of its last 277 frames. Now none is lost in either.
 #[test]
 fn mos_guiding_follows_the_seeing_and_keeps_its_stars() {
     for (seed, line) in [(48, REPLAY_MOS_48), (137, REPLAY_MOS_137)] {
