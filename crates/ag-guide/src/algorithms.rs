@@ -168,8 +168,9 @@ impl GuideAlgorithm for GuideStarXy {
 /// Every measured star: the rotation from a weighted rigid fit, through a
 /// [`BiasedRotationKalman`] (predicted by what the TCS removed, gated at 4 sigma, the guide
 /// stars' shared error kept apart from the rotation, corrected only once its sigma is below
-/// `enable_sigma_deg`: the conditioning monitor), and the translation as the weighted mean at
-/// the filtered rotation.
+/// `enable_sigma_deg`: the conditioning monitor), a star whose scatter about the fits stands
+/// out against the others' weighing less ([`ScatterWeights`]), and the translation as the
+/// weighted mean at the filtered rotation.
 #[derive(Debug, Clone)]
 pub struct MultiStarKalman {
     settings: KalmanSettings,
@@ -177,6 +178,64 @@ pub struct MultiStarKalman {
     last_sent: f64,
     /// The shared rotation has been reported.
     told: bool,
+    scatter: ScatterWeights,
+}
+
+/// Per reference star, how far it scatters about the frames' rigid fits against its own stated
+/// error: the running mean over about ten frames of its squared normalised residual per axis,
+/// z = r^2 / (2 sigma^2). A star whose z exceeds [`ScatterWeights::STANDS_OUT`] times the
+/// median z of the frame's stars has its variance inflated by the excess, so it weighs as a
+/// star that scatters that much; stars whose stated errors are too small alike keep their
+/// relative weights.
+#[derive(Debug, Clone, Default)]
+pub struct ScatterWeights {
+    stars: std::collections::HashMap<usize, (f64, u32)>,
+}
+
+impl ScatterWeights {
+    /// How many times the median normalised scatter (in variance) a star may show before it
+    /// weighs less: 2, 1.4 times the median in rms. Over ten frames of two axes an honest star's
+    /// z has a spread of about 30 % (chi-square of 20 degrees of freedom: beyond twice its mean
+    /// in 0.5 % of frames, and then only just). 4 left the unit test's wandering star turning
+    /// the filter by 9.4 mdeg (its pull on the fit raises the others' scatter, and the median
+    /// with it); 1 and 0.5 helped seed 321 of the paper's LIFU OBs but made seed 62 worse.
+    pub const STANDS_OUT: f64 = 2.0;
+    /// Frames a star must have been in the fits before its scatter counts.
+    pub const MIN_FRAMES: u32 = 5;
+    /// Weight of the newest frame in the running mean (about ten frames).
+    const GAIN: f64 = 0.1;
+
+    /// The variance factor (>= 1) of each of `pairs`.
+    pub fn factors(&self, pairs: &[StarPair]) -> Vec<f64> {
+        let z: Vec<Option<f64>> = pairs
+            .iter()
+            .map(|p| self.stars.get(&p.index).filter(|(_, n)| *n >= Self::MIN_FRAMES).map(|(z, _)| *z))
+            .collect();
+        let mut known: Vec<f64> = z.iter().flatten().copied().filter(|v| v.is_finite()).collect();
+        if known.len() < 3 {
+            return vec![1.0; pairs.len()];
+        }
+        known.sort_by(f64::total_cmp);
+        let median = known[known.len() / 2];
+        if median.is_nan() || median <= 0.0 {
+            return vec![1.0; pairs.len()];
+        }
+        z.iter().map(|z| z.map_or(1.0, |z| (z / (Self::STANDS_OUT * median)).max(1.0))).collect()
+    }
+
+    /// Take in a fit's residuals (mm, per pair; NaN where not computed).
+    pub fn record(&mut self, pairs: &[StarPair], residuals: &[f64]) {
+        for (p, r) in pairs.iter().zip(residuals) {
+            let s2 = p.sigma_mm * p.sigma_mm;
+            if !(r.is_finite() && s2.is_finite() && s2 > 0.0) {
+                continue;
+            }
+            let z = r * r / (2.0 * s2);
+            let e = self.stars.entry(p.index).or_insert((z, 0));
+            e.0 += Self::GAIN * (z - e.0);
+            e.1 = e.1.saturating_add(1);
+        }
+    }
 }
 
 impl MultiStarKalman {
@@ -186,7 +245,7 @@ impl MultiStarKalman {
             Some(s) if s.is_finite() && s > 0.0 => BiasedRotationKalman::starting(0.0, s.to_radians().powi(2)),
             _ => BiasedRotationKalman::default(),
         };
-        MultiStarKalman { settings, filter, last_sent: 0.0, told: false }
+        MultiStarKalman { settings, filter, last_sent: 0.0, told: false, scatter: ScatterWeights::default() }
     }
 
     /// Predict, then update from this frame's rigid fit; the frame's status.
@@ -197,15 +256,23 @@ impl MultiStarKalman {
         if pairs.len() < c.min_stars {
             return FrameStatus::RotOff;
         }
+        // A bright star whose centroid wanders with the seeing (an uncatalogued companion, a
+        // galaxy listed as a star) turned every fit of a sparse field by tens of mdeg, which the
+        // rotator then followed (seed 140 of the paper's LIFU OBs): it weighs as it scatters.
+        let factors = self.scatter.factors(pairs);
         let pp: Vec<PointPair> = pairs
             .iter()
-            .map(|p| PointPair {
-                rx: p.expected.x_mm,
-                ry: p.expected.y_mm,
-                mx: p.measured.x_mm,
-                my: p.measured.y_mm,
-                wx: 1.0 / (p.sigma_mm * p.sigma_mm),
-                wy: 1.0 / (p.sigma_mm * p.sigma_mm),
+            .zip(&factors)
+            .map(|(p, f)| {
+                let w = 1.0 / (p.sigma_mm * p.sigma_mm * f);
+                PointPair {
+                    rx: p.expected.x_mm,
+                    ry: p.expected.y_mm,
+                    mx: p.measured.x_mm,
+                    my: p.measured.y_mm,
+                    wx: w,
+                    wy: w,
+                }
             })
             .collect();
         let rc = RigidConfig {
@@ -217,6 +284,7 @@ impl MultiStarKalman {
             ..RigidConfig::default()
         };
         let Ok(fit) = fit_rigid(&pp, &rc) else { return FrameStatus::Guiding };
+        self.scatter.record(pairs, &fit.residuals);
         let var = fit.covariance[0][0];
         let good = fit.rotation_solved && var.is_finite() && var.sqrt().to_degrees() < c.max_sigma_deg;
         if !good {
@@ -785,6 +853,104 @@ mod tests {
         let told = m.notice().unwrap_or_default();
         assert!(told.contains("from acquisition's") && told.contains("mdeg"), "{told}");
         assert_eq!(m.notice(), None, "said once");
+    }
+
+    /// A bright star whose centroid wanders by 0.26 arcsec (15 um) with the seeing (an
+    /// uncatalogued companion; seed 140 of the paper's LIFU OBs in the twin) among seven honest
+    /// ones and no true rotation: weighted by its own position error alone it turns every fit
+    /// (the filter then sends tens of mdeg), weighted by its scatter it is one star among eight.
+    #[test]
+    fn a_star_that_scatters_beyond_its_error_weighs_less_in_the_rotation() {
+        let settings = KalmanSettings {
+            tcs_gain: 0.3,
+            process_rad2_per_s: (1e-8f64).to_radians().to_radians(),
+            min_stars: 3,
+            clip_sigma: 4.0,
+            max_sigma_deg: 0.1,
+            enable_sigma_deg: 0.01,
+            start_sigma_deg: Some(2e-3),
+            systematic_mm: 0.01 * 56.7e-3,
+        };
+        let stars = [
+            (-6.3, -68.8),
+            (-5.5, -75.1),
+            (-0.5, -74.4),
+            (2.9, -80.0),
+            (-1.6, -69.9),
+            (-2.2, -76.6),
+            (4.0, -76.4),
+            (1.1, -76.1),
+        ];
+        let sigma = [0.001, 0.001, 0.002, 0.003, 0.004, 0.008, 0.009, 0.01];
+        let mut m = MultiStarKalman::new(settings);
+        let mut rng = 0x2545_f491_4f6c_dd1d_u64;
+        let mut worst = 0.0f64;
+        for frame in 0..300 {
+            let wander = 0.015 * (1.0 + (frame as f64 / 40.0).sin());
+            let pairs: Vec<StarPair> = stars
+                .iter()
+                .zip(sigma)
+                .enumerate()
+                .map(|(index, (&(x, y), s))| {
+                    let bad = if index == 1 { wander } else { 0.0 };
+                    let measured =
+                        PlateXY { x_mm: x + bad + s * test_normal(&mut rng), y_mm: y + s * test_normal(&mut rng) };
+                    StarPair {
+                        index,
+                        expected: PlateXY { x_mm: x, y_mm: y },
+                        measured,
+                        sigma_mm: s,
+                        snr: 0.1 / s,
+                        fwhm_px: 8.0,
+                        expected_px: PixelXY { x: 0.0, y: 0.0 },
+                        flux: 1e5,
+                    }
+                })
+                .collect();
+            let e = m.estimate(&pairs, 0, 8.5, (0.0, -75.0));
+            m.sent(0.0);
+            if frame >= 30 {
+                worst = worst.max(e.rotation_rad.abs().to_degrees() * 1e3);
+            }
+        }
+        assert!(worst < 5.0, "the filter's rotation reached {worst:.1} mdeg with none");
+    }
+
+    /// Stars whose stated errors are all too small alike (each scatters three times its
+    /// error) keep their relative weights; one that scatters far beyond the others weighs as
+    /// it scatters; below three known stars, or before five frames, nothing changes.
+    #[test]
+    fn scatter_weights_inflate_only_the_star_that_stands_out() {
+        let pair = |index, sigma_mm| StarPair {
+            index,
+            expected: PlateXY { x_mm: 0.0, y_mm: 0.0 },
+            measured: PlateXY { x_mm: 0.0, y_mm: 0.0 },
+            sigma_mm,
+            snr: 10.0,
+            fwhm_px: 8.0,
+            expected_px: PixelXY { x: 0.0, y: 0.0 },
+            flux: 1e5,
+        };
+        let pairs: Vec<StarPair> = (0..6).map(|i| pair(i, 0.001 * (i + 1) as f64)).collect();
+        let mut w = ScatterWeights::default();
+        // Residual (2-D) 3 sqrt(2) sigma: z = 9 for every star but star 0, which is 20 sigma.
+        let residuals: Vec<f64> =
+            pairs.iter().map(|p| if p.index == 0 { 20.0 } else { 3.0 } * 2f64.sqrt() * p.sigma_mm).collect();
+        for frame in 0..40 {
+            if frame < ScatterWeights::MIN_FRAMES as usize {
+                assert!(w.factors(&pairs).iter().all(|&f| f == 1.0), "frame {frame}: too early");
+            }
+            w.record(&pairs, &residuals);
+        }
+        let f = w.factors(&pairs);
+        assert!(f[1..].iter().all(|&f| f == 1.0), "the alike stars keep their weights: {f:?}");
+        // z0 tends to 400 against a median of 9: 400 / (2 x 9) = 22.2.
+        let expected = 400.0 / (ScatterWeights::STANDS_OUT * 9.0);
+        assert!((f[0] - expected).abs() < 0.5, "the star that stands out: {} against {expected}", f[0]);
+        assert_eq!(w.factors(&pairs[..2]), vec![1.0, 1.0], "two stars have no median to stand out from");
+        // A NaN residual (a star the fit did not use) leaves that star's record alone.
+        w.record(&pairs[..1], &[f64::NAN]);
+        assert_eq!(w.factors(&pairs)[0], f[0]);
     }
 
     #[test]

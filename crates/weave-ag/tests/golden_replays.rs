@@ -22,7 +22,9 @@
 //! once (`twin::TRACKING_JITTER`, `IMAGE_MOTION_1S_ARCSEC`, `MOS_COMMON_TILT_FRACTION`), the
 //! LIFU guider began to follow the seeing and the detector to keep stars narrower than 2 px
 //! (other frames everywhere; `mosb4` converged 9 frames sooner, `moswtl5` 5, three others by 1 or 2,
-//! `cloud0.03` one later), must reproduce their telemetry
+//! `cloud0.03` one later), and the ten improved LIFU lines when a star whose scatter about the
+//! rotation fits stands out against the others' began to weigh less in them (no frame count
+//! changed), must reproduce their telemetry
 //! bit for bit. `tests/data/golden_replays.tsv` holds, per line,
 //! a name, the FNV-1a-64 digest of `telemetry.csv` as that main wrote it, its line count and the
 //! replay line. The set covers LIFU (plain, paper baseline, blended, dithers, ephemeris,
