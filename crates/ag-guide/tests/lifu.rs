@@ -510,3 +510,43 @@ fn a_filter_far_narrower_than_the_stars_still_follows_the_seeing() {
     let pe = sol.pointing_error.unwrap();
     assert!((pe.east_arcsec - 12.0).abs() < 0.5 && (pe.north_arcsec + 7.0).abs() < 0.5, "{pe:?}");
 }
+
+/// A guide star of a given brightness is isolated as the AG's own choice is: no catalogue star
+/// within `guide_isolation_arcsec` brighter than it + 2.5 mag. Seed 77 of the paper run's LIFU
+/// OBs asked for G = 17.24 and was given a binary's companion (G = 17.50) 2 arcsec from its
+/// G = 16.01 primary, which the baseline's box took for it: lost in every guide frame.
+#[test]
+fn a_guide_star_of_a_given_brightness_has_no_bright_neighbour() {
+    let field = Pointing { ra_deg: 157.97464904537924, dec_deg: 64.99794369327502, sky_pa_deg: 289.75943861879546 };
+    let clock = Arc::new(SimulatedClock::new(UtcTime::parse_iso("2026-11-27T03:28:53.169Z").unwrap(), None).unwrap());
+    let mut tcs = SimTcs::new(SimTcsConfig::default(), clock);
+    tcs.slew(field).unwrap();
+    let profile = InstrumentProfile::weave();
+    let sky = SyntheticSky::default();
+    let config = LifuConfig::new(&profile);
+    let iso = config.guide_isolation_arcsec;
+    let guider = LifuGuider::new(&profile, config);
+    let catalogue = ag_catalog::CatalogueSource::cone(&sky, 159.03, 64.84, 0.6, None).unwrap();
+    let companion = 27_232_715_321_376_795;
+    assert!(catalogue.iter().any(|s| s.source_id == companion), "the case's companion is in the catalogue");
+    let mut chosen = 0;
+    for k in 0..=20 {
+        let g = 15.0 + 0.25 * k as f64;
+        let Some(id) = guider.star_near_magnitude(&tcs, &sky, g).unwrap() else { continue };
+        chosen += 1;
+        let s = catalogue.iter().find(|s| s.source_id == id).expect("the chosen star in the catalogue");
+        assert!((s.g_mag - g).abs() < 1.0, "G = {g}: chose G = {}", s.g_mag);
+        for n in catalogue.iter().filter(|n| n.source_id != id && n.g_mag < s.g_mag + 2.5) {
+            let d = ag_catalog::separation_deg(s.star.ra_deg, s.star.dec_deg, n.star.ra_deg, n.star.dec_deg) * 3600.0;
+            assert!(
+                d >= iso,
+                "G = {g}: star {id} (G {:.2}) has {} (G {:.2}) {d:.1} arcsec away",
+                s.g_mag,
+                n.source_id,
+                n.g_mag
+            );
+        }
+    }
+    assert!(chosen >= 15, "a guide star for {chosen} of 21 magnitudes");
+    assert_ne!(guider.star_near_magnitude(&tcs, &sky, 17.2421045409329).unwrap(), Some(companion));
+}

@@ -24,7 +24,9 @@
 //! (other frames everywhere; `mosb4` converged 9 frames sooner, `moswtl5` 5, three others by 1 or 2,
 //! `cloud0.03` one later), and the ten improved LIFU lines when a star whose scatter about the
 //! rotation fits stands out against the others' began to weigh less in them (no frame count
-//! changed), must reproduce their telemetry
+//! changed), and `lifubp13` and `lifug17` when a guide star asked for by its magnitude began to
+//! be isolated as the AG's own choice is (another guide star; no frame count changed), must
+//! reproduce their telemetry
 //! bit for bit. `tests/data/golden_replays.tsv` holds, per line,
 //! a name, the FNV-1a-64 digest of `telemetry.csv` as that main wrote it, its line count and the
 //! replay line. The set covers LIFU (plain, paper baseline, blended, dithers, ephemeris,

@@ -596,8 +596,6 @@ impl<'a> LifuGuider<'a> {
         let det = &self.profile.lifu.detector;
         let placed: Vec<(usize, PixelXY)> =
             refs.iter().enumerate().filter_map(|(i, r)| Some((i, det.pixel(fa.plate(&r.prepared)?)))).collect();
-        let scale = self.profile.lifu.pixel_scale_arcsec;
-        let iso = self.config.guide_isolation_arcsec;
         placed
             .iter()
             .filter(|(i, p)| {
@@ -605,16 +603,31 @@ impl<'a> LifuGuider<'a> {
                 g >= g_min
                     && g <= self.config.guide_mag_limit
                     && self.on_detector(*p)
-                    && !placed
-                        .iter()
-                        .any(|(j, q)| j != i && refs[*j].g_mag < g + 2.5 && (q.x - p.x).hypot(q.y - p.y) * scale < iso)
+                    && self.isolated(*i, &placed, refs)
             })
             .min_by(|a, b| refs[a.0].g_mag.total_cmp(&refs[b.0].g_mag))
             .map(|(i, _)| *i)
     }
 
+    /// Whether star `i` of `placed` (reference index, detector pixel) has no neighbour within
+    /// `guide_isolation_arcsec` brighter than itself + 2.5 mag: a guide star's box would take
+    /// such a neighbour for it.
+    fn isolated(&self, i: usize, placed: &[(usize, PixelXY)], refs: &[RefStar]) -> bool {
+        let scale = self.profile.lifu.pixel_scale_arcsec;
+        let Some(&(_, p)) = placed.iter().find(|(j, _)| *j == i) else { return false };
+        let g = refs[i].g_mag;
+        !placed.iter().any(|(j, q)| {
+            *j != i
+                && refs[*j].g_mag < g + 2.5
+                && (q.x - p.x).hypot(q.y - p.y) * scale < self.config.guide_isolation_arcsec
+        })
+    }
+
     /// The catalogue star on the detector closest to magnitude `g` (for choosing a guide star
-    /// of a given brightness), or `None` if none is within 1 mag.
+    /// of a given brightness), isolated as the AG's own choice is ([`Self::isolated`]), or `None`
+    /// if none is within 1 mag. Without the isolation, 67 of the paper run's 592 LIFU OBs had
+    /// a guide star that fails it; seed 77's was a binary's companion 2 arcsec from its primary,
+    /// 1.5 mag brighter, which the baseline's box took for it: the star was lost in every frame.
     pub fn star_near_magnitude(&self, tcs: &dyn Tcs, catalogue: &dyn CatalogueSource, g: f64) -> Result<Option<i64>> {
         let (fa, q) = self.catalogue_query(tcs)?;
         let stars = catalogue
@@ -624,13 +637,16 @@ impl<'a> LifuGuider<'a> {
         let (cond, field) = self.conditions(tcs)?;
         let fa = FrameAstrometry::new(&cond, &field, &self.profile.lifu.plate_geometry(&self.profile.optics))?;
         let det = &self.profile.lifu.detector;
-        Ok(prepared
-            .refs
+        let refs = &prepared.refs;
+        let placed: Vec<(usize, PixelXY)> =
+            refs.iter().enumerate().filter_map(|(i, r)| Some((i, det.pixel(fa.plate(&r.prepared)?)))).collect();
+        Ok(placed
             .iter()
-            .filter(|r| fa.plate(&r.prepared).map(|p| det.pixel(p)).is_some_and(|p| self.on_detector(p)))
-            .filter(|r| (r.g_mag - g).abs() < 1.0)
-            .min_by(|a, b| (a.g_mag - g).abs().total_cmp(&(b.g_mag - g).abs()))
-            .map(|r| r.source_id))
+            .filter(|&&(i, p)| {
+                self.on_detector(p) && (refs[i].g_mag - g).abs() < 1.0 && self.isolated(i, &placed, refs)
+            })
+            .min_by(|a, b| (refs[a.0].g_mag - g).abs().total_cmp(&(refs[b.0].g_mag - g).abs()))
+            .map(|&(i, _)| refs[i].source_id))
     }
 
     /// The frame's observing context from its header (and the frame counter moved on).
