@@ -175,7 +175,8 @@ pub fn statistics(o: &CampaignOptions, summaries: &[ObSummary], errors: Vec<Stri
 }
 
 /// The acquisitions of a campaign split as Table 2 splits them (automatic, or with the operator's
-/// FPI acquisition), for the twin's calibration check.
+/// FPI acquisition), and the share of the acquired OBs whose guiding stopped early, for the
+/// twin's calibration check.
 pub fn acquisition_split(summaries: &[ObSummary]) -> ag_report::calibration::AcquisitionSplit {
     let auto: Vec<&ObSummary> =
         summaries.iter().filter(|s| s.acquisition.success && s.acquisition.fpi_s.is_none()).collect();
@@ -196,5 +197,9 @@ pub fn acquisition_split(summaries: &[ObSummary]) -> ag_report::calibration::Acq
         iterations: q(&it),
         duration_s: q(&du),
         with_fpi_s: q(&fpi),
+        guiding_failure: (!acquired.is_empty()).then(|| {
+            let failed = acquired.iter().filter(|s| s.guiding.as_ref().is_some_and(|g| g.failure.is_some())).count();
+            failed as f64 / acquired.len() as f64
+        }),
     }
 }

@@ -2,8 +2,8 @@
 //! simulator, must reproduce the paper's on-sky Table 2. One [`Check`] per metric: the twin's
 //! value, the paper's, the tolerance allowed, and whether it passes. The tolerances are the
 //! issue's; where it gives none (the MOS hand-over errors and guiding rms, the figures with the
-//! FPI, the R^2 of the robustness section, "about" 0.22 and 0.09 for both modes) the check shows
-//! both values and neither passes nor fails.
+//! FPI, the R^2 of the robustness section, "about" 0.22 and 0.09 for both modes, Table 2's
+//! guiding failure rate of 0 %) the check shows both values and neither passes nor fails.
 
 use serde::Serialize;
 
@@ -47,6 +47,9 @@ pub struct AcquisitionSplit {
     pub duration_s: (Option<f64>, Option<f64>),
     /// Duration with the FPI (s): median, 90th percentile.
     pub with_fpi_s: (Option<f64>, Option<f64>),
+    /// Share of the acquired OBs whose guiding stopped early (its star lost, say): Table 2's
+    /// "guiding failure rate", 0 % in both modes. None: no OB acquired.
+    pub guiding_failure: Option<f64>,
 }
 
 /// The checks of one mode ("LIFU" or "MOS"; anything else: none) on the baseline's Table 2, with
@@ -68,6 +71,7 @@ pub fn checks(mode: &str, t: &Table2, acq: Option<&AcquisitionSplit>) -> Vec<Che
             check("requirement met (%)", t.fraction_rms_xy_below_0_3.map(pct), 75.0, Some(8.0)),
             check("R^2 of rms against DIMM seeing", t.r2_rms_xy_vs_seeing, 0.22, None),
             check("R^2 of rms against wind", t.r2_rms_xy_vs_wind, 0.09, None),
+            check("guiding failure rate (%)", acq.and_then(|a| a.guiding_failure).map(pct), 0.0, None),
         ],
         "MOS" => vec![
             check("automatic success without the FPI (%)", acq.map(|m| pct(m.auto_success)), 72.0, Some(8.0)),
@@ -88,6 +92,7 @@ pub fn checks(mode: &str, t: &Table2, acq: Option<&AcquisitionSplit>) -> Vec<Che
             check("requirement met (%)", t.fraction_rms_xy_below_0_3.map(pct), 96.0, Some(3.0)),
             check("R^2 of rms against DIMM seeing", t.r2_rms_xy_vs_seeing, 0.22, None),
             check("R^2 of rms against wind", t.r2_rms_xy_vs_wind, 0.09, None),
+            check("guiding failure rate (%)", acq.and_then(|a| a.guiding_failure).map(pct), 0.0, None),
         ],
         _ => Vec::new(),
     }
@@ -104,6 +109,7 @@ mod tests {
             iterations: (Some(7.0), Some(13.0)),
             duration_s: (Some(76.0), Some(309.0)),
             with_fpi_s: (Some(309.0), Some(756.0)),
+            guiding_failure: Some(0.0),
         };
         let paper_lifu = AcquisitionSplit { auto_success: 0.96, iterations: (Some(2.0), Some(6.0)), ..paper_split };
         for (mode, t) in crate::table2::paper_table() {

@@ -226,7 +226,7 @@ fn a_compared_campaign_reports_both_algorithms_beside_the_paper() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("report/twin_calibration.json")).unwrap()).unwrap();
     assert_eq!(t["mode"], "LIFU");
     let checks = t["checks"].as_array().unwrap();
-    assert_eq!(checks.len(), 12, "{t}");
+    assert_eq!(checks.len(), 13, "{t}");
     let first = &checks[0];
     assert_eq!((first["metric"].as_str(), first["paper"].as_f64()), (Some("acquisition success (%)"), Some(96.0)));
     let obs: Vec<serde_json::Value> =
@@ -236,6 +236,13 @@ fn a_compared_campaign_reports_both_algorithms_beside_the_paper() {
     let guiding = &checks[7];
     assert_eq!(guiding["metric"], "guiding rms, median (arcsec)");
     assert_eq!(guiding["twin"], r["summary_by_input"][1]["summary"]["LIFU"]["rms_xy_median_arcsec"], "from the report");
+    // The guiding failure rate beside Table 2's 0 %, from the OBs' summaries.
+    let failure = &checks[12];
+    assert_eq!((failure["metric"].as_str(), failure["paper"].as_f64()), (Some("guiding failure rate (%)"), Some(0.0)));
+    let acq: Vec<&serde_json::Value> = obs.iter().filter(|o| o["acquisition"]["success"] == true).collect();
+    let failed = acq.iter().filter(|o| o["guiding"]["failure"].is_string()).count() as f64;
+    assert_eq!(failure["twin"].as_f64(), Some(100.0 * failed / acq.len() as f64), "{failure}");
+    assert!(failure["pass"].is_null(), "no tolerance given");
     let (p, f) = (t["passed"].as_u64().unwrap(), t["failed"].as_u64().unwrap());
     assert_eq!(p + f, checks.iter().filter(|c| !c["pass"].is_null()).count() as u64);
     // The same seeds, so the same fields, for both algorithms.
