@@ -603,18 +603,17 @@ impl<'a> LifuGuider<'a> {
                 g >= g_min
                     && g <= self.config.guide_mag_limit
                     && self.on_detector(*p)
-                    && self.isolated(*i, &placed, refs)
+                    && self.isolated((*i, *p), &placed, refs)
             })
             .min_by(|a, b| refs[a.0].g_mag.total_cmp(&refs[b.0].g_mag))
             .map(|(i, _)| *i)
     }
 
-    /// Whether star `i` of `placed` (reference index, detector pixel) has no neighbour within
-    /// `guide_isolation_arcsec` brighter than itself + 2.5 mag: a guide star's box would take
-    /// such a neighbour for it.
-    fn isolated(&self, i: usize, placed: &[(usize, PixelXY)], refs: &[RefStar]) -> bool {
+    /// Whether star `i` at detector pixel `p` has no neighbour among `placed` (reference index,
+    /// detector pixel) within `guide_isolation_arcsec` brighter than itself + 2.5 mag: a guide
+    /// star's box would take such a neighbour for it.
+    fn isolated(&self, (i, p): (usize, PixelXY), placed: &[(usize, PixelXY)], refs: &[RefStar]) -> bool {
         let scale = self.profile.lifu.pixel_scale_arcsec;
-        let Some(&(_, p)) = placed.iter().find(|(j, _)| *j == i) else { return false };
         let g = refs[i].g_mag;
         !placed.iter().any(|(j, q)| {
             *j != i
@@ -643,7 +642,7 @@ impl<'a> LifuGuider<'a> {
         Ok(placed
             .iter()
             .filter(|&&(i, p)| {
-                self.on_detector(p) && (refs[i].g_mag - g).abs() < 1.0 && self.isolated(i, &placed, refs)
+                self.on_detector(p) && (refs[i].g_mag - g).abs() < 1.0 && self.isolated((i, p), &placed, refs)
             })
             .min_by(|a, b| (refs[a.0].g_mag - g).abs().total_cmp(&(refs[b.0].g_mag - g).abs()))
             .map(|&(i, _)| refs[i].source_id))
